@@ -1,0 +1,1 @@
+//! The double-DQN learner and `learner serve`.

@@ -1,0 +1,78 @@
+//! pedreg's one wire contract: the messages and services of `proto/pedreg.proto`, compiled by
+//! tonic/prost, plus the few conversions every side needs (weights chunking, frame checks).
+//!
+//! ```
+//! use pedreg_proto::{chunk_weights, WeightsAssembler, v1::{WeightsInfo, WeightsKind}};
+//! let blob = vec![7u8; 3 * 1024 * 1024 + 5];
+//! let info = WeightsInfo { kind: WeightsKind::WeightsMain as i32, version: 3, ..Default::default() };
+//! let mut assembler = WeightsAssembler::default();
+//! let mut done = None;
+//! for chunk in chunk_weights(info, &blob) {
+//!     done = assembler.push(chunk).unwrap();
+//! }
+//! let (info, bytes) = done.unwrap();
+//! assert_eq!((info.version, bytes), (3, blob));
+//! ```
+
+mod weights;
+
+pub use weights::{WEIGHTS_CHUNK_BYTES, WeightsAssembler, WeightsError, chunk_weights};
+
+/// The generated code of package `pedreg.v1`.
+pub mod v1 {
+    tonic::include_proto!("pedreg.v1");
+}
+
+/// Largest gRPC message any pedreg server or client accepts. Weights travel in chunks of
+/// [`WEIGHTS_CHUNK_BYTES`], so this only has to hold a sample batch at 200 px (about 2.5 MB) with
+/// room to spare; it is still above tonic's 4 MiB default, which would refuse larger batches.
+pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+impl v1::Frame {
+    /// Bytes a frame of this shape must hold.
+    pub fn expected_len(&self) -> usize {
+        self.channels as usize * self.height as usize * self.width as usize
+    }
+
+    /// Checks the frame against the shape a receiver expects; the error names what was wrong.
+    pub fn check_shape(&self, channels: u32, size: u32) -> Result<(), String> {
+        if self.channels != channels || self.height != size || self.width != size {
+            return Err(format!(
+                "frame is {}x{}x{} (CxHxW) but {}x{}x{} was expected",
+                self.channels, self.height, self.width, channels, size, size
+            ));
+        }
+        if self.data.len() != self.expected_len() {
+            return Err(format!(
+                "frame data holds {} bytes but {}x{}x{} needs {}",
+                self.data.len(),
+                self.channels,
+                self.height,
+                self.width,
+                self.expected_len()
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl v1::NetworkConfig {
+    /// The paper's network (SPEC 4) for a square input of `input_size` pixels.
+    pub fn paper(input_size: u32) -> Self {
+        Self {
+            input_channels: 3,
+            input_size,
+            conv1_filters: 16,
+            conv1_kernel: 8,
+            conv1_stride: 4,
+            conv2_filters: 32,
+            conv2_kernel: 4,
+            conv2_stride: 2,
+            hidden: 256,
+            actions: 4,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

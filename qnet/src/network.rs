@@ -1,0 +1,231 @@
+use tch::{Device, Tensor, nn, nn::Module};
+
+/// The network's shape: what a receiver of weights needs to rebuild it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NetConfig {
+    pub input_channels: u32,
+    pub input_size: u32,
+    pub conv1_filters: u32,
+    pub conv1_kernel: u32,
+    pub conv1_stride: u32,
+    pub conv2_filters: u32,
+    pub conv2_kernel: u32,
+    pub conv2_stride: u32,
+    pub hidden: u32,
+    pub actions: u32,
+}
+
+/// A network shape that cannot be built.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum ConfigError {
+    #[error("network field `{field}` is 0; it must be at least 1")]
+    Zero { field: &'static str },
+    #[error(
+        "input of {input_size} px is too small for the convolutions (kernel {kernel}, stride {stride} at layer {layer}); use at least 36 px"
+    )]
+    InputTooSmall {
+        input_size: u32,
+        layer: u8,
+        kernel: u32,
+        stride: u32,
+    },
+}
+
+impl NetConfig {
+    /// The paper's network for a square input of `input_size` pixels (200 in the paper).
+    pub fn paper(input_size: u32) -> Self {
+        Self {
+            input_channels: 3,
+            input_size,
+            conv1_filters: 16,
+            conv1_kernel: 8,
+            conv1_stride: 4,
+            conv2_filters: 32,
+            conv2_kernel: 4,
+            conv2_stride: 2,
+            hidden: 256,
+            actions: 4,
+        }
+    }
+
+    /// Side of the feature maps after conv 1 and conv 2 (49 and 23 at 200 px), if the input is large enough.
+    pub fn map_sizes(&self) -> Result<(u32, u32), ConfigError> {
+        let fields = [
+            ("input_channels", self.input_channels),
+            ("input_size", self.input_size),
+            ("conv1_filters", self.conv1_filters),
+            ("conv1_kernel", self.conv1_kernel),
+            ("conv1_stride", self.conv1_stride),
+            ("conv2_filters", self.conv2_filters),
+            ("conv2_kernel", self.conv2_kernel),
+            ("conv2_stride", self.conv2_stride),
+            ("hidden", self.hidden),
+            ("actions", self.actions),
+        ];
+        if let Some((field, _)) = fields.iter().find(|(_, v)| *v == 0) {
+            return Err(ConfigError::Zero { field });
+        }
+        let out = |input: u32, kernel: u32, stride: u32, layer: u8| {
+            if input < kernel {
+                Err(ConfigError::InputTooSmall {
+                    input_size: self.input_size,
+                    layer,
+                    kernel,
+                    stride,
+                })
+            } else {
+                Ok((input - kernel) / stride + 1)
+            }
+        };
+        let first = out(self.input_size, self.conv1_kernel, self.conv1_stride, 1)?;
+        let second = out(first, self.conv2_kernel, self.conv2_stride, 2)?;
+        Ok((first, second))
+    }
+
+    /// Length of the flattened conv 2 output (16 928 at 200 px); 0 if the shape is invalid.
+    pub fn flat_features(&self) -> u32 {
+        self.map_sizes()
+            .map_or(0, |(_, side)| self.conv2_filters * side * side)
+    }
+}
+
+/// The Q-network and the variables it owns.
+pub struct QNet {
+    config: NetConfig,
+    vars: nn::VarStore,
+    conv1: nn::Conv2D,
+    conv2: nn::Conv2D,
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+}
+
+impl QNet {
+    /// A freshly initialised network (PyTorch's default initialisation) on `device`.
+    pub fn new(config: NetConfig, device: Device) -> Result<Self, ConfigError> {
+        config.map_sizes()?;
+        let vars = nn::VarStore::new(device);
+        let root = vars.root();
+        let conv = |name: &str, input: u32, output: u32, kernel: u32, stride: u32| {
+            let cfg = nn::ConvConfig {
+                stride: stride as i64,
+                ..Default::default()
+            };
+            nn::conv2d(
+                &root / name,
+                input as i64,
+                output as i64,
+                kernel as i64,
+                cfg,
+            )
+        };
+        let conv1 = conv(
+            "conv1",
+            config.input_channels,
+            config.conv1_filters,
+            config.conv1_kernel,
+            config.conv1_stride,
+        );
+        let conv2 = conv(
+            "conv2",
+            config.conv1_filters,
+            config.conv2_filters,
+            config.conv2_kernel,
+            config.conv2_stride,
+        );
+        let fc1 = nn::linear(
+            &root / "fc1",
+            config.flat_features() as i64,
+            config.hidden as i64,
+            Default::default(),
+        );
+        let fc2 = nn::linear(
+            &root / "fc2",
+            config.hidden as i64,
+            config.actions as i64,
+            Default::default(),
+        );
+        Ok(Self {
+            config,
+            vars,
+            conv1,
+            conv2,
+            fc1,
+            fc2,
+        })
+    }
+
+    pub fn config(&self) -> &NetConfig {
+        &self.config
+    }
+
+    pub fn vars(&self) -> &nn::VarStore {
+        &self.vars
+    }
+
+    /// Q-values `[batch, actions]` for float images `[batch, C, H, W]` (already scaled).
+    pub fn forward(&self, images: &Tensor) -> Tensor {
+        images
+            .apply(&self.conv1)
+            .relu()
+            .apply(&self.conv2)
+            .relu()
+            .flat_view()
+            .apply(&self.fc1)
+            .relu()
+            .apply(&self.fc2)
+    }
+
+    /// The intermediate shapes for one input, in order: conv 1, conv 2, flattened, hidden, output.
+    pub fn layer_shapes(&self, images: &Tensor) -> [Vec<i64>; 5] {
+        let c1 = images.apply(&self.conv1).relu();
+        let c2 = c1.apply(&self.conv2).relu();
+        let flat = c2.flat_view();
+        let hidden = self.fc1.forward(&flat).relu();
+        let out = self.fc2.forward(&hidden);
+        [c1.size(), c2.size(), flat.size(), hidden.size(), out.size()]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Kind;
+
+    #[test]
+    fn paper_network_has_the_papers_shapes_at_200_px() {
+        let net = QNet::new(NetConfig::paper(200), Device::Cpu).unwrap();
+        let images = Tensor::rand([2, 3, 200, 200], (Kind::Float, Device::Cpu));
+        let [c1, c2, flat, hidden, out] = net.layer_shapes(&images);
+        assert_eq!(c1, [2, 16, 49, 49]);
+        assert_eq!(c2, [2, 32, 23, 23]);
+        assert_eq!(flat, [2, 16_928]);
+        assert_eq!(hidden, [2, 256]);
+        assert_eq!(out, [2, 4]);
+        let params: i64 = net
+            .vars()
+            .trainable_variables()
+            .iter()
+            .map(|t| t.numel() as i64)
+            .sum();
+        assert_eq!(
+            params,
+            16 * 3 * 64 + 16 + 32 * 16 * 16 + 32 + 16_928 * 256 + 256 + 256 * 4 + 4
+        );
+    }
+
+    #[test]
+    fn smaller_resolutions_work_and_too_small_ones_are_refused() {
+        assert_eq!(NetConfig::paper(84).map_sizes(), Ok((20, 9)));
+        assert_eq!(NetConfig::paper(84).flat_features(), 32 * 9 * 9);
+        let net = QNet::new(NetConfig::paper(84), Device::Cpu).unwrap();
+        let q = net.forward(&Tensor::zeros([1, 3, 84, 84], (Kind::Float, Device::Cpu)));
+        assert_eq!(q.size(), [1, 4]);
+        assert!(matches!(
+            NetConfig::paper(8).map_sizes(),
+            Err(ConfigError::InputTooSmall { layer: 2, .. })
+        ));
+        let mut zero = NetConfig::paper(84);
+        zero.hidden = 0;
+        assert_eq!(zero.map_sizes(), Err(ConfigError::Zero { field: "hidden" }));
+    }
+}

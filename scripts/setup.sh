@@ -1,0 +1,70 @@
+#!/usr/bin/env bash
+# One-time (idempotent) set-up for pedreg on a fresh machine.
+#
+# Installs the libtorch that `tch` 0.27 links against (from the PyPI torch 2.15.0 wheel) into a
+# Python environment outside the clone, so fresh clones reuse it, and points the repository at it
+# through the `.libtorch` symlink that `.cargo/config.toml` names. protoc is vendored by the build
+# (protoc-bin-vendored), so nothing else is needed for `cargo build`.
+#
+#   scripts/setup.sh          CPU-only torch (about 1.3 GB, default)
+#   scripts/setup.sh --cuda   full CUDA torch with its nvidia-* wheels (about 5.3 GB)
+#
+# PEDREG_HOME (default ~/.cache/pedreg) says where the environments live.
+set -euo pipefail
+
+TORCH_VERSION=2.15.0
+CUDA_WHEELS_VERSION=13.2.86
+flavour=cpu
+for arg in "$@"; do
+  case "$arg" in
+    --cuda) flavour=cuda ;;
+    --cpu) flavour=cpu ;;
+    -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
+    *) echo "setup.sh: unknown option '$arg' (expected --cpu or --cuda)" >&2; exit 2 ;;
+  esac
+done
+
+repo=$(cd "$(dirname "$0")/.." && pwd)
+home=${PEDREG_HOME:-$HOME/.cache/pedreg}
+venv="$home/torch-$TORCH_VERSION-$flavour"
+python=${PYTHON:-python3}
+
+if [ ! -x "$venv/bin/python" ]; then
+  echo "setup: creating Python environment $venv"
+  mkdir -p "$home"
+  "$python" -m venv "$venv"
+fi
+py="$venv/bin/python"
+marker="$venv/.pedreg-ready"
+
+if [ ! -f "$marker" ]; then
+  "$py" -m pip install --quiet --disable-pip-version-check --no-warn-conflicts --upgrade pip
+  if [ "$flavour" = cpu ]; then
+    # libtorch_cpu.so needs only these two CUDA runtime libraries; skip the other nvidia-* wheels.
+    "$py" -m pip install --quiet --disable-pip-version-check --no-warn-conflicts --no-deps \
+      "torch==$TORCH_VERSION" \
+      "nvidia-cuda-runtime==$CUDA_WHEELS_VERSION" "nvidia-cuda-cupti==$CUDA_WHEELS_VERSION"
+  else
+    "$py" -m pip install --quiet --disable-pip-version-check --no-warn-conflicts "torch==$TORCH_VERSION"
+  fi
+  # What the Python reference benchmark and the Python client example import.
+  "$py" -m pip install --quiet --disable-pip-version-check --no-warn-conflicts \
+    numpy safetensors grpcio grpcio-tools protobuf \
+    filelock typing-extensions sympy networkx jinja2 fsspec
+  touch "$marker"
+fi
+
+torch_dir=$("$py" - <<'PY'
+import importlib.util, os
+spec = importlib.util.find_spec("torch")
+print(os.path.dirname(spec.origin))
+PY
+)
+if [ ! -f "$torch_dir/lib/libtorch_cpu.so" ]; then
+  echo "setup: $torch_dir/lib/libtorch_cpu.so is missing; remove $venv and rerun" >&2
+  exit 1
+fi
+ln -sfn "$torch_dir" "$repo/.libtorch"
+ln -sfn "$venv" "$repo/.venv"
+echo "setup: libtorch $TORCH_VERSION ($flavour) at $torch_dir"
+echo "setup: .libtorch and .venv in $repo point there; cargo build and cargo test now work"

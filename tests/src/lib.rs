@@ -1,0 +1,1 @@
+//! End-to-end tests that start pedreg's real processes on loopback.
