@@ -14,6 +14,7 @@
 //! assert_eq!((info.version, bytes), (3, blob));
 //! ```
 
+pub mod auth;
 mod weights;
 
 pub use weights::{WEIGHTS_CHUNK_BYTES, WeightsAssembler, WeightsError, chunk_weights};
