@@ -1,7 +1,10 @@
 use tch::{Device, Tensor, nn, nn::Module};
 
+use crate::QNetError;
+
 /// The network's shape: what a receiver of weights needs to rebuild it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct NetConfig {
     pub input_channels: u32,
     pub input_size: u32,
@@ -29,6 +32,13 @@ pub enum ConfigError {
         kernel: u32,
         stride: u32,
     },
+}
+
+/// The paper's network at the paper's 200 px.
+impl Default for NetConfig {
+    fn default() -> Self {
+        Self::paper(200)
+    }
 }
 
 impl NetConfig {
@@ -87,6 +97,14 @@ impl NetConfig {
         self.map_sizes()
             .map_or(0, |(_, side)| self.conv2_filters * side * side)
     }
+}
+
+/// Moves a u8 image tensor to `device` and scales it to f32 in [0, 1] (divides by 255).
+pub fn u8_images_to_input(images: &Tensor, device: Device) -> Tensor {
+    images
+        .to_device(device)
+        .to_kind(tch::Kind::Float)
+        .divide_scalar(255.0)
 }
 
 /// The Q-network and the variables it owns.
@@ -160,6 +178,53 @@ impl QNet {
 
     pub fn vars(&self) -> &nn::VarStore {
         &self.vars
+    }
+
+    /// The device the variables live on.
+    pub fn device(&self) -> Device {
+        self.vars.device()
+    }
+
+    /// Bytes one input image holds: channels × size × size.
+    pub fn image_len(&self) -> usize {
+        let c = &self.config;
+        c.input_channels as usize * c.input_size as usize * c.input_size as usize
+    }
+
+    /// Copies every variable of `other` (same shape) into this network: the target sync.
+    pub fn copy_from(&mut self, other: &QNet) -> Result<(), QNetError> {
+        if other.config != self.config {
+            return Err(QNetError::ShapeMismatch {
+                ours: self.config,
+                theirs: other.config,
+            });
+        }
+        self.vars.copy(&other.vars)?;
+        Ok(())
+    }
+
+    /// Stops tracking gradients (a target network never trains).
+    pub fn freeze(&mut self) {
+        self.vars.freeze();
+    }
+
+    /// u8 CHW images `[batch, C, H, W]` as float tensors on this network's device, scaled to
+    /// [0, 1]: the one place where pixels become network inputs.
+    pub fn images_to_tensor(&self, images_u8: &[u8], batch: usize) -> Result<Tensor, QNetError> {
+        let expected = batch * self.image_len();
+        if images_u8.len() != expected {
+            return Err(QNetError::ImageBytes {
+                got: images_u8.len(),
+                batch,
+                expected,
+            });
+        }
+        let size = self.config.input_size as i64;
+        let shape = [batch as i64, self.config.input_channels as i64, size, size];
+        Ok(u8_images_to_input(
+            &Tensor::from_data_size(images_u8, &shape, tch::Kind::Uint8),
+            self.device(),
+        ))
     }
 
     /// Q-values `[batch, actions]` for float images `[batch, C, H, W]` (already scaled).

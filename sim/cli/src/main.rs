@@ -1,1 +1,222 @@
-fn main() {}
+//! `sim`: one episode (`run`), the HRI characteristics map (`hri-map`), benchmarks (`bench`).
+
+mod hri;
+mod opts;
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use pedreg_sim::{Action, Env, RgbImage, RobotMode, Scenario, SimConfig};
+
+use crate::opts::{PhysicsArgs, parse_robot, parse_seconds};
+
+#[derive(Parser, Debug)]
+#[command(name = "sim", version, about = "The pedreg merging-flow simulator")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Runs one episode and prints the accumulated outflow and the raw exits.
+    Run(RunArgs),
+    /// The HRI characteristics: the robot fixed at each grid position, several runs each.
+    HriMap(hri::HriArgs),
+    /// Benchmarks: agent-steps per second, seconds per episode, optionally a map's wall time.
+    Bench(BenchArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct RunArgs {
+    /// Inflow ratio A:B (flow A from the west, flow B from the south); `case3` for the switching
+    /// case (5:1, then 1:11 at 300 s, 600 s).
+    #[arg(long, default_value = "2:1", env = "PEDREG_RATIO")]
+    ratio: String,
+    /// Robot fixed at X,Y (metres, on the 0.2 m grid of x in [0, 4], y in [0, 8]).
+    #[arg(long, allow_hyphen_values = true)]
+    robot: Option<String>,
+    /// Episode length in seconds (default 400, case3: 600).
+    #[arg(long, allow_hyphen_values = true)]
+    seconds: Option<String>,
+    /// Seed.
+    #[arg(long, default_value_t = 0, env = "PEDREG_SEED")]
+    seed: u64,
+    /// Write the per-second raw outflow (and present count) as CSV here.
+    #[arg(long)]
+    csv: Option<PathBuf>,
+    /// Write PNG snapshots into this folder.
+    #[arg(long)]
+    png_dir: Option<PathBuf>,
+    /// Seconds between snapshots.
+    #[arg(long, default_value_t = 50)]
+    png_every: u32,
+    #[command(flatten)]
+    physics: PhysicsArgs,
+}
+
+#[derive(clap::Args, Debug)]
+struct BenchArgs {
+    /// Inflow ratio for the merging scenario.
+    #[arg(long, default_value = "2:1")]
+    ratio: String,
+    /// Episodes to time.
+    #[arg(long, default_value_t = 3)]
+    episodes: u32,
+    /// Warm-up seconds before the steady-state measurement (the system fills to its cap).
+    #[arg(long, default_value_t = 60)]
+    warmup: u32,
+    #[command(flatten)]
+    physics: PhysicsArgs,
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Run(a) => run(a),
+        Cmd::HriMap(a) => hri::hri_map(a),
+        Cmd::Bench(a) => bench(a),
+    }
+}
+
+fn run(a: RunArgs) -> Result<()> {
+    let config = a.physics.config()?;
+    let mut scenario = opts::parse_scenario(&a.ratio)?;
+    if let Some(s) = &a.seconds {
+        scenario = scenario.seconds(parse_seconds(s)?);
+    }
+    if let Some(r) = &a.robot {
+        let (x, y) = parse_robot(r)?;
+        scenario = scenario.robot(RobotMode::Fixed { x, y });
+    }
+    scenario.validate()?;
+    let mut env = Env::new(config)?;
+    if let Some(d) = &a.png_dir {
+        fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    let start = Instant::now();
+    env.reset(a.seed, &scenario)?;
+    let mut rows = Vec::new();
+    let mut present_sum = 0u64;
+    loop {
+        let step = env.step(Action::Up);
+        let info = step.info;
+        let done = step.done;
+        rows.push((info.t, info.exits, step.reward, info.present));
+        present_sum += u64::from(info.present);
+        if let Some(d) = &a.png_dir
+            && a.png_every > 0
+            && (info.t % a.png_every == 0 || done)
+        {
+            let l = env.params().channel_length.min(8.0);
+            let img = env.snapshot((-l, -l, 8.5, 8.0), 40.0);
+            write_png(&d.join(format!("t{:04}.png", info.t)), &img)?;
+        }
+        if done {
+            break;
+        }
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let info = env.info();
+    let c = env.counters();
+    println!(
+        "ratio {}  seconds {}  seed {}  robot {:?}",
+        scenario.ratio, scenario.seconds, a.seed, scenario.robot
+    );
+    println!("accumulated outflow {:.1}", info.accumulated_outflow);
+    println!("raw exits {}", info.raw_exits_total);
+    println!(
+        "mean present {:.1}  entered {}  present at end {}",
+        present_sum as f64 / f64::from(info.t),
+        info.entered_total,
+        info.present
+    );
+    println!(
+        "guards: wall {} robot {}  speed clamps {}  non-finite {}  spawn waits {}",
+        c.wall_guards, c.robot_guards, c.speed_clamps, c.nonfinite, c.spawn_waits
+    );
+    println!(
+        "wall time {:.2} s  ({:.2} M agent-steps/s)",
+        wall,
+        c.agent_steps as f64 / wall / 1e6
+    );
+    if let Some(p) = &a.csv {
+        let mut f = fs::File::create(p).with_context(|| format!("creating {}", p.display()))?;
+        writeln!(f, "second,exits,reward,present")?;
+        for (t, e, r, n) in rows {
+            writeln!(f, "{t},{e},{r},{n}")?;
+        }
+    }
+    Ok(())
+}
+
+fn bench(a: BenchArgs) -> Result<()> {
+    let config = a.physics.config()?;
+    let scenario = opts::parse_scenario(&a.ratio)?;
+    let mut env = Env::new(config)?;
+    // Steady state at the cap: warm up, then time 100 s of simulation without rendering cost
+    // separated out (rendering is one frame per decision, as in training).
+    env.reset(1, &scenario.seconds(a.warmup + 100))?;
+    for _ in 0..a.warmup {
+        env.step(Action::Up);
+    }
+    let c0 = env.counters();
+    let t0 = Instant::now();
+    let mut present = 0u64;
+    for _ in 0..100 {
+        present += u64::from(env.step(Action::Up).info.present);
+    }
+    let dt = t0.elapsed().as_secs_f64();
+    let c1 = env.counters();
+    let agent_steps = c1.agent_steps - c0.agent_steps;
+    println!(
+        "steady state: mean present {:.1}, {:.2} M agent-steps/s on one core ({} agent-steps in {:.3} s, incl. 100 rendered frames)",
+        present as f64 / 100.0,
+        agent_steps as f64 / dt / 1e6,
+        agent_steps,
+        dt
+    );
+    let mut times = Vec::new();
+    for s in 0..a.episodes {
+        let t0 = Instant::now();
+        let r = pedreg_sim::run_episode(&mut env, u64::from(s), &scenario, |_, _| Action::Up)?;
+        let e = t0.elapsed().as_secs_f64();
+        times.push(e);
+        let c = env.counters();
+        println!(
+            "episode seed {s}: {:.3} s for {} s simulated, accumulated outflow {:.1}, raw exits {}, {:.2} M agent-steps/s",
+            e,
+            scenario.seconds,
+            r.accumulated_outflow,
+            r.raw_exits,
+            c.agent_steps as f64 / e / 1e6
+        );
+    }
+    let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
+    println!("mean seconds per {} s episode (one core, one rendered frame per decision): {:.3}", scenario.seconds, mean);
+    Ok(())
+}
+
+pub(crate) fn write_png(path: &Path, img: &RgbImage) -> Result<()> {
+    let f = fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(f), img.width, img.height);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut w = enc.write_header()?;
+    w.write_image_data(&img.data)?;
+    Ok(())
+}
+
+#[allow(dead_code)]
+fn scenario_default() -> Scenario {
+    Scenario::case2()
+}
+
+#[allow(dead_code)]
+fn config_default() -> SimConfig {
+    SimConfig::default()
+}

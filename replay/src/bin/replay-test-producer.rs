@@ -1,0 +1,5 @@
+//! A small test producer for the end-to-end test.
+
+fn main() -> anyhow::Result<()> {
+    Ok(())
+}

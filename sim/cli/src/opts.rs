@@ -1,0 +1,150 @@
+//! Flag parsing shared by the subcommands: raw strings turned into validated values.
+
+use anyhow::{Result, bail};
+use pedreg_sim::{Ratio, Scenario, SimConfig, SimParams};
+
+/// Physics overrides common to every subcommand.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct PhysicsArgs {
+    /// Observation resolution in pixels (8..=1024).
+    #[arg(long, default_value_t = 200, env = "PEDREG_RESOLUTION", allow_hyphen_values = true)]
+    pub resolution: i64,
+    /// Override a physical parameter: NAME=VALUE (a field of SimParams, e.g. dt=0.005,
+    /// desired_speed_mean=2.5). Repeatable.
+    #[arg(long = "set", value_name = "NAME=VALUE")]
+    pub set: Vec<String>,
+}
+
+impl PhysicsArgs {
+    /// The validated configuration.
+    pub fn config(&self) -> Result<SimConfig> {
+        if !(8..=1024).contains(&self.resolution) {
+            bail!("invalid resolution {}: must be in 8..=1024 pixels", self.resolution);
+        }
+        let mut params = SimParams::default();
+        for s in &self.set {
+            let Some((k, v)) = s.split_once('=') else {
+                bail!("invalid --set {s:?}: expected NAME=VALUE");
+            };
+            set_param(&mut params, k.trim(), v.trim())?;
+        }
+        let c = SimConfig {
+            params,
+            resolution: self.resolution as u32,
+        };
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+/// Sets one field of `SimParams` by name.
+pub fn set_param(p: &mut SimParams, k: &str, v: &str) -> Result<()> {
+    let f = || -> Result<f32> {
+        v.parse::<f32>()
+            .map_err(|_| anyhow::anyhow!("invalid value {v:?} for {k}: expected a number"))
+    };
+    let u = || -> Result<u32> {
+        v.parse::<u32>()
+            .map_err(|_| anyhow::anyhow!("invalid value {v:?} for {k}: expected a whole number >= 0"))
+    };
+    match k {
+        "mass" => p.mass = f()?,
+        "tau" => p.tau = f()?,
+        "a" => p.a = f()?,
+        "b" => p.b = f()?,
+        "k" => p.k = f()?,
+        "kappa" => p.kappa = f()?,
+        "radius_min" => p.radius_min = f()?,
+        "radius_max" => p.radius_max = f()?,
+        "initial_speed" => p.initial_speed = f()?,
+        "desired_speed_mean" | "v0" => p.desired_speed_mean = f()?,
+        "desired_speed_sd" => p.desired_speed_sd = f()?,
+        "robot_radius" => p.robot_radius = f()?,
+        "robot_a" => p.robot_a = f()?,
+        "robot_b" => p.robot_b = f()?,
+        "cutoff_gap" => p.cutoff_gap = f()?,
+        "dt" => p.dt = f()?,
+        "channel_length" => p.channel_length = f()?,
+        "max_pedestrians" => p.max_pedestrians = u()?,
+        "demand_rate" => p.demand_rate = f()?,
+        "spawn_tries" => p.spawn_tries = u()?,
+        "guard_fraction" => p.guard_fraction = f()?,
+        "max_speed" => p.max_speed = f()?,
+        "implicit_contact" => {
+            p.implicit_contact = match v {
+                "true" | "1" => true,
+                "false" | "0" => false,
+                _ => bail!("invalid value {v:?} for implicit_contact: expected true or false"),
+            }
+        }
+        "nav_cell" => p.nav_cell = f()?,
+        "nav_wall_clearance" => p.nav_wall_clearance = f()?,
+        "nav_wall_penalty" => p.nav_wall_penalty = f()?,
+        "reward_window" => p.reward_window = u()?,
+        _ => bail!("unknown parameter {k:?}: expected a field of SimParams (see `sim run --help`)"),
+    }
+    Ok(())
+}
+
+/// A ratio "A:B" or a named case (case1, case2, case3).
+pub fn parse_scenario(s: &str) -> Result<Scenario> {
+    Ok(match s {
+        "case1" => Scenario::case1(),
+        "case2" => Scenario::case2(),
+        "case3" => Scenario::case3(),
+        _ => Scenario::with_ratio(s.parse::<Ratio>()?),
+    })
+}
+
+/// A duration in whole seconds, 1..=100000.
+pub fn parse_seconds(s: &str) -> Result<u32> {
+    match s.trim().parse::<i64>() {
+        Ok(v) if (1..=100_000).contains(&v) => Ok(v as u32),
+        Ok(v) => bail!("invalid duration {v} s: must be in 1..=100000 s"),
+        Err(_) => bail!("invalid duration {s:?}: expected whole seconds in 1..=100000"),
+    }
+}
+
+/// A robot position "X,Y" in metres on the workspace grid.
+pub fn parse_robot(s: &str) -> Result<(f32, f32)> {
+    let Some((x, y)) = s.split_once(',') else {
+        bail!("invalid robot position {s:?}: expected X,Y in metres with x in [0, 4], y in [0, 8]");
+    };
+    let (Ok(x), Ok(y)) = (x.trim().parse::<f32>(), y.trim().parse::<f32>()) else {
+        bail!("invalid robot position {s:?}: expected X,Y in metres with x in [0, 4], y in [0, 8]");
+    };
+    pedreg_sim::grid_cell(x, y)?;
+    Ok((x, y))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_input_is_refused_with_the_value_and_range() {
+        let e = parse_scenario("0:0").unwrap_err().to_string();
+        assert!(e.contains("0:0"), "{e}");
+        let e = parse_robot("5,1").unwrap_err().to_string();
+        assert!(e.contains('5') && e.contains("[0, 4]"), "{e}");
+        let e = parse_seconds("-3").unwrap_err().to_string();
+        assert!(e.contains("-3") && e.contains("1..=100000"), "{e}");
+        let e = PhysicsArgs {
+            resolution: 0,
+            set: vec![],
+        }
+        .config()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("resolution 0") && e.contains("8..=1024"), "{e}");
+        let e = PhysicsArgs {
+            resolution: 200,
+            set: vec!["dt=-1".into()],
+        }
+        .config()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("dt") && e.contains("-1"), "{e}");
+        assert!(parse_robot("3.8,7.8").is_ok());
+    }
+}

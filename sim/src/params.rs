@@ -1,0 +1,218 @@
+//! Every physical and numerical parameter, in one `Copy + Default` struct.
+
+use crate::{Layout, SimError};
+
+/// Every parameter of the simulation. Defaults are the SPEC's (Helbing, Farkas & Vicsek 2000 for
+/// the social force; the paper for geometry, initial speed and the 300-pedestrian cap); every
+/// change of default is documented in `docs/sim-parameters.md` with the measurement behind it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimParams {
+    /// Pedestrian mass m, kg.
+    pub mass: f32,
+    /// Relaxation time τ, s.
+    pub tau: f32,
+    /// Social repulsion strength A between pedestrians and from walls, N.
+    pub a: f32,
+    /// Social repulsion range B, m.
+    pub b: f32,
+    /// Body (contact) stiffness k, kg/s².
+    pub k: f32,
+    /// Sliding friction κ, kg/(m·s).
+    pub kappa: f32,
+    /// Smallest pedestrian radius, m (radius ~ U(min, max)).
+    pub radius_min: f32,
+    /// Largest pedestrian radius, m.
+    pub radius_max: f32,
+    /// Speed at which a pedestrian enters, m/s (the paper: 2).
+    pub initial_speed: f32,
+    /// Mean desired speed v0, m/s.
+    pub desired_speed_mean: f32,
+    /// Standard deviation of the desired speed (normal, clipped at ±3 sd), m/s.
+    pub desired_speed_sd: f32,
+    /// Robot disc radius, m (the paper: 0.2).
+    pub robot_radius: f32,
+    /// Repulsion strength of the robot on a pedestrian, N.
+    pub robot_a: f32,
+    /// Repulsion range of the robot, m.
+    pub robot_b: f32,
+    /// Interactions are cut off beyond this gap between surfaces, m (forces shifted to be
+    /// continuous there).
+    pub cutoff_gap: f32,
+    /// Integration step, s. One decision is `round(1 / dt)` steps.
+    pub dt: f32,
+    /// Length L of the two entrance channels beyond the merge square, m (SPEC: L ≥ 6).
+    pub channel_length: f32,
+    /// Most pedestrians in the system at once (the paper: 300).
+    pub max_pedestrians: u32,
+    /// Demand: pedestrians per second that try to enter (both flows together).
+    pub demand_rate: f32,
+    /// Placement tries per spawn in a region before the spawn waits.
+    pub spawn_tries: u32,
+    /// A pedestrian's centre is kept at least this fraction of its radius from a wall, and this
+    /// fraction of (its radius + the robot's) from the robot (the position guard).
+    pub guard_fraction: f32,
+    /// Safety cap on speed, m/s (counted in `Counters::speed_clamps`; never reached in tests).
+    pub max_speed: f32,
+    /// Treat the contact and repulsion stiffness linearly implicitly (per agent, with the
+    /// neighbours' velocities explicit). Friction is always implicit.
+    pub implicit_contact: bool,
+    /// Cell size of the navigation field, m.
+    pub nav_cell: f32,
+    /// Within this distance of a wall the navigation field's path costs more, m (0 = pure
+    /// geodesic distance).
+    pub nav_wall_clearance: f32,
+    /// Extra relative path cost at a wall (falls linearly to 0 at `nav_wall_clearance`).
+    pub nav_wall_penalty: f32,
+    /// Number of most recent per-second exit counts averaged into the reward (the paper: 5).
+    pub reward_window: u32,
+    /// The corridor: the SPEC's merge, or a straight bottleneck for validation.
+    pub layout: Layout,
+}
+
+impl Default for SimParams {
+    fn default() -> Self {
+        Self {
+            mass: 80.0,
+            tau: 0.5,
+            a: 2000.0,
+            b: 0.08,
+            k: 1.2e5,
+            kappa: 2.4e5,
+            radius_min: 0.25,
+            radius_max: 0.35,
+            initial_speed: 2.0,
+            desired_speed_mean: 2.0,
+            desired_speed_sd: 0.2,
+            robot_radius: 0.2,
+            robot_a: 2000.0,
+            robot_b: 0.08,
+            cutoff_gap: 0.5,
+            dt: 0.01,
+            channel_length: 12.0,
+            max_pedestrians: 300,
+            demand_rate: 40.0,
+            spawn_tries: 8,
+            guard_fraction: 0.5,
+            max_speed: 10.0,
+            implicit_contact: true,
+            nav_cell: 0.1,
+            nav_wall_clearance: 0.0,
+            nav_wall_penalty: 0.0,
+            reward_window: 5,
+            layout: Layout::Merge,
+        }
+    }
+}
+
+fn check(name: &'static str, value: f64, min: f64, max: f64) -> Result<(), SimError> {
+    if value.is_finite() && value >= min && value <= max {
+        Ok(())
+    } else {
+        Err(SimError::InvalidParam {
+            name,
+            value,
+            min,
+            max,
+        })
+    }
+}
+
+impl SimParams {
+    /// Checks every field against its valid range.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let f = |v: f32| f64::from(v);
+        check("mass", f(self.mass), 1.0, 1000.0)?;
+        check("tau", f(self.tau), 0.01, 10.0)?;
+        check("a", f(self.a), 0.0, 1e5)?;
+        check("b", f(self.b), 0.005, 2.0)?;
+        check("k", f(self.k), 0.0, 1e7)?;
+        check("kappa", f(self.kappa), 0.0, 1e7)?;
+        check("radius_min", f(self.radius_min), 0.05, 1.0)?;
+        check("radius_max", f(self.radius_max), f(self.radius_min), 1.0)?;
+        check("initial_speed", f(self.initial_speed), 0.0, 10.0)?;
+        check("desired_speed_mean", f(self.desired_speed_mean), 0.1, 10.0)?;
+        check("desired_speed_sd", f(self.desired_speed_sd), 0.0, 2.0)?;
+        check("robot_radius", f(self.robot_radius), 0.05, 1.0)?;
+        check("robot_a", f(self.robot_a), 0.0, 1e5)?;
+        check("robot_b", f(self.robot_b), 0.005, 2.0)?;
+        check("cutoff_gap", f(self.cutoff_gap), 0.0, 3.0)?;
+        check("dt", f(self.dt), 1e-4, 0.05)?;
+        check("channel_length", f(self.channel_length), 6.0, 100.0)?;
+        check("max_pedestrians", f64::from(self.max_pedestrians), 1.0, 10000.0)?;
+        check("demand_rate", f(self.demand_rate), 0.0, 1000.0)?;
+        check("spawn_tries", f64::from(self.spawn_tries), 1.0, 1000.0)?;
+        check("guard_fraction", f(self.guard_fraction), 0.0, 1.0)?;
+        check("max_speed", f(self.max_speed), 0.5, 100.0)?;
+        check("nav_cell", f(self.nav_cell), 0.02, 0.5)?;
+        check("nav_wall_clearance", f(self.nav_wall_clearance), 0.0, 2.0)?;
+        check("nav_wall_penalty", f(self.nav_wall_penalty), 0.0, 100.0)?;
+        check("reward_window", f64::from(self.reward_window), 1.0, 1000.0)?;
+        check("max_speed * dt (travel per step, m)", f(self.max_speed * self.dt), 0.0, 0.12)?;
+        if let Layout::Bottleneck { width } = self.layout {
+            check("layout.width", f(width), 0.4, 4.0)?;
+        }
+        let steps = (1.0 / f64::from(self.dt)).round();
+        check("dt (1/dt must be close to an integer)", (steps * f64::from(self.dt) - 1.0).abs(), 0.0, 1e-3)?;
+        Ok(())
+    }
+
+    /// Integration steps per one-second decision.
+    pub fn steps_per_decision(&self) -> u32 {
+        (1.0 / f64::from(self.dt)).round() as u32
+    }
+}
+
+/// The environment's configuration: the physics and the observation resolution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimConfig {
+    /// Physical and numerical parameters.
+    pub params: SimParams,
+    /// Side of the square observation in pixels (the paper: 200).
+    pub resolution: u32,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            params: SimParams::default(),
+            resolution: 200,
+        }
+    }
+}
+
+impl SimConfig {
+    /// Checks the parameters and the resolution.
+    pub fn validate(&self) -> Result<(), SimError> {
+        if !(8..=1024).contains(&self.resolution) {
+            return Err(SimError::InvalidResolution {
+                value: self.resolution,
+            });
+        }
+        self.params.validate()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid() {
+        SimConfig::default().validate().unwrap();
+    }
+
+    #[test]
+    fn bad_values_are_named() {
+        let mut c = SimConfig::default();
+        c.resolution = 0;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains('0') && e.contains("8..=1024"), "{e}");
+        let mut p = SimParams::default();
+        p.dt = -0.01;
+        let e = p.validate().unwrap_err().to_string();
+        assert!(e.contains("dt") && e.contains("-0.01"), "{e}");
+        p = SimParams::default();
+        p.channel_length = 3.0;
+        assert!(p.validate().unwrap_err().to_string().contains("channel_length"));
+    }
+}

@@ -1,0 +1,601 @@
+//! The pedestrian world: struct-of-arrays state, the social force, the integrator, spawning and
+//! exits. One `substep` is one integration step of `dt`.
+//!
+//! Integration (per step, all agents at once, two phases over the columns):
+//! 1. forces and per-agent 2×2 implicit matrices are accumulated over neighbour pairs (cell list,
+//!    half stencil), walls and the robot;
+//! 2. each agent solves `(m/dt + m/τ + Σ P) v' = m/dt v + m v0 e/τ + F + Σ P v_other`, then
+//!    `x' = x + dt v'`, then the position guard.
+//!
+//! `P = c t tᵀ + dt k_n n nᵀ` holds the sliding friction (`c = κ·overlap`, always implicit, with the
+//! dissipative sign at walls and the robot) and, when `implicit_contact` is on, the linearised
+//! normal stiffness (`k_n = k·[overlap > 0] + (A/B) e^{(r−d)/B}`). The other body's velocity enters
+//! explicitly (a block-Jacobi step): for one pair the relative velocity is multiplied by
+//! `(m/dt − p)/(m/dt + p)`, of magnitude below one for every overlap, which is what keeps the
+//! stiff friction stable at dt = 0.01 s where the explicit form needs overlaps below m/(κ·dt).
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::geometry::{EXIT_X, Geometry};
+use crate::{Ratio, SimParams};
+
+/// Which flow a pedestrian belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum Flow {
+    /// The main flow, from the west.
+    A = 0,
+    /// The branch flow, from the south.
+    B = 1,
+}
+
+/// Spawn box of flow A (the paper's): x ~ U(−5, −3), y ~ U(4.5, 7.5).
+pub const SPAWN_A: (f32, f32, f32, f32) = (-5.0, 4.5, -3.0, 7.5);
+/// Spawn box of flow B (the paper's): x ~ U(0.5, 3.5), y ~ U(−5, −3).
+pub const SPAWN_B: (f32, f32, f32, f32) = (0.5, -5.0, 3.5, -3.0);
+
+/// Plain counters of what the step did, read once per episode (never logged inside the step).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counters {
+    /// Integration steps since reset.
+    pub steps: u64,
+    /// Σ over steps of the pedestrians present (agent-steps).
+    pub agent_steps: u64,
+    /// Neighbour pairs inside the interaction range, summed over steps.
+    pub pairs: u64,
+    /// Times the wall guard moved a pedestrian back to its minimum clearance.
+    pub wall_guards: u64,
+    /// Times the robot guard moved a pedestrian back to its minimum clearance.
+    pub robot_guards: u64,
+    /// Times a speed above `max_speed` was clamped.
+    pub speed_clamps: u64,
+    /// Times a non-finite velocity was caught (the agent then keeps its place and stops).
+    pub nonfinite: u64,
+    /// Steps in which a due spawn had to wait for room.
+    pub spawn_waits: u64,
+}
+
+/// The robot's kinematic state (it is passive: nothing pushes it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct RobotState {
+    pub x: f32,
+    pub y: f32,
+    pub vx: f32,
+    pub vy: f32,
+}
+
+/// The simulated crowd and its scratch buffers.
+#[derive(Debug, Clone)]
+pub(crate) struct World {
+    pub p: SimParams,
+    pub geom: Geometry,
+    // State, struct of arrays.
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+    pub vx: Vec<f32>,
+    pub vy: Vec<f32>,
+    pub r: Vec<f32>,
+    pub v0: Vec<f32>,
+    pub flow: Vec<Flow>,
+    pub robot: Option<RobotState>,
+    // Demand.
+    rng: ChaCha8Rng,
+    ratio: Ratio,
+    spawned: [u64; 2],
+    credit: f64,
+    // Accounting.
+    pub entered: u64,
+    pub exited: u64,
+    pub exits_pending: u32,
+    pub counters: Counters,
+    // Scratch (sized once to the cap; never reallocated in the step).
+    m11: Vec<f32>,
+    m12: Vec<f32>,
+    m22: Vec<f32>,
+    bx: Vec<f32>,
+    by: Vec<f32>,
+    cell_of: Vec<u32>,
+    cell_start: Vec<u32>,
+    cursor: Vec<u32>,
+    sorted: Vec<u32>,
+    grid: Grid,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Grid {
+    x0: f32,
+    y0: f32,
+    inv: f32,
+    nx: usize,
+    ny: usize,
+}
+
+impl World {
+    pub fn new(p: SimParams) -> World {
+        let geom = Geometry::new(&p);
+        let cap = p.max_pedestrians as usize;
+        let (x0, y0, x1, y1) = geom.bounds();
+        let cs = (2.0 * p.radius_max + p.cutoff_gap).max(0.3);
+        let (x0, y0) = (x0 - 1.0, y0 - 1.0);
+        let nx = ((x1 + 1.0 - x0) / cs).ceil() as usize + 1;
+        let ny = ((y1 + 1.0 - y0) / cs).ceil() as usize + 1;
+        let v = || Vec::with_capacity(cap);
+        World {
+            p,
+            geom,
+            x: v(),
+            y: v(),
+            vx: v(),
+            vy: v(),
+            r: v(),
+            v0: v(),
+            flow: Vec::with_capacity(cap),
+            robot: None,
+            rng: ChaCha8Rng::seed_from_u64(0),
+            ratio: Ratio { a: 1, b: 1 },
+            spawned: [0; 2],
+            credit: 0.0,
+            entered: 0,
+            exited: 0,
+            exits_pending: 0,
+            counters: Counters::default(),
+            m11: vec![0.0; cap],
+            m12: vec![0.0; cap],
+            m22: vec![0.0; cap],
+            bx: vec![0.0; cap],
+            by: vec![0.0; cap],
+            cell_of: vec![0; cap],
+            cell_start: vec![0; nx * ny + 1],
+            cursor: vec![0; nx * ny],
+            sorted: vec![0; cap],
+            grid: Grid {
+                x0,
+                y0,
+                inv: 1.0 / cs,
+                nx,
+                ny,
+            },
+        }
+    }
+
+    pub fn reset(&mut self, seed: u64, ratio: Ratio, robot: Option<(f32, f32)>) {
+        self.x.clear();
+        self.y.clear();
+        self.vx.clear();
+        self.vy.clear();
+        self.r.clear();
+        self.v0.clear();
+        self.flow.clear();
+        self.robot = robot.map(|(x, y)| RobotState {
+            x,
+            y,
+            vx: 0.0,
+            vy: 0.0,
+        });
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+        self.ratio = ratio;
+        self.spawned = [0; 2];
+        self.credit = 0.0;
+        self.entered = 0;
+        self.exited = 0;
+        self.exits_pending = 0;
+        self.counters = Counters::default();
+    }
+
+    pub fn set_ratio(&mut self, ratio: Ratio) {
+        if ratio != self.ratio {
+            self.ratio = ratio;
+            self.spawned = [0; 2];
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    /// One integration step of `dt`.
+    pub fn substep(&mut self) {
+        self.forces();
+        self.integrate();
+        self.remove_exited();
+        self.spawn();
+        self.counters.steps += 1;
+        self.counters.agent_steps += self.len() as u64;
+    }
+
+    fn build_cells(&mut self) {
+        let n = self.len();
+        let g = self.grid;
+        self.cell_start.fill(0);
+        for i in 0..n {
+            let cx = (((self.x[i] - g.x0) * g.inv) as usize).min(g.nx - 1);
+            let cy = (((self.y[i] - g.y0) * g.inv) as usize).min(g.ny - 1);
+            let c = cy * g.nx + cx;
+            self.cell_of[i] = c as u32;
+            self.cell_start[c + 1] += 1;
+        }
+        for c in 0..g.nx * g.ny {
+            self.cell_start[c + 1] += self.cell_start[c];
+        }
+        self.cursor.copy_from_slice(&self.cell_start[..g.nx * g.ny]);
+        for i in 0..n {
+            let c = self.cell_of[i] as usize;
+            self.sorted[self.cursor[c] as usize] = i as u32;
+            self.cursor[c] += 1;
+        }
+    }
+
+    fn forces(&mut self) {
+        self.build_cells();
+        let n = self.len();
+        let p = self.p;
+        let dt = p.dt;
+        let m_dt = p.mass / dt;
+        let m_tau = p.mass / p.tau;
+        let diag = m_dt + m_tau;
+        for i in 0..n {
+            let (ex, ey) = self.geom.direction(self.x[i], self.y[i]);
+            self.m11[i] = diag;
+            self.m12[i] = 0.0;
+            self.m22[i] = diag;
+            self.bx[i] = m_dt * self.vx[i] + m_tau * self.v0[i] * ex;
+            self.by[i] = m_dt * self.vy[i] + m_tau * self.v0[i] * ey;
+        }
+        let inv_b = 1.0 / p.b;
+        let e_cut = (-p.cutoff_gap * inv_b).exp();
+        let kn_exp = if p.implicit_contact { dt * p.a * inv_b } else { 0.0 };
+        let kn_body = if p.implicit_contact { dt * p.k } else { 0.0 };
+        let g = self.grid;
+        let mut pairs = 0u64;
+        let World {
+            x,
+            y,
+            vx,
+            vy,
+            r,
+            m11,
+            m12,
+            m22,
+            bx,
+            by,
+            cell_start,
+            sorted,
+            ..
+        } = self;
+        let mut pair = |i: usize, j: usize| {
+            let dx = x[i] - x[j];
+            let dy = y[i] - y[j];
+            let rij = r[i] + r[j];
+            let reach = rij + p.cutoff_gap;
+            let d2 = dx * dx + dy * dy;
+            if d2 >= reach * reach {
+                return;
+            }
+            pairs += 1;
+            let d = d2.sqrt();
+            let (nx, ny) = if d > 1e-6 {
+                (dx / d, dy / d)
+            } else {
+                // Coincident centres: a fixed direction keeps this deterministic.
+                (1.0, 0.0)
+            };
+            let gap = d - rij;
+            let e = (-gap * inv_b).exp();
+            let mut f = p.a * (e - e_cut);
+            let mut kn = kn_exp * e;
+            let mut c = 0.0;
+            if gap < 0.0 {
+                f -= p.k * gap;
+                kn += kn_body;
+                c = -p.kappa * gap;
+            }
+            // P = c (I − n nᵀ) + kn n nᵀ.
+            let q = kn - c;
+            let p11 = c + q * nx * nx;
+            let p12 = q * nx * ny;
+            let p22 = c + q * ny * ny;
+            m11[i] += p11;
+            m12[i] += p12;
+            m22[i] += p22;
+            m11[j] += p11;
+            m12[j] += p12;
+            m22[j] += p22;
+            bx[i] += f * nx + p11 * vx[j] + p12 * vy[j];
+            by[i] += f * ny + p12 * vx[j] + p22 * vy[j];
+            bx[j] += -f * nx + p11 * vx[i] + p12 * vy[i];
+            by[j] += -f * ny + p12 * vx[i] + p22 * vy[i];
+        };
+        for cy in 0..g.ny {
+            for cx in 0..g.nx {
+                let c = cy * g.nx + cx;
+                let (s, e) = (cell_start[c] as usize, cell_start[c + 1] as usize);
+                if s == e {
+                    continue;
+                }
+                for a in s..e {
+                    let i = sorted[a] as usize;
+                    for &j in &sorted[a + 1..e] {
+                        pair(i, j as usize);
+                    }
+                    // Forward half of the 8 neighbours: E, NW, N, NE.
+                    for (ox, oy) in [(1isize, 0isize), (-1, 1), (0, 1), (1, 1)] {
+                        let (qx, qy) = (cx as isize + ox, cy as isize + oy);
+                        if qx < 0 || qx >= g.nx as isize || qy >= g.ny as isize {
+                            continue;
+                        }
+                        let q = qy as usize * g.nx + qx as usize;
+                        let (qs, qe) = (cell_start[q] as usize, cell_start[q + 1] as usize);
+                        for &j in &sorted[qs..qe] {
+                            pair(i, j as usize);
+                        }
+                    }
+                }
+            }
+        }
+        self.counters.pairs += pairs;
+        // Walls (static) and the robot (moving, passive).
+        for i in 0..n {
+            let (px, py, ri) = (self.x[i], self.y[i], self.r[i]);
+            for w in &self.geom.walls {
+                let (cx, cy, _) = w.closest(px, py);
+                let (dx, dy) = (px - cx, py - cy);
+                let d2 = dx * dx + dy * dy;
+                let reach = ri + p.cutoff_gap;
+                if d2 >= reach * reach {
+                    continue;
+                }
+                let d = d2.sqrt();
+                let (nx, ny) = if d > 1e-6 { (dx / d, dy / d) } else { w.normal };
+                let gap = d - ri;
+                let e = (-gap * inv_b).exp();
+                let mut f = p.a * (e - e_cut);
+                let mut kn = kn_exp * e;
+                let mut c = 0.0;
+                if gap < 0.0 {
+                    f -= p.k * gap;
+                    kn += kn_body;
+                    c = -p.kappa * gap;
+                }
+                let q = kn - c;
+                self.m11[i] += c + q * nx * nx;
+                self.m12[i] += q * nx * ny;
+                self.m22[i] += c + q * ny * ny;
+                self.bx[i] += f * nx;
+                self.by[i] += f * ny;
+            }
+            if let Some(rb) = self.robot {
+                let (dx, dy) = (px - rb.x, py - rb.y);
+                let rij = ri + p.robot_radius;
+                let reach = rij + p.cutoff_gap;
+                let d2 = dx * dx + dy * dy;
+                if d2 < reach * reach {
+                    let d = d2.sqrt();
+                    let (nx, ny) = if d > 1e-6 { (dx / d, dy / d) } else { (1.0, 0.0) };
+                    let gap = d - rij;
+                    let inv_rb = 1.0 / p.robot_b;
+                    let e = (-gap * inv_rb).exp();
+                    let mut f = p.robot_a * (e - (-p.cutoff_gap * inv_rb).exp());
+                    let mut kn = if p.implicit_contact { dt * p.robot_a * inv_rb * e } else { 0.0 };
+                    let mut c = 0.0;
+                    if gap < 0.0 {
+                        f -= p.k * gap;
+                        kn += kn_body;
+                        c = -p.kappa * gap;
+                    }
+                    let q = kn - c;
+                    let (p11, p12, p22) = (c + q * nx * nx, q * nx * ny, c + q * ny * ny);
+                    self.m11[i] += p11;
+                    self.m12[i] += p12;
+                    self.m22[i] += p22;
+                    self.bx[i] += f * nx + p11 * rb.vx + p12 * rb.vy;
+                    self.by[i] += f * ny + p12 * rb.vx + p22 * rb.vy;
+                }
+            }
+        }
+    }
+
+    fn integrate(&mut self) {
+        let n = self.len();
+        let p = self.p;
+        let dt = p.dt;
+        let vmax2 = p.max_speed * p.max_speed;
+        for i in 0..n {
+            let (a, b, c) = (self.m11[i], self.m12[i], self.m22[i]);
+            let det = a * c - b * b;
+            let mut vx = (c * self.bx[i] - b * self.by[i]) / det;
+            let mut vy = (a * self.by[i] - b * self.bx[i]) / det;
+            if !(vx.is_finite() && vy.is_finite()) {
+                self.counters.nonfinite += 1;
+                self.vx[i] = 0.0;
+                self.vy[i] = 0.0;
+                continue;
+            }
+            let s2 = vx * vx + vy * vy;
+            if s2 > vmax2 {
+                let k = p.max_speed / s2.sqrt();
+                vx *= k;
+                vy *= k;
+                self.counters.speed_clamps += 1;
+            }
+            let (ox, oy) = (self.x[i], self.y[i]);
+            let mut px = ox + dt * vx;
+            let mut py = oy + dt * vy;
+            // Position guard: the robot first, then the walls (walls win).
+            if let Some(rb) = self.robot {
+                let (dx, dy) = (px - rb.x, py - rb.y);
+                let min = p.guard_fraction * (self.r[i] + p.robot_radius);
+                let d2 = dx * dx + dy * dy;
+                if d2 < min * min {
+                    let d = d2.sqrt();
+                    let (nx, ny) = if d > 1e-6 { (dx / d, dy / d) } else { (1.0, 0.0) };
+                    px = rb.x + nx * min;
+                    py = rb.y + ny * min;
+                    let vn = (vx - rb.vx) * nx + (vy - rb.vy) * ny;
+                    if vn < 0.0 {
+                        vx -= vn * nx;
+                        vy -= vn * ny;
+                    }
+                    self.counters.robot_guards += 1;
+                }
+            }
+            let min = p.guard_fraction * self.r[i];
+            for w in &self.geom.walls {
+                let (_, _, t) = w.closest(px, py);
+                if !(0.0..=1.0).contains(&t) {
+                    continue;
+                }
+                let (nx, ny) = w.normal;
+                let s = (px - w.a.0) * nx + (py - w.a.1) * ny;
+                if s < min && s > -crate::geometry::GUARD_DEPTH {
+                    px += (min - s) * nx;
+                    py += (min - s) * ny;
+                    let vn = vx * nx + vy * ny;
+                    if vn < 0.0 {
+                        vx -= vn * nx;
+                        vy -= vn * ny;
+                    }
+                    self.counters.wall_guards += 1;
+                }
+            }
+            for &(cx, cy) in &self.geom.corners {
+                let (dx, dy) = (px - cx, py - cy);
+                let d2 = dx * dx + dy * dy;
+                if d2 < min * min && self.geom.walkable(px, py) {
+                    let d = d2.sqrt();
+                    let (nx, ny) = if d > 1e-6 { (dx / d, dy / d) } else { (0.7071, 0.7071) };
+                    px = cx + nx * min;
+                    py = cy + ny * min;
+                    let vn = vx * nx + vy * ny;
+                    if vn < 0.0 {
+                        vx -= vn * nx;
+                        vy -= vn * ny;
+                    }
+                    self.counters.wall_guards += 1;
+                }
+            }
+            if !self.geom.walkable(px, py) {
+                // Cannot happen with the guard above; kept as the last line of defence.
+                px = ox;
+                py = oy;
+                vx = 0.0;
+                vy = 0.0;
+                self.counters.wall_guards += 1;
+            }
+            self.x[i] = px;
+            self.y[i] = py;
+            self.vx[i] = vx;
+            self.vy[i] = vy;
+        }
+    }
+
+    fn remove_exited(&mut self) {
+        let mut i = 0;
+        while i < self.len() {
+            if self.x[i] >= EXIT_X {
+                self.x.swap_remove(i);
+                self.y.swap_remove(i);
+                self.vx.swap_remove(i);
+                self.vy.swap_remove(i);
+                self.r.swap_remove(i);
+                self.v0.swap_remove(i);
+                self.flow.swap_remove(i);
+                self.exited += 1;
+                self.exits_pending += 1;
+            } else {
+                i += 1;
+            }
+        }
+    }
+
+    fn next_flow(&self) -> Flow {
+        let Ratio { a, b } = self.ratio;
+        if a == 0 {
+            Flow::B
+        } else if b == 0 {
+            Flow::A
+        } else if self.spawned[0] * u64::from(b) <= self.spawned[1] * u64::from(a) {
+            Flow::A
+        } else {
+            Flow::B
+        }
+    }
+
+    fn spawn(&mut self) {
+        let p = self.p;
+        self.credit = (self.credit + f64::from(p.demand_rate * p.dt)).min(4.0);
+        while self.credit >= 1.0 && self.len() < p.max_pedestrians as usize {
+            let flow = self.next_flow();
+            if !self.place(flow) {
+                self.counters.spawn_waits += 1;
+                break;
+            }
+            self.credit -= 1.0;
+            self.spawned[flow as usize] += 1;
+            self.entered += 1;
+        }
+    }
+
+    /// Tries to place one pedestrian of `flow` without overlap: in the paper's spawn box, else in
+    /// the entrance channel behind it (where the queue waits when the box is full).
+    fn place(&mut self, flow: Flow) -> bool {
+        let p = self.p;
+        let r = self.rng.random_range(p.radius_min..=p.radius_max);
+        let l = self.geom.length;
+        let flow = match self.p.layout {
+            crate::Layout::Merge => flow,
+            crate::Layout::Bottleneck { .. } => Flow::A,
+        };
+        let (bx0, by0, bx1, by1) = match flow {
+            Flow::A => SPAWN_A,
+            Flow::B => SPAWN_B,
+        };
+        let behind = match flow {
+            Flow::A => (-l + p.radius_max, by0, bx0, by1),
+            Flow::B => (bx0, -l + p.radius_max, bx1, by0),
+        };
+        let mut regions = [(bx0, by0, bx1, by1), behind];
+        if behind.0 >= behind.2 || behind.1 >= behind.3 {
+            regions[1] = regions[0];
+        }
+        for (x0, y0, x1, y1) in regions {
+            for _ in 0..p.spawn_tries {
+                let px = self.rng.random_range(x0..=x1);
+                let py = self.rng.random_range(y0..=y1);
+                if self.free(px, py, r) {
+                    let v0 = self.desired_speed();
+                    let (ex, ey) = self.geom.direction(px, py);
+                    self.x.push(px);
+                    self.y.push(py);
+                    self.vx.push(p.initial_speed * ex);
+                    self.vy.push(p.initial_speed * ey);
+                    self.r.push(r);
+                    self.v0.push(v0);
+                    self.flow.push(flow);
+                    return true;
+                }
+            }
+        }
+        false
+    }
+
+    fn free(&self, px: f32, py: f32, r: f32) -> bool {
+        (0..self.len()).all(|j| {
+            let (dx, dy) = (self.x[j] - px, self.y[j] - py);
+            let s = self.r[j] + r;
+            dx * dx + dy * dy >= s * s
+        })
+    }
+
+    fn desired_speed(&mut self) -> f32 {
+        let p = self.p;
+        if p.desired_speed_sd <= 0.0 {
+            return p.desired_speed_mean;
+        }
+        // Box–Muller, clipped at ±3 sd.
+        let u1: f32 = self.rng.random_range(f32::EPSILON..1.0);
+        let u2: f32 = self.rng.random();
+        let z = (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos();
+        (p.desired_speed_mean + p.desired_speed_sd * z.clamp(-3.0, 3.0)).max(0.1)
+    }
+}
