@@ -1,1 +1,11 @@
-//! `actor --count N`: a supervisor of actor processes running the simulator with ε-greedy policies.
+//! `actor --count N`: a supervisor of N actor processes, each running the simulator with an
+//! ε-greedy policy from the learner's newest main weights and streaming every transition to the
+//! replay (iceoryx2 on the learner's host, gRPC from anywhere).
+//!
+//! - [`supervisor`]: starts, watches and restarts worker processes.
+//! - [`worker`]: one actor process's loop.
+//! - [`schedule`]: exploration schedules (the paper's, Ape-X's) and seed derivation.
+
+pub mod schedule;
+pub mod supervisor;
+pub mod worker;

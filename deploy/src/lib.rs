@@ -1,1 +1,52 @@
-//! The robot side: weight fetch over gRPC, the online planner (paper Algorithm 2), evaluation.
+//! The robot side of pedreg: the online planner of the paper's Algorithm 2, fed with weights over
+//! gRPC, and the evaluation of policies against the baselines.
+//!
+//! Two backends compute Q-values from the same safetensors weights: [`PureNet`] (pure Rust, no
+//! libtorch: what a robot builds with `--no-default-features`) and, with the `tch` feature,
+//! `TchNet` (libtorch through `pedreg-qnet`).
+//!
+//! ```
+//! use pedreg_deploy::{PureNet, Weights};
+//! use pedreg_proto::v1::NetworkConfig;
+//! use std::sync::Arc;
+//! let weights = Weights::random(NetworkConfig::paper(36), 1).unwrap();
+//! let blob = weights.to_safetensors();          // what the learner sends
+//! let weights = Weights::from_safetensors(&blob, None).unwrap();
+//! let mut net = PureNet::new(Arc::new(weights));
+//! let q = net.q_values(&vec![0u8; 3 * 36 * 36]).unwrap();
+//! assert_eq!(q.len(), 4);
+//! ```
+
+mod backend;
+mod config;
+mod error;
+mod eval;
+mod feed;
+mod frames;
+mod planner;
+pub mod plots;
+mod pure;
+mod remote;
+#[cfg(feature = "tch")]
+mod tch_backend;
+mod weights;
+
+pub use backend::{BackendKind, QFunction, argmax, load_network};
+pub use config::{MAX_INPUT_SIZE, Shape};
+pub use error::DeployError;
+pub use eval::{
+    Case, Episode, EvalPlan, HriPoint, Job, Policy, Row, Start, boundary_starts, episode_seed,
+    oracle_position, paper_starts, read_hri_map, sim_action, summarize, table_csv, table_markdown,
+};
+pub use feed::{FeedConfig, FeedStatus, Received, WeightsFeed};
+pub use frames::{
+    FRAME_CHANNELS, Frame, FrameSource, MAX_PNG_BYTES, PngDir, PngStream, decode_png, encode_png,
+};
+pub use planner::{ACTION_NAMES, Decision, Planner};
+pub use pure::PureNet;
+pub use remote::RemotePlanner;
+#[cfg(feature = "tch")]
+pub use tch_backend::TchNet;
+pub use weights::{
+    NETWORK_METADATA_KEY, TENSOR_NAMES, Weights, config_from_metadata, metadata_for,
+};

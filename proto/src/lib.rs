@@ -15,6 +15,7 @@
 //! ```
 
 pub mod auth;
+pub mod client;
 mod weights;
 
 pub use weights::{WEIGHTS_CHUNK_BYTES, WeightsAssembler, WeightsError, chunk_weights};

@@ -162,7 +162,10 @@ mod tests {
         let net = QNet::new(NetConfig::paper(36), Device::Cpu).unwrap();
         let blob = net.to_safetensors();
         assert_eq!(blob, net.to_safetensors(), "the blob is deterministic");
-        assert_eq!(config_from_safetensors(&blob).unwrap(), NetConfig::paper(36));
+        assert_eq!(
+            config_from_safetensors(&blob).unwrap(),
+            NetConfig::paper(36)
+        );
         let back = QNet::from_safetensors(&blob, Device::Cpu).unwrap();
         assert_eq!(back.to_safetensors(), blob);
         let other = QNet::new(NetConfig::paper(36), Device::Cpu).unwrap();

@@ -5,7 +5,9 @@ use crate::{ConfigError, NetConfig};
 pub enum QNetError {
     #[error(transparent)]
     Config(#[from] ConfigError),
-    #[error("{got} image bytes for a batch of {batch}; the network needs {expected} (batch × C × H × W u8)")]
+    #[error(
+        "{got} image bytes for a batch of {batch}; the network needs {expected} (batch × C × H × W u8)"
+    )]
     ImageBytes {
         got: usize,
         batch: usize,

@@ -247,7 +247,10 @@ mod tests {
         };
         bad(|c| c.capacity = 0, "capacity");
         bad(|c| c.min_size_to_sample = 200_000, "min_size_to_sample");
-        bad(|c| c.samples_per_insert = Some(f64::NAN), "samples_per_insert");
+        bad(
+            |c| c.samples_per_insert = Some(f64::NAN),
+            "samples_per_insert",
+        );
         bad(|c| c.insert_timeout = Duration::ZERO, "insert_timeout");
         bad(|c| c.max_bytes = 10, "max_bytes");
         bad(

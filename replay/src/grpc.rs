@@ -4,6 +4,7 @@
 use std::future::Future;
 use std::sync::Arc;
 
+use pedreg_proto::MAX_MESSAGE_BYTES;
 use pedreg_proto::auth::{Access, Tokens, with_token};
 use pedreg_proto::v1::insert_request::Item;
 use pedreg_proto::v1::replay_client::ReplayClient;
@@ -12,7 +13,6 @@ use pedreg_proto::v1::{
     Frame, InsertRequest, InsertSummary, ReplayStats, SampleBatch, SampleRequest,
     SampledTransition, StatusRequest, UpdatePrioritiesRequest, UpdatePrioritiesResponse,
 };
-use pedreg_proto::MAX_MESSAGE_BYTES;
 use tokio::net::TcpListener;
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt;
@@ -52,13 +52,32 @@ pub async fn serve(
 ) -> Result<(), ReplayError> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ReplayServer<ReplayService>>().await;
-    tonic::transport::Server::builder()
+    let stop = tokio_util::sync::CancellationToken::new();
+    let server = tonic::transport::Server::builder()
         .add_service(health_service)
         .add_service(grpc_service(store, tokens))
-        .serve_with_incoming_shutdown(nodelay_incoming(listener), shutdown)
-        .await
-        .map_err(|e| ReplayError::Transport(format!("gRPC server: {e}")))
+        .serve_with_incoming_shutdown(nodelay_incoming(listener), stop.clone().cancelled_owned());
+    tokio::pin!(server);
+    let result = tokio::select! {
+        r = &mut server => r,
+        () = shutdown => {
+            stop.cancel();
+            // In-flight calls get a grace period; a client that keeps its connection (or a
+            // sample stream) open does not hold the shutdown forever.
+            tokio::select! {
+                r = &mut server => r,
+                () = tokio::time::sleep(SHUTDOWN_GRACE) => {
+                    tracing::warn!(grace_s = SHUTDOWN_GRACE.as_secs(), "clients still connected after the grace period; closing");
+                    Ok(())
+                }
+            }
+        }
+    };
+    result.map_err(|e| ReplayError::Transport(format!("gRPC server: {e}")))
 }
+
+/// How long a graceful shutdown waits for open calls and connections.
+pub const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(3);
 
 /// Accepted connections of `listener`, each with `TCP_NODELAY` set.
 pub fn nodelay_incoming(
@@ -259,7 +278,8 @@ impl GrpcSink {
         let mut client = connect_client(endpoint).await?;
         let (tx, rx) = mpsc::channel(SINK_QUEUE);
         let request = with_token(Request::new(ReceiverStream::new(rx)), token.as_deref())?;
-        let call = tokio::spawn(async move { client.insert(request).await.map(|r| r.into_inner()) });
+        let call =
+            tokio::spawn(async move { client.insert(request).await.map(|r| r.into_inner()) });
         Ok(Self {
             tx: Some(tx),
             call: Some(call),

@@ -1,5 +1,239 @@
-//! `replay`: the replay service as its own process.
+//! `replay`: the replay service as its own process (`replay serve`). Its benchmarks are
+//! `cargo bench -p pedreg-replay --bench transport`.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand, ValueEnum};
+use pedreg_proto::auth::Tokens;
+use pedreg_replay::{
+    DEFAULT_SHM_SERVICE, OnMismatch, ReplayConfig, ReplayError, ReplayStore, ShmIngest,
+};
+
+#[derive(Parser, Debug)]
+#[command(name = "replay", version, about = "pedreg's replay service")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Serve the replay store over gRPC and shared memory.
+    Serve(ServeArgs),
+}
+
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum Mismatch {
+    Refuse,
+    Adapt,
+}
+
+#[derive(clap::Args, Debug)]
+struct ServeArgs {
+    /// Address to listen on (port 0 picks a free one; the chosen address is printed).
+    #[arg(long, env = "PEDREG_REPLAY_LISTEN", default_value = "127.0.0.1:50052")]
+    listen: SocketAddr,
+    /// TOML file with the replay configuration (the fields of `ReplayConfig`).
+    #[arg(long, env = "PEDREG_REPLAY_CONFIG")]
+    config: Option<PathBuf>,
+    /// Overrides `capacity` of the config.
+    #[arg(long, env = "PEDREG_REPLAY_CAPACITY")]
+    capacity: Option<usize>,
+    /// Overrides `frame.size` (pixels) of the config.
+    #[arg(long, env = "PEDREG_FRAME_SIZE")]
+    frame_size: Option<u32>,
+    /// Overrides `min_size_to_sample`.
+    #[arg(long, env = "PEDREG_REPLAY_MIN_SIZE")]
+    min_size_to_sample: Option<usize>,
+    /// iceoryx2 service name for same-host actors.
+    #[arg(long, env = "PEDREG_SHM_SERVICE", default_value = DEFAULT_SHM_SERVICE)]
+    shm_service: String,
+    /// Do not subscribe to shared memory (gRPC only).
+    #[arg(long)]
+    no_shm: bool,
+    /// Directory for snapshots (written on an interval and on shutdown).
+    #[arg(long, env = "PEDREG_REPLAY_SNAPSHOT_DIR")]
+    snapshot_dir: Option<PathBuf>,
+    /// Seconds between snapshots (0: only on shutdown).
+    #[arg(long, env = "PEDREG_REPLAY_SNAPSHOT_INTERVAL", default_value_t = 300)]
+    snapshot_interval: u64,
+    /// Load the newest complete snapshot from --snapshot-dir on start (an empty directory
+    /// starts empty).
+    #[arg(long)]
+    restore: bool,
+    /// What to do when the snapshot was written under a different config.
+    #[arg(long, value_enum, default_value = "refuse")]
+    on_mismatch: Mismatch,
+    /// Token that may write (actors, learner).
+    #[arg(long, env = "PEDREG_ACTOR_TOKEN", hide_env_values = true)]
+    actor_token: Option<String>,
+    /// Token that may only read (robots).
+    #[arg(long, env = "PEDREG_ROBOT_TOKEN", hide_env_values = true)]
+    robot_token: Option<String>,
+    /// Turn token checks off (loopback development only).
+    #[arg(long)]
+    insecure_no_auth: bool,
+}
 
 fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Serve(args) => serve(args),
+    }
+}
+
+fn load_config(args: &ServeArgs) -> anyhow::Result<ReplayConfig> {
+    let mut config = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
+        }
+        None => ReplayConfig::default(),
+    };
+    if let Some(c) = args.capacity {
+        config.capacity = c;
+        config.min_size_to_sample = config.min_size_to_sample.min(c);
+    }
+    if let Some(s) = args.frame_size {
+        config.frame.size = s;
+    }
+    if let Some(m) = args.min_size_to_sample {
+        config.min_size_to_sample = m;
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+fn tokens(args: &ServeArgs) -> anyhow::Result<Tokens> {
+    match (&args.actor_token, &args.robot_token, args.insecure_no_auth) {
+        (_, _, true) => {
+            tracing::warn!("token checks are OFF (--insecure-no-auth)");
+            Ok(Tokens::disabled())
+        }
+        (Some(a), Some(r), false) => Tokens::new(a.clone(), r.clone()).map_err(anyhow::Error::msg),
+        _ => anyhow::bail!(
+            "set --actor-token and --robot-token (or PEDREG_ACTOR_TOKEN / PEDREG_ROBOT_TOKEN), or pass --insecure-no-auth for loopback development"
+        ),
+    }
+}
+
+fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let config = load_config(&args)?;
+    let tokens = tokens(&args)?;
+    let store = match (&args.snapshot_dir, args.restore) {
+        (Some(dir), true) => {
+            let on_mismatch = match args.on_mismatch {
+                Mismatch::Refuse => OnMismatch::Refuse,
+                Mismatch::Adapt => OnMismatch::Adapt,
+            };
+            match ReplayStore::load_snapshot(dir, config.clone(), on_mismatch) {
+                Ok(s) => {
+                    tracing::info!(size = s.stats().size, dir = %dir.display(), "replay restored");
+                    s
+                }
+                Err(ReplayError::NoSnapshot(_)) => {
+                    tracing::info!(dir = %dir.display(), "no snapshot yet: starting empty");
+                    ReplayStore::new(config)?
+                }
+                Err(e) => return Err(e).context("restoring the replay snapshot"),
+            }
+        }
+        (None, true) => anyhow::bail!("--restore needs --snapshot-dir"),
+        _ => ReplayStore::new(config)?,
+    };
+    let store = Arc::new(store);
+
+    let ingest = if args.no_shm {
+        None
+    } else {
+        Some(ShmIngest::start(store.clone(), &args.shm_service)?)
+    };
+
+    // Interval snapshots on their own thread; the store keeps serving while one is written.
+    let (stop_tx, stop_rx) = std::sync::mpsc::channel::<()>();
+    let snapshotter = match (&args.snapshot_dir, args.snapshot_interval) {
+        (Some(dir), secs) if secs > 0 => {
+            let (dir, store) = (dir.clone(), store.clone());
+            Some(std::thread::spawn(move || {
+                while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+                    stop_rx.recv_timeout(Duration::from_secs(secs))
+                {
+                    if let Err(e) = store.write_snapshot(&dir) {
+                        tracing::error!(error = %e, "interval snapshot failed");
+                    }
+                }
+            }))
+        }
+        _ => None,
+    };
+
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(args.listen)
+            .await
+            .with_context(|| format!("binding {}", args.listen))?;
+        let addr = listener.local_addr()?;
+        // The one line on stdout: scripts and tests read the bound address from it.
+        println!("replay listening on {addr}");
+        tracing::info!(%addr, shm = !args.no_shm, "replay serving");
+        pedreg_replay::grpc::serve(listener, store.clone(), tokens, shutdown_signal()).await?;
+        anyhow::Ok(())
+    })?;
+    runtime.shutdown_timeout(Duration::from_secs(5));
+
+    tracing::info!("shutting down");
+    drop(stop_tx);
+    if let Some(t) = snapshotter {
+        let _ = t.join();
+    }
+    if let Some(ingest) = ingest {
+        ingest.stop();
+    }
+    if let Some(dir) = &args.snapshot_dir {
+        let info = store.write_snapshot(dir)?;
+        tracing::info!(path = %info.path.display(), "final snapshot written");
+    }
+    let st = store.stats();
+    tracing::info!(
+        size = st.size,
+        inserted = st.inserted_total,
+        rejected = st.rejected_total,
+        "replay stopped"
+    );
     Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {},
+        () = term => {},
+    }
 }

@@ -28,14 +28,15 @@ use std::time::{Duration, Instant};
 use iceoryx2::node::NodeBuilder;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::port::{BackpressureAction, BackpressureInfo, DegradationAction};
 use iceoryx2::prelude::*;
 use iceoryx2::signal_handling_mode::SignalHandlingMode;
 use pedreg_proto::v1::insert_request::Item;
 use pedreg_proto::v1::{EpisodeReport, Frame, InsertRequest, Transition};
 use prost::Message;
 
-use crate::{ReplayError, ReplayStore};
+use crate::store::Wait;
+use crate::{FrameRef, ReplayError, ReplayStore};
 
 /// The service actors publish into and the replay subscribes to.
 pub const DEFAULT_SHM_SERVICE: &str = "pedreg/transitions";
@@ -177,18 +178,19 @@ impl ShmIngest {
                     let subscriber = pubsub
                         .subscriber_builder()
                         .buffer_size(QUEUE)
+                        .set_degradation_handler(|_, _| DegradationAction::Warn)
                         .create()
                         .map_err(|e| transport("subscriber", e))?;
                     let listener = events
                         .listener_builder()
                         .create()
                         .map_err(|e| transport("listener", e))?;
-                    Ok((node, subscriber, listener))
+                    Ok((node, subscriber, listener, pubsub))
                 })();
                 match setup {
-                    Ok((node, subscriber, listener)) => {
+                    Ok((node, subscriber, listener, pubsub)) => {
                         let _ = ready_tx.send(Ok(()));
-                        ingest_loop(&node, &subscriber, &listener, &store, &stop2, &counters2);
+                        ingest_loop(&node, &pubsub, &subscriber, &listener, &store, &stop2, &counters2);
                     }
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
@@ -238,6 +240,7 @@ impl Drop for ShmIngest {
 
 fn ingest_loop(
     node: &iceoryx2::node::Node<Svc>,
+    pubsub: &PubSub,
     subscriber: &iceoryx2::port::subscriber::Subscriber<Svc, [u8], ShmHeader>,
     listener: &iceoryx2::port::listener::Listener<Svc>,
     store: &ReplayStore,
@@ -247,18 +250,42 @@ fn ingest_loop(
     let mut last_cleanup = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         loop {
-            let item = match subscriber.receive() {
-                Ok(Some(sample)) => decode(sample.user_header(), sample.payload()),
+            let prepared = match subscriber.receive() {
+                // Validated and compressed straight from shared memory; the sample is released
+                // before the store may block, so its slot is free again.
+                Ok(Some(sample)) => prepare(sample.user_header(), sample.payload(), store),
                 Ok(None) => break,
                 Err(e) => {
                     tracing::warn!(error = ?e, "shared-memory receive failed");
                     break;
                 }
             };
-            // The sample is released before the store may block, so its slot is free again.
-            match item {
-                Ok(req) => handle(req, store, stop, counters),
-                Err((field, reason)) => {
+            match prepared {
+                Ok(Prepared::Transition(p)) => {
+                    // Backpressure: wait for the rate limiter as long as it takes (the queue
+                    // fills and the publishers wait), but stop when asked to.
+                    match store.commit(*p, Wait::UntilStopped(stop)) {
+                        Ok(()) => {
+                            counters.transitions.fetch_add(1, Ordering::Relaxed);
+                        }
+                        Err(ReplayError::Invalid { .. }) => {
+                            counters.rejected.fetch_add(1, Ordering::Relaxed);
+                        }
+                        Err(e) => tracing::warn!(error = %e, "shared-memory transition not stored"),
+                    }
+                }
+                Ok(Prepared::Episode(e)) => match store.report_episode(e) {
+                    Ok(()) => {
+                        counters.episodes.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Err(_) => {
+                        counters.rejected.fetch_add(1, Ordering::Relaxed);
+                    }
+                },
+                Err(Rejected::Counted) => {
+                    counters.rejected.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(Rejected::Layout(field, reason)) => {
                     counters.rejected.fetch_add(1, Ordering::Relaxed);
                     store.record_rejected(field, &reason);
                 }
@@ -269,6 +296,10 @@ fn ingest_loop(
         }
         if last_cleanup.elapsed() > Duration::from_secs(1) {
             cleanup(node);
+            {
+                use iceoryx2::service::port_factory::PortFactory;
+                tracing::info!(pubs = pubsub.dynamic_config().number_of_publishers(), subs = pubsub.dynamic_config().number_of_subscribers(), has = ?subscriber.has_samples(), "DBG");
+            }
             last_cleanup = Instant::now();
         }
         if let Err(e) = listener.timed_wait(|_| {}, Duration::from_millis(100)) {
@@ -278,49 +309,25 @@ fn ingest_loop(
     }
 }
 
-fn handle(req: InsertRequest, store: &ReplayStore, stop: &AtomicBool, counters: &ShmCounters) {
-    match req.item {
-        Some(Item::Transition(t)) => loop {
-            match store.insert(t.clone()) {
-                Ok(()) => {
-                    counters.transitions.fetch_add(1, Ordering::Relaxed);
-                    return;
-                }
-                // Backpressure: hold this item (and so the queue) until the limiter lets it in.
-                Err(ReplayError::Timeout { .. }) if !stop.load(Ordering::Relaxed) => continue,
-                Err(e) => {
-                    if matches!(e, ReplayError::Invalid { .. }) {
-                        counters.rejected.fetch_add(1, Ordering::Relaxed);
-                    } else {
-                        tracing::error!(error = %e, "shared-memory transition not stored");
-                    }
-                    return;
-                }
-            }
-        },
-        Some(Item::Episode(e)) => match store.report_episode(e) {
-            Ok(()) => {
-                counters.episodes.fetch_add(1, Ordering::Relaxed);
-            }
-            Err(_) => {
-                counters.rejected.fetch_add(1, Ordering::Relaxed);
-            }
-        },
-        None => {
-            counters.rejected.fetch_add(1, Ordering::Relaxed);
-            store.record_rejected("item", "empty shared-memory message");
-        }
-    }
+enum Prepared {
+    Transition(Box<crate::store::Prepared>),
+    Episode(EpisodeReport),
 }
 
-/// Rebuilds the insert request from a header and its payload; `Err((field, reason))` when the
-/// layout itself is inconsistent.
-fn decode(h: &ShmHeader, payload: &[u8]) -> Result<InsertRequest, (&'static str, String)> {
+enum Rejected {
+    /// Refused by the store's validation (already counted there).
+    Counted,
+    /// The message layout itself is inconsistent.
+    Layout(&'static str, String),
+}
+
+/// Validates a message and compresses its frames, borrowing them from shared memory.
+fn prepare(h: &ShmHeader, payload: &[u8], store: &ReplayStore) -> Result<Prepared, Rejected> {
     match h.kind {
         KIND_TRANSITION => {
             let (o, n) = (h.obs_len as usize, h.next_len as usize);
             if o + n != payload.len() {
-                return Err((
+                return Err(Rejected::Layout(
                     "payload",
                     format!(
                         "holds {} bytes but the header announces {o} + {n}",
@@ -328,38 +335,43 @@ fn decode(h: &ShmHeader, payload: &[u8]) -> Result<InsertRequest, (&'static str,
                     ),
                 ));
             }
-            let frame = |c, hh, w, data: &[u8]| Frame {
-                channels: c,
-                height: hh,
-                width: w,
-                data: data.to_vec(),
+            let obs = (o > 0).then(|| FrameRef {
+                channels: h.obs_channels,
+                height: h.obs_height,
+                width: h.obs_width,
+                data: &payload[..o],
+            });
+            let next = (n > 0).then(|| FrameRef {
+                channels: h.next_channels,
+                height: h.next_height,
+                width: h.next_width,
+                data: &payload[o..],
+            });
+            let t = Transition {
+                actor_id: h.actor_id,
+                env_id: h.env_id,
+                episode: h.episode,
+                step: h.step,
+                observation: None,
+                action: h.action,
+                reward: h.reward,
+                next_observation: None,
+                done: h.done != 0,
+                weights_version: h.weights_version,
+                epsilon: h.epsilon,
             };
-            let observation =
-                (o > 0).then(|| frame(h.obs_channels, h.obs_height, h.obs_width, &payload[..o]));
-            let next_observation = (n > 0)
-                .then(|| frame(h.next_channels, h.next_height, h.next_width, &payload[o..]));
-            Ok(InsertRequest {
-                item: Some(Item::Transition(Transition {
-                    actor_id: h.actor_id,
-                    env_id: h.env_id,
-                    episode: h.episode,
-                    step: h.step,
-                    observation,
-                    action: h.action,
-                    reward: h.reward,
-                    next_observation,
-                    done: h.done != 0,
-                    weights_version: h.weights_version,
-                    epsilon: h.epsilon,
-                })),
-            })
+            store
+                .prepare(t, obs, next)
+                .map(|p| Prepared::Transition(Box::new(p)))
+                .map_err(|_| Rejected::Counted)
         }
         KIND_EPISODE => EpisodeReport::decode(payload)
-            .map(|e| InsertRequest {
-                item: Some(Item::Episode(e)),
-            })
-            .map_err(|e| ("episode", format!("does not decode: {e}"))),
-        k => Err(("kind", format!("{k} is not a known message kind (1, 2)"))),
+            .map(Prepared::Episode)
+            .map_err(|e| Rejected::Layout("episode", format!("does not decode: {e}"))),
+        k => Err(Rejected::Layout(
+            "kind",
+            format!("{k} is not a known message kind (1 transition, 2 episode report)"),
+        )),
     }
 }
 
@@ -400,6 +412,7 @@ impl ShmSink {
             .initial_max_slice_len(INITIAL_SLICE)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(2)
+            .set_degradation_handler(|_, _| DegradationAction::Warn)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info: &BackpressureInfo| {
                 if info.elapsed_time >= timeout {
@@ -516,4 +529,70 @@ impl ShmSink {
 fn len32(n: usize) -> Result<u32, ReplayError> {
     u32::try_from(n)
         .map_err(|_| ReplayError::invalid("observation", format!("{n} bytes is too large")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{FrameShape, ReplayConfig};
+
+    fn frame(v: u8) -> Frame {
+        Frame {
+            channels: 3,
+            height: 16,
+            width: 16,
+            data: vec![v; 3 * 16 * 16],
+        }
+    }
+
+    #[test]
+    fn in_process_round_trip_is_lossless_and_validates() {
+        let store = Arc::new(
+            ReplayStore::new(ReplayConfig {
+                capacity: 1000,
+                min_size_to_sample: 1,
+                frame: FrameShape {
+                    channels: 3,
+                    size: 16,
+                },
+                ..ReplayConfig::default()
+            })
+            .unwrap(),
+        );
+        let name = format!("pedreg-test/{}/unit", std::process::id());
+        let ingest = ShmIngest::start(store.clone(), &name).unwrap();
+        let mut sink = ShmSink::connect(&name, 0).unwrap();
+        for step in 0..300u32 {
+            let t = Transition {
+                step,
+                observation: (step == 0).then(|| frame(0)),
+                next_observation: Some(frame(step as u8)),
+                ..Default::default()
+            };
+            sink.send(InsertRequest {
+                item: Some(Item::Transition(t)),
+            })
+            .unwrap();
+        }
+        let bad = Transition {
+            action: 9,
+            observation: Some(frame(0)),
+            next_observation: Some(frame(1)),
+            env_id: 1,
+            ..Default::default()
+        };
+        sink.send(InsertRequest {
+            item: Some(Item::Transition(bad)),
+        })
+        .unwrap();
+        let start = Instant::now();
+        while store.stats().inserted_total < 300 || store.stats().rejected_total < 1 {
+            assert!(start.elapsed() < Duration::from_secs(10), "{:?}", store.stats());
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert_eq!(store.stats().inserted_total, 300);
+        assert_eq!(ingest.counters().rejected.load(Ordering::Relaxed), 1);
+        store.check_consistency().unwrap();
+        ingest.stop();
+    }
 }

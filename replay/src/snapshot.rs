@@ -138,10 +138,14 @@ impl R<'_> {
         Ok(a)
     }
     fn u32(&mut self) -> Result<u32, ReplayError> {
-        Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
+        Ok(u32::from_le_bytes(
+            self.take(4)?.try_into().expect("4 bytes"),
+        ))
     }
     fn u64(&mut self) -> Result<u64, ReplayError> {
-        Ok(u64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes")))
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
     }
     fn f64(&mut self) -> Result<f64, ReplayError> {
         Ok(f64::from_bits(self.u64()?))
@@ -164,7 +168,11 @@ impl R<'_> {
 impl Image {
     fn encode(&self) -> Result<Vec<u8>, ReplayError> {
         let mut w = W(Vec::with_capacity(
-            64 + self.frames.iter().map(|f| f.1.data.len() + 24).sum::<usize>()
+            64 + self
+                .frames
+                .iter()
+                .map(|f| f.1.data.len() + 24)
+                .sum::<usize>()
                 + self.slots.len() * 64,
         ));
         w.0.extend_from_slice(MAGIC);
@@ -244,7 +252,9 @@ impl Image {
         }
         let (body, tail) = bytes.split_at(bytes.len() - 12);
         if &tail[4..] != END {
-            return Err(ReplayError::Corrupt("end marker missing: file is truncated".into()));
+            return Err(ReplayError::Corrupt(
+                "end marker missing: file is truncated".into(),
+            ));
         }
         let crc = u32::from_le_bytes(tail[..4].try_into().expect("4 bytes"));
         let actual = crc32fast::hash(body);
@@ -569,7 +579,8 @@ fn restore(
             if image.config.frame != config.frame {
                 differences.push_str(" (a different frame shape can never be adapted)");
             } else {
-                differences.push_str(" (load with OnMismatch::Adapt / --on-mismatch adapt to adapt)");
+                differences
+                    .push_str(" (load with OnMismatch::Adapt / --on-mismatch adapt to adapt)");
             }
             return Err(ReplayError::ConfigMismatch { differences });
         }
@@ -591,7 +602,9 @@ fn restore(
     if inner.slots.is_empty() && !image.slots.is_empty() {
         let first = image.slots[0].key;
         if first + image.slots.len() as u64 != image.next_key {
-            return Err(ReplayError::Corrupt("transition keys are not contiguous".into()));
+            return Err(ReplayError::Corrupt(
+                "transition keys are not contiguous".into(),
+            ));
         }
     }
     inner.slots = image.slots;
@@ -604,14 +617,19 @@ fn restore(
         }
     }
 
-    // Priorities: the saved leaves are p^alpha_saved in slot order; convert back to raw p.
-    let raws: Vec<f64> = (0..inner.slots.len())
-        .map(|i| match (saved.prioritized, image.priorities.get(i)) {
-            (Some(old), Some(&leaf)) if old.alpha > 0.0 && leaf > 0.0 => {
-                leaf.powf(1.0 / f64::from(old.alpha))
-            }
-            _ => inner.max_priority,
-        })
+    // Priorities: the saved leaves are p^alpha_saved in slot order. Under the same alpha they
+    // are kept bit for bit; a new alpha converts them through the raw priority p.
+    let new_alpha = config.prioritized.map(|p| f64::from(p.alpha));
+    let leaves: Vec<f64> = (0..inner.slots.len())
+        .map(
+            |i| match (saved.prioritized, image.priorities.get(i), new_alpha) {
+                (Some(old), Some(&leaf), Some(a)) if f64::from(old.alpha) == a => leaf,
+                (Some(old), Some(&leaf), Some(a)) if old.alpha > 0.0 && leaf > 0.0 => {
+                    leaf.powf(1.0 / f64::from(old.alpha)).powf(a)
+                }
+                (_, _, a) => inner.max_priority.powf(a.unwrap_or(1.0)),
+            },
+        )
         .collect();
     // A smaller capacity or byte cap: evict the oldest, then build the priority tree over the
     // survivors (leaves are `key % capacity`, which changes with the capacity).
@@ -621,12 +639,12 @@ fn restore(
     {
         inner.evict_one();
     }
-    if let Some(pr) = config.prioritized {
+    if config.prioritized.is_some() {
         let mut tree = SumTree::new(config.capacity);
         let cap = config.capacity as u64;
-        let skip = raws.len() - inner.slots.len();
-        for (s, p) in inner.slots.iter().zip(&raws[skip..]) {
-            tree.set((s.key % cap) as usize, Some(p.powf(f64::from(pr.alpha))));
+        let skip = leaves.len() - inner.slots.len();
+        for (s, leaf) in inner.slots.iter().zip(&leaves[skip..]) {
+            tree.set((s.key % cap) as usize, Some(*leaf));
         }
         inner.tree = Some(tree);
     }

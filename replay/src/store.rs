@@ -158,7 +158,7 @@ pub struct ReplayStore {
 }
 
 /// A validated, compressed transition ready to be linked into the store.
-struct Prepared {
+pub(crate) struct Prepared {
     t: Transition,
     obs: Option<Arc<[u8]>>,
     next: Arc<[u8]>,
@@ -418,7 +418,12 @@ impl Inner {
 }
 
 /// Checks everything about a transition that does not depend on the store's state.
-fn validate(t: &Transition, config: &ReplayConfig) -> Result<(), ReplayError> {
+fn validate(
+    t: &Transition,
+    obs: Option<FrameRef<'_>>,
+    next: Option<FrameRef<'_>>,
+    config: &ReplayConfig,
+) -> Result<(), ReplayError> {
     if t.actor_id >= config.max_actors {
         return Err(ReplayError::invalid(
             "actor_id",
@@ -462,11 +467,11 @@ fn validate(t: &Transition, config: &ReplayConfig) -> Result<(), ReplayError> {
         ));
     }
     let shape = config.frame;
-    let check = |field: &'static str, f: &Frame| {
+    let check = |field: &'static str, f: FrameRef<'_>| {
         f.check_shape(shape.channels, shape.size)
             .map_err(|reason| ReplayError::invalid(field, reason))
     };
-    match (&t.observation, t.step) {
+    match (obs, t.step) {
         (Some(o), 0) => check("observation", o)?,
         (None, 0) => {
             return Err(ReplayError::invalid(
@@ -484,7 +489,7 @@ fn validate(t: &Transition, config: &ReplayConfig) -> Result<(), ReplayError> {
         }
         (None, _) => {}
     }
-    match &t.next_observation {
+    match next {
         Some(n) => check("next_observation", n)?,
         None => {
             return Err(ReplayError::invalid(
@@ -494,6 +499,57 @@ fn validate(t: &Transition, config: &ReplayConfig) -> Result<(), ReplayError> {
         }
     }
     Ok(())
+}
+
+/// A borrowed frame (shape and CHW bytes), e.g. straight out of shared memory.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameRef<'a> {
+    pub channels: u32,
+    pub height: u32,
+    pub width: u32,
+    pub data: &'a [u8],
+}
+
+impl<'a> From<&'a Frame> for FrameRef<'a> {
+    fn from(f: &'a Frame) -> Self {
+        Self {
+            channels: f.channels,
+            height: f.height,
+            width: f.width,
+            data: &f.data,
+        }
+    }
+}
+
+impl FrameRef<'_> {
+    fn check_shape(&self, channels: u32, size: u32) -> Result<(), String> {
+        if self.channels != channels || self.height != size || self.width != size {
+            return Err(format!(
+                "frame is {}x{}x{} (CxHxW) but {}x{}x{} was expected",
+                self.channels, self.height, self.width, channels, size, size
+            ));
+        }
+        let expected = channels as usize * size as usize * size as usize;
+        if self.data.len() != expected {
+            return Err(format!(
+                "frame data holds {} bytes but {}x{}x{} needs {expected}",
+                self.data.len(),
+                channels,
+                size,
+                size
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// How long a commit may wait on the rate limiter.
+#[derive(Clone, Copy)]
+pub(crate) enum Wait<'a> {
+    /// Up to the configured `insert_timeout`, then [`ReplayError::Timeout`].
+    Timeout,
+    /// Until allowed or until the flag is set (then a timeout error).
+    UntilStopped(&'a std::sync::atomic::AtomicBool),
 }
 
 pub(crate) fn compress(data: &[u8]) -> Arc<[u8]> {
@@ -569,39 +625,89 @@ impl ReplayStore {
     /// Validates, compresses and stores one transition. Blocks while the rate limiter holds
     /// inserts back, up to `insert_timeout`. A malformed transition is counted and refused with
     /// [`ReplayError::Invalid`]; nothing of it is stored.
-    pub fn insert(&self, t: Transition) -> Result<(), ReplayError> {
+    pub fn insert(&self, mut t: Transition) -> Result<(), ReplayError> {
+        let obs = t.observation.take();
+        let next = t.next_observation.take();
+        let p = self.prepare(t, obs.as_ref().map(FrameRef::from), next.as_ref().map(FrameRef::from))?;
+        self.commit(p, Wait::Timeout)
+    }
+
+    /// [`ReplayStore::insert`] with the frames borrowed (the transition's own frame fields are
+    /// ignored): what the shared-memory ingest uses to compress straight from shared memory.
+    pub fn insert_borrowed(
+        &self,
+        t: Transition,
+        obs: Option<FrameRef<'_>>,
+        next: Option<FrameRef<'_>>,
+    ) -> Result<(), ReplayError> {
+        let p = self.prepare(t, obs, next)?;
+        self.commit(p, Wait::Timeout)
+    }
+
+    /// Validates and compresses, without the lock.
+    pub(crate) fn prepare(
+        &self,
+        mut t: Transition,
+        obs: Option<FrameRef<'_>>,
+        next: Option<FrameRef<'_>>,
+    ) -> Result<Prepared, ReplayError> {
         let cfg = lock(&self.inner).config.clone();
-        if let Err(e) = validate(&t, &cfg) {
+        if let Err(e) = validate(&t, obs, next, &cfg) {
             self.count_rejected(&e);
             return Err(e);
         }
         // Compress outside the lock so that inserts from several transports run in parallel.
-        let obs = t.observation.as_ref().map(|o| compress(&o.data));
-        let next = compress(&t.next_observation.as_ref().map_or(&[][..], |n| &n.data));
-        let mut t = t;
+        let obs = obs.map(|o| compress(o.data));
+        let next = compress(next.map_or(&[][..], |n| n.data));
         t.observation = None;
         t.next_observation = None;
-        let prepared = Prepared { t, obs, next };
+        Ok(Prepared { t, obs, next })
+    }
 
+    /// Waits for the rate limiter, links and stores.
+    pub(crate) fn commit(&self, prepared: Prepared, wait: Wait<'_>) -> Result<(), ReplayError> {
         let mut g = lock(&self.inner);
         if !g.insert_allowed() {
             let timeout = g.config.insert_timeout;
             let start = Instant::now();
+            let mut round = Instant::now();
             while !g.insert_allowed() {
-                let waited = start.elapsed();
+                let waited = round.elapsed();
                 if waited >= timeout {
-                    g.counters.insert_blocked += waited;
-                    return Err(ReplayError::Timeout {
-                        what: "insert",
-                        waited,
-                        detail: g.limiter_detail(),
-                    });
+                    match wait {
+                        Wait::UntilStopped(stop) if !stop.load(Ordering::Relaxed) => {
+                            round = Instant::now();
+                            continue;
+                        }
+                        _ => {
+                            g.counters.insert_blocked += start.elapsed();
+                            return Err(ReplayError::Timeout {
+                                what: "insert",
+                                waited: start.elapsed(),
+                                detail: g.limiter_detail(),
+                            });
+                        }
+                    }
                 }
+                let chunk = match wait {
+                    Wait::Timeout => timeout - waited,
+                    Wait::UntilStopped(_) => (timeout - waited).min(Duration::from_millis(100)),
+                };
                 g = self
                     .insert_cv
-                    .wait_timeout(g, timeout - waited)
+                    .wait_timeout(g, chunk)
                     .unwrap_or_else(|e| e.into_inner())
                     .0;
+                if let Wait::UntilStopped(stop) = wait
+                    && stop.load(Ordering::Relaxed)
+                {
+                    g.counters.insert_blocked += start.elapsed();
+                    return Err(ReplayError::Timeout {
+                        what: "insert",
+                        waited: start.elapsed(),
+                        detail: "the ingest is stopping".into(),
+                    });
+                }
             }
             g.counters.insert_blocked += start.elapsed();
         }
@@ -738,7 +844,11 @@ impl ReplayStore {
 
     /// Sets new priorities (finite, >= 0) for sampled keys; keys evicted since are skipped.
     /// Returns how many were updated.
-    pub fn update_priorities(&self, keys: &[u64], priorities: &[f32]) -> Result<usize, ReplayError> {
+    pub fn update_priorities(
+        &self,
+        keys: &[u64],
+        priorities: &[f32],
+    ) -> Result<usize, ReplayError> {
         if keys.len() != priorities.len() {
             return Err(ReplayError::invalid(
                 "priorities",
@@ -917,7 +1027,9 @@ impl Inner {
                     let key = self.key_of_leaf(leaf).ok_or_else(|| {
                         ReplayError::Corrupt(format!("priority leaf {leaf} holds no transition"))
                     })?;
-                    let i = self.slot_index(key).expect("key_of_leaf returns stored keys");
+                    let i = self
+                        .slot_index(key)
+                        .expect("key_of_leaf returns stored keys");
                     out.push(self.picked(i, weight).ok_or_else(|| {
                         ReplayError::Corrupt(format!("transition {key} lost a frame"))
                     })?);

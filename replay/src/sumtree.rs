@@ -77,7 +77,11 @@ mod tests {
         assert_eq!(t.find(1.5), 1);
         assert_eq!(t.find(3.0), 2);
         assert_eq!(t.find(9.99), 3);
-        assert_eq!(t.find(10.5), 3, "past the end lands on the last non-empty leaf");
+        assert_eq!(
+            t.find(10.5),
+            3,
+            "past the end lands on the last non-empty leaf"
+        );
         t.set(0, None);
         assert_eq!(t.total(), 9.0);
         assert_eq!(t.min(), 2.0);

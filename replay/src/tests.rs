@@ -61,7 +61,9 @@ fn tr(actor: u32, env: u32, episode: u64, step: u32, done: bool) -> Transition {
 
 fn episode(store: &ReplayStore, actor: u32, env: u32, episode: u64, steps: u32) {
     for s in 0..steps {
-        store.insert(tr(actor, env, episode, s, s + 1 == steps)).unwrap();
+        store
+            .insert(tr(actor, env, episode, s, s + 1 == steps))
+            .unwrap();
     }
 }
 
@@ -89,7 +91,10 @@ fn transitions_link_frames_once_and_episodes_do_not_share_frames() {
     }
     // After `done` the episode is closed: a continuation is refused.
     let err = store.insert(tr(0, 0, 1, 5, false)).unwrap_err();
-    assert!(matches!(err, ReplayError::Invalid { field: "step", .. }), "{err}");
+    assert!(
+        matches!(err, ReplayError::Invalid { field: "step", .. }),
+        "{err}"
+    );
 }
 
 #[test]
@@ -124,7 +129,11 @@ fn eviction_is_fifo_and_frees_frames() {
         let b = store.get(key).unwrap();
         assert_eq!(b.observations, frame_of(0, 0, 0, key as u32).data);
     }
-    assert_eq!(store.frames_stored(), 6, "evicted transitions' frames are freed");
+    assert_eq!(
+        store.frames_stored(),
+        6,
+        "evicted transitions' frames are freed"
+    );
     store.check_consistency().unwrap();
 }
 
@@ -163,7 +172,12 @@ fn byte_cap_is_never_exceeded() {
             })
             .unwrap();
         let st = store.stats();
-        assert!(st.bytes <= st.byte_capacity, "{} > {}", st.bytes, st.byte_capacity);
+        assert!(
+            st.bytes <= st.byte_capacity,
+            "{} > {}",
+            st.bytes,
+            st.byte_capacity
+        );
     }
     let st = store.stats();
     assert!(st.evicted_total > 0 && st.size < 200, "{st:?}");
@@ -184,18 +198,90 @@ fn every_bad_field_is_rejected_named_and_counted() {
         ..frame_of(0, 0, 0, 0)
     };
     let cases: Vec<(&str, Transition)> = vec![
-        ("actor_id", Transition { actor_id: 4, ..tr(0, 0, 0, 0, false) }),
-        ("env_id", Transition { env_id: 9, ..tr(0, 0, 0, 0, false) }),
-        ("action", Transition { action: 4, ..tr(0, 0, 0, 0, false) }),
-        ("reward", Transition { reward: f32::NAN, ..tr(0, 0, 0, 0, false) }),
-        ("reward", Transition { reward: f32::INFINITY, ..tr(0, 0, 0, 0, false) }),
-        ("epsilon", Transition { epsilon: 1.5, ..tr(0, 0, 0, 0, false) }),
-        ("observation", Transition { observation: None, ..tr(0, 0, 0, 0, false) }),
-        ("observation", Transition { observation: Some(bad_shape.clone()), ..tr(0, 0, 0, 0, false) }),
-        ("observation", Transition { observation: Some(short.clone()), ..tr(0, 0, 0, 0, false) }),
-        ("observation", Transition { observation: Some(frame_of(0, 0, 0, 0)), ..tr(0, 0, 0, 1, false) }),
-        ("next_observation", Transition { next_observation: None, ..tr(0, 0, 0, 0, false) }),
-        ("next_observation", Transition { next_observation: Some(short), ..tr(0, 0, 0, 0, false) }),
+        (
+            "actor_id",
+            Transition {
+                actor_id: 4,
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
+        (
+            "env_id",
+            Transition {
+                env_id: 9,
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
+        (
+            "action",
+            Transition {
+                action: 4,
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
+        (
+            "reward",
+            Transition {
+                reward: f32::NAN,
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
+        (
+            "reward",
+            Transition {
+                reward: f32::INFINITY,
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
+        (
+            "epsilon",
+            Transition {
+                epsilon: 1.5,
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
+        (
+            "observation",
+            Transition {
+                observation: None,
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
+        (
+            "observation",
+            Transition {
+                observation: Some(bad_shape.clone()),
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
+        (
+            "observation",
+            Transition {
+                observation: Some(short.clone()),
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
+        (
+            "observation",
+            Transition {
+                observation: Some(frame_of(0, 0, 0, 0)),
+                ..tr(0, 0, 0, 1, false)
+            },
+        ),
+        (
+            "next_observation",
+            Transition {
+                next_observation: None,
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
+        (
+            "next_observation",
+            Transition {
+                next_observation: Some(short),
+                ..tr(0, 0, 0, 0, false)
+            },
+        ),
         ("step", tr(1, 1, 0, 3, false)),
     ];
     for (i, (field, t)) in cases.into_iter().enumerate() {
@@ -217,7 +303,11 @@ fn every_bad_field_is_rejected_named_and_counted() {
     let err = store.insert(tr(2, 2, 0, 2, false)).unwrap_err();
     assert!(err.to_string().contains("no preceding step 1"), "{err}");
     let st = store.stats();
-    assert_eq!((st.size, st.rejected_total), (1, 14), "nothing malformed is stored");
+    assert_eq!(
+        (st.size, st.rejected_total),
+        (1, 14),
+        "nothing malformed is stored"
+    );
     let bad_report = EpisodeReport {
         accumulated_outflow: f64::NAN,
         ..Default::default()
@@ -269,7 +359,11 @@ fn prioritized_sampling_is_proportional_with_correct_weights() {
     episode(&store, 0, 0, 0, 20); // keys 4..20, 16 stored
     let keys: Vec<u64> = (0..20).collect();
     let prios: Vec<f32> = (0..20).map(|k| (k % 5 + 1) as f32).collect();
-    assert_eq!(store.update_priorities(&keys, &prios).unwrap(), 16, "evicted keys skipped");
+    assert_eq!(
+        store.update_priorities(&keys, &prios).unwrap(),
+        16,
+        "evicted keys skipped"
+    );
     let p: Vec<f64> = (4..20u64).map(|k| (k % 5 + 1) as f64).collect();
     let total: f64 = p.iter().sum();
     let probs: Vec<f64> = p.iter().map(|x| x / total).collect();
@@ -280,14 +374,23 @@ fn prioritized_sampling_is_proportional_with_correct_weights() {
             counts[(k - 4) as usize] += 1;
             // w_i / max w = (p_i / p_min)^-beta, p_min = 1 (+eps).
             let expect = (((k % 5 + 1) as f64 + 1e-6) / (1.0 + 1e-6)).powf(-0.5);
-            assert!((f64::from(*w) - expect).abs() < 1e-4, "key {k}: {w} vs {expect}");
+            assert!(
+                (f64::from(*w) - expect).abs() < 1e-4,
+                "key {k}: {w} vs {expect}"
+            );
         }
     }
     // 15 degrees of freedom: P(chi2 > 37.7) = 0.001.
     let chi2 = chi_square(&counts, &probs);
     assert!(chi2 < 37.7, "chi2 {chi2}, counts {counts:?}");
     let err = store.update_priorities(&[5], &[f32::NAN]).unwrap_err();
-    assert!(matches!(err, ReplayError::Invalid { field: "priorities", .. }));
+    assert!(matches!(
+        err,
+        ReplayError::Invalid {
+            field: "priorities",
+            ..
+        }
+    ));
     assert!(store.update_priorities(&[5, 6], &[1.0]).is_err());
 }
 
@@ -300,8 +403,14 @@ fn rate_limiter_blocks_with_a_clear_timeout_and_counts_blocked_time() {
     let store = ReplayStore::with_seed(c, 1).unwrap();
     // Samples wait for min_size_to_sample.
     let err = store.sample(4).unwrap_err();
-    assert!(matches!(err, ReplayError::Timeout { what: "sample", .. }), "{err}");
-    assert_eq!(tonic::Status::from(err).code(), tonic::Code::DeadlineExceeded);
+    assert!(
+        matches!(err, ReplayError::Timeout { what: "sample", .. }),
+        "{err}"
+    );
+    assert_eq!(
+        tonic::Status::from(err).code(),
+        tonic::Code::DeadlineExceeded
+    );
     // Inserts run ahead by at most the tolerance, then time out.
     let mut inserted = 0;
     let err = loop {
@@ -311,9 +420,15 @@ fn rate_limiter_blocks_with_a_clear_timeout_and_counts_blocked_time() {
         }
         assert!(inserted < 100, "the limiter never blocked inserts");
     };
-    assert!(matches!(err, ReplayError::Timeout { what: "insert", .. }), "{err}");
+    assert!(
+        matches!(err, ReplayError::Timeout { what: "insert", .. }),
+        "{err}"
+    );
     assert!(err.to_string().contains("samples_per_insert"), "{err}");
-    assert_eq!(inserted, 19, "10 to fill, then the centre 10 plus tolerance 8 allows 9 more");
+    assert_eq!(
+        inserted, 19,
+        "10 to fill, then the centre 10 plus tolerance 8 allows 9 more"
+    );
     // Sampling makes room; a blocked insert on another thread is released by it.
     std::thread::scope(|s| {
         // The insert timeout is 50 ms; the sample comes 10 ms into the wait.
@@ -323,7 +438,10 @@ fn rate_limiter_blocks_with_a_clear_timeout_and_counts_blocked_time() {
         h.join().unwrap().unwrap();
     });
     let st = store.stats();
-    assert!(st.insert_blocked_seconds > 0.04 && st.sample_blocked_seconds > 0.04, "{st:?}");
+    assert!(
+        st.insert_blocked_seconds > 0.04 && st.sample_blocked_seconds > 0.04,
+        "{st:?}"
+    );
     store.check_consistency().unwrap();
 }
 
@@ -334,7 +452,11 @@ fn batch_decodes_to_f32() {
     let b = store.sample(4).unwrap();
     let f = b.observations_f32();
     assert_eq!(f.len(), 4 * FB);
-    assert!(f.iter().zip(&b.observations).all(|(x, &u)| (x * 255.0 - f32::from(u)).abs() < 1e-3));
+    assert!(
+        f.iter()
+            .zip(&b.observations)
+            .all(|(x, &u)| (x * 255.0 - f32::from(u)).abs() < 1e-3)
+    );
 }
 
 fn filled(capacity: usize, prioritized: bool) -> ReplayStore {
@@ -378,10 +500,9 @@ fn snapshot_round_trip_is_bit_exact() {
         restored.check_consistency().unwrap();
         let dir2 = tempfile::tempdir().unwrap();
         let info2 = restored.write_snapshot(dir2.path()).unwrap();
-        assert_eq!(
-            std::fs::read(&info.path).unwrap(),
-            std::fs::read(&info2.path).unwrap(),
-            "a restored store writes the identical snapshot"
+        assert!(
+            std::fs::read(&info.path).unwrap() == std::fs::read(&info2.path).unwrap(),
+            "a restored store writes the identical snapshot (prioritized: {prioritized})"
         );
         let (a, b) = (store.stats(), restored.stats());
         assert_eq!(a.inserted_total, b.inserted_total);
@@ -417,14 +538,20 @@ fn half_written_or_corrupt_snapshots_are_never_loaded() {
     assert_eq!(r.stats().inserted_total, store.stats().inserted_total - 1);
     // Nothing complete at all.
     let empty = tempfile::tempdir().unwrap();
-    let err = ReplayStore::load_snapshot(empty.path(), store.config(), OnMismatch::Refuse)
-        .unwrap_err();
+    let err =
+        ReplayStore::load_snapshot(empty.path(), store.config(), OnMismatch::Refuse).unwrap_err();
     assert!(matches!(err, ReplayError::NoSnapshot(_)), "{err}");
     // Old generations are pruned.
     store.write_snapshot(dir.path()).unwrap();
     let markers = std::fs::read_dir(dir.path())
         .unwrap()
-        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().ends_with(".complete"))
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .ends_with(".complete")
+        })
         .count();
     assert_eq!(markers, crate::snapshot::SNAPSHOTS_KEPT);
 }
@@ -443,7 +570,10 @@ fn a_mismatched_config_is_refused_or_adapted_without_deadlock() {
         ReplayStore::load_snapshot(dir.path(), other.clone(), OnMismatch::Refuse).unwrap_err();
     let msg = err.to_string();
     assert!(matches!(err, ReplayError::ConfigMismatch { .. }));
-    assert!(msg.contains("capacity") && msg.contains("samples_per_insert"), "{msg}");
+    assert!(
+        msg.contains("capacity") && msg.contains("samples_per_insert"),
+        "{msg}"
+    );
     let adapted = ReplayStore::load_snapshot(dir.path(), other.clone(), OnMismatch::Adapt).unwrap();
     adapted.check_consistency().unwrap();
     assert_eq!(adapted.stats().size, 6);
@@ -475,13 +605,21 @@ fn compresses_rendered_frames_well() {
             let cy = ((p * 53 + step) % 190) as i32 + 5;
             for y in cy - 7..=cy + 7 {
                 for x in cx - 7..=cx + 7 {
-                    if (x - cx).pow(2) + (y - cy).pow(2) <= 49 && (0..200).contains(&x) && (0..200).contains(&y) {
+                    if (x - cx).pow(2) + (y - cy).pow(2) <= 49
+                        && (0..200).contains(&x)
+                        && (0..200).contains(&y)
+                    {
                         data[ch * 40_000 + y as usize * 200 + x as usize] = 255;
                     }
                 }
             }
         }
-        Frame { channels: 3, height: 200, width: 200, data }
+        Frame {
+            channels: 3,
+            height: 200,
+            width: 200,
+            data,
+        }
     };
     for s in 0..100 {
         store

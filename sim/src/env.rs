@@ -1,7 +1,7 @@
 //! The environment API: `reset(seed, scenario)` / `step(action)`, and the episode helper.
 
 use crate::render::{Frame, RgbImage, render_rgb, render_unchecked};
-use crate::scenario::{GRID, GRID_MAX_X, GRID_MAX_Y, grid_cell};
+use crate::scenario::{GRID_MAX_X, GRID_MAX_Y, grid_cell, grid_pos};
 use crate::world::{Counters, RobotState, World};
 use crate::{Action, Geometry, RobotMode, Scenario, SimConfig, SimError, SimParams};
 
@@ -88,7 +88,7 @@ impl Env {
         };
         self.robot_cell = cell;
         self.controlled = controlled;
-        let pos = cell.map(|(gx, gy)| (gx as f32 * GRID, gy as f32 * GRID));
+        let pos = cell.map(|(gx, gy)| (grid_pos(gx), grid_pos(gy)));
         self.world.reset(seed, scenario.ratio, pos);
         self.t = 0;
         self.window.clear();
@@ -119,7 +119,10 @@ impl Env {
             Some((gx, gy)) => {
                 let (nx, ny) = if self.controlled {
                     let (dx, dy) = action.delta();
-                    ((gx + dx).clamp(0, GRID_MAX_X), (gy + dy).clamp(0, GRID_MAX_Y))
+                    (
+                        (gx + dx).clamp(0, GRID_MAX_X),
+                        (gy + dy).clamp(0, GRID_MAX_Y),
+                    )
                 } else {
                     (gx, gy)
                 };
@@ -130,8 +133,8 @@ impl Env {
         };
         for s in 0..n {
             if let (Some((ax, ay)), Some((bx, by))) = (start, target) {
-                let (ax, ay) = (ax as f32 * GRID, ay as f32 * GRID);
-                let (bx, by) = (bx as f32 * GRID, by as f32 * GRID);
+                let (ax, ay) = (grid_pos(ax), grid_pos(ay));
+                let (bx, by) = (grid_pos(bx), grid_pos(by));
                 let f = (s + 1) as f32 / n as f32;
                 // Constant velocity over the second (exactly on the target at its end).
                 self.world.robot = Some(RobotState {

@@ -4,14 +4,16 @@
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SimError {
     /// An inflow ratio that cannot be parsed or is 0:0.
-    #[error("invalid inflow ratio {value:?}: expected A:B with A, B in 0..=1000 and A + B > 0 (e.g. 2:1)")]
+    #[error(
+        "invalid inflow ratio {value:?}: expected A:B with A, B in 0..=1000 and A + B > 0 (e.g. 2:1)"
+    )]
     InvalidRatio {
         /// The text or value given.
         value: String,
     },
     /// A robot position outside the workspace grid.
     #[error(
-        "robot position ({x}, {y}) is outside the robot workspace: x must be in [0, 4] and y in [0, 8] m, on the 0.2 m grid"
+        "robot position ({x}, {y}) is not a robot grid position: x must be in [0, 4] and y in [0, 8] m, in steps of 0.2 m"
     )]
     RobotOutside {
         /// x in metres.
@@ -26,7 +28,9 @@ pub enum SimError {
         value: i64,
     },
     /// A ratio switch that falls outside the episode.
-    #[error("ratio switch at {at} s is outside the episode of {seconds} s: must be in 1..{seconds}")]
+    #[error(
+        "ratio switch at {at} s is outside the episode of {seconds} s: must be in 1..{seconds}"
+    )]
     InvalidSwitch {
         /// The switch second.
         at: u32,

@@ -40,6 +40,8 @@ pub struct Wall {
     pub b: (f32, f32),
     /// Unit normal into the walkable area.
     pub normal: (f32, f32),
+    /// 1 / |b − a|².
+    pub inv_len2: f32,
 }
 
 impl Wall {
@@ -48,7 +50,7 @@ impl Wall {
     pub fn closest(&self, px: f32, py: f32) -> (f32, f32, f32) {
         let (ax, ay) = self.a;
         let (ex, ey) = (self.b.0 - ax, self.b.1 - ay);
-        let t = ((px - ax) * ex + (py - ay) * ey) / (ex * ex + ey * ey);
+        let t = ((px - ax) * ex + (py - ay) * ey) * self.inv_len2;
         let tc = t.clamp(0.0, 1.0);
         (ax + tc * ex, ay + tc * ey, t)
     }
@@ -73,7 +75,14 @@ impl Geometry {
     pub fn new(p: &SimParams) -> Geometry {
         let l = p.channel_length;
         let (walls, corners, rects) = layout(p.layout, l);
-        let nav = NavField::new(&walls, &rects, l, p.nav_cell, p.nav_wall_clearance, p.nav_wall_penalty);
+        let nav = NavField::new(
+            &walls,
+            &rects,
+            l,
+            p.nav_cell,
+            p.nav_wall_clearance,
+            p.nav_wall_penalty,
+        );
         Geometry {
             length: l,
             walls,
@@ -113,7 +122,13 @@ impl Geometry {
 }
 
 fn wall(a: (f32, f32), b: (f32, f32), normal: (f32, f32)) -> Wall {
-    Wall { a, b, normal }
+    let (ex, ey) = (b.0 - a.0, b.1 - a.1);
+    Wall {
+        a,
+        b,
+        normal,
+        inv_len2: 1.0 / (ex * ex + ey * ey),
+    }
 }
 
 #[inline]
@@ -149,7 +164,11 @@ fn layout(kind: Layout, l: f32) -> Parts {
                 wall((d1, 4.0), (WALL_END_X, 4.0), (0.0, 1.0)),
             ];
             let corners = vec![(d0, lo), (d0, hi), (d1, lo), (d1, hi)];
-            let rects = vec![(-l, 4.0, d0, 8.0), (d0, lo, d1, hi), (d1, 4.0, WALL_END_X, 8.0)];
+            let rects = vec![
+                (-l, 4.0, d0, 8.0),
+                (d0, lo, d1, hi),
+                (d1, 4.0, WALL_END_X, 8.0),
+            ];
             (walls, corners, rects)
         }
     }
@@ -250,7 +269,9 @@ impl NavField {
             }
             let (i, j) = ((k % nx) as i32, (k / nx) as i32);
             for (di, dj) in STENCIL {
-                let Some(n) = at(i + di, j + dj) else { continue };
+                let Some(n) = at(i + di, j + dj) else {
+                    continue;
+                };
                 // Long moves must not cut a wall corner: the cells they pass must be walkable.
                 if di.abs() + dj.abs() >= 2 {
                     let (si, sj) = (di.signum(), dj.signum());
@@ -336,7 +357,11 @@ impl NavField {
         let ex = w00 * d00.0 + w10 * d10.0 + w01 * d01.0 + w11 * d11.0;
         let ey = w00 * d00.1 + w10 * d10.1 + w01 * d01.1 + w11 * d11.1;
         let n = (ex * ex + ey * ey).sqrt();
-        if n > 1e-6 { (ex / n, ey / n) } else { (1.0, 0.0) }
+        if n > 1e-6 {
+            (ex / n, ey / n)
+        } else {
+            (1.0, 0.0)
+        }
     }
 
     fn distance(&self, x: f32, y: f32) -> f32 {

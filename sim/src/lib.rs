@@ -33,7 +33,9 @@ pub use error::SimError;
 pub use geometry::{EXIT_X, GUARD_DEPTH, Geometry, Layout, Wall};
 pub use params::{SimConfig, SimParams};
 pub use render::{Frame, ROBOT_HALF_SIDE, RgbImage, VIEW, render_into, render_rgb};
-pub use scenario::{Action, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, grid_cell};
+pub use scenario::{
+    Action, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, grid_cell, grid_pos,
+};
 pub use world::{Counters, Flow, SPAWN_A, SPAWN_B};
 
 #[cfg(test)]

@@ -35,6 +35,8 @@ pub struct SimParams {
     pub robot_a: f32,
     /// Repulsion range of the robot, m.
     pub robot_b: f32,
+    /// The robot's repulsion is cut off beyond this gap between surfaces, m.
+    pub robot_cutoff_gap: f32,
     /// Interactions are cut off beyond this gap between surfaces, m (forces shifted to be
     /// continuous there).
     pub cutoff_gap: f32,
@@ -81,14 +83,19 @@ impl Default for SimParams {
             radius_min: 0.25,
             radius_max: 0.35,
             initial_speed: 2.0,
-            desired_speed_mean: 2.0,
+            // SPEC: "around 2"; 3.0 is the documented decision of docs/sim-parameters.md (the
+            // regulation effect needs the pressure-driven clogging that appears only there).
+            desired_speed_mean: 3.0,
             desired_speed_sd: 0.2,
             robot_radius: 0.2,
             robot_a: 2000.0,
             robot_b: 0.08,
+            robot_cutoff_gap: 0.5,
             cutoff_gap: 0.5,
             dt: 0.01,
-            channel_length: 12.0,
+            // Long enough for the waiting queue to hold the system near its 300 cap
+            // (docs/sim-parameters.md).
+            channel_length: 30.0,
             max_pedestrians: 300,
             demand_rate: 40.0,
             spawn_tries: 8,
@@ -120,7 +127,8 @@ fn check(name: &'static str, value: f64, min: f64, max: f64) -> Result<(), SimEr
 impl SimParams {
     /// Checks every field against its valid range.
     pub fn validate(&self) -> Result<(), SimError> {
-        let f = |v: f32| f64::from(v);
+        // Through the shortest decimal form, so that messages show 0.01 rather than 0.0099999.
+        let f = |v: f32| v.to_string().parse::<f64>().unwrap_or(f64::NAN);
         check("mass", f(self.mass), 1.0, 1000.0)?;
         check("tau", f(self.tau), 0.01, 10.0)?;
         check("a", f(self.a), 0.0, 1e5)?;
@@ -136,9 +144,15 @@ impl SimParams {
         check("robot_a", f(self.robot_a), 0.0, 1e5)?;
         check("robot_b", f(self.robot_b), 0.005, 2.0)?;
         check("cutoff_gap", f(self.cutoff_gap), 0.0, 3.0)?;
+        check("robot_cutoff_gap", f(self.robot_cutoff_gap), 0.0, 5.0)?;
         check("dt", f(self.dt), 1e-4, 0.05)?;
         check("channel_length", f(self.channel_length), 6.0, 100.0)?;
-        check("max_pedestrians", f64::from(self.max_pedestrians), 1.0, 10000.0)?;
+        check(
+            "max_pedestrians",
+            f64::from(self.max_pedestrians),
+            1.0,
+            10000.0,
+        )?;
         check("demand_rate", f(self.demand_rate), 0.0, 1000.0)?;
         check("spawn_tries", f64::from(self.spawn_tries), 1.0, 1000.0)?;
         check("guard_fraction", f(self.guard_fraction), 0.0, 1.0)?;
@@ -147,12 +161,22 @@ impl SimParams {
         check("nav_wall_clearance", f(self.nav_wall_clearance), 0.0, 2.0)?;
         check("nav_wall_penalty", f(self.nav_wall_penalty), 0.0, 100.0)?;
         check("reward_window", f64::from(self.reward_window), 1.0, 1000.0)?;
-        check("max_speed * dt (travel per step, m)", f(self.max_speed * self.dt), 0.0, 0.12)?;
+        check(
+            "max_speed * dt (travel per step, m)",
+            f(self.max_speed * self.dt),
+            0.0,
+            0.12,
+        )?;
         if let Layout::Bottleneck { width } = self.layout {
             check("layout.width", f(width), 0.4, 4.0)?;
         }
         let steps = (1.0 / f64::from(self.dt)).round();
-        check("dt (1/dt must be close to an integer)", (steps * f64::from(self.dt) - 1.0).abs(), 0.0, 1e-3)?;
+        check(
+            "dt (1/dt must be close to an integer)",
+            (steps * f64::from(self.dt) - 1.0).abs(),
+            0.0,
+            1e-3,
+        )?;
         Ok(())
     }
 
@@ -203,16 +227,25 @@ mod tests {
 
     #[test]
     fn bad_values_are_named() {
-        let mut c = SimConfig::default();
-        c.resolution = 0;
+        let c = SimConfig {
+            resolution: 0,
+            ..SimConfig::default()
+        };
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains('0') && e.contains("8..=1024"), "{e}");
-        let mut p = SimParams::default();
-        p.dt = -0.01;
+        let mut p = SimParams {
+            dt: -0.01,
+            ..SimParams::default()
+        };
         let e = p.validate().unwrap_err().to_string();
         assert!(e.contains("dt") && e.contains("-0.01"), "{e}");
         p = SimParams::default();
         p.channel_length = 3.0;
-        assert!(p.validate().unwrap_err().to_string().contains("channel_length"));
+        assert!(
+            p.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("channel_length")
+        );
     }
 }

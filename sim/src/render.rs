@@ -1,8 +1,8 @@
 //! The observation renderer (3 × res × res u8, CHW) and an RGB snapshot renderer for figures.
 
+use crate::SimError;
 use crate::geometry::{EXIT_X, Geometry};
 use crate::world::Flow;
-use crate::SimError;
 
 /// Side of the observed square x ∈ [0, 8], y ∈ [0, 8], m.
 pub const VIEW: f32 = 8.0;
@@ -107,7 +107,12 @@ pub fn render_rgb(
     let w = (((x1 - x0) * px_per_m).round() as u32).max(1);
     let h = (((y1 - y0) * px_per_m).round() as u32).max(1);
     let mut data = vec![0u8; (w * h * 3) as usize];
-    let at = |col: u32, row: u32| (x0 + (col as f32 + 0.5) / px_per_m, y1 - (row as f32 + 0.5) / px_per_m);
+    let at = |col: u32, row: u32| {
+        (
+            x0 + (col as f32 + 0.5) / px_per_m,
+            y1 - (row as f32 + 0.5) / px_per_m,
+        )
+    };
     for row in 0..h {
         for col in 0..w {
             let (x, y) = at(col, row);

@@ -128,6 +128,11 @@ pub const GRID_MAX_X: i32 = 20;
 /// Largest y index of the robot grid (y = 8 m).
 pub const GRID_MAX_Y: i32 = 40;
 
+/// The coordinate of grid index `g`, m (exactly the nearest f32 to g/5).
+pub fn grid_pos(g: i32) -> f32 {
+    g as f32 / 5.0
+}
+
 /// Converts a position to its grid cell, refusing positions off the workspace or off the grid.
 pub fn grid_cell(x: f32, y: f32) -> Result<(i32, i32), SimError> {
     let err = SimError::RobotOutside { x, y };
@@ -149,7 +154,9 @@ impl RobotMode {
     pub fn validate(&self) -> Result<(), SimError> {
         match *self {
             RobotMode::Absent => Ok(()),
-            RobotMode::Fixed { x, y } | RobotMode::Controlled { x, y } => grid_cell(x, y).map(|_| ()),
+            RobotMode::Fixed { x, y } | RobotMode::Controlled { x, y } => {
+                grid_cell(x, y).map(|_| ())
+            }
         }
     }
 }
@@ -266,7 +273,10 @@ mod tests {
     fn robot_positions_checked() {
         assert!(RobotMode::Fixed { x: 3.8, y: 7.8 }.validate().is_ok());
         assert!(RobotMode::Fixed { x: 4.0, y: 8.0 }.validate().is_ok());
-        let e = RobotMode::Fixed { x: 4.2, y: 1.0 }.validate().unwrap_err().to_string();
+        let e = RobotMode::Fixed { x: 4.2, y: 1.0 }
+            .validate()
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("4.2") && e.contains("[0, 4]"), "{e}");
         assert!(RobotMode::Controlled { x: 1.1, y: 1.0 }.validate().is_err());
         assert!(RobotMode::Fixed { x: -0.2, y: 1.0 }.validate().is_err());

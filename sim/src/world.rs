@@ -20,6 +20,26 @@ use rand_chacha::ChaCha8Rng;
 use crate::geometry::{EXIT_X, Geometry};
 use crate::{Ratio, SimParams};
 
+/// e^x to about 3·10⁻⁶ relative error for x ∈ [−80, 80], deterministic and branch-free
+/// (2^k by exponent bits, 2^f for f ∈ [−0.5, 0.5] by its degree-6 Taylor polynomial). The
+/// exponential repulsion is evaluated for every pair in range, and libm's expf measured at 12% of
+/// the step.
+#[inline(always)]
+pub(crate) fn fast_exp(x: f32) -> f32 {
+    let t = x.clamp(-80.0, 80.0) * std::f32::consts::LOG2_E;
+    // Round to nearest without a libm call: truncation of a positive number is its floor.
+    let k = (t + 128.5) as i32 - 128;
+    let f = t - k as f32;
+    const C1: f32 = std::f32::consts::LN_2;
+    const C2: f32 = 0.240_226_5;
+    const C3: f32 = 0.055_504_11;
+    const C4: f32 = 0.009_618_129;
+    const C5: f32 = 0.001_333_355_8;
+    const C6: f32 = 0.000_154_035_3;
+    let p = 1.0 + f * (C1 + f * (C2 + f * (C3 + f * (C4 + f * (C5 + f * C6)))));
+    f32::from_bits(((k + 127) as u32) << 23) * p
+}
+
 /// Which flow a pedestrian belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
@@ -90,16 +110,105 @@ pub(crate) struct World {
     pub exits_pending: u32,
     pub counters: Counters,
     // Scratch (sized once to the cap; never reallocated in the step).
-    m11: Vec<f32>,
-    m12: Vec<f32>,
-    m22: Vec<f32>,
-    bx: Vec<f32>,
-    by: Vec<f32>,
+    /// Per agent: x, y, vx, vy, r, copied for the pair kernel.
+    cols: Vec<[f32; 5]>,
+    /// Per agent: the implicit 2×2 matrix (m11, m12, m22) and right-hand side (bx, by).
+    acc: Vec<[f32; 5]>,
     cell_of: Vec<u32>,
+    near_wall: Vec<bool>,
     cell_start: Vec<u32>,
     cursor: Vec<u32>,
     sorted: Vec<u32>,
     grid: Grid,
+    /// Grid cell → index among the cells that touch the walkable area (u32::MAX: none).
+    compact: Vec<u32>,
+    /// Per compact cell: its forward half-stencil neighbours E, NW, N, NE (u32::MAX: none).
+    fwd: Vec<[u32; 4]>,
+}
+
+/// Distance beyond a pedestrian's radius within which the position guard checks walls: more
+/// than one step's travel (`max_speed · dt` ≤ 0.12 m) plus the largest robot-guard push (the
+/// same travel plus the robot's own 0.2 m/s · dt).
+const GUARD_REACH: f32 = 0.3;
+
+/// The pair force kernel over the columns (one struct so that it inlines into the cell loop).
+struct PairKernel<'a> {
+    /// Per agent: x, y, vx, vy, r (one bounds check per agent instead of five).
+    cols: &'a [[f32; 5]],
+    /// Per agent: the implicit matrix m11, m12, m22 and the right-hand side bx, by.
+    acc: &'a mut [[f32; 5]],
+    cutoff: f32,
+    a: f32,
+    k: f32,
+    kappa: f32,
+    inv_b: f32,
+    e_cut: f32,
+    kn_exp: f32,
+    kn_body: f32,
+    pairs: u64,
+}
+
+impl PairKernel<'_> {
+    #[inline(always)]
+    fn pair(&mut self, i: usize, j: usize) {
+        let dx = self.cols[i][0] - self.cols[j][0];
+        let dy = self.cols[i][1] - self.cols[j][1];
+        let rij = self.cols[i][4] + self.cols[j][4];
+        let reach = rij + self.cutoff;
+        let d2 = dx * dx + dy * dy;
+        if d2 >= reach * reach {
+            return;
+        }
+        self.pairs += 1;
+        let d = d2.sqrt();
+        let (nx, ny) = if d > 1e-6 {
+            (dx / d, dy / d)
+        } else {
+            // Coincident centres: a fixed direction keeps this deterministic.
+            (1.0, 0.0)
+        };
+        let gap = d - rij;
+        let e = fast_exp(-gap * self.inv_b);
+        let mut f = self.a * (e - self.e_cut);
+        let mut kn = self.kn_exp * e;
+        let mut c = 0.0;
+        if gap < 0.0 {
+            f -= self.k * gap;
+            kn += self.kn_body;
+            c = -self.kappa * gap;
+        }
+        // P = c (I − n nᵀ) + kn n nᵀ.
+        let q = kn - c;
+        let p11 = c + q * nx * nx;
+        let p12 = q * nx * ny;
+        let p22 = c + q * ny * ny;
+        self.acc[i][0] += p11;
+        self.acc[i][1] += p12;
+        self.acc[i][2] += p22;
+        self.acc[j][0] += p11;
+        self.acc[j][1] += p12;
+        self.acc[j][2] += p22;
+        self.acc[i][3] += f * nx + p11 * self.cols[j][2] + p12 * self.cols[j][3];
+        self.acc[i][4] += f * ny + p12 * self.cols[j][2] + p22 * self.cols[j][3];
+        self.acc[j][3] += -f * nx + p11 * self.cols[i][2] + p12 * self.cols[i][3];
+        self.acc[j][4] += -f * ny + p12 * self.cols[i][2] + p22 * self.cols[i][3];
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn fast_exp_is_accurate() {
+        let mut worst = 0.0f64;
+        let mut x = -10.0f32;
+        while x < 5.0 {
+            let e = f64::from(super::fast_exp(x));
+            let r = f64::from(x).exp();
+            worst = worst.max((e - r).abs() / r);
+            x += 0.001;
+        }
+        assert!(worst < 5e-6, "{worst}");
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -121,6 +230,43 @@ impl World {
         let nx = ((x1 + 1.0 - x0) / cs).ceil() as usize + 1;
         let ny = ((y1 + 1.0 - y0) / cs).ceil() as usize + 1;
         let v = || Vec::with_capacity(cap);
+        // Only cells that touch the walkable area (with a margin) take part in the cell list.
+        let mut compact = vec![u32::MAX; nx * ny];
+        let mut ncompact = 0u32;
+        for cy in 0..ny {
+            for cx in 0..nx {
+                let (ax, ay) = (x0 + cx as f32 * cs, y0 + cy as f32 * cs);
+                let touches = geom.rects.iter().any(|&(rx0, ry0, rx1, ry1)| {
+                    ax <= rx1 + 0.2
+                        && ax + cs >= rx0 - 0.2
+                        && ay <= ry1 + 0.2
+                        && ay + cs >= ry0 - 0.2
+                });
+                if touches {
+                    compact[cy * nx + cx] = ncompact;
+                    ncompact += 1;
+                }
+            }
+        }
+        let mut fwd = vec![[u32::MAX; 4]; ncompact as usize];
+        for cy in 0..ny {
+            for cx in 0..nx {
+                let c = compact[cy * nx + cx];
+                if c == u32::MAX {
+                    continue;
+                }
+                for (k, (ox, oy)) in [(1isize, 0isize), (-1, 1), (0, 1), (1, 1)]
+                    .into_iter()
+                    .enumerate()
+                {
+                    let (qx, qy) = (cx as isize + ox, cy as isize + oy);
+                    if qx >= 0 && (qx as usize) < nx && (qy as usize) < ny {
+                        fwd[c as usize][k] = compact[qy as usize * nx + qx as usize];
+                    }
+                }
+            }
+        }
+        let ncompact = ncompact as usize;
         World {
             p,
             geom,
@@ -140,14 +286,14 @@ impl World {
             exited: 0,
             exits_pending: 0,
             counters: Counters::default(),
-            m11: vec![0.0; cap],
-            m12: vec![0.0; cap],
-            m22: vec![0.0; cap],
-            bx: vec![0.0; cap],
-            by: vec![0.0; cap],
+            cols: vec![[0.0; 5]; cap],
+            acc: vec![[0.0; 5]; cap],
             cell_of: vec![0; cap],
-            cell_start: vec![0; nx * ny + 1],
-            cursor: vec![0; nx * ny],
+            near_wall: vec![false; cap],
+            cell_start: vec![0; ncompact + 1],
+            cursor: vec![0; ncompact],
+            compact,
+            fwd,
             sorted: vec![0; cap],
             grid: Grid {
                 x0,
@@ -204,21 +350,25 @@ impl World {
         self.counters.agent_steps += self.len() as u64;
     }
 
+    #[inline(never)]
     fn build_cells(&mut self) {
         let n = self.len();
         let g = self.grid;
+        let nc = self.fwd.len();
         self.cell_start.fill(0);
         for i in 0..n {
             let cx = (((self.x[i] - g.x0) * g.inv) as usize).min(g.nx - 1);
             let cy = (((self.y[i] - g.y0) * g.inv) as usize).min(g.ny - 1);
-            let c = cy * g.nx + cx;
+            // Every pedestrian stands on the walkable area, whose cells are all in the table.
+            let c = self.compact[cy * g.nx + cx];
+            let c = if c == u32::MAX { 0 } else { c as usize };
             self.cell_of[i] = c as u32;
             self.cell_start[c + 1] += 1;
         }
-        for c in 0..g.nx * g.ny {
+        for c in 0..nc {
             self.cell_start[c + 1] += self.cell_start[c];
         }
-        self.cursor.copy_from_slice(&self.cell_start[..g.nx * g.ny]);
+        self.cursor.copy_from_slice(&self.cell_start[..nc]);
         for i in 0..n {
             let c = self.cell_of[i] as usize;
             self.sorted[self.cursor[c] as usize] = i as u32;
@@ -226,6 +376,7 @@ impl World {
         }
     }
 
+    #[inline(never)]
     fn forces(&mut self) {
         self.build_cells();
         let n = self.len();
@@ -236,119 +387,98 @@ impl World {
         let diag = m_dt + m_tau;
         for i in 0..n {
             let (ex, ey) = self.geom.direction(self.x[i], self.y[i]);
-            self.m11[i] = diag;
-            self.m12[i] = 0.0;
-            self.m22[i] = diag;
-            self.bx[i] = m_dt * self.vx[i] + m_tau * self.v0[i] * ex;
-            self.by[i] = m_dt * self.vy[i] + m_tau * self.v0[i] * ey;
+            self.acc[i] = [
+                diag,
+                0.0,
+                diag,
+                m_dt * self.vx[i] + m_tau * self.v0[i] * ex,
+                m_dt * self.vy[i] + m_tau * self.v0[i] * ey,
+            ];
+            self.cols[i] = [self.x[i], self.y[i], self.vx[i], self.vy[i], self.r[i]];
         }
         let inv_b = 1.0 / p.b;
         let e_cut = (-p.cutoff_gap * inv_b).exp();
-        let kn_exp = if p.implicit_contact { dt * p.a * inv_b } else { 0.0 };
+        let kn_exp = if p.implicit_contact {
+            dt * p.a * inv_b
+        } else {
+            0.0
+        };
         let kn_body = if p.implicit_contact { dt * p.k } else { 0.0 };
-        let g = self.grid;
-        let mut pairs = 0u64;
         let World {
-            x,
-            y,
-            vx,
-            vy,
-            r,
-            m11,
-            m12,
-            m22,
-            bx,
-            by,
+            cols,
+            acc,
             cell_start,
             sorted,
+            fwd,
             ..
-        } = self;
-        let mut pair = |i: usize, j: usize| {
-            let dx = x[i] - x[j];
-            let dy = y[i] - y[j];
-            let rij = r[i] + r[j];
-            let reach = rij + p.cutoff_gap;
-            let d2 = dx * dx + dy * dy;
-            if d2 >= reach * reach {
-                return;
-            }
-            pairs += 1;
-            let d = d2.sqrt();
-            let (nx, ny) = if d > 1e-6 {
-                (dx / d, dy / d)
-            } else {
-                // Coincident centres: a fixed direction keeps this deterministic.
-                (1.0, 0.0)
-            };
-            let gap = d - rij;
-            let e = (-gap * inv_b).exp();
-            let mut f = p.a * (e - e_cut);
-            let mut kn = kn_exp * e;
-            let mut c = 0.0;
-            if gap < 0.0 {
-                f -= p.k * gap;
-                kn += kn_body;
-                c = -p.kappa * gap;
-            }
-            // P = c (I − n nᵀ) + kn n nᵀ.
-            let q = kn - c;
-            let p11 = c + q * nx * nx;
-            let p12 = q * nx * ny;
-            let p22 = c + q * ny * ny;
-            m11[i] += p11;
-            m12[i] += p12;
-            m22[i] += p22;
-            m11[j] += p11;
-            m12[j] += p12;
-            m22[j] += p22;
-            bx[i] += f * nx + p11 * vx[j] + p12 * vy[j];
-            by[i] += f * ny + p12 * vx[j] + p22 * vy[j];
-            bx[j] += -f * nx + p11 * vx[i] + p12 * vy[i];
-            by[j] += -f * ny + p12 * vx[i] + p22 * vy[i];
+        } = &mut *self;
+        let mut k = PairKernel {
+            cols: &cols[..n],
+            acc: &mut acc[..n],
+            cutoff: p.cutoff_gap,
+            a: p.a,
+            k: p.k,
+            kappa: p.kappa,
+            inv_b,
+            e_cut,
+            kn_exp,
+            kn_body,
+            pairs: 0,
         };
-        for cy in 0..g.ny {
-            for cx in 0..g.nx {
-                let c = cy * g.nx + cx;
-                let (s, e) = (cell_start[c] as usize, cell_start[c + 1] as usize);
-                if s == e {
-                    continue;
+        let mut pair = |i: usize, j: usize| k.pair(i, j);
+        for (c, fwd) in fwd.iter().enumerate() {
+            let (s, e) = (cell_start[c] as usize, cell_start[c + 1] as usize);
+            if s == e {
+                continue;
+            }
+            for a in s..e {
+                let i = sorted[a] as usize;
+                for &j in &sorted[a + 1..e] {
+                    pair(i, j as usize);
                 }
-                for a in s..e {
-                    let i = sorted[a] as usize;
-                    for &j in &sorted[a + 1..e] {
-                        pair(i, j as usize);
+                for &q in fwd {
+                    if q == u32::MAX {
+                        continue;
                     }
-                    // Forward half of the 8 neighbours: E, NW, N, NE.
-                    for (ox, oy) in [(1isize, 0isize), (-1, 1), (0, 1), (1, 1)] {
-                        let (qx, qy) = (cx as isize + ox, cy as isize + oy);
-                        if qx < 0 || qx >= g.nx as isize || qy >= g.ny as isize {
-                            continue;
-                        }
-                        let q = qy as usize * g.nx + qx as usize;
-                        let (qs, qe) = (cell_start[q] as usize, cell_start[q + 1] as usize);
-                        for &j in &sorted[qs..qe] {
-                            pair(i, j as usize);
-                        }
+                    let (qs, qe) = (
+                        cell_start[q as usize] as usize,
+                        cell_start[q as usize + 1] as usize,
+                    );
+                    for &j in &sorted[qs..qe] {
+                        pair(i, j as usize);
                     }
                 }
             }
         }
+        let pairs = k.pairs;
         self.counters.pairs += pairs;
         // Walls (static) and the robot (moving, passive).
         for i in 0..n {
             let (px, py, ri) = (self.x[i], self.y[i], self.r[i]);
+            let reach = ri + p.cutoff_gap;
+            let guard_reach = ri + GUARD_REACH;
+            let mut near = false;
+            let far = reach.max(guard_reach);
             for w in &self.geom.walls {
+                // Cheap reject by the wall's bounding box.
+                if px < w.a.0.min(w.b.0) - far
+                    || px > w.a.0.max(w.b.0) + far
+                    || py < w.a.1.min(w.b.1) - far
+                    || py > w.a.1.max(w.b.1) + far
+                {
+                    continue;
+                }
                 let (cx, cy, _) = w.closest(px, py);
                 let (dx, dy) = (px - cx, py - cy);
                 let d2 = dx * dx + dy * dy;
-                let reach = ri + p.cutoff_gap;
+                near |= d2 < guard_reach * guard_reach;
                 if d2 >= reach * reach {
                     continue;
                 }
                 let d = d2.sqrt();
                 let (nx, ny) = if d > 1e-6 { (dx / d, dy / d) } else { w.normal };
                 let gap = d - ri;
-                let e = (-gap * inv_b).exp();
+                let e = fast_exp(-gap * inv_b);
                 let mut f = p.a * (e - e_cut);
                 let mut kn = kn_exp * e;
                 let mut c = 0.0;
@@ -358,25 +488,34 @@ impl World {
                     c = -p.kappa * gap;
                 }
                 let q = kn - c;
-                self.m11[i] += c + q * nx * nx;
-                self.m12[i] += q * nx * ny;
-                self.m22[i] += c + q * ny * ny;
-                self.bx[i] += f * nx;
-                self.by[i] += f * ny;
+                self.acc[i][0] += c + q * nx * nx;
+                self.acc[i][1] += q * nx * ny;
+                self.acc[i][2] += c + q * ny * ny;
+                self.acc[i][3] += f * nx;
+                self.acc[i][4] += f * ny;
             }
+            self.near_wall[i] = near;
             if let Some(rb) = self.robot {
                 let (dx, dy) = (px - rb.x, py - rb.y);
                 let rij = ri + p.robot_radius;
-                let reach = rij + p.cutoff_gap;
+                let reach = rij + p.robot_cutoff_gap;
                 let d2 = dx * dx + dy * dy;
                 if d2 < reach * reach {
                     let d = d2.sqrt();
-                    let (nx, ny) = if d > 1e-6 { (dx / d, dy / d) } else { (1.0, 0.0) };
+                    let (nx, ny) = if d > 1e-6 {
+                        (dx / d, dy / d)
+                    } else {
+                        (1.0, 0.0)
+                    };
                     let gap = d - rij;
                     let inv_rb = 1.0 / p.robot_b;
-                    let e = (-gap * inv_rb).exp();
-                    let mut f = p.robot_a * (e - (-p.cutoff_gap * inv_rb).exp());
-                    let mut kn = if p.implicit_contact { dt * p.robot_a * inv_rb * e } else { 0.0 };
+                    let e = fast_exp(-gap * inv_rb);
+                    let mut f = p.robot_a * (e - (-p.robot_cutoff_gap * inv_rb).exp());
+                    let mut kn = if p.implicit_contact {
+                        dt * p.robot_a * inv_rb * e
+                    } else {
+                        0.0
+                    };
                     let mut c = 0.0;
                     if gap < 0.0 {
                         f -= p.k * gap;
@@ -385,26 +524,27 @@ impl World {
                     }
                     let q = kn - c;
                     let (p11, p12, p22) = (c + q * nx * nx, q * nx * ny, c + q * ny * ny);
-                    self.m11[i] += p11;
-                    self.m12[i] += p12;
-                    self.m22[i] += p22;
-                    self.bx[i] += f * nx + p11 * rb.vx + p12 * rb.vy;
-                    self.by[i] += f * ny + p12 * rb.vx + p22 * rb.vy;
+                    self.acc[i][0] += p11;
+                    self.acc[i][1] += p12;
+                    self.acc[i][2] += p22;
+                    self.acc[i][3] += f * nx + p11 * rb.vx + p12 * rb.vy;
+                    self.acc[i][4] += f * ny + p12 * rb.vx + p22 * rb.vy;
                 }
             }
         }
     }
 
+    #[inline(never)]
     fn integrate(&mut self) {
         let n = self.len();
         let p = self.p;
         let dt = p.dt;
         let vmax2 = p.max_speed * p.max_speed;
         for i in 0..n {
-            let (a, b, c) = (self.m11[i], self.m12[i], self.m22[i]);
+            let (a, b, c) = (self.acc[i][0], self.acc[i][1], self.acc[i][2]);
             let det = a * c - b * b;
-            let mut vx = (c * self.bx[i] - b * self.by[i]) / det;
-            let mut vy = (a * self.by[i] - b * self.bx[i]) / det;
+            let mut vx = (c * self.acc[i][3] - b * self.acc[i][4]) / det;
+            let mut vy = (a * self.acc[i][4] - b * self.acc[i][3]) / det;
             if !(vx.is_finite() && vy.is_finite()) {
                 self.counters.nonfinite += 1;
                 self.vx[i] = 0.0;
@@ -428,7 +568,11 @@ impl World {
                 let d2 = dx * dx + dy * dy;
                 if d2 < min * min {
                     let d = d2.sqrt();
-                    let (nx, ny) = if d > 1e-6 { (dx / d, dy / d) } else { (1.0, 0.0) };
+                    let (nx, ny) = if d > 1e-6 {
+                        (dx / d, dy / d)
+                    } else {
+                        (1.0, 0.0)
+                    };
                     px = rb.x + nx * min;
                     py = rb.y + ny * min;
                     let vn = (vx - rb.vx) * nx + (vy - rb.vy) * ny;
@@ -440,7 +584,14 @@ impl World {
                 }
             }
             let min = p.guard_fraction * self.r[i];
-            for w in &self.geom.walls {
+            // A pedestrian farther than GUARD_REACH beyond its radius from every wall at the
+            // start of the step cannot reach its guard distance in one step.
+            let walls: &[crate::Wall] = if self.near_wall[i] {
+                &self.geom.walls
+            } else {
+                &[]
+            };
+            for w in walls {
                 let (_, _, t) = w.closest(px, py);
                 if !(0.0..=1.0).contains(&t) {
                     continue;
@@ -458,12 +609,24 @@ impl World {
                     self.counters.wall_guards += 1;
                 }
             }
-            for &(cx, cy) in &self.geom.corners {
+            let corners: &[(f32, f32)] = if walls.is_empty() {
+                &[]
+            } else {
+                &self.geom.corners
+            };
+            for &(cx, cy) in corners {
                 let (dx, dy) = (px - cx, py - cy);
                 let d2 = dx * dx + dy * dy;
                 if d2 < min * min && self.geom.walkable(px, py) {
                     let d = d2.sqrt();
-                    let (nx, ny) = if d > 1e-6 { (dx / d, dy / d) } else { (0.7071, 0.7071) };
+                    let (nx, ny) = if d > 1e-6 {
+                        (dx / d, dy / d)
+                    } else {
+                        (
+                            std::f32::consts::FRAC_1_SQRT_2,
+                            std::f32::consts::FRAC_1_SQRT_2,
+                        )
+                    };
                     px = cx + nx * min;
                     py = cy + ny * min;
                     let vn = vx * nx + vy * ny;
@@ -489,6 +652,7 @@ impl World {
         }
     }
 
+    #[inline(never)]
     fn remove_exited(&mut self) {
         let mut i = 0;
         while i < self.len() {
@@ -510,17 +674,15 @@ impl World {
 
     fn next_flow(&self) -> Flow {
         let Ratio { a, b } = self.ratio;
-        if a == 0 {
+        // A is due while its share is not ahead of the ratio (b == 0: always A).
+        if a == 0 || (b > 0 && self.spawned[0] * u64::from(b) > self.spawned[1] * u64::from(a)) {
             Flow::B
-        } else if b == 0 {
-            Flow::A
-        } else if self.spawned[0] * u64::from(b) <= self.spawned[1] * u64::from(a) {
-            Flow::A
         } else {
-            Flow::B
+            Flow::A
         }
     }
 
+    #[inline(never)]
     fn spawn(&mut self) {
         let p = self.p;
         self.credit = (self.credit + f64::from(p.demand_rate * p.dt)).min(4.0);

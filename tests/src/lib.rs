@@ -27,11 +27,16 @@ pub fn binary(package: &str, name: &str) -> PathBuf {
 }
 
 fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ is in the workspace").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ is in the workspace")
+        .to_path_buf()
 }
 
 fn target_dir() -> PathBuf {
-    std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| workspace_root().join("target"))
+    std::env::var_os("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace_root().join("target"))
 }
 
 /// A child process that is killed (SIGKILL) when dropped, so no test leaves one behind.
@@ -42,7 +47,13 @@ pub struct Process {
 
 impl Process {
     /// Starts `program` with `args`; stdout and stderr go to `<log_dir>/<name>.log`.
-    pub fn start(name: &str, program: &Path, args: &[&str], envs: &[(&str, &str)], log_dir: &Path) -> Self {
+    pub fn start(
+        name: &str,
+        program: &Path,
+        args: &[&str],
+        envs: &[(&str, &str)],
+        log_dir: &Path,
+    ) -> Self {
         let log = std::fs::File::create(log_dir.join(format!("{name}.log"))).expect("log file");
         let child = Command::new(program)
             .args(args)
@@ -52,7 +63,10 @@ impl Process {
             .stderr(log)
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {}: {e}", program.display()));
-        Self { name: name.to_string(), child }
+        Self {
+            name: name.to_string(),
+            child,
+        }
     }
 
     pub fn id(&self) -> u32 {
@@ -87,7 +101,11 @@ impl Drop for Process {
 
 /// A free TCP port on 127.0.0.1 (bound, then released for the process under test).
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .expect("bind")
+        .local_addr()
+        .expect("addr")
+        .port()
 }
 
 /// Polls `check` every 100 ms until it returns `Some` or `timeout` passes.
@@ -97,7 +115,10 @@ pub fn wait_for<T>(timeout: Duration, what: &str, mut check: impl FnMut() -> Opt
         if let Some(value) = check() {
             return value;
         }
-        assert!(Instant::now() < deadline, "timed out after {timeout:?} waiting for {what}");
+        assert!(
+            Instant::now() < deadline,
+            "timed out after {timeout:?} waiting for {what}"
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
 }

@@ -1,5 +1,6 @@
 //! `sim`: one episode (`run`), the HRI characteristics map (`hri-map`), benchmarks (`bench`).
 
+mod heatmap;
 mod hri;
 mod opts;
 
@@ -70,6 +71,13 @@ struct BenchArgs {
     /// Warm-up seconds before the steady-state measurement (the system fills to its cap).
     #[arg(long, default_value_t = 60)]
     warmup: u32,
+    /// Also run the step-size convergence check: this many seeds of a no-robot episode at dt
+    /// and at dt/2 (in parallel), comparing the mean accumulated outflow.
+    #[arg(long, default_value_t = 0)]
+    convergence_seeds: u32,
+    /// Robot for the convergence check, X,Y (default: none).
+    #[arg(long)]
+    convergence_robot: Option<String>,
     #[command(flatten)]
     physics: PhysicsArgs,
 }
@@ -197,7 +205,69 @@ fn bench(a: BenchArgs) -> Result<()> {
         );
     }
     let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
-    println!("mean seconds per {} s episode (one core, one rendered frame per decision): {:.3}", scenario.seconds, mean);
+    println!(
+        "mean seconds per {} s episode (one core, one rendered frame per decision): {:.3}",
+        scenario.seconds, mean
+    );
+    if a.convergence_seeds > 0 {
+        convergence(
+            &config,
+            &scenario,
+            a.convergence_seeds,
+            a.convergence_robot.as_deref(),
+        )?;
+    }
+    Ok(())
+}
+
+/// Mean accumulated outflow at dt and dt/2 over the same seeds.
+fn convergence(
+    config: &SimConfig,
+    scenario: &Scenario,
+    seeds: u32,
+    robot: Option<&str>,
+) -> Result<()> {
+    use rayon::prelude::*;
+    let scenario = match robot {
+        Some(r) => {
+            let (x, y) = parse_robot(r)?;
+            scenario.robot(RobotMode::Fixed { x, y })
+        }
+        None => *scenario,
+    };
+    let mut fine = *config;
+    fine.params.dt = config.params.dt / 2.0;
+    fine.validate()?;
+    let jobs: Vec<(usize, u64)> = (0..2)
+        .flat_map(|k| (0..seeds).map(move |s| (k, u64::from(s))))
+        .collect();
+    let out: Vec<(usize, f64)> = jobs
+        .par_iter()
+        .map(|&(k, s)| -> Result<(usize, f64)> {
+            let c = if k == 0 { *config } else { fine };
+            let mut env = Env::new(c)?;
+            let r = pedreg_sim::run_episode(&mut env, 500 + s, &scenario, |_, _| Action::Up)?;
+            Ok((k, r.accumulated_outflow))
+        })
+        .collect::<Result<_>>()?;
+    let stats = |k: usize| {
+        let v: Vec<f64> = out.iter().filter(|o| o.0 == k).map(|o| o.1).collect();
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        let sd = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() as f64 - 1.0).max(1.0))
+            .sqrt();
+        (m, sd)
+    };
+    let (m0, s0) = stats(0);
+    let (m1, s1) = stats(1);
+    println!(
+        "convergence ({} {} s, robot {:?}, {seeds} seeds): dt {} -> mean accumulated outflow {m0:.1} (sd {s0:.1}); dt {} -> {m1:.1} (sd {s1:.1}); change {:+.2}%",
+        scenario.ratio,
+        scenario.seconds,
+        scenario.robot,
+        config.params.dt,
+        fine.params.dt,
+        100.0 * (m1 / m0 - 1.0)
+    );
     Ok(())
 }
 
@@ -209,14 +279,4 @@ pub(crate) fn write_png(path: &Path, img: &RgbImage) -> Result<()> {
     let mut w = enc.write_header()?;
     w.write_image_data(&img.data)?;
     Ok(())
-}
-
-#[allow(dead_code)]
-fn scenario_default() -> Scenario {
-    Scenario::case2()
-}
-
-#[allow(dead_code)]
-fn config_default() -> SimConfig {
-    SimConfig::default()
 }

@@ -7,7 +7,12 @@ use pedreg_sim::{Ratio, Scenario, SimConfig, SimParams};
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct PhysicsArgs {
     /// Observation resolution in pixels (8..=1024).
-    #[arg(long, default_value_t = 200, env = "PEDREG_RESOLUTION", allow_hyphen_values = true)]
+    #[arg(
+        long,
+        default_value_t = 200,
+        env = "PEDREG_RESOLUTION",
+        allow_hyphen_values = true
+    )]
     pub resolution: i64,
     /// Override a physical parameter: NAME=VALUE (a field of SimParams, e.g. dt=0.005,
     /// desired_speed_mean=2.5). Repeatable.
@@ -19,7 +24,10 @@ impl PhysicsArgs {
     /// The validated configuration.
     pub fn config(&self) -> Result<SimConfig> {
         if !(8..=1024).contains(&self.resolution) {
-            bail!("invalid resolution {}: must be in 8..=1024 pixels", self.resolution);
+            bail!(
+                "invalid resolution {}: must be in 8..=1024 pixels",
+                self.resolution
+            );
         }
         let mut params = SimParams::default();
         for s in &self.set {
@@ -44,8 +52,9 @@ pub fn set_param(p: &mut SimParams, k: &str, v: &str) -> Result<()> {
             .map_err(|_| anyhow::anyhow!("invalid value {v:?} for {k}: expected a number"))
     };
     let u = || -> Result<u32> {
-        v.parse::<u32>()
-            .map_err(|_| anyhow::anyhow!("invalid value {v:?} for {k}: expected a whole number >= 0"))
+        v.parse::<u32>().map_err(|_| {
+            anyhow::anyhow!("invalid value {v:?} for {k}: expected a whole number >= 0")
+        })
     };
     match k {
         "mass" => p.mass = f()?,
@@ -63,6 +72,7 @@ pub fn set_param(p: &mut SimParams, k: &str, v: &str) -> Result<()> {
         "robot_a" => p.robot_a = f()?,
         "robot_b" => p.robot_b = f()?,
         "cutoff_gap" => p.cutoff_gap = f()?,
+        "robot_cutoff_gap" => p.robot_cutoff_gap = f()?,
         "dt" => p.dt = f()?,
         "channel_length" => p.channel_length = f()?,
         "max_pedestrians" => p.max_pedestrians = u()?,
@@ -81,6 +91,7 @@ pub fn set_param(p: &mut SimParams, k: &str, v: &str) -> Result<()> {
         "nav_wall_clearance" => p.nav_wall_clearance = f()?,
         "nav_wall_penalty" => p.nav_wall_penalty = f()?,
         "reward_window" => p.reward_window = u()?,
+        "bottleneck_width" => p.layout = pedreg_sim::Layout::Bottleneck { width: f()? },
         _ => bail!("unknown parameter {k:?}: expected a field of SimParams (see `sim run --help`)"),
     }
     Ok(())

@@ -1,0 +1,258 @@
+//! `actor --count N --learner ADDR [--transport shm|grpc]`: start and supervise N actor processes.
+
+use anyhow::{Context, bail};
+use clap::{Args, Parser, Subcommand};
+use pedreg_actor::schedule::EpsilonSchedule;
+use pedreg_actor::supervisor::{SupervisorConfig, SupervisorStats, supervise};
+use pedreg_actor::worker::{self, Transport, WorkerConfig};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "actor",
+    version,
+    about = "Run N pedreg actor processes that feed a learner"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    /// Number of actor processes to start and supervise (1..=256).
+    #[arg(long, default_value_t = 1, env = "PEDREG_ACTORS")]
+    count: u32,
+    /// Seconds without a heartbeat after which an actor counts as hung and is replaced.
+    #[arg(long, default_value_t = 60.0, env = "PEDREG_HANG_TIMEOUT_S")]
+    hang_timeout_s: f64,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// One actor process (started by the supervisor; not for direct use).
+    #[command(hide = true)]
+    Worker {
+        #[arg(long)]
+        index: u32,
+        #[arg(long)]
+        count: u32,
+        #[command(flatten)]
+        common: Common,
+    },
+}
+
+#[derive(Args, Debug, Clone)]
+struct Common {
+    /// The learner's gRPC address (host:port or http://host:port).
+    #[arg(long, default_value = "http://127.0.0.1:50051", env = "PEDREG_LEARNER")]
+    learner: String,
+    /// The actor (write) token, if the learner checks tokens.
+    #[arg(long, env = "PEDREG_ACTOR_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// How transitions travel: shm (iceoryx2, learner on this host) or grpc. Default: shm when the
+    /// learner's address is loopback, grpc otherwise.
+    #[arg(long, value_enum, env = "PEDREG_TRANSPORT")]
+    transport: Option<Transport>,
+    /// iceoryx2 service name the learner's replay subscribes to.
+    #[arg(long, default_value = pedreg_replay::DEFAULT_SHM_SERVICE, env = "PEDREG_SHM_SERVICE")]
+    shm_service: String,
+    /// Environments simulated by each actor process, batched through one inference (1..=64).
+    #[arg(long, default_value_t = 1, env = "PEDREG_ENVS_PER_ACTOR")]
+    envs_per_actor: u32,
+    /// The run's seed; actor i's seed is derived from it and i.
+    #[arg(long, default_value_t = 0, env = "PEDREG_RUN_SEED")]
+    run_seed: u64,
+    /// Decisions (simulated seconds) per episode (1..=3600).
+    #[arg(long, default_value_t = 400, env = "PEDREG_EPISODE_SECONDS")]
+    seconds: u32,
+    /// Exploration: the paper's epoch schedule or Ape-X's per-actor constant ε.
+    #[arg(long, value_enum, default_value_t = Exploration::Paper, env = "PEDREG_EXPLORATION")]
+    exploration: Exploration,
+    /// Episodes per environment before the actor exits (0: until stopped).
+    #[arg(long, default_value_t = 0)]
+    max_episodes: u64,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Exploration {
+    Paper,
+    ApeX,
+}
+
+impl Common {
+    fn worker_config(&self, index: u32, count: u32) -> anyhow::Result<WorkerConfig> {
+        if !(1..=64).contains(&self.envs_per_actor) {
+            bail!(
+                "--envs-per-actor {} is out of range: use 1..=64",
+                self.envs_per_actor
+            );
+        }
+        if !(1..=3600).contains(&self.seconds) {
+            bail!("--seconds {} is out of range: use 1..=3600", self.seconds);
+        }
+        let learner = normalise_address(&self.learner)?;
+        let transport = self.transport.unwrap_or(if is_loopback(&learner) {
+            Transport::Shm
+        } else {
+            Transport::Grpc
+        });
+        let schedule = match self.exploration {
+            Exploration::Paper => EpsilonSchedule::PAPER,
+            Exploration::ApeX => EpsilonSchedule::APE_X,
+        };
+        Ok(WorkerConfig {
+            index,
+            count,
+            learner,
+            token: self.token.clone(),
+            transport,
+            shm_service: self.shm_service.clone(),
+            envs: self.envs_per_actor,
+            run_seed: self.run_seed,
+            seconds: self.seconds,
+            schedule,
+            max_episodes: self.max_episodes,
+        })
+    }
+
+    /// The flags that reproduce this configuration in a worker process.
+    fn to_args(&self) -> Vec<String> {
+        let mut args = vec![
+            format!("--learner={}", self.learner),
+            format!("--shm-service={}", self.shm_service),
+            format!("--envs-per-actor={}", self.envs_per_actor),
+            format!("--run-seed={}", self.run_seed),
+            format!("--seconds={}", self.seconds),
+            format!("--max-episodes={}", self.max_episodes),
+            format!(
+                "--exploration={}",
+                match self.exploration {
+                    Exploration::Paper => "paper",
+                    Exploration::ApeX => "ape-x",
+                }
+            ),
+        ];
+        if let Some(transport) = self.transport {
+            args.push(format!(
+                "--transport={}",
+                if transport == Transport::Shm {
+                    "shm"
+                } else {
+                    "grpc"
+                }
+            ));
+        }
+        // The token travels in the environment, not on the command line, where `ps` would show it.
+        args
+    }
+}
+
+fn normalise_address(address: &str) -> anyhow::Result<String> {
+    let with_scheme = if address.contains("://") {
+        address.to_string()
+    } else {
+        format!("http://{address}")
+    };
+    let uri: http_uri::Uri = with_scheme
+        .parse()
+        .with_context(|| format!("--learner {address:?} is not an address; use host:port"))?;
+    if uri.host().is_none() || uri.port_u16().is_none() {
+        bail!("--learner {address:?} needs a host and a port, e.g. 127.0.0.1:50051");
+    }
+    Ok(with_scheme)
+}
+
+fn is_loopback(address: &str) -> bool {
+    let host = address
+        .parse::<http_uri::Uri>()
+        .ok()
+        .and_then(|u| u.host().map(|h| h.trim_matches(['[', ']']).to_string()));
+    match host.as_deref() {
+        Some("localhost") => true,
+        Some(h) => h
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback()),
+        None => false,
+    }
+}
+
+mod http_uri {
+    pub use tonic::codegen::http::Uri;
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Some(Command::Worker {
+            index,
+            count,
+            common,
+        }) => {
+            let config = common.worker_config(index, count)?;
+            let stop = Arc::new(AtomicBool::new(false));
+            for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+                signal_hook::flag::register(signal, stop.clone())
+                    .context("cannot install signal handlers")?;
+            }
+            let times = worker::run(config, stop)?;
+            tracing::info!(actor = index, steps = times.steps, "actor exiting");
+            Ok(())
+        }
+        None => {
+            if !(1..=256).contains(&cli.count) {
+                bail!("--count {} is out of range: use 1..=256", cli.count);
+            }
+            if !(cli.hang_timeout_s.is_finite() && cli.hang_timeout_s >= 1.0) {
+                bail!("--hang-timeout-s {} must be at least 1", cli.hang_timeout_s);
+            }
+            // Validate once here, so a bad flag fails now rather than in N restarting children.
+            let first = cli.common.worker_config(0, cli.count)?;
+            tracing::info!(count = cli.count, learner = %first.learner, transport = ?first.transport, "starting actors");
+            let exe = std::env::current_exe().context("cannot find the actor executable")?;
+            let (common, count) = (cli.common.clone(), cli.count);
+            let config = SupervisorConfig {
+                count,
+                worker_command: Arc::new(move |index| {
+                    let mut args = vec![
+                        "worker".into(),
+                        format!("--index={index}"),
+                        format!("--count={count}"),
+                    ];
+                    args.extend(common.to_args());
+                    (exe.clone(), args)
+                }),
+                hang_timeout: Duration::from_secs_f64(cli.hang_timeout_s),
+                grace: Duration::from_secs(2),
+                backoff_initial: Duration::from_millis(250),
+                backoff_max: Duration::from_secs(4),
+                healthy_after: Duration::from_secs(30),
+            };
+            let runtime = tokio::runtime::Runtime::new()?;
+            runtime.block_on(async move {
+                let shutdown = tokio_util::sync::CancellationToken::new();
+                let stats = Arc::new(SupervisorStats::default());
+                let signals = shutdown.clone();
+                tokio::spawn(async move {
+                    let mut term =
+                        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                            .expect("SIGTERM handler");
+                    tokio::select! {
+                        _ = tokio::signal::ctrl_c() => {}
+                        _ = term.recv() => {}
+                    }
+                    tracing::info!("stopping actors");
+                    signals.cancel();
+                });
+                supervise(config, shutdown, stats).await;
+            });
+            Ok(())
+        }
+    }
+}

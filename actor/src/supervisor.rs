@@ -1,0 +1,256 @@
+//! The supervisor of `actor --count N`: N worker processes (so one crash never takes the others
+//! down), each restarted with backoff when it dies or hangs.
+//!
+//! A worker proves it is alive by printing heartbeat lines on its stdout (see [`HEARTBEAT`]); one
+//! that prints none for `hang_timeout` is killed and replaced. Ctrl-C or SIGTERM is passed on to
+//! every worker as SIGTERM; workers finish their in-flight transition and exit, and any still
+//! running after `grace` is killed.
+
+use std::process::Stdio;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::process::{Child, Command};
+use tokio_util::sync::CancellationToken;
+
+/// Prefix of a worker's heartbeat line; the rest is its transition count so far.
+pub const HEARTBEAT: &str = "pedreg-actor-heartbeat";
+
+/// The program and arguments that start worker `i`, given `i`.
+pub type WorkerCommand = Arc<dyn Fn(u32) -> (std::path::PathBuf, Vec<String>) + Send + Sync>;
+
+/// How the supervisor starts and watches its workers.
+#[derive(Clone)]
+pub struct SupervisorConfig {
+    pub count: u32,
+    pub worker_command: WorkerCommand,
+    pub hang_timeout: Duration,
+    pub grace: Duration,
+    pub backoff_initial: Duration,
+    pub backoff_max: Duration,
+    /// A worker alive this long has its backoff reset.
+    pub healthy_after: Duration,
+}
+
+/// What the supervisor did, for its caller and tests.
+#[derive(Debug, Default)]
+pub struct SupervisorStats {
+    pub restarts: AtomicU64,
+    pub transitions: AtomicU64,
+}
+
+/// Runs until `shutdown` is cancelled, then stops every worker.
+pub async fn supervise(
+    config: SupervisorConfig,
+    shutdown: CancellationToken,
+    stats: Arc<SupervisorStats>,
+) {
+    let mut slots = tokio::task::JoinSet::new();
+    for index in 0..config.count {
+        slots.spawn(run_slot(
+            index,
+            config.clone(),
+            shutdown.clone(),
+            stats.clone(),
+        ));
+    }
+    while slots.join_next().await.is_some() {}
+}
+
+/// Why a worker went away.
+enum Ended {
+    Exited(std::process::ExitStatus),
+    Hung,
+    Shutdown,
+}
+
+async fn run_slot(
+    index: u32,
+    config: SupervisorConfig,
+    shutdown: CancellationToken,
+    stats: Arc<SupervisorStats>,
+) {
+    let mut backoff = config.backoff_initial;
+    loop {
+        let (program, args) = (config.worker_command)(index);
+        let started = tokio::time::Instant::now();
+        let child = Command::new(&program)
+            .args(&args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .kill_on_drop(true)
+            .spawn();
+        let ended = match child {
+            Ok(child) => {
+                tracing::info!(actor = index, pid = child.id(), "actor started");
+                watch(index, child, &config, &shutdown, &stats).await
+            }
+            Err(error) => {
+                tracing::error!(actor = index, program = %program.display(), %error, "cannot start actor process");
+                Ended::Exited(std::process::ExitStatus::default())
+            }
+        };
+        match ended {
+            Ended::Shutdown => return,
+            Ended::Exited(status) if shutdown.is_cancelled() => {
+                tracing::info!(actor = index, %status, "actor stopped");
+                return;
+            }
+            Ended::Exited(status) => {
+                tracing::warn!(actor = index, %status, ?backoff, "actor exited; restarting")
+            }
+            Ended::Hung => tracing::warn!(
+                actor = index,
+                hang_timeout = ?config.hang_timeout,
+                ?backoff,
+                "actor sent no heartbeat in time; killed it, restarting"
+            ),
+        }
+        if started.elapsed() >= config.healthy_after {
+            backoff = config.backoff_initial;
+        }
+        stats.restarts.fetch_add(1, Ordering::Relaxed);
+        tokio::select! {
+            () = tokio::time::sleep(backoff) => {}
+            () = shutdown.cancelled() => return,
+        }
+        backoff = (backoff * 2).min(config.backoff_max);
+    }
+}
+
+async fn watch(
+    index: u32,
+    mut child: Child,
+    config: &SupervisorConfig,
+    shutdown: &CancellationToken,
+    stats: &SupervisorStats,
+) -> Ended {
+    let stdout = child.stdout.take().expect("stdout is piped");
+    let mut lines = BufReader::new(stdout).lines();
+    let mut last_count = 0u64;
+    loop {
+        tokio::select! {
+            status = child.wait() => {
+                return Ended::Exited(status.unwrap_or_default());
+            }
+            line = tokio::time::timeout(config.hang_timeout, lines.next_line()) => {
+                match line {
+                    Err(_elapsed) => {
+                        let _ = child.kill().await;
+                        return Ended::Hung;
+                    }
+                    Ok(Ok(Some(line))) => {
+                        if let Some(count) = line.strip_prefix(HEARTBEAT).and_then(|r| r.trim().parse::<u64>().ok()) {
+                            stats.transitions.fetch_add(count.saturating_sub(last_count), Ordering::Relaxed);
+                            last_count = count;
+                        }
+                    }
+                    // stdout closed: the process is exiting; wait for its status.
+                    Ok(Ok(None)) | Ok(Err(_)) => {
+                        return Ended::Exited(child.wait().await.unwrap_or_default());
+                    }
+                }
+            }
+            () = shutdown.cancelled() => {
+                stop(index, child, config.grace).await;
+                return Ended::Shutdown;
+            }
+        }
+    }
+}
+
+/// SIGTERM, then SIGKILL after `grace`.
+async fn stop(index: u32, mut child: Child, grace: Duration) {
+    if let Some(pid) = child.id() {
+        // SAFETY: kill(2) with a pid we spawned and still own (not yet reaped).
+        unsafe { libc::kill(pid as libc::pid_t, libc::SIGTERM) };
+    }
+    match tokio::time::timeout(grace, child.wait()).await {
+        Ok(status) => tracing::info!(actor = index, status = ?status.ok(), "actor stopped"),
+        Err(_) => {
+            tracing::warn!(actor = index, ?grace, "actor ignored SIGTERM; killing it");
+            let _ = child.kill().await;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shell(script: &'static str) -> SupervisorConfig {
+        SupervisorConfig {
+            count: 2,
+            worker_command: Arc::new(move |i| {
+                (
+                    "/bin/sh".into(),
+                    vec!["-c".into(), script.replace("IDX", &i.to_string())],
+                )
+            }),
+            hang_timeout: Duration::from_millis(400),
+            grace: Duration::from_millis(500),
+            backoff_initial: Duration::from_millis(20),
+            backoff_max: Duration::from_millis(100),
+            healthy_after: Duration::from_secs(30),
+        }
+    }
+
+    #[tokio::test]
+    async fn workers_that_exit_are_restarted() {
+        let config = shell("echo pedreg-actor-heartbeat 5; exit 3");
+        let (shutdown, stats) = (
+            CancellationToken::new(),
+            Arc::new(SupervisorStats::default()),
+        );
+        let task = tokio::spawn(supervise(config, shutdown.clone(), stats.clone()));
+        tokio::time::sleep(Duration::from_millis(800)).await;
+        shutdown.cancel();
+        task.await.unwrap();
+        assert!(
+            stats.restarts.load(Ordering::Relaxed) >= 4,
+            "two slots restarted repeatedly"
+        );
+        assert!(stats.transitions.load(Ordering::Relaxed) >= 10);
+    }
+
+    #[tokio::test]
+    async fn silent_workers_are_killed_as_hung() {
+        let config = shell("sleep 30");
+        let (shutdown, stats) = (
+            CancellationToken::new(),
+            Arc::new(SupervisorStats::default()),
+        );
+        let task = tokio::spawn(supervise(config, shutdown.clone(), stats.clone()));
+        tokio::time::sleep(Duration::from_millis(1100)).await;
+        shutdown.cancel();
+        tokio::time::timeout(Duration::from_secs(3), task)
+            .await
+            .expect("shutdown is prompt")
+            .unwrap();
+        assert!(stats.restarts.load(Ordering::Relaxed) >= 2);
+    }
+
+    #[tokio::test]
+    async fn shutdown_stops_healthy_workers_with_sigterm() {
+        // Heartbeats keep it alive; SIGTERM ends it (sh's default action).
+        let config = shell("while true; do echo pedreg-actor-heartbeat 1; sleep 0.05; done");
+        let (shutdown, stats) = (
+            CancellationToken::new(),
+            Arc::new(SupervisorStats::default()),
+        );
+        let task = tokio::spawn(supervise(config, shutdown.clone(), stats.clone()));
+        tokio::time::sleep(Duration::from_millis(600)).await;
+        assert_eq!(
+            stats.restarts.load(Ordering::Relaxed),
+            0,
+            "healthy workers are left alone"
+        );
+        shutdown.cancel();
+        tokio::time::timeout(Duration::from_secs(2), task)
+            .await
+            .expect("stops within the grace")
+            .unwrap();
+    }
+}

@@ -1,0 +1,59 @@
+//! The one error type of the library.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong on the robot side. Each message names the value and what was
+/// expected, so a person can act on it.
+#[derive(Debug, thiserror::Error)]
+pub enum DeployError {
+    /// A network shape that cannot be built, or one that disagrees with its weights.
+    #[error("network config: {0}")]
+    Config(String),
+    /// A weights blob that is not the safetensors layout the planner expects.
+    #[error("weights: {0}")]
+    Weights(String),
+    /// An image of the wrong size for the network.
+    #[error(
+        "image holds {got} bytes but the network takes {channels}x{size}x{size} (CxHxW) = {expected} bytes"
+    )]
+    ImageSize {
+        got: usize,
+        expected: usize,
+        channels: u32,
+        size: u32,
+    },
+    /// A malformed or mis-shaped PNG frame.
+    #[error("frame {name}: {message}")]
+    Frame { name: String, message: String },
+    /// A frame directory or file that cannot be read.
+    #[error("{path}: {error}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        error: std::io::Error,
+    },
+    /// The learner refused or could not be reached.
+    #[error("learner {addr}: {message}")]
+    Learner { addr: String, message: String },
+    /// The libtorch backend failed.
+    #[error("tch backend: {0}")]
+    Tch(String),
+    /// The simulator refused a scenario or failed.
+    #[error("simulator: {0}")]
+    Sim(String),
+    /// A bad evaluation setting or an unreadable HRI map.
+    #[error("evaluation: {0}")]
+    Eval(String),
+    /// Writing a plot failed.
+    #[error("plot {path}: {message}")]
+    Plot { path: PathBuf, message: String },
+}
+
+impl DeployError {
+    pub(crate) fn io(path: impl Into<PathBuf>, error: std::io::Error) -> Self {
+        Self::Io {
+            path: path.into(),
+            error,
+        }
+    }
+}

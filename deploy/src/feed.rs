@@ -1,0 +1,293 @@
+//! Weights from the learner over gRPC: `GetWeights` for the newest main weights, then
+//! `SubscribeWeights` for every newer version. When the learner cannot be reached the feed says
+//! so, keeps what it last received (the planner keeps planning on it), and reconnects with
+//! exponential backoff; when the learner is back the feed catches up with its newest version.
+
+use pedreg_proto::auth::with_token;
+use pedreg_proto::v1::learner_client::LearnerClient;
+use pedreg_proto::v1::{GetWeightsRequest, NetworkConfig, SubscribeWeightsRequest, WeightsKind};
+use pedreg_proto::{MAX_MESSAGE_BYTES, WeightsAssembler};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio_stream::StreamExt;
+use tonic::transport::{Channel, Endpoint};
+
+/// Where and how to fetch weights.
+#[derive(Debug, Clone)]
+pub struct FeedConfig {
+    /// `host:port` or a full `http://host:port` URL.
+    pub addr: String,
+    /// The robot (read-only) or actor token; `None` for a learner with authorisation off.
+    pub token: Option<String>,
+    pub kind: WeightsKind,
+    pub connect_timeout: Duration,
+    /// First wait after a failure; doubled after each further failure up to `backoff_max`.
+    pub backoff_min: Duration,
+    pub backoff_max: Duration,
+}
+
+impl FeedConfig {
+    pub fn new(addr: impl Into<String>, token: Option<String>) -> Self {
+        Self {
+            addr: addr.into(),
+            token,
+            kind: WeightsKind::WeightsMain,
+            connect_timeout: Duration::from_secs(5),
+            backoff_min: Duration::from_millis(500),
+            backoff_max: Duration::from_secs(30),
+        }
+    }
+
+    /// The address as a URL tonic accepts.
+    pub fn url(&self) -> String {
+        if self.addr.contains("://") {
+            self.addr.clone()
+        } else {
+            format!("http://{}", self.addr)
+        }
+    }
+}
+
+/// A complete weights blob as received.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Received {
+    pub version: u64,
+    /// The config announced with the blob (`WeightsInfo.network`).
+    pub network: Option<NetworkConfig>,
+    pub blob: Arc<Vec<u8>>,
+}
+
+/// What the feed is doing.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FeedStatus {
+    /// Connecting for the first time or again.
+    Connecting { last_version: Option<u64> },
+    /// Subscribed; `version` is the newest received (None: the learner has no weights yet).
+    Live { version: Option<u64> },
+    /// The learner could not be reached or the stream broke; the last weights stay in use.
+    Unreachable {
+        last_version: Option<u64>,
+        error: String,
+        retry_in: Duration,
+    },
+}
+
+/// The background task and what it publishes.
+#[derive(Debug)]
+pub struct WeightsFeed {
+    weights: watch::Receiver<Option<Received>>,
+    status: watch::Receiver<FeedStatus>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl WeightsFeed {
+    /// Starts the feed on the current tokio runtime.
+    pub fn spawn(config: FeedConfig) -> Self {
+        let (weights_tx, weights) = watch::channel(None);
+        let (status_tx, status) = watch::channel(FeedStatus::Connecting { last_version: None });
+        let task = tokio::spawn(run(config, weights_tx, status_tx));
+        Self {
+            weights,
+            status,
+            task,
+        }
+    }
+
+    /// The newest weights received so far.
+    pub fn latest(&self) -> Option<Received> {
+        self.weights.borrow().clone()
+    }
+
+    pub fn status(&self) -> FeedStatus {
+        self.status.borrow().clone()
+    }
+
+    /// A receiver that sees every new blob.
+    pub fn weights(&self) -> watch::Receiver<Option<Received>> {
+        self.weights.clone()
+    }
+
+    /// A receiver that sees every status change.
+    pub fn statuses(&self) -> watch::Receiver<FeedStatus> {
+        self.status.clone()
+    }
+
+    /// Waits until weights of at least `version` have arrived.
+    pub async fn wait_for_version(&mut self, version: u64) -> Received {
+        loop {
+            if let Some(r) = self.weights.borrow_and_update().clone()
+                && r.version >= version
+            {
+                return r;
+            }
+            if self.weights.changed().await.is_err() {
+                std::future::pending::<()>().await;
+            }
+        }
+    }
+}
+
+impl Drop for WeightsFeed {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
+async fn run(
+    config: FeedConfig,
+    weights: watch::Sender<Option<Received>>,
+    status: watch::Sender<FeedStatus>,
+) {
+    let mut backoff = config.backoff_min;
+    loop {
+        let last = weights.borrow().as_ref().map(|r| r.version);
+        status.send_replace(FeedStatus::Connecting { last_version: last });
+        let mut reached = false;
+        let error = match session(&config, &weights, &status, &mut reached).await {
+            Ok(()) => "the learner ended the weights subscription".to_owned(),
+            Err(e) => e,
+        };
+        if reached {
+            backoff = config.backoff_min;
+        }
+        let last = weights.borrow().as_ref().map(|r| r.version);
+        match last {
+            Some(v) => tracing::warn!(
+                addr = %config.addr, %error, retry_in_ms = backoff.as_millis() as u64, last_version = v,
+                "learner unreachable; planning on the last good weights"
+            ),
+            None => tracing::warn!(
+                addr = %config.addr, %error, retry_in_ms = backoff.as_millis() as u64,
+                "learner unreachable and no weights received yet"
+            ),
+        }
+        status.send_replace(FeedStatus::Unreachable {
+            last_version: last,
+            error,
+            retry_in: backoff,
+        });
+        tokio::time::sleep(backoff).await;
+        backoff = (backoff * 2).min(config.backoff_max);
+    }
+}
+
+/// One connection: get the newest weights, then follow the subscription until it breaks.
+async fn session(
+    config: &FeedConfig,
+    weights: &watch::Sender<Option<Received>>,
+    status: &watch::Sender<FeedStatus>,
+    reached: &mut bool,
+) -> Result<(), String> {
+    let mut client = connect(config).await?;
+    let kind = config.kind as i32;
+    let current = |w: &watch::Sender<Option<Received>>| w.borrow().as_ref().map(|r| r.version);
+    let request = with_token(
+        tonic::Request::new(GetWeightsRequest {
+            kind,
+            min_version: 0,
+        }),
+        config.token.as_deref(),
+    )
+    .map_err(|s| s.message().to_owned())?;
+    match client.get_weights(request).await {
+        Ok(response) => {
+            *reached = true;
+            let mut stream = response.into_inner();
+            let mut assembler = WeightsAssembler::default();
+            while let Some(chunk) = stream.next().await {
+                let chunk = chunk.map_err(|s| describe(&s))?;
+                if let Some(blob) = assembler.push(chunk).map_err(|e| e.to_string())? {
+                    publish(weights, blob);
+                }
+            }
+        }
+        // The learner is up but has published nothing yet: subscribe and wait.
+        Err(s) if s.code() == tonic::Code::NotFound => *reached = true,
+        Err(s) => return Err(describe(&s)),
+    }
+    status.send_replace(FeedStatus::Live {
+        version: current(weights),
+    });
+    let request = with_token(
+        tonic::Request::new(SubscribeWeightsRequest {
+            kind,
+            after_version: current(weights).unwrap_or(0),
+        }),
+        config.token.as_deref(),
+    )
+    .map_err(|s| s.message().to_owned())?;
+    let mut stream = client
+        .subscribe_weights(request)
+        .await
+        .map_err(|s| describe(&s))?
+        .into_inner();
+    let mut assembler = WeightsAssembler::default();
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|s| describe(&s))?;
+        if let Some(blob) = assembler.push(chunk).map_err(|e| e.to_string())? {
+            publish(weights, blob);
+            status.send_replace(FeedStatus::Live {
+                version: current(weights),
+            });
+        }
+    }
+    Ok(())
+}
+
+async fn connect(config: &FeedConfig) -> Result<LearnerClient<Channel>, String> {
+    let endpoint = Endpoint::from_shared(config.url())
+        .map_err(|e| format!("address {:?} is not a valid URL: {e}", config.addr))?
+        .connect_timeout(config.connect_timeout)
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(10))
+        .keep_alive_while_idle(true);
+    let channel = endpoint
+        .connect()
+        .await
+        .map_err(|e| format!("cannot connect: {}", error_chain(&e)))?;
+    Ok(LearnerClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES))
+}
+
+/// Publishes a blob if it is newer than what the feed holds.
+fn publish(
+    weights: &watch::Sender<Option<Received>>,
+    (info, blob): (pedreg_proto::v1::WeightsInfo, Vec<u8>),
+) {
+    let newer = weights
+        .borrow()
+        .as_ref()
+        .is_none_or(|r| info.version > r.version);
+    if newer {
+        tracing::info!(
+            version = info.version,
+            bytes = blob.len(),
+            "weights received"
+        );
+        weights.send_replace(Some(Received {
+            version: info.version,
+            network: info.network,
+            blob: Arc::new(blob),
+        }));
+    }
+}
+
+pub(crate) fn describe(status: &tonic::Status) -> String {
+    match status.code() {
+        tonic::Code::Unauthenticated | tonic::Code::PermissionDenied => {
+            format!("{} ({}); check --token", status.message(), status.code())
+        }
+        code => format!("{code}: {}", status.message()),
+    }
+}
+
+pub(crate) fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        text.push_str(": ");
+        text.push_str(&s.to_string());
+        source = s.source();
+    }
+    text
+}

@@ -1,0 +1,289 @@
+//! PNG plots in the paper's form: the robot's trajectory on the workspace grid (Figs. 8a–16a),
+//! x and y against time with the min–max band over several starts (Figs. 11, 15, 16b), the
+//! instantaneous outflow with and without the robot (Figs. 8c–13c), and mean ± std bars
+//! (Figs. 10, 14).
+
+use crate::DeployError;
+use plotters::prelude::*;
+use std::path::Path;
+
+fn plot_err(path: &Path) -> impl Fn(String) -> DeployError + '_ {
+    move |message| DeployError::Plot {
+        path: path.to_owned(),
+        message,
+    }
+}
+
+macro_rules! tryp {
+    ($e:expr, $path:expr) => {
+        $e.map_err(|e| plot_err($path)(e.to_string()))?
+    };
+}
+
+/// The robot's path on the 0.2 m grid of x ∈ [0, 4], y ∈ [0, 8]: start as a red star, positions
+/// as black dots joined in order.
+pub fn trajectory(
+    path: &Path,
+    title: &str,
+    start: (f32, f32),
+    track: &[(f32, f32)],
+) -> Result<(), DeployError> {
+    let root = BitMapBackend::new(path, (520, 900)).into_drawing_area();
+    tryp!(root.fill(&WHITE), path);
+    let mut chart = tryp!(
+        ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(44)
+            .build_cartesian_2d(-0.2f32..4.2f32, -0.2f32..8.2f32),
+        path
+    );
+    tryp!(
+        chart
+            .configure_mesh()
+            .x_labels(5)
+            .y_labels(9)
+            .x_desc("x (m)")
+            .y_desc("y (m)")
+            .light_line_style(RGBColor(225, 225, 225))
+            .draw(),
+        path
+    );
+    // The workspace grid, one line per 0.2 m cell.
+    for i in 0..=20 {
+        let x = i as f32 * 0.2;
+        tryp!(
+            chart.draw_series(LineSeries::new(
+                [(x, 0.0), (x, 8.0)],
+                RGBColor(200, 200, 200)
+            )),
+            path
+        );
+    }
+    for j in 0..=40 {
+        let y = j as f32 * 0.2;
+        tryp!(
+            chart.draw_series(LineSeries::new(
+                [(0.0, y), (4.0, y)],
+                RGBColor(200, 200, 200)
+            )),
+            path
+        );
+    }
+    let mut points = vec![start];
+    points.extend_from_slice(track);
+    tryp!(
+        chart.draw_series(LineSeries::new(
+            points.iter().copied(),
+            BLACK.stroke_width(2)
+        )),
+        path
+    );
+    tryp!(
+        chart.draw_series(points.iter().map(|&p| Circle::new(p, 3, BLACK.filled()))),
+        path
+    );
+    tryp!(
+        chart.draw_series([TriangleMarker::new(start, 10, RED.filled())]),
+        path
+    );
+    if let Some(&end) = track.last() {
+        tryp!(
+            chart.draw_series([Circle::new(end, 7, BLUE.stroke_width(3))]),
+            path
+        );
+    }
+    tryp!(root.present(), path);
+    Ok(())
+}
+
+/// x and y of the robot against time: the mean over `tracks` as a blue line and the min–max
+/// band over them shaded, one panel each.
+pub fn position_band(
+    path: &Path,
+    title: &str,
+    tracks: &[Vec<(f32, f32)>],
+) -> Result<(), DeployError> {
+    let root = BitMapBackend::new(path, (900, 640)).into_drawing_area();
+    tryp!(root.fill(&WHITE), path);
+    let (top, bottom) = root.split_vertically(320);
+    let len = tracks.iter().map(Vec::len).min().unwrap_or(0);
+    for (area, axis, max) in [(&top, 0usize, 4.0f32), (&bottom, 1, 8.0)] {
+        let name = if axis == 0 { "x" } else { "y" };
+        let mut chart = tryp!(
+            ChartBuilder::on(area)
+                .caption(format!("{title}: {name}"), ("sans-serif", 18))
+                .margin(10)
+                .x_label_area_size(34)
+                .y_label_area_size(44)
+                .build_cartesian_2d(0f32..len.max(1) as f32, 0f32..max),
+            path
+        );
+        tryp!(
+            chart
+                .configure_mesh()
+                .x_desc("t (s)")
+                .y_desc(format!("{name} (m)"))
+                .draw(),
+            path
+        );
+        let at = |t: usize| {
+            tracks
+                .iter()
+                .map(move |tr| if axis == 0 { tr[t].0 } else { tr[t].1 })
+        };
+        let lo: Vec<(f32, f32)> = (0..len)
+            .map(|t| (t as f32 + 1.0, at(t).fold(f32::MAX, f32::min)))
+            .collect();
+        let hi: Vec<(f32, f32)> = (0..len)
+            .map(|t| (t as f32 + 1.0, at(t).fold(f32::MIN, f32::max)))
+            .collect();
+        let mean: Vec<(f32, f32)> = (0..len)
+            .map(|t| (t as f32 + 1.0, at(t).sum::<f32>() / tracks.len() as f32))
+            .collect();
+        let mut band = hi.clone();
+        band.extend(lo.iter().rev());
+        if !band.is_empty() {
+            tryp!(
+                chart.draw_series([Polygon::new(
+                    band,
+                    RGBColor(160, 190, 235).mix(0.6).filled()
+                )]),
+                path
+            );
+        }
+        tryp!(
+            chart.draw_series(LineSeries::new(mean, BLUE.stroke_width(2))),
+            path
+        );
+    }
+    tryp!(root.present(), path);
+    Ok(())
+}
+
+/// The instantaneous outflow q_t with the robot (black) and without (red).
+pub fn outflow(
+    path: &Path,
+    title: &str,
+    with_robot: &[f32],
+    without: &[f32],
+) -> Result<(), DeployError> {
+    let root = BitMapBackend::new(path, (900, 380)).into_drawing_area();
+    tryp!(root.fill(&WHITE), path);
+    let len = with_robot.len().max(without.len()).max(1);
+    let top = with_robot
+        .iter()
+        .chain(without)
+        .fold(1.0f32, |a, &b| a.max(b))
+        * 1.1;
+    let mut chart = tryp!(
+        ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(34)
+            .y_label_area_size(44)
+            .build_cartesian_2d(0f32..len as f32, 0f32..top),
+        path
+    );
+    tryp!(
+        chart
+            .configure_mesh()
+            .x_desc("t (s)")
+            .y_desc("q_t (pedestrians/s)")
+            .draw(),
+        path
+    );
+    let series = |v: &[f32]| {
+        v.iter()
+            .enumerate()
+            .map(|(t, &q)| (t as f32 + 1.0, q))
+            .collect::<Vec<_>>()
+    };
+    tryp!(
+        chart
+            .draw_series(LineSeries::new(series(without), RED.stroke_width(2)))
+            .map(|s| s
+                .label("without robot")
+                .legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], RED))),
+        path
+    );
+    tryp!(
+        chart
+            .draw_series(LineSeries::new(series(with_robot), BLACK.stroke_width(2)))
+            .map(|s| s
+                .label("with robot")
+                .legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], BLACK))),
+        path
+    );
+    tryp!(
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw(),
+        path
+    );
+    tryp!(root.present(), path);
+    Ok(())
+}
+
+/// Mean ± std bars, one per (label, mean, std).
+pub fn bars(path: &Path, title: &str, bars: &[(String, f64, f64)]) -> Result<(), DeployError> {
+    let root = BitMapBackend::new(path, (960, 480)).into_drawing_area();
+    tryp!(root.fill(&WHITE), path);
+    let top = bars.iter().fold(1.0f64, |a, b| a.max(b.1 + b.2)) * 1.1;
+    let n = bars.len().max(1);
+    let mut chart = tryp!(
+        ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(90)
+            .y_label_area_size(60)
+            .build_cartesian_2d((0..n).into_segmented(), 0f64..top),
+        path
+    );
+    let labels: Vec<String> = bars.iter().map(|b| b.0.clone()).collect();
+    tryp!(
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .y_desc("accumulated outflow")
+            .x_labels(n)
+            .x_label_formatter(&|v| match v {
+                SegmentValue::CenterOf(i) => labels.get(*i).cloned().unwrap_or_default(),
+                _ => String::new(),
+            })
+            .x_label_style(("sans-serif", 11))
+            .draw(),
+        path
+    );
+    tryp!(
+        chart.draw_series(bars.iter().enumerate().map(|(i, b)| {
+            let mut r = Rectangle::new(
+                [
+                    (SegmentValue::Exact(i), 0.0),
+                    (SegmentValue::Exact(i + 1), b.1),
+                ],
+                RGBColor(90, 120, 200).filled(),
+            );
+            r.set_margin(0, 0, 12, 12);
+            r
+        })),
+        path
+    );
+    tryp!(
+        chart.draw_series(bars.iter().enumerate().map(|(i, b)| {
+            PathElement::new(
+                [
+                    (SegmentValue::CenterOf(i), b.1 - b.2),
+                    (SegmentValue::CenterOf(i), b.1 + b.2),
+                ],
+                BLACK.stroke_width(3),
+            )
+        })),
+        path
+    );
+    tryp!(root.present(), path);
+    Ok(())
+}

@@ -1,0 +1,76 @@
+//! The learner's planner RPC, for robots that do not run the network themselves.
+
+use crate::DeployError;
+use crate::feed::{FeedConfig, describe, error_chain};
+use crate::planner::Decision;
+use pedreg_proto::auth::with_token;
+use pedreg_proto::v1::learner_client::LearnerClient;
+use pedreg_proto::v1::{Frame, PlanRequest};
+use std::time::Duration;
+use tonic::transport::{Channel, Endpoint};
+
+/// A client of `Learner.Plan`.
+#[derive(Debug, Clone)]
+pub struct RemotePlanner {
+    client: LearnerClient<Channel>,
+    config: FeedConfig,
+    timeout: Duration,
+}
+
+impl RemotePlanner {
+    /// A lazily connecting client: an unreachable learner shows up as an error per decision, and
+    /// the client reconnects by itself once the learner is back.
+    pub fn new(config: FeedConfig, timeout: Duration) -> Result<Self, DeployError> {
+        let channel = Endpoint::from_shared(config.url())
+            .map_err(|e| DeployError::Learner {
+                addr: config.addr.clone(),
+                message: format!("not a valid URL: {e}"),
+            })?
+            .connect_timeout(config.connect_timeout)
+            .connect_lazy();
+        Ok(Self {
+            client: LearnerClient::new(channel)
+                .max_decoding_message_size(pedreg_proto::MAX_MESSAGE_BYTES),
+            config,
+            timeout,
+        })
+    }
+
+    /// Sends one CHW image of `size` × `size`; the learner's action and Q-values come back.
+    pub async fn plan(&mut self, image: &[u8], size: u32) -> Result<Decision, DeployError> {
+        let learner = |message: String| DeployError::Learner {
+            addr: self.config.addr.clone(),
+            message,
+        };
+        let mut request = with_token(
+            tonic::Request::new(PlanRequest {
+                image: Some(Frame {
+                    channels: 3,
+                    height: size,
+                    width: size,
+                    data: image.to_vec(),
+                }),
+            }),
+            self.config.token.as_deref(),
+        )
+        .map_err(|s| learner(s.message().to_owned()))?;
+        request.set_timeout(self.timeout);
+        let response = self
+            .client
+            .plan(request)
+            .await
+            .map_err(|s| {
+                let text = describe(&s);
+                match std::error::Error::source(&s) {
+                    Some(src) => learner(format!("{text} ({})", error_chain(src))),
+                    None => learner(text),
+                }
+            })?
+            .into_inner();
+        Ok(Decision {
+            action: response.action as usize,
+            q_values: response.q_values,
+            weights_version: response.weights_version,
+        })
+    }
+}

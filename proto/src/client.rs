@@ -1,0 +1,102 @@
+//! Client helpers every weights consumer shares (actors, robots, the Python-free tools):
+//! connecting with pedreg's message limits, and turning chunk streams into whole blobs.
+
+use crate::auth::with_token;
+use crate::v1::learner_client::LearnerClient;
+use crate::v1::{GetWeightsRequest, SubscribeWeightsRequest, WeightsInfo, WeightsKind};
+use crate::{MAX_MESSAGE_BYTES, WeightsAssembler};
+use std::pin::Pin;
+use std::time::Duration;
+use tokio_stream::{Stream, StreamExt};
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Request, Status};
+
+/// A whole weights blob: its description and the safetensors bytes.
+pub type Weights = (WeightsInfo, Vec<u8>);
+
+/// Connects to a pedreg server (`http://host:port`, or `host:port`) with a connect timeout.
+pub async fn connect(endpoint: &str) -> Result<Channel, tonic::transport::Error> {
+    let uri = if endpoint.contains("://") { endpoint.to_string() } else { format!("http://{endpoint}") };
+    Endpoint::from_shared(uri)?
+        .connect_timeout(Duration::from_secs(3))
+        .tcp_nodelay(true)
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(10))
+        .connect()
+        .await
+}
+
+/// A learner client with pedreg's message limits.
+pub fn learner_client(channel: Channel) -> LearnerClient<Channel> {
+    LearnerClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+/// The newest weights of `kind` (or NOT_FOUND if none reach `min_version` yet).
+pub async fn fetch_weights(
+    client: &mut LearnerClient<Channel>,
+    kind: WeightsKind,
+    min_version: u64,
+    token: Option<&str>,
+) -> Result<Weights, Status> {
+    let request = with_token(Request::new(GetWeightsRequest { kind: kind as i32, min_version }), token)?;
+    let mut stream = client.get_weights(request).await?.into_inner();
+    let mut assembler = WeightsAssembler::default();
+    while let Some(chunk) = stream.next().await {
+        if let Some(done) = assembler.push(chunk?).map_err(|e| Status::data_loss(e.to_string()))? {
+            return Ok(done);
+        }
+    }
+    Err(Status::unavailable("the weights stream ended before a whole blob arrived"))
+}
+
+/// Every new version of `kind` after `after_version`, as whole blobs; ends with the first error.
+pub fn subscribe_weights(
+    mut client: LearnerClient<Channel>,
+    kind: WeightsKind,
+    after_version: u64,
+    token: Option<String>,
+) -> Pin<Box<dyn Stream<Item = Result<Weights, Status>> + Send>> {
+    Box::pin(async_stream(move |tx| async move {
+        let request = match with_token(
+            Request::new(SubscribeWeightsRequest { kind: kind as i32, after_version }),
+            token.as_deref(),
+        ) {
+            Ok(request) => request,
+            Err(status) => return tx.send(Err(status)).await,
+        };
+        let mut stream = match client.subscribe_weights(request).await {
+            Ok(response) => response.into_inner(),
+            Err(status) => return tx.send(Err(status)).await,
+        };
+        let mut assembler = WeightsAssembler::default();
+        while let Some(chunk) = stream.next().await {
+            let item = match chunk {
+                Ok(chunk) => match assembler.push(chunk) {
+                    Ok(Some(done)) => Ok(done),
+                    Ok(None) => continue,
+                    Err(e) => Err(Status::data_loss(e.to_string())),
+                },
+                Err(status) => Err(status),
+            };
+            let failed = item.is_err();
+            if tx.send(item).await.is_err() || failed {
+                return Ok(());
+            }
+        }
+        tx.send(Err(Status::unavailable("the weights subscription ended"))).await
+    }))
+}
+
+/// A stream fed by a task through a small bounded channel (the consumer's pace is the producer's).
+fn async_stream<T, F, Fut>(body: F) -> impl Stream<Item = T>
+where
+    T: Send + 'static,
+    F: FnOnce(tokio::sync::mpsc::Sender<T>) -> Fut,
+    Fut: std::future::Future<Output = Result<(), tokio::sync::mpsc::error::SendError<T>>> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(2);
+    tokio::spawn(body(tx));
+    tokio_stream::wrappers::ReceiverStream::new(rx)
+}
