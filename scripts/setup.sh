@@ -8,6 +8,10 @@
 #
 #   scripts/setup.sh          CPU-only torch (about 1.3 GB, default)
 #   scripts/setup.sh --cuda   full CUDA torch with its nvidia-* wheels (about 5.3 GB)
+#   scripts/setup.sh --python also a second environment with the full PyPI torch (importable from
+#                             Python) plus grpcio, grpcio-tools, protobuf, safetensors, numpy, for
+#                             examples/ (the Python client and the PyTorch reference benchmark);
+#                             linked as .venv-python
 #
 # PEDREG_HOME (default ~/.cache/pedreg) says where the environments live.
 set -euo pipefail
@@ -15,12 +19,14 @@ set -euo pipefail
 TORCH_VERSION=2.15.0
 CUDA_WHEELS_VERSION=13.2.86
 flavour=cpu
+with_python=0
 for arg in "$@"; do
   case "$arg" in
     --cuda) flavour=cuda ;;
     --cpu) flavour=cpu ;;
-    -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
-    *) echo "setup.sh: unknown option '$arg' (expected --cpu or --cuda)" >&2; exit 2 ;;
+    --python) with_python=1 ;;
+    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+    *) echo "setup.sh: unknown option '$arg' (expected --cpu, --cuda or --python)" >&2; exit 2 ;;
   esac
 done
 
@@ -68,3 +74,20 @@ ln -sfn "$torch_dir" "$repo/.libtorch"
 ln -sfn "$venv" "$repo/.venv"
 echo "setup: libtorch $TORCH_VERSION ($flavour) at $torch_dir"
 echo "setup: .libtorch and .venv in $repo point there; cargo build and cargo test now work"
+
+if [ "$with_python" = 1 ]; then
+  pyvenv="$home/python-torch-$TORCH_VERSION"
+  if [ ! -x "$pyvenv/bin/python" ]; then
+    echo "setup: creating Python environment $pyvenv"
+    "$python" -m venv "$pyvenv"
+  fi
+  if [ ! -f "$pyvenv/.pedreg-ready" ]; then
+    "$pyvenv/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip
+    "$pyvenv/bin/python" -m pip install --quiet --disable-pip-version-check \
+      "torch==$TORCH_VERSION" numpy safetensors grpcio grpcio-tools protobuf
+    "$pyvenv/bin/python" -c "import torch, grpc, grpc_tools, safetensors, numpy"
+    touch "$pyvenv/.pedreg-ready"
+  fi
+  ln -sfn "$pyvenv" "$repo/.venv-python"
+  echo "setup: Python with torch $TORCH_VERSION at $pyvenv (.venv-python)"
+fi

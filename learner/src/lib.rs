@@ -1,1 +1,46 @@
-//! The double-DQN learner and `learner serve`.
+//! The double-DQN learner (paper Algorithm 1) and `learner serve`.
+//!
+//! The update loop samples through [`BatchSource`] (the embedded replay store, a remote replay,
+//! or [`MemorySource`]) behind a [`Prefetcher`] thread, and updates a [`DoubleDqn`].
+//!
+//! ```
+//! use std::sync::Arc;
+//! use pedreg_learner::{DoubleDqn, MemorySource, Prefetcher, TrainConfig};
+//! use pedreg_qnet::{NetConfig, QNet};
+//! let config = TrainConfig { batch_size: 4, ..TrainConfig::default() };
+//! let net = QNet::new(NetConfig::paper(36), tch::Device::Cpu).unwrap();
+//! let mut dqn = DoubleDqn::new(net, &config).unwrap();
+//! let source = Arc::new(MemorySource::random(16, 3, 36, 0));
+//! let prefetch = Prefetcher::start(source, 4, 2, 4, tch::Device::Cpu);
+//! let batch = prefetch.next(std::time::Duration::from_secs(10)).unwrap().unwrap();
+//! let stats = dqn.update(&batch).unwrap();
+//! assert_eq!(stats.updates, 1);
+//! assert!(stats.loss.is_finite());
+//! ```
+
+mod board;
+mod checkpoint;
+mod config;
+mod dqn;
+mod embedded;
+mod error;
+mod metrics;
+mod serve;
+mod service;
+mod source;
+mod trainer;
+
+pub use board::{Board, LiveMetrics, Published};
+pub use checkpoint::{CheckpointState, latest_checkpoint, load_checkpoint, write_checkpoint};
+pub use config::{
+    DeviceChoice, LearnerConfig, Loss, OutputConfig, PRESETS, ReplaySourceConfig, ServerConfig,
+    TrainConfig,
+};
+pub use dqn::{DeviceBatch, DoubleDqn, DqnCounters, UpdateStats};
+pub use embedded::EmbeddedReplay;
+pub use error::LearnerError;
+pub use metrics::{JsonLines, draw_training_curve, prometheus_text};
+pub use serve::{ServeOptions, ServeOutcome, checkpoint_dir, has_checkpoint, serve};
+pub use service::LearnerService;
+pub use source::{BatchSource, MemorySource, MemoryTransition, Prefetcher, TrainBatch};
+pub use trainer::{LoopOptions, LoopOutcome, Trainer};

@@ -16,7 +16,11 @@ pub type Weights = (WeightsInfo, Vec<u8>);
 
 /// Connects to a pedreg server (`http://host:port`, or `host:port`) with a connect timeout.
 pub async fn connect(endpoint: &str) -> Result<Channel, tonic::transport::Error> {
-    let uri = if endpoint.contains("://") { endpoint.to_string() } else { format!("http://{endpoint}") };
+    let uri = if endpoint.contains("://") {
+        endpoint.to_string()
+    } else {
+        format!("http://{endpoint}")
+    };
     Endpoint::from_shared(uri)?
         .connect_timeout(Duration::from_secs(3))
         .tcp_nodelay(true)
@@ -40,15 +44,26 @@ pub async fn fetch_weights(
     min_version: u64,
     token: Option<&str>,
 ) -> Result<Weights, Status> {
-    let request = with_token(Request::new(GetWeightsRequest { kind: kind as i32, min_version }), token)?;
+    let request = with_token(
+        Request::new(GetWeightsRequest {
+            kind: kind as i32,
+            min_version,
+        }),
+        token,
+    )?;
     let mut stream = client.get_weights(request).await?.into_inner();
     let mut assembler = WeightsAssembler::default();
     while let Some(chunk) = stream.next().await {
-        if let Some(done) = assembler.push(chunk?).map_err(|e| Status::data_loss(e.to_string()))? {
+        if let Some(done) = assembler
+            .push(chunk?)
+            .map_err(|e| Status::data_loss(e.to_string()))?
+        {
             return Ok(done);
         }
     }
-    Err(Status::unavailable("the weights stream ended before a whole blob arrived"))
+    Err(Status::unavailable(
+        "the weights stream ended before a whole blob arrived",
+    ))
 }
 
 /// Every new version of `kind` after `after_version`, as whole blobs; ends with the first error.
@@ -60,7 +75,10 @@ pub fn subscribe_weights(
 ) -> Pin<Box<dyn Stream<Item = Result<Weights, Status>> + Send>> {
     Box::pin(async_stream(move |tx| async move {
         let request = match with_token(
-            Request::new(SubscribeWeightsRequest { kind: kind as i32, after_version }),
+            Request::new(SubscribeWeightsRequest {
+                kind: kind as i32,
+                after_version,
+            }),
             token.as_deref(),
         ) {
             Ok(request) => request,
@@ -85,7 +103,8 @@ pub fn subscribe_weights(
                 return Ok(());
             }
         }
-        tx.send(Err(Status::unavailable("the weights subscription ended"))).await
+        tx.send(Err(Status::unavailable("the weights subscription ended")))
+            .await
     }))
 }
 
@@ -94,7 +113,9 @@ fn async_stream<T, F, Fut>(body: F) -> impl Stream<Item = T>
 where
     T: Send + 'static,
     F: FnOnce(tokio::sync::mpsc::Sender<T>) -> Fut,
-    Fut: std::future::Future<Output = Result<(), tokio::sync::mpsc::error::SendError<T>>> + Send + 'static,
+    Fut: std::future::Future<Output = Result<(), tokio::sync::mpsc::error::SendError<T>>>
+        + Send
+        + 'static,
 {
     let (tx, rx) = tokio::sync::mpsc::channel(2);
     tokio::spawn(body(tx));

@@ -190,7 +190,8 @@ impl ShmIngest {
                 match setup {
                     Ok((node, subscriber, listener, pubsub)) => {
                         let _ = ready_tx.send(Ok(()));
-                        ingest_loop(&node, &pubsub, &subscriber, &listener, &store, &stop2, &counters2);
+                        drop(pubsub);
+                        ingest_loop(&node, &subscriber, &listener, &store, &stop2, &counters2);
                     }
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
@@ -240,7 +241,6 @@ impl Drop for ShmIngest {
 
 fn ingest_loop(
     node: &iceoryx2::node::Node<Svc>,
-    pubsub: &PubSub,
     subscriber: &iceoryx2::port::subscriber::Subscriber<Svc, [u8], ShmHeader>,
     listener: &iceoryx2::port::listener::Listener<Svc>,
     store: &ReplayStore,
@@ -296,10 +296,6 @@ fn ingest_loop(
         }
         if last_cleanup.elapsed() > Duration::from_secs(1) {
             cleanup(node);
-            {
-                use iceoryx2::service::port_factory::PortFactory;
-                tracing::info!(pubs = pubsub.dynamic_config().number_of_publishers(), subs = pubsub.dynamic_config().number_of_subscribers(), has = ?subscriber.has_samples(), "DBG");
-            }
             last_cleanup = Instant::now();
         }
         if let Err(e) = listener.timed_wait(|_| {}, Duration::from_millis(100)) {
@@ -378,6 +374,7 @@ fn prepare(h: &ShmHeader, payload: &[u8], store: &ReplayStore) -> Result<Prepare
 /// An actor's publisher into the replay's shared-memory service.
 pub struct ShmSink {
     _node: iceoryx2::node::Node<Svc>,
+    service: PubSub,
     publisher: Publisher<Svc, [u8], ShmHeader>,
     notifier: Notifier<Svc>,
     actor_id: u32,
@@ -429,6 +426,7 @@ impl ShmSink {
             .map_err(|e| transport("notifier", e))?;
         Ok(Self {
             _node: node,
+            service: pubsub,
             publisher,
             notifier,
             actor_id,
@@ -490,6 +488,42 @@ impl ShmSink {
                 [&[][..], &[][..]],
             ),
         };
+        let start = Instant::now();
+        let mut pause = Duration::from_micros(100);
+        loop {
+            match self.send_once(header, parts)? {
+                0 => {
+                    // No subscriber took it. Either none exists (an error, not a silent loss),
+                    // or the replay's subscriber has not attached to this new publisher yet and
+                    // the queue is full (iceoryx2 then refuses to block): send it again shortly.
+                    use iceoryx2::service::port_factory::PortFactory;
+                    if self.service.dynamic_config().number_of_subscribers() == 0 {
+                        return Err(ReplayError::Transport(
+                            "no replay service subscribes to shared memory (is `replay serve` or `learner serve` running with shared-memory ingest?)".into(),
+                        ));
+                    }
+                    if start.elapsed() >= self.timeout {
+                        return Err(ReplayError::Timeout {
+                            what: "shared-memory send",
+                            waited: start.elapsed(),
+                            detail: "the replay's subscriber never took the item".into(),
+                        });
+                    }
+                    std::thread::sleep(pause);
+                    pause = (pause * 2).min(Duration::from_millis(10));
+                }
+                _ => {
+                    if let Err(e) = self.notifier.notify() {
+                        tracing::warn!(error = ?e, "could not wake the replay ingest");
+                    }
+                    return Ok(());
+                }
+            }
+        }
+    }
+
+    /// One loan, copy and send; the number of subscribers that received it.
+    fn send_once(&self, header: ShmHeader, parts: [&[u8]; 2]) -> Result<usize, ReplayError> {
         let len = parts[0].len() + parts[1].len();
         let mut sample = self
             .publisher
@@ -507,15 +541,7 @@ impl ShmSink {
         // SAFETY: every element of the payload was written just above (`a` and `b` cover it).
         let sample = unsafe { sample.assume_init() };
         match sample.send() {
-            Ok(0) => Err(ReplayError::Transport(
-                "no replay service subscribes to shared memory (is `replay serve` or `learner serve` running with shared-memory ingest?)".into(),
-            )),
-            Ok(_) => {
-                if let Err(e) = self.notifier.notify() {
-                    tracing::warn!(error = ?e, "could not wake the replay ingest");
-                }
-                Ok(())
-            }
+            Ok(n) => Ok(n),
             Err(iceoryx2::port::SendError::UnableToDeliver) => Err(ReplayError::Timeout {
                 what: "shared-memory send",
                 waited: self.timeout,
@@ -587,7 +613,11 @@ mod tests {
         .unwrap();
         let start = Instant::now();
         while store.stats().inserted_total < 300 || store.stats().rejected_total < 1 {
-            assert!(start.elapsed() < Duration::from_secs(10), "{:?}", store.stats());
+            assert!(
+                start.elapsed() < Duration::from_secs(10),
+                "{:?}",
+                store.stats()
+            );
             std::thread::sleep(Duration::from_millis(10));
         }
         assert_eq!(store.stats().inserted_total, 300);

@@ -628,7 +628,11 @@ impl ReplayStore {
     pub fn insert(&self, mut t: Transition) -> Result<(), ReplayError> {
         let obs = t.observation.take();
         let next = t.next_observation.take();
-        let p = self.prepare(t, obs.as_ref().map(FrameRef::from), next.as_ref().map(FrameRef::from))?;
+        let p = self.prepare(
+            t,
+            obs.as_ref().map(FrameRef::from),
+            next.as_ref().map(FrameRef::from),
+        )?;
         self.commit(p, Wait::Timeout)
     }
 

@@ -89,13 +89,64 @@ fn shm_and_grpc_producers_add_up_and_a_killed_producer_is_survived() {
 
     // Two shared-memory actors and one gRPC actor, each 2 envs x 3 episodes x 10 steps = 60
     // transitions and 6 episode reports, plus 4 malformed items.
-    let common = ["--envs", "2", "--episodes", "3", "--steps", "10", "--malformed", "4"];
-    let shm1 = producer(&[&["--transport", "shm", "--service", &service, "--actor-id", "1"][..], &common].concat());
-    let shm2 = producer(&[&["--transport", "shm", "--service", &service, "--actor-id", "2"][..], &common].concat());
-    let grpc = producer(&[&["--transport", "grpc", "--endpoint", &addr, "--actor-id", "3"][..], &common].concat());
+    let common = [
+        "--envs",
+        "2",
+        "--episodes",
+        "3",
+        "--steps",
+        "10",
+        "--malformed",
+        "4",
+    ];
+    let shm1 = producer(
+        &[
+            &[
+                "--transport",
+                "shm",
+                "--service",
+                &service,
+                "--actor-id",
+                "1",
+            ][..],
+            &common,
+        ]
+        .concat(),
+    );
+    let shm2 = producer(
+        &[
+            &[
+                "--transport",
+                "shm",
+                "--service",
+                &service,
+                "--actor-id",
+                "2",
+            ][..],
+            &common,
+        ]
+        .concat(),
+    );
+    let grpc = producer(
+        &[
+            &[
+                "--transport",
+                "grpc",
+                "--endpoint",
+                &addr,
+                "--actor-id",
+                "3",
+            ][..],
+            &common,
+        ]
+        .concat(),
+    );
     for child in [shm1, shm2, grpc] {
         let line = finish(child);
-        assert!(line.contains("transitions=60 episodes=6 malformed=4"), "{line}");
+        assert!(
+            line.contains("transitions=60 episodes=6 malformed=4"),
+            "{line}"
+        );
     }
     wait_for("all 180 transitions", Duration::from_secs(20), || {
         let st = store.stats();
@@ -105,24 +156,44 @@ fn shm_and_grpc_producers_add_up_and_a_killed_producer_is_survived() {
     assert_eq!(st.inserted_total, 180, "{st:?}");
     assert_eq!(st.size, 180);
     assert_eq!(st.episodes_total, 18);
-    assert_eq!(st.rejected_total, 12, "4 malformed per producer, over both transports");
+    assert_eq!(
+        st.rejected_total, 12,
+        "4 malformed per producer, over both transports"
+    );
     for actor in 1..=3 {
         assert_eq!(actor_transitions(&store, actor), 60, "actor {actor}");
     }
     let c = ingest.counters();
-    assert_eq!(c.transitions.load(std::sync::atomic::Ordering::Relaxed), 120);
+    assert_eq!(
+        c.transitions.load(std::sync::atomic::Ordering::Relaxed),
+        120
+    );
     assert_eq!(c.rejected.load(std::sync::atomic::Ordering::Relaxed), 8);
     store.check_consistency().unwrap();
 
     // A producer killed mid-stream: the service keeps running, the store stays consistent and
     // the next producer's items all arrive.
     let victim = producer(&[
-        "--transport", "shm", "--service", &service, "--actor-id", "4", "--envs", "2",
-        "--episodes", "1000", "--steps", "10", "--pause-ms", "1",
+        "--transport",
+        "shm",
+        "--service",
+        &service,
+        "--actor-id",
+        "4",
+        "--envs",
+        "2",
+        "--episodes",
+        "1000",
+        "--steps",
+        "10",
+        "--pause-ms",
+        "1",
     ]);
-    wait_for("the victim's first transitions", Duration::from_secs(20), || {
-        actor_transitions(&store, 4) > 30
-    });
+    wait_for(
+        "the victim's first transitions",
+        Duration::from_secs(20),
+        || actor_transitions(&store, 4) > 30,
+    );
     let mut victim = victim;
     victim.kill().unwrap(); // SIGKILL
     victim.wait().unwrap();
@@ -130,19 +201,35 @@ fn shm_and_grpc_producers_add_up_and_a_killed_producer_is_survived() {
     store.check_consistency().unwrap();
     let before = store.stats().inserted_total;
     let after_kill = producer(&[
-        "--transport", "shm", "--service", &service, "--actor-id", "5", "--envs", "1",
-        "--episodes", "2", "--steps", "10",
+        "--transport",
+        "shm",
+        "--service",
+        &service,
+        "--actor-id",
+        "5",
+        "--envs",
+        "1",
+        "--episodes",
+        "2",
+        "--steps",
+        "10",
     ]);
     finish(after_kill);
-    wait_for("the next producer's 20 transitions", Duration::from_secs(20), || {
-        actor_transitions(&store, 5) == 20
-    });
+    wait_for(
+        "the next producer's 20 transitions",
+        Duration::from_secs(20),
+        || actor_transitions(&store, 5) == 20,
+    );
     assert_eq!(store.stats().inserted_total, before + 20);
     store.check_consistency().unwrap();
     // The gRPC side still answers.
     let status = rt.block_on(async {
         let mut client = pedreg_replay::grpc::connect_client(&addr).await.unwrap();
-        client.replay_status(StatusRequest {}).await.unwrap().into_inner()
+        client
+            .replay_status(StatusRequest {})
+            .await
+            .unwrap()
+            .into_inner()
     });
     assert_eq!(status.inserted_total, before + 20);
 
@@ -160,7 +247,13 @@ struct Served {
 fn replay_serve(args: &[&str]) -> Served {
     let mut child = Command::new(REPLAY)
         .arg("serve")
-        .args(["--listen", "127.0.0.1:0", "--no-shm", "--frame-size", &SIZE.to_string()])
+        .args([
+            "--listen",
+            "127.0.0.1:0",
+            "--no-shm",
+            "--frame-size",
+            &SIZE.to_string(),
+        ])
         .args(args)
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
@@ -178,6 +271,16 @@ fn replay_serve(args: &[&str]) -> Served {
     Served { child, addr }
 }
 
+/// Runs a future on its own runtime, dropped afterwards so its connections close (a kept-open
+/// connection would hold the server's graceful shutdown for its grace period).
+fn block_on<F: std::future::Future>(f: F) -> F::Output {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+        .block_on(f)
+}
+
 fn terminate(mut s: Served) -> std::process::ExitStatus {
     let ok = Command::new("kill")
         .args(["-TERM", &s.child.id().to_string()])
@@ -191,19 +294,27 @@ fn terminate(mut s: Served) -> std::process::ExitStatus {
 fn replay_serve_snapshots_on_shutdown_and_restores_with_auth() {
     let dir = tempfile::tempdir().unwrap();
     let snap = dir.path().to_str().unwrap().to_string();
-    let tokens = ["--actor-token", "actor-secret", "--robot-token", "robot-secret"];
+    let tokens = [
+        "--actor-token",
+        "actor-secret",
+        "--robot-token",
+        "robot-secret",
+    ];
     let base = [
         &tokens[..],
-        &["--snapshot-dir", &snap, "--snapshot-interval", "0", "--capacity", "1000"],
+        &[
+            "--snapshot-dir",
+            &snap,
+            "--snapshot-interval",
+            "0",
+            "--capacity",
+            "1000",
+        ],
     ]
     .concat();
     let served = replay_serve(&[&base[..], &["--restore"]].concat());
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
     // Health is reported.
-    rt.block_on(async {
+    block_on(async {
         let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", served.addr))
             .unwrap()
             .connect()
@@ -217,55 +328,114 @@ fn replay_serve_snapshots_on_shutdown_and_restores_with_auth() {
             .await
             .unwrap()
             .into_inner();
-        assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+        assert_eq!(
+            r.status,
+            tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+        );
     });
     let out = finish(producer(&[
-        "--transport", "grpc", "--endpoint", &served.addr, "--token", "actor-secret",
-        "--actor-id", "0", "--envs", "2", "--episodes", "2", "--steps", "10", "--malformed", "1",
+        "--transport",
+        "grpc",
+        "--endpoint",
+        &served.addr,
+        "--token",
+        "actor-secret",
+        "--actor-id",
+        "0",
+        "--envs",
+        "2",
+        "--episodes",
+        "2",
+        "--steps",
+        "10",
+        "--malformed",
+        "1",
     ]));
     assert!(out.contains("transitions=40"), "{out}");
     // The robot token may read but not write; no token is refused.
-    rt.block_on(async {
+    block_on(async {
         let sink = pedreg_replay::GrpcSink::connect(&served.addr, Some("robot-secret".into()))
             .await
             .unwrap();
         let err = sink.finish().await.unwrap_err();
         assert!(
-            matches!(&err, pedreg_replay::ReplayError::Remote { code: tonic::Code::PermissionDenied, .. }),
+            matches!(
+                &err,
+                pedreg_replay::ReplayError::Remote {
+                    code: tonic::Code::PermissionDenied,
+                    ..
+                }
+            ),
             "{err}"
         );
-        let mut client = pedreg_replay::grpc::connect_client(&served.addr).await.unwrap();
+        let mut client = pedreg_replay::grpc::connect_client(&served.addr)
+            .await
+            .unwrap();
         let err = client.replay_status(StatusRequest {}).await.unwrap_err();
         assert_eq!(err.code(), tonic::Code::Unauthenticated);
-        let req = pedreg_proto::auth::with_token(tonic::Request::new(StatusRequest {}), Some("robot-secret")).unwrap();
+        let req = pedreg_proto::auth::with_token(
+            tonic::Request::new(StatusRequest {}),
+            Some("robot-secret"),
+        )
+        .unwrap();
         let st = client.replay_status(req).await.unwrap().into_inner();
         assert_eq!((st.inserted_total, st.rejected_total), (40, 1));
     });
     assert!(terminate(served).success(), "graceful shutdown");
     let markers = std::fs::read_dir(dir.path())
         .unwrap()
-        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().ends_with(".complete"))
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .ends_with(".complete")
+        })
         .count();
     assert_eq!(markers, 1, "one snapshot written on shutdown");
 
     // Restart: the store and its counters come back.
     let served = replay_serve(&[&base[..], &["--restore"]].concat());
-    rt.block_on(async {
-        let mut client = pedreg_replay::grpc::connect_client(&served.addr).await.unwrap();
-        let req = pedreg_proto::auth::with_token(tonic::Request::new(StatusRequest {}), Some("actor-secret")).unwrap();
+    block_on(async {
+        let mut client = pedreg_replay::grpc::connect_client(&served.addr)
+            .await
+            .unwrap();
+        let req = pedreg_proto::auth::with_token(
+            tonic::Request::new(StatusRequest {}),
+            Some("actor-secret"),
+        )
+        .unwrap();
         let st = client.replay_status(req).await.unwrap().into_inner();
-        assert_eq!((st.size, st.inserted_total, st.rejected_total, st.episodes_total), (40, 40, 1, 4));
+        assert_eq!(
+            (
+                st.size,
+                st.inserted_total,
+                st.rejected_total,
+                st.episodes_total
+            ),
+            (40, 40, 1, 4)
+        );
     });
     assert!(terminate(served).success());
 
     // A different capacity is refused by default, with a message naming it.
     let out = Command::new(REPLAY)
-        .args(["serve", "--listen", "127.0.0.1:0", "--no-shm", "--frame-size", &SIZE.to_string()])
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--no-shm",
+            "--frame-size",
+            &SIZE.to_string(),
+        ])
         .args(tokens)
         .args(["--snapshot-dir", &snap, "--capacity", "500", "--restore"])
         .output()
         .unwrap();
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("capacity") && stderr.contains("adapt"), "{stderr}");
+    assert!(
+        stderr.contains("capacity") && stderr.contains("adapt"),
+        "{stderr}"
+    );
 }

@@ -73,9 +73,16 @@ fn run_checked(seed: u64, scenario: &Scenario, mut policy: impl FnMut(u32) -> Ac
     env
 }
 
+/// The forces alone keep pedestrians off walls and the robot: the position guard never acts.
+fn assert_guard_idle(env: &Env) {
+    let c = env.counters();
+    assert_eq!((c.wall_guards, c.robot_guards), (0, 0), "{c:?}");
+}
+
 #[test]
 fn no_robot_episode_keeps_every_invariant() {
     let env = run_checked(1, &Scenario::case2().seconds(60), |_| Action::Up);
+    assert_guard_idle(&env);
     let info = env.info();
     assert!(info.present > 100, "the corridor fills: {}", info.present);
     assert!(
@@ -89,13 +96,14 @@ fn no_robot_episode_keeps_every_invariant() {
 fn robots_in_the_crowd_never_lose_a_pedestrian() {
     // Robots where the crowd is densest: the merge, the corridor mouth, against a wall.
     for (x, y) in [(2.0, 4.0), (3.8, 5.0), (0.4, 6.0), (2.0, 2.0), (0.0, 5.0)] {
-        run_checked(
+        let env = run_checked(
             3,
             &Scenario::case1()
                 .seconds(50)
                 .robot(RobotMode::Fixed { x, y }),
             |_| Action::Up,
         );
+        assert_guard_idle(&env);
     }
 }
 
@@ -118,6 +126,8 @@ fn controlled_robot_moving_through_the_crowd() {
         (x - 1.0).abs() < 1e-5 && (y - 1.0).abs() < 1e-5,
         "({x}, {y})"
     );
+    // Here the guard does act (about 230 times in these 60 s): the robot drives pedestrians
+    // against the walls, and the guard keeps them out; the invariants above held throughout.
 }
 
 #[test]

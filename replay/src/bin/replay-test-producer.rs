@@ -43,6 +43,9 @@ struct Args {
     /// Malformed items to send (each is rejected by the service).
     #[arg(long, default_value_t = 0)]
     malformed: u32,
+    /// Raw CHW frames of `--size` back to back, cycled instead of synthetic discs.
+    #[arg(long)]
+    frames: Option<std::path::PathBuf>,
     /// Pause between items, to give a test time to kill this process mid-stream.
     #[arg(long, default_value_t = 0)]
     pause_ms: u64,
@@ -77,49 +80,64 @@ fn discs(size: u32, seed: u64) -> Frame {
     }
 }
 
-/// The valid items, in sending order: environments interleaved step by step.
-fn items(a: &Args) -> Vec<InsertRequest> {
-    let mut out = Vec::new();
-    for ep in 0..a.episodes {
-        for step in 0..a.steps {
-            for env in 0..a.envs {
+/// Where frames come from: synthetic discs, or a pool read from a file and cycled.
+struct Frames {
+    size: u32,
+    pool: Vec<Frame>,
+}
+
+impl Frames {
+    fn get(&self, seed: u64, index: u64) -> Frame {
+        if self.pool.is_empty() {
+            discs(self.size, seed)
+        } else {
+            self.pool[(index % self.pool.len() as u64) as usize].clone()
+        }
+    }
+}
+
+/// The valid items, in sending order (environments interleaved step by step), generated lazily
+/// so that long runs need no memory.
+fn items<'a>(a: &'a Args, frames: &'a Frames) -> impl Iterator<Item = InsertRequest> + 'a {
+    (0..a.episodes).flat_map(move |ep| {
+        let steps = (0..a.steps).flat_map(move |step| {
+            (0..a.envs).map(move |env| {
                 let seed = (u64::from(a.actor_id) << 40) ^ (u64::from(env) << 32) ^ (ep << 16);
-                out.push(InsertRequest {
+                let index = ep * u64::from(a.steps + 1) + u64::from(step);
+                InsertRequest {
                     item: Some(Item::Transition(Transition {
                         actor_id: a.actor_id,
                         env_id: env,
                         episode: ep,
                         step,
-                        observation: (step == 0).then(|| discs(a.size, seed)),
+                        observation: (step == 0).then(|| frames.get(seed, index)),
                         action: step % 4,
                         reward: 0.25 * step as f32,
-                        next_observation: Some(discs(a.size, seed + u64::from(step) + 1)),
+                        next_observation: Some(frames.get(seed + u64::from(step) + 1, index + 1)),
                         done: step + 1 == a.steps,
                         weights_version: ep,
                         epsilon: 1.0,
                     })),
-                });
-            }
-        }
-        for env in 0..a.envs {
-            out.push(InsertRequest {
-                item: Some(Item::Episode(EpisodeReport {
-                    actor_id: a.actor_id,
-                    env_id: env,
-                    episode: ep,
-                    ratio_a: 1,
-                    ratio_b: 1,
-                    accumulated_outflow: 10.0,
-                    raw_exits: 10,
-                    steps: a.steps,
-                    epsilon: 1.0,
-                    weights_version: ep,
-                    seed: ep,
-                })),
-            });
-        }
-    }
-    out
+                }
+            })
+        });
+        let reports = (0..a.envs).map(move |env| InsertRequest {
+            item: Some(Item::Episode(EpisodeReport {
+                actor_id: a.actor_id,
+                env_id: env,
+                episode: ep,
+                ratio_a: 1,
+                ratio_b: 1,
+                accumulated_outflow: 10.0,
+                raw_exits: 10,
+                steps: a.steps,
+                epsilon: 1.0,
+                weights_version: ep,
+                seed: ep,
+            })),
+        });
+        steps.chain(reports)
+    })
 }
 
 /// A malformed transition: a good one with one bad field, cycling through the kinds.
@@ -152,19 +170,45 @@ fn malformed(a: &Args, i: u32) -> InsertRequest {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let items = items(&args);
-    let transitions = items
-        .iter()
-        .filter(|i| matches!(i.item, Some(Item::Transition(_))))
-        .count();
-    let episodes = items.len() - transitions;
+    let fb = 3 * (args.size as usize).pow(2);
+    let pool = match &args.frames {
+        Some(path) => {
+            let bytes =
+                std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+            anyhow::ensure!(
+                !bytes.is_empty() && bytes.len() % fb == 0,
+                "{} holds {} bytes, not a whole number of {fb}-byte frames",
+                path.display(),
+                bytes.len()
+            );
+            bytes
+                .chunks_exact(fb)
+                .map(|c| Frame {
+                    channels: 3,
+                    height: args.size,
+                    width: args.size,
+                    data: c.to_vec(),
+                })
+                .collect()
+        }
+        None => Vec::new(),
+    };
+    let frames = Frames {
+        size: args.size,
+        pool,
+    };
+    let total = u64::from(args.envs) * args.episodes * (u64::from(args.steps) + 1);
+    let transitions = (u64::from(args.envs) * args.episodes * u64::from(args.steps)) as usize;
+    let episodes = (u64::from(args.envs) * args.episodes) as usize;
+    let items = items(&args, &frames);
+    let started = std::time::Instant::now();
     let pause = Duration::from_millis(args.pause_ms);
     match args.transport {
         Transport::Shm => {
             let mut sink = ShmSink::connect(&args.service, args.actor_id)?;
             let mut bad = 0;
             let every = if args.malformed > 0 {
-                (items.len() / args.malformed as usize).max(1)
+                (total as usize / args.malformed as usize).max(1)
             } else {
                 usize::MAX
             };
@@ -224,8 +268,10 @@ fn main() -> anyhow::Result<()> {
         }
     }
     println!(
-        "producer actor={} transitions={transitions} episodes={episodes} malformed={}",
-        args.actor_id, args.malformed
+        "producer actor={} transitions={transitions} episodes={episodes} malformed={} elapsed_s={:.3}",
+        args.actor_id,
+        args.malformed,
+        started.elapsed().as_secs_f64()
     );
     Ok(())
 }

@@ -177,6 +177,15 @@ pub fn hri_map(a: HriArgs) -> Result<()> {
     }
     let total = todo.len();
     todo.retain(|p| !have.contains_key(p));
+    // Coarse first (the baseline, every 4th cell, every 2nd, then the rest), taken in this order
+    // by the workers: a map cut off halfway is a complete coarser map, not a band.
+    let level = |p: &Option<(i32, i32)>| match p {
+        None => 0,
+        Some((x, y)) if x % 4 == 0 && y % 4 == 0 => 1,
+        Some((x, y)) if x % 2 == 0 && y % 2 == 0 => 2,
+        Some(_) => 3,
+    };
+    todo.sort_by_key(|p| (level(p), *p));
     if !a.plot_only && !todo.is_empty() {
         // The file is rewritten from the complete rows (dropping a torn line), then appended to.
         {
@@ -200,7 +209,8 @@ pub fn hri_map(a: HriArgs) -> Result<()> {
         bar.set_position((total - todo.len()) as u64);
         let start = Instant::now();
         let results: Vec<Result<Row>> = pool.install(|| {
-            todo.par_iter()
+            todo.iter()
+                .par_bridge()
                 .map_init(
                     || Env::new(config).expect("validated config"),
                     |env, &pos| {

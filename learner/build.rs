@@ -1,0 +1,3 @@
+fn main() {
+    pedreg_torch_link::emit();
+}

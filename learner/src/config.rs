@@ -1,0 +1,534 @@
+//! One TOML file with every hyper-parameter and its default; presets; validation before any
+//! work starts.
+
+#![allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x > 0.0)` also refuses NaN, on purpose.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use pedreg_qnet::NetConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::LearnerError;
+
+/// Loss on the TD error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Loss {
+    /// The paper's mean squared error.
+    Mse,
+    /// Huber (smooth L1) with `huber_delta`.
+    Huber,
+}
+
+/// Where the networks run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceChoice {
+    /// CUDA when libtorch sees a GPU, else the CPU.
+    Auto,
+    Cpu,
+    Cuda,
+}
+
+impl DeviceChoice {
+    pub fn device(self) -> Result<tch::Device, LearnerError> {
+        match self {
+            DeviceChoice::Auto => Ok(tch::Device::cuda_if_available()),
+            DeviceChoice::Cpu => Ok(tch::Device::Cpu),
+            DeviceChoice::Cuda if tch::Cuda::is_available() => Ok(tch::Device::Cuda(0)),
+            DeviceChoice::Cuda => Err(LearnerError::Config(
+                "train.device = \"cuda\" but libtorch sees no GPU (CPU-only install?); use \"auto\" or \"cpu\"".into(),
+            )),
+        }
+    }
+}
+
+/// The double-DQN update and its loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Discount γ of the double-DQN target (the paper uses 1; SPEC §4 default 0.99). [0, 1].
+    pub gamma: f64,
+    /// Adam learning rate (paper: 1e-4). > 0.
+    pub learning_rate: f64,
+    /// Adam β1, β2 in [0, 1), ε > 0.
+    pub adam_beta1: f64,
+    pub adam_beta2: f64,
+    pub adam_eps: f64,
+    /// Transitions per update (paper: 32). 1 ..= 4096.
+    pub batch_size: usize,
+    /// S: the target network is copied from the main one every S updates. >= 1.
+    pub target_sync_every: u64,
+    /// "mse" (paper) or "huber".
+    pub loss: Loss,
+    /// Huber's δ (only with loss = "huber"). > 0.
+    pub huber_delta: f64,
+    /// Clip the global gradient norm to this value; 0 turns clipping off. >= 0.
+    pub grad_clip_norm: f64,
+    /// Updates start once the replay holds this many transitions. >= batch_size.
+    pub min_replay: u64,
+    /// Batches sampled ahead of the update (the prefetch queue). 1 ..= 64.
+    pub prefetch: usize,
+    /// Stop after this many updates; 0 runs until shutdown.
+    pub max_updates: u64,
+    /// Added to |TD error| to make a priority (prioritized replay only). > 0.
+    pub priority_eps: f64,
+    /// Seed of the network initialisation (libtorch's generator).
+    pub seed: u64,
+    /// "auto", "cpu" or "cuda".
+    pub device: DeviceChoice,
+    /// libtorch intra-op threads; 0 keeps libtorch's default (one per core).
+    pub threads: u32,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            gamma: 0.99,
+            learning_rate: 1e-4,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-8,
+            batch_size: 32,
+            target_sync_every: 1000,
+            loss: Loss::Mse,
+            huber_delta: 1.0,
+            grad_clip_norm: 0.0,
+            min_replay: 1000,
+            prefetch: 4,
+            max_updates: 0,
+            priority_eps: 1e-6,
+            seed: 0,
+            device: DeviceChoice::Auto,
+            threads: 0,
+        }
+    }
+}
+
+/// Where the gRPC server listens and who may use it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    /// Address of the one gRPC port (Learner, Replay and health services).
+    pub listen: String,
+    /// Bearer token of actors (read and write). Prefer the PEDREG_ACTOR_TOKEN variable.
+    pub actor_token: String,
+    /// Bearer token of robots (read only). Prefer the PEDREG_ROBOT_TOKEN variable.
+    pub robot_token: String,
+    /// Turn token checks off; refused unless `listen` is a loopback address.
+    pub insecure_no_auth: bool,
+    /// PEM certificate chain and key: TLS (rustls) when both are set.
+    pub tls_cert: String,
+    pub tls_key: String,
+    /// Updates between two publications of the main weights. >= 1.
+    pub publish_every: u64,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:50051".into(),
+            actor_token: String::new(),
+            robot_token: String::new(),
+            insecure_no_auth: false,
+            tls_cert: String::new(),
+            tls_key: String::new(),
+            publish_every: 100,
+        }
+    }
+}
+
+/// Checkpoints, metrics and the training curve.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OutputConfig {
+    /// Directory of checkpoints/, metrics.jsonl and training-curve.png.
+    pub dir: PathBuf,
+    /// Seconds between checkpoints (one is also written on shutdown); 0: only on shutdown.
+    pub checkpoint_every_s: u64,
+    /// Checkpoints kept; older ones are removed. >= 1.
+    pub checkpoints_kept: usize,
+    /// Updates between two metrics records (tracing log and JSON line). >= 1.
+    pub log_every: u64,
+    /// Prometheus text endpoint (`GET /metrics`); empty turns it off.
+    pub prometheus_listen: String,
+    /// Seconds between redraws of the training curve PNG. >= 1.
+    pub curve_every_s: u64,
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        Self {
+            dir: PathBuf::from("pedreg-run"),
+            checkpoint_every_s: 600,
+            checkpoints_kept: 3,
+            log_every: 100,
+            prometheus_listen: "127.0.0.1:9464".into(),
+            curve_every_s: 60,
+        }
+    }
+}
+
+/// Where batches come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReplaySourceConfig {
+    /// Address of an external `replay serve` (e.g. "http://10.0.0.2:50052"); empty embeds
+    /// the replay store in the learner.
+    pub external: String,
+    /// Token for the external replay (PEDREG_REPLAY_TOKEN); the actor token when empty.
+    pub external_token: String,
+    /// Shared-memory (iceoryx2) ingest into the embedded replay.
+    pub shm: bool,
+    /// iceoryx2 service name of that ingest; actors pass the same with `--shm-service`.
+    pub shm_service: String,
+}
+
+impl Default for ReplaySourceConfig {
+    fn default() -> Self {
+        Self {
+            external: String::new(),
+            external_token: String::new(),
+            shm: true,
+            shm_service: pedreg_replay::DEFAULT_SHM_SERVICE.to_string(),
+        }
+    }
+}
+
+/// Every hyper-parameter of `learner serve`. `Default` is the paper preset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    /// The Q-network's shape (paper: 3 × 200 × 200 input).
+    pub network: NetConfig,
+    pub train: TrainConfig,
+    pub server: ServerConfig,
+    pub output: OutputConfig,
+    pub replay_source: ReplaySourceConfig,
+    /// The embedded replay store (its frame must match the network input).
+    pub replay: pedreg_replay::ReplayConfig,
+    /// Actors `learner serve` starts itself (`actor --count N`); 0 starts none.
+    pub spawn_actors: u32,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+/// Preset names accepted by [`LearnerConfig::preset`].
+pub const PRESETS: [&str; 2] = ["paper", "cpu"];
+
+impl LearnerConfig {
+    /// The paper's setting: 200 px, batch 32, Adam 1e-4 (for a GPU).
+    pub fn paper() -> Self {
+        Self {
+            network: NetConfig::paper(200),
+            train: TrainConfig::default(),
+            server: ServerConfig::default(),
+            output: OutputConfig::default(),
+            replay_source: ReplaySourceConfig::default(),
+            replay: pedreg_replay::ReplayConfig {
+                frame: pedreg_replay::FrameShape {
+                    channels: 3,
+                    size: 200,
+                },
+                ..pedreg_replay::ReplayConfig::default()
+            },
+            spawn_actors: 0,
+        }
+    }
+
+    /// The same network at 84 px, for training on a few CPU cores.
+    pub fn cpu() -> Self {
+        let mut config = Self::paper();
+        config.network = NetConfig::paper(84);
+        config.replay.frame.size = 84;
+        config
+    }
+
+    pub fn preset(name: &str) -> Result<Self, LearnerError> {
+        match name {
+            "paper" => Ok(Self::paper()),
+            "cpu" => Ok(Self::cpu()),
+            other => Err(LearnerError::Config(format!(
+                "unknown preset `{other}`; valid presets: {}",
+                PRESETS.join(", ")
+            ))),
+        }
+    }
+
+    /// A preset overlaid with a TOML document (keys absent from it keep the preset's value).
+    pub fn from_toml(preset: &str, text: &str) -> Result<Self, LearnerError> {
+        let base = toml::Table::try_from(Self::preset(preset)?)
+            .map_err(|e| LearnerError::Config(e.to_string()))?;
+        let overlay: toml::Table = text
+            .parse()
+            .map_err(|e| LearnerError::Config(format!("config file: {e}")))?;
+        let merged = merge(base, overlay);
+        toml::Value::Table(merged)
+            .try_into()
+            .map_err(|e: toml::de::Error| LearnerError::Config(format!("config: {e}")))
+    }
+
+    /// Applies `section.key=value` overrides (value in TOML syntax, bare strings allowed).
+    pub fn with_overrides(self, overrides: &[String]) -> Result<Self, LearnerError> {
+        if overrides.is_empty() {
+            return Ok(self);
+        }
+        let mut table =
+            toml::Table::try_from(&self).map_err(|e| LearnerError::Config(e.to_string()))?;
+        for item in overrides {
+            let (path, raw) = item.split_once('=').ok_or_else(|| {
+                LearnerError::Config(format!(
+                    "override `{item}` is not `section.key=value` (e.g. train.gamma=1.0)"
+                ))
+            })?;
+            let value: toml::Value = format!("v = {raw}")
+                .parse::<toml::Table>()
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
+            let mut slot = &mut table;
+            let parts: Vec<&str> = path.trim().split('.').collect();
+            let (last, sections) = parts.split_last().expect("split yields one part");
+            for section in sections {
+                slot = slot
+                    .get_mut(*section)
+                    .and_then(toml::Value::as_table_mut)
+                    .ok_or_else(|| {
+                        LearnerError::Config(format!("override `{item}`: no section `{section}`"))
+                    })?;
+            }
+            if !slot.contains_key(*last) {
+                return Err(LearnerError::Config(format!(
+                    "override `{item}`: no key `{last}` (see `learner serve --help` for the keys)"
+                )));
+            }
+            slot.insert((*last).to_owned(), value);
+        }
+        toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| LearnerError::Config(format!("override: {e}")))
+    }
+
+    /// The whole configuration as TOML (what `--help` and `--print-config` show).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("the config serialises")
+    }
+
+    /// Refuses values outside their range, naming the key, the value and the range.
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        let bad = |key: &str, value: String, range: &str| {
+            Err(LearnerError::Config(format!(
+                "{key} = {value} is invalid; it must be {range}"
+            )))
+        };
+        self.network
+            .map_sizes()
+            .map_err(|e| LearnerError::Config(format!("network: {e}")))?;
+        let t = &self.train;
+        if !(0.0..=1.0).contains(&t.gamma) {
+            return bad("train.gamma", t.gamma.to_string(), "in [0, 1]");
+        }
+        if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
+            return bad("train.learning_rate", t.learning_rate.to_string(), "> 0");
+        }
+        for (key, v) in [
+            ("train.adam_beta1", t.adam_beta1),
+            ("train.adam_beta2", t.adam_beta2),
+        ] {
+            if !(0.0..1.0).contains(&v) {
+                return bad(key, v.to_string(), "in [0, 1)");
+            }
+        }
+        if !(t.adam_eps > 0.0) {
+            return bad("train.adam_eps", t.adam_eps.to_string(), "> 0");
+        }
+        if !(1..=4096).contains(&t.batch_size) {
+            return bad(
+                "train.batch_size",
+                t.batch_size.to_string(),
+                "in 1 ..= 4096",
+            );
+        }
+        if t.target_sync_every == 0 {
+            return bad("train.target_sync_every", "0".into(), ">= 1");
+        }
+        if !(t.huber_delta > 0.0) {
+            return bad("train.huber_delta", t.huber_delta.to_string(), "> 0");
+        }
+        if !(t.grad_clip_norm >= 0.0 && t.grad_clip_norm.is_finite()) {
+            return bad(
+                "train.grad_clip_norm",
+                t.grad_clip_norm.to_string(),
+                ">= 0 (0 turns clipping off)",
+            );
+        }
+        if t.min_replay < t.batch_size as u64 {
+            return bad(
+                "train.min_replay",
+                t.min_replay.to_string(),
+                &format!(">= train.batch_size ({})", t.batch_size),
+            );
+        }
+        if !(1..=64).contains(&t.prefetch) {
+            return bad("train.prefetch", t.prefetch.to_string(), "in 1 ..= 64");
+        }
+        if !(t.priority_eps > 0.0) {
+            return bad("train.priority_eps", t.priority_eps.to_string(), "> 0");
+        }
+        let s = &self.server;
+        let listen: SocketAddr = s.listen.parse().map_err(|_| {
+            LearnerError::Config(format!(
+                "server.listen = {:?} is not an address like 127.0.0.1:50051",
+                s.listen
+            ))
+        })?;
+        if s.insecure_no_auth && !listen.ip().is_loopback() {
+            return Err(LearnerError::Config(format!(
+                "server.insecure_no_auth is only allowed on a loopback address, not {listen}; set tokens instead"
+            )));
+        }
+        if !s.insecure_no_auth {
+            pedreg_proto::auth::Tokens::new(s.actor_token.clone(), s.robot_token.clone())
+                .map_err(|e| {
+                    LearnerError::Config(format!(
+                        "{e} (set PEDREG_ACTOR_TOKEN and PEDREG_ROBOT_TOKEN, or --insecure-no-auth on loopback)"
+                    ))
+                })?;
+        }
+        if s.tls_cert.is_empty() != s.tls_key.is_empty() {
+            return Err(LearnerError::Config(
+                "server.tls_cert and server.tls_key must be given together".into(),
+            ));
+        }
+        if s.publish_every == 0 {
+            return bad("server.publish_every", "0".into(), ">= 1");
+        }
+        let frame = self.replay.frame;
+        if frame.channels != self.network.input_channels || frame.size != self.network.input_size {
+            return Err(LearnerError::Config(format!(
+                "replay.frame is {}x{}x{} but the network takes {}x{}x{}; set both to the same resolution",
+                frame.channels,
+                frame.size,
+                frame.size,
+                self.network.input_channels,
+                self.network.input_size,
+                self.network.input_size
+            )));
+        }
+        self.replay
+            .validate()
+            .map_err(|e| LearnerError::Config(e.to_string()))?;
+        let o = &self.output;
+        if o.checkpoints_kept == 0 {
+            return bad("output.checkpoints_kept", "0".into(), ">= 1");
+        }
+        if o.log_every == 0 {
+            return bad("output.log_every", "0".into(), ">= 1");
+        }
+        if o.curve_every_s == 0 {
+            return bad("output.curve_every_s", "0".into(), ">= 1");
+        }
+        if !o.prometheus_listen.is_empty() && o.prometheus_listen.parse::<SocketAddr>().is_err() {
+            return bad(
+                "output.prometheus_listen",
+                format!("{:?}", o.prometheus_listen),
+                "an address like 127.0.0.1:9464, or empty to turn it off",
+            );
+        }
+        Ok(())
+    }
+}
+
+fn merge(mut base: toml::Table, overlay: toml::Table) -> toml::Table {
+    for (key, value) in overlay {
+        match (base.remove(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => {
+                base.insert(key, toml::Value::Table(merge(b, o)));
+            }
+            (_, v) => {
+                base.insert(key, v);
+            }
+        }
+    }
+    base
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dev() -> LearnerConfig {
+        let mut c = LearnerConfig::cpu();
+        c.server.insecure_no_auth = true;
+        c
+    }
+
+    #[test]
+    fn presets_validate_and_the_file_overlays_them() {
+        dev().validate().unwrap();
+        let c = LearnerConfig::from_toml(
+            "cpu",
+            "[train]\ngamma = 1.0\nloss = \"huber\"\n[server]\ninsecure_no_auth = true\n",
+        )
+        .unwrap();
+        assert_eq!(c.network.input_size, 84);
+        assert_eq!(c.train.gamma, 1.0);
+        assert_eq!(c.train.loss, Loss::Huber);
+        assert_eq!(c.train.batch_size, 32);
+        c.validate().unwrap();
+        let round = LearnerConfig::from_toml("paper", &c.to_toml()).unwrap();
+        assert_eq!(round, c);
+        assert!(LearnerConfig::from_toml("cpu", "[train]\ngama = 1.0").is_err());
+        assert!(LearnerConfig::preset("gpu").is_err());
+    }
+
+    #[test]
+    fn overrides_set_keys_and_bad_values_are_refused_by_name() {
+        let c = dev()
+            .with_overrides(&[
+                "train.gamma=0.5".into(),
+                "network.input_size=100".into(),
+                "replay.frame.size=100".into(),
+                "output.dir=/tmp/x".into(),
+            ])
+            .unwrap();
+        assert_eq!(c.train.gamma, 0.5);
+        assert_eq!(c.network.input_size, 100);
+        assert_eq!(c.output.dir, PathBuf::from("/tmp/x"));
+        assert!(dev().with_overrides(&["train.nope=1".into()]).is_err());
+        for (key, message) in [
+            ("train.gamma=1.5", "train.gamma = 1.5"),
+            ("train.batch_size=0", "train.batch_size"),
+            ("train.target_sync_every=0", "target_sync_every"),
+            ("network.input_size=10", "network"),
+            ("network.input_size=100", "replay.frame"),
+            ("train.min_replay=4", "train.min_replay"),
+        ] {
+            let err = dev()
+                .with_overrides(&[key.into()])
+                .unwrap()
+                .validate()
+                .unwrap_err();
+            assert!(err.to_string().contains(message), "{key}: {err}");
+        }
+        let mut open = dev();
+        open.server.listen = "0.0.0.0:50051".into();
+        assert!(
+            open.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("loopback")
+        );
+        let mut no_tokens = LearnerConfig::cpu();
+        no_tokens.server.insecure_no_auth = false;
+        assert!(no_tokens.validate().is_err());
+        no_tokens.server.actor_token = "a-token".into();
+        no_tokens.server.robot_token = "r-token".into();
+        no_tokens.validate().unwrap();
+    }
+}

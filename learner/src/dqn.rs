@@ -1,0 +1,456 @@
+//! The double-DQN update (paper Algorithm 1, lines 14–18) with Adam, written against `tch`.
+//!
+//! y = q + γ (1 − done) Q(x', argmax_u Q(x', u; θ); θ̄), computed under `no_grad`; the loss is
+//! the importance-weighted mean of the squared (or Huber) TD error; θ̄ ← θ every S updates.
+//! Adam is implemented here (the same arithmetic as PyTorch's single-tensor Adam) so that its
+//! moments can be checkpointed and restored bit-exactly.
+
+use std::collections::HashMap;
+
+use pedreg_qnet::{QNet, TENSOR_NAMES, tensor_to_vec};
+use tch::{Device, Kind, Reduction, Tensor};
+
+use crate::config::{Loss, TrainConfig};
+use crate::{LearnerError, TrainBatch};
+
+/// A batch on the training device: images already scaled to [0, 1].
+pub struct DeviceBatch {
+    pub observations: Tensor,
+    pub next_observations: Tensor,
+    /// i64 `[B]`.
+    pub actions: Tensor,
+    pub rewards: Tensor,
+    /// 1 − done, f32 `[B]`.
+    pub not_done: Tensor,
+    /// Importance-sampling weights, f32 `[B]`.
+    pub weights: Tensor,
+    pub keys: Vec<u64>,
+    pub weights_versions: Vec<u64>,
+    pub len: usize,
+}
+
+impl DeviceBatch {
+    /// Moves a host batch to `device` (the prefetch thread does this, off the update path).
+    pub fn from_host(batch: &TrainBatch, device: Device) -> Result<Self, LearnerError> {
+        batch.check()?;
+        let n = batch.len();
+        let shape = [
+            n as i64,
+            batch.channels as i64,
+            batch.size as i64,
+            batch.size as i64,
+        ];
+        let images = |bytes: &[u8]| {
+            pedreg_qnet::u8_images_to_input(
+                &Tensor::from_data_size(bytes, &shape, Kind::Uint8),
+                device,
+            )
+        };
+        let actions: Vec<i64> = batch.actions.iter().map(|&a| a as i64).collect();
+        let not_done: Vec<f32> = batch
+            .dones
+            .iter()
+            .map(|&d| if d { 0.0 } else { 1.0 })
+            .collect();
+        Ok(Self {
+            observations: images(&batch.observations),
+            next_observations: images(&batch.next_observations),
+            actions: Tensor::from_slice(&actions).to_device(device),
+            rewards: Tensor::from_slice(&batch.rewards).to_device(device),
+            not_done: Tensor::from_slice(&not_done).to_device(device),
+            weights: Tensor::from_slice(&batch.weights).to_device(device),
+            keys: batch.keys.clone(),
+            weights_versions: batch.weights_versions.clone(),
+            len: n,
+        })
+    }
+}
+
+/// What one update measured.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UpdateStats {
+    pub loss: f64,
+    /// Mean of Q(x, u; θ) over the batch.
+    pub mean_q: f64,
+    /// |y − Q(x, u; θ)| per transition (for priorities).
+    pub td_abs: Vec<f32>,
+    /// The target network was copied from the main one after this update.
+    pub target_synced: bool,
+    /// Update count after this update.
+    pub updates: u64,
+}
+
+/// Adam with its state in plain tensors.
+struct Adam {
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    step: u64,
+    /// (parameter, first moment, second moment) in [`TENSOR_NAMES`] order.
+    slots: Vec<(Tensor, Tensor, Tensor)>,
+}
+
+impl Adam {
+    fn new(net: &QNet, config: &TrainConfig) -> Self {
+        let slots = net
+            .named_tensors()
+            .into_iter()
+            .map(|(_, p)| {
+                let m = p.zeros_like();
+                let v = p.zeros_like();
+                (p, m, v)
+            })
+            .collect();
+        Self {
+            lr: config.learning_rate,
+            beta1: config.adam_beta1,
+            beta2: config.adam_beta2,
+            eps: config.adam_eps,
+            step: 0,
+            slots,
+        }
+    }
+
+    fn zero_grad(&mut self) {
+        for (p, _, _) in &mut self.slots {
+            p.zero_grad();
+        }
+    }
+
+    /// Scales the gradients so that their global L2 norm is at most `max`; returns the norm.
+    fn clip_grad_norm(&mut self, max: f64) -> f64 {
+        let norms: Vec<Tensor> = self
+            .slots
+            .iter()
+            .map(|(p, _, _)| p.grad())
+            .filter(Tensor::defined)
+            .map(|g| g.norm().square())
+            .collect();
+        if norms.is_empty() {
+            return 0.0;
+        }
+        let total = Tensor::stack(&norms, 0)
+            .sum(Kind::Float)
+            .sqrt()
+            .double_value(&[]);
+        if total > max {
+            let scale = max / (total + 1e-6);
+            tch::no_grad(|| {
+                for (p, _, _) in &self.slots {
+                    let mut g = p.grad();
+                    if g.defined() {
+                        let _ = g.f_mul_scalar_(scale);
+                    }
+                }
+            });
+        }
+        total
+    }
+
+    fn step(&mut self) {
+        self.step += 1;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let bias1 = 1.0 - b1.powi(self.step as i32);
+        let bias2_sqrt = (1.0 - b2.powi(self.step as i32)).sqrt();
+        let step_size = self.lr / bias1;
+        tch::no_grad(|| {
+            for (p, m, v) in &mut self.slots {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                let _ = m.lerp_(&g, 1.0 - b1);
+                let _ = v.f_mul_scalar_(b2);
+                let _ = v.addcmul_(&g, &(&g * (1.0 - b2)));
+                let denom = (v.sqrt() / bias2_sqrt) + self.eps;
+                let _ = p.addcdiv_(&(&*m * -step_size), &denom);
+            }
+        });
+    }
+}
+
+/// The main network θ, the target θ̄, Adam, and the counters.
+pub struct DoubleDqn {
+    main: QNet,
+    target: QNet,
+    adam: Adam,
+    config: TrainConfig,
+    updates: u64,
+    target_version: u64,
+}
+
+/// Counters a checkpoint restores.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct DqnCounters {
+    pub updates: u64,
+    pub target_version: u64,
+    pub adam_step: u64,
+}
+
+impl DoubleDqn {
+    /// θ freshly initialised, θ̄ = θ (Algorithm 1, lines 1–2).
+    pub fn new(main: QNet, config: &TrainConfig) -> Result<Self, LearnerError> {
+        let mut target =
+            QNet::new(*main.config(), main.device()).map_err(pedreg_qnet::QNetError::from)?;
+        target.copy_from(&main)?;
+        target.freeze();
+        let adam = Adam::new(&main, config);
+        Ok(Self {
+            main,
+            target,
+            adam,
+            config: config.clone(),
+            updates: 0,
+            target_version: 0,
+        })
+    }
+
+    pub fn main(&self) -> &QNet {
+        &self.main
+    }
+
+    pub fn target(&self) -> &QNet {
+        &self.target
+    }
+
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The update count at the last target sync (0: the initial copy).
+    pub fn target_version(&self) -> u64 {
+        self.target_version
+    }
+
+    pub fn device(&self) -> Device {
+        self.main.device()
+    }
+
+    pub fn counters(&self) -> DqnCounters {
+        DqnCounters {
+            updates: self.updates,
+            target_version: self.target_version,
+            adam_step: self.adam.step,
+        }
+    }
+
+    /// The double-DQN target y for a batch, computed without gradients.
+    pub fn td_target(
+        &self,
+        next_observations: &Tensor,
+        rewards: &Tensor,
+        not_done: &Tensor,
+    ) -> Tensor {
+        tch::no_grad(|| {
+            let best = self.main.forward(next_observations).argmax(1, true);
+            let evaluated = self
+                .target
+                .forward(next_observations)
+                .gather(1, &best, false)
+                .squeeze_dim(1);
+            rewards + evaluated * not_done * self.config.gamma
+        })
+    }
+
+    /// One gradient step on a batch (Algorithm 1, lines 15–18).
+    pub fn update(&mut self, batch: &DeviceBatch) -> Result<UpdateStats, LearnerError> {
+        let y = self.td_target(&batch.next_observations, &batch.rewards, &batch.not_done);
+        let q = self
+            .main
+            .forward(&batch.observations)
+            .gather(1, &batch.actions.unsqueeze(1), false)
+            .squeeze_dim(1);
+        let per_item = match self.config.loss {
+            Loss::Mse => (&q - &y).square(),
+            Loss::Huber => q.huber_loss(&y, Reduction::None, self.config.huber_delta),
+        };
+        let loss = (per_item * &batch.weights).mean(Kind::Float);
+        self.adam.zero_grad();
+        loss.backward();
+        if self.config.grad_clip_norm > 0.0 {
+            self.adam.clip_grad_norm(self.config.grad_clip_norm);
+        }
+        self.adam.step();
+        self.updates += 1;
+        let target_synced = self.updates.is_multiple_of(self.config.target_sync_every);
+        if target_synced {
+            self.target.copy_from(&self.main)?;
+            self.target_version = self.updates;
+        }
+        let td_abs = tensor_to_vec(&(&y - q.detach()).abs())?;
+        let stats = Tensor::stack(&[loss.detach(), q.detach().mean(Kind::Float)], 0);
+        let stats = tensor_to_vec(&stats)?;
+        Ok(UpdateStats {
+            loss: stats[0] as f64,
+            mean_q: stats[1] as f64,
+            td_abs,
+            target_synced,
+            updates: self.updates,
+        })
+    }
+
+    /// Adam's moments as named tensors (`m.conv1.weight`, `v.conv1.weight`, …).
+    pub fn optimizer_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::new();
+        for (name, (_, m, v)) in TENSOR_NAMES.iter().zip(&self.adam.slots) {
+            out.push((format!("m.{name}"), m.shallow_clone()));
+            out.push((format!("v.{name}"), v.shallow_clone()));
+        }
+        out
+    }
+
+    /// Restores weights, Adam's moments and the counters (from a checkpoint).
+    pub fn restore(
+        &mut self,
+        main: &[u8],
+        target: &[u8],
+        optimizer: &HashMap<String, Tensor>,
+        counters: DqnCounters,
+    ) -> Result<(), LearnerError> {
+        self.main.load_safetensors(main)?;
+        self.target.load_safetensors(target)?;
+        for (name, (_, m, v)) in TENSOR_NAMES.iter().zip(&mut self.adam.slots) {
+            for (prefix, slot) in [("m", m), ("v", v)] {
+                let key = format!("{prefix}.{name}");
+                let source = optimizer.get(&key).ok_or_else(|| {
+                    LearnerError::Checkpoint(format!("optimizer state lacks `{key}`"))
+                })?;
+                if source.size() != slot.size() {
+                    return Err(LearnerError::Checkpoint(format!(
+                        "optimizer tensor `{key}` has shape {:?}, the network needs {:?}",
+                        source.size(),
+                        slot.size()
+                    )));
+                }
+                tch::no_grad(|| slot.f_copy_(source))?;
+            }
+        }
+        self.updates = counters.updates;
+        self.target_version = counters.target_version;
+        self.adam.step = counters.adam_step;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pedreg_qnet::NetConfig;
+
+    /// A network whose output ignores the image: all weights 0, fc2.bias = `q`.
+    fn constant_net(q: [f32; 4]) -> QNet {
+        let mut net = QNet::new(NetConfig::paper(36), Device::Cpu).unwrap();
+        let mut tensors: HashMap<String, Tensor> = net
+            .named_tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.zeros_like()))
+            .collect();
+        tensors.insert("fc2.bias".into(), Tensor::from_slice(&q));
+        net.load_named(&tensors).unwrap();
+        net
+    }
+
+    fn host_batch(rewards: &[f32], dones: &[bool], actions: &[u32]) -> TrainBatch {
+        let n = rewards.len();
+        let image = 3 * 36 * 36;
+        TrainBatch {
+            keys: (0..n as u64).collect(),
+            observations: (0..n * image).map(|i| (i % 251) as u8).collect(),
+            next_observations: (0..n * image).map(|i| (i % 13) as u8).collect(),
+            actions: actions.to_vec(),
+            rewards: rewards.to_vec(),
+            dones: dones.to_vec(),
+            weights: vec![1.0; n],
+            weights_versions: vec![0; n],
+            channels: 3,
+            size: 36,
+        }
+    }
+
+    #[test]
+    fn double_dqn_target_and_loss_equal_hand_computed_ones() {
+        let config = TrainConfig {
+            gamma: 0.5,
+            ..TrainConfig::default()
+        };
+        let mut dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
+        // θ̄ differs from θ: argmax under θ is action 1, θ̄ evaluates it at 20 (its own max is 40).
+        dqn.target
+            .load_safetensors(&constant_net([10.0, 20.0, 30.0, 40.0]).to_safetensors())
+            .unwrap();
+        let batch = host_batch(&[1.0, -2.0, 0.5], &[false, false, true], &[0, 1, 3]);
+        let device_batch = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
+        let y = dqn.td_target(
+            &device_batch.next_observations,
+            &device_batch.rewards,
+            &device_batch.not_done,
+        );
+        let y = tensor_to_vec(&y).unwrap();
+        // y = q + γ Q(x', argmax_u Q(x', u; θ); θ̄) = q + 0.5 · 20, and just q when done.
+        assert_eq!(y, vec![11.0, 8.0, 0.5]);
+        let stats = dqn.update(&device_batch).unwrap();
+        // Q(x, u; θ) = [1, 5, 0] for actions 0, 1, 3: errors 10, 3, 0.5.
+        let loss = (100.0 + 9.0 + 0.25) / 3.0;
+        assert!((stats.loss - loss).abs() < 1e-4, "{} vs {loss}", stats.loss);
+        assert!((stats.mean_q - 2.0).abs() < 1e-6);
+        assert_eq!(stats.td_abs, vec![10.0, 3.0, 0.5]);
+    }
+
+    #[test]
+    fn huber_loss_and_importance_weights_are_applied() {
+        let config = TrainConfig {
+            gamma: 0.0,
+            loss: Loss::Huber,
+            huber_delta: 1.0,
+            ..TrainConfig::default()
+        };
+        let mut dqn = DoubleDqn::new(constant_net([0.0; 4]), &config).unwrap();
+        let mut batch = host_batch(&[3.0, 0.5], &[false, false], &[0, 0]);
+        batch.weights = vec![0.5, 2.0];
+        let stats = dqn
+            .update(&DeviceBatch::from_host(&batch, Device::Cpu).unwrap())
+            .unwrap();
+        // Huber(3) = 3 − 0.5 = 2.5; Huber(0.5) = 0.125; weighted mean (1.25 + 0.25) / 2.
+        assert!((stats.loss - 0.75).abs() < 1e-6, "{}", stats.loss);
+    }
+
+    #[test]
+    fn the_target_is_synced_exactly_every_s_updates() {
+        let config = TrainConfig {
+            target_sync_every: 3,
+            learning_rate: 1e-2,
+            ..TrainConfig::default()
+        };
+        let net = QNet::new(NetConfig::paper(36), Device::Cpu).unwrap();
+        let mut dqn = DoubleDqn::new(net, &config).unwrap();
+        let batch = host_batch(&[1.0, 0.0, 2.0, 1.0], &[false; 4], &[0, 1, 2, 3]);
+        let batch = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
+        let mut synced_at = Vec::new();
+        for _ in 0..10 {
+            let stats = dqn.update(&batch).unwrap();
+            let same = dqn.main.to_safetensors() == dqn.target.to_safetensors();
+            assert_eq!(same, stats.target_synced, "update {}", stats.updates);
+            if stats.target_synced {
+                synced_at.push(stats.updates);
+                assert_eq!(dqn.target_version(), stats.updates);
+            }
+        }
+        assert_eq!(synced_at, vec![3, 6, 9]);
+    }
+
+    #[test]
+    fn gradient_clipping_bounds_the_step() {
+        let config = TrainConfig {
+            grad_clip_norm: 1e-3,
+            ..TrainConfig::default()
+        };
+        let net = QNet::new(NetConfig::paper(36), Device::Cpu).unwrap();
+        let mut dqn = DoubleDqn::new(net, &config).unwrap();
+        let batch = host_batch(&[100.0, -100.0], &[false; 2], &[0, 1]);
+        let batch = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
+        dqn.update(&batch).unwrap();
+        let norm = dqn.adam.clip_grad_norm(f64::INFINITY);
+        assert!(norm <= 1e-3 * 1.0001, "clipped norm {norm}");
+    }
+}

@@ -1,0 +1,287 @@
+//! `learner serve` (train and serve weights) and `learner bench` (updates per second).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use clap::{Args, Parser, Subcommand};
+use pedreg_learner::{
+    Board, DoubleDqn, LearnerConfig, LoopOptions, MemorySource, PRESETS, ServeOptions, Trainer,
+};
+use pedreg_qnet::QNet;
+
+#[derive(Parser)]
+#[command(name = "learner", version, about = "pedreg's double-DQN learner")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train from the replay and serve weights, the planner and status over gRPC.
+    #[command(after_long_help = after_help())]
+    Serve(ServeArgs),
+    /// Measure updates per second of the paper network on random in-memory batches.
+    Bench(BenchArgs),
+    /// Print the configuration a preset (and file and overrides) resolves to.
+    PrintConfig(ConfigArgs),
+}
+
+#[derive(Args)]
+struct ConfigArgs {
+    /// Starting point: `paper` (200 px, for a GPU) or `cpu` (84 px).
+    #[arg(long, env = "PEDREG_PRESET", default_value = "paper")]
+    preset: String,
+    /// TOML file overlaid on the preset (every key is optional; see below for all of them).
+    #[arg(long, env = "PEDREG_CONFIG")]
+    config: Option<PathBuf>,
+    /// `section.key=value` overrides applied last, e.g. `--set train.gamma=1.0` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+    /// server.listen
+    #[arg(long, env = "PEDREG_LISTEN")]
+    listen: Option<String>,
+    /// output.dir (checkpoints, metrics.jsonl, training-curve.png)
+    #[arg(long, env = "PEDREG_RUN_DIR")]
+    run_dir: Option<PathBuf>,
+    /// server.actor_token (read and write)
+    #[arg(long, env = "PEDREG_ACTOR_TOKEN", hide_env_values = true)]
+    actor_token: Option<String>,
+    /// server.robot_token (read only)
+    #[arg(long, env = "PEDREG_ROBOT_TOKEN", hide_env_values = true)]
+    robot_token: Option<String>,
+    /// server.insecure_no_auth: no token checks (loopback addresses only)
+    #[arg(long)]
+    insecure_no_auth: bool,
+    /// server.tls_cert (PEM); TLS with server.tls_key
+    #[arg(long, env = "PEDREG_TLS_CERT")]
+    tls_cert: Option<String>,
+    /// server.tls_key (PEM)
+    #[arg(long, env = "PEDREG_TLS_KEY")]
+    tls_key: Option<String>,
+    /// train.device: auto, cpu or cuda
+    #[arg(long, env = "PEDREG_DEVICE")]
+    device: Option<String>,
+    /// train.max_updates (0: until shutdown)
+    #[arg(long)]
+    max_updates: Option<u64>,
+    /// output.prometheus_listen ("" turns it off)
+    #[arg(long)]
+    prometheus: Option<String>,
+    /// replay_source.external: sample from an external `replay serve` (not built yet)
+    #[arg(long)]
+    replay: Option<String>,
+    /// spawn_actors: start `actor --count N --learner <this server>`
+    #[arg(long)]
+    spawn_actors: Option<u32>,
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Continue from the newest checkpoint in <output.dir>/checkpoints.
+    #[arg(long)]
+    resume: bool,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Input resolution(s) in pixels.
+    #[arg(long, value_delimiter = ',', default_value = "84,200")]
+    sizes: Vec<u32>,
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Timed updates per size (after 5 warm-up updates).
+    #[arg(long, default_value_t = 50)]
+    updates: u64,
+    /// cpu or cuda
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// libtorch threads (0: libtorch's default)
+    #[arg(long, default_value_t = 0)]
+    threads: i32,
+}
+
+fn after_help() -> String {
+    format!(
+        "Presets: {}. Every hyper-parameter, with the `paper` preset's value \
+         (`cpu` differs in network.input_size and replay.frame.size = 84); set them in a TOML file \
+         (--config) or with --set section.key=value:\n\n{}",
+        PRESETS.join(", "),
+        LearnerConfig::paper().to_toml()
+    )
+}
+
+fn resolve(args: &ConfigArgs) -> anyhow::Result<LearnerConfig> {
+    let mut config = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading the config file {}", path.display()))?;
+            LearnerConfig::from_toml(&args.preset, &text)?
+        }
+        None => LearnerConfig::preset(&args.preset)?,
+    };
+    let mut sets = Vec::new();
+    let quoted = |s: &str| toml::Value::String(s.to_owned()).to_string();
+    if let Some(v) = &args.listen {
+        sets.push(format!("server.listen={}", quoted(v)));
+    }
+    if let Some(v) = &args.run_dir {
+        sets.push(format!("output.dir={}", quoted(&v.display().to_string())));
+    }
+    if let Some(v) = &args.tls_cert {
+        sets.push(format!("server.tls_cert={}", quoted(v)));
+    }
+    if let Some(v) = &args.tls_key {
+        sets.push(format!("server.tls_key={}", quoted(v)));
+    }
+    if let Some(v) = &args.device {
+        sets.push(format!("train.device={}", quoted(v)));
+    }
+    if let Some(v) = args.max_updates {
+        sets.push(format!("train.max_updates={v}"));
+    }
+    if let Some(v) = &args.prometheus {
+        sets.push(format!("output.prometheus_listen={}", quoted(v)));
+    }
+    if let Some(v) = &args.replay {
+        sets.push(format!("replay_source.external={}", quoted(v)));
+    }
+    if let Some(v) = args.spawn_actors {
+        sets.push(format!("spawn_actors={v}"));
+    }
+    if args.insecure_no_auth {
+        sets.push("server.insecure_no_auth=true".into());
+    }
+    sets.extend(args.overrides.iter().cloned());
+    config = config.with_overrides(&sets)?;
+    // Secrets never go through the printable override path.
+    if let Some(v) = &args.actor_token {
+        config.server.actor_token = v.clone();
+    }
+    if let Some(v) = &args.robot_token {
+        config.server.robot_token = v.clone();
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("installing the SIGTERM handler");
+        tokio::select! {
+            _ = ctrl_c => {},
+            _ = term.recv() => {},
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+}
+
+fn bench(args: &BenchArgs) -> anyhow::Result<()> {
+    if args.threads > 0 {
+        tch::set_num_threads(args.threads);
+    }
+    let device = match args.device.as_str() {
+        "auto" => tch::Device::cuda_if_available(),
+        "cpu" => tch::Device::Cpu,
+        "cuda" => tch::Device::Cuda(0),
+        other => bail!("--device {other}: expected auto, cpu or cuda"),
+    };
+    println!(
+        "learner bench: batch {}, {} timed updates, device {device:?}, {} libtorch threads",
+        args.batch,
+        args.updates,
+        tch::get_num_threads()
+    );
+    for &size in &args.sizes {
+        tch::manual_seed(0);
+        let mut config = LearnerConfig::paper();
+        config.network = pedreg_qnet::NetConfig::paper(size);
+        config.train.target_sync_every = 1000;
+        let net = QNet::new(config.network, device)?;
+        let dqn = DoubleDqn::new(net, &config.train)?;
+        let source = Arc::new(MemorySource::random(256, 3, size, 1));
+        let board = Board::new(config.network);
+        let warm_up = 5;
+        let options = LoopOptions {
+            batch_size: args.batch,
+            prefetch: config.train.prefetch,
+            min_replay: 1,
+            publish_every: u64::MAX,
+            log_every: u64::MAX,
+            max_updates: warm_up,
+            priority_eps: 1e-6,
+            checkpoint_dir: None,
+            checkpoint_every: None,
+            checkpoints_kept: 1,
+            snapshot_source: false,
+            metrics_jsonl: None,
+            curve_png: None,
+            curve_every: std::time::Duration::from_secs(3600),
+        };
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        let warm =
+            Trainer::new(dqn, source.clone(), board.clone(), options.clone(), 0, 0).run(&stop)?;
+        let timed = LoopOptions {
+            max_updates: warm_up + args.updates,
+            ..options
+        };
+        let started = Instant::now();
+        let outcome = Trainer::new(warm.dqn, source, board, timed, 0, 0).run(&stop)?;
+        let seconds = started.elapsed().as_secs_f64();
+        println!(
+            "  {size} px: {:.2} updates/s ({:.1} ms/update), data wait {:.2}% of loop time",
+            args.updates as f64 / outcome.loop_seconds,
+            1000.0 * outcome.loop_seconds / args.updates as f64,
+            100.0 * outcome.wait_seconds / outcome.loop_seconds.max(1e-9),
+        );
+        let _ = seconds;
+    }
+    Ok(())
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match cli.command {
+        Command::PrintConfig(args) => {
+            let mut config = resolve(&args)?;
+            config.server.actor_token = String::new();
+            config.server.robot_token = String::new();
+            print!("{}", config.to_toml());
+            Ok(())
+        }
+        Command::Bench(args) => bench(&args),
+        Command::Serve(args) => {
+            let config = resolve(&args.config)?;
+            let runtime = tokio::runtime::Runtime::new()?;
+            runtime.block_on(async move {
+                let listener = tokio::net::TcpListener::bind(&config.server.listen)
+                    .await
+                    .with_context(|| format!("binding {}", config.server.listen))?;
+                let outcome = pedreg_learner::serve(
+                    config,
+                    ServeOptions { resume: args.resume },
+                    listener,
+                    shutdown_signal(),
+                )
+                .await?;
+                tracing::info!(updates = outcome.updates, checkpoint = ?outcome.checkpoint, "learner stopped");
+                anyhow::Ok(())
+            })
+        }
+    }
+}

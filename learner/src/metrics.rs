@@ -1,0 +1,318 @@
+//! Metrics outputs: JSON lines, the Prometheus text format, and the training curve PNG
+//! (accumulated outflow per epoch, like the paper's Fig. 7).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use pedreg_proto::v1::{EpisodeReport, ReplayStats};
+use plotters::prelude::*;
+
+use crate::LearnerError;
+use crate::board::LiveMetrics;
+
+/// Appends JSON objects, one a line.
+pub struct JsonLines {
+    file: std::io::BufWriter<std::fs::File>,
+    path: PathBuf,
+}
+
+impl JsonLines {
+    pub fn open(path: &Path) -> Result<Self, LearnerError> {
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent)
+                .map_err(LearnerError::io(format!("creating {}", parent.display())))?;
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(LearnerError::io(format!("opening {}", path.display())))?;
+        Ok(Self {
+            file: std::io::BufWriter::new(file),
+            path: path.to_owned(),
+        })
+    }
+
+    pub fn write(&mut self, value: &serde_json::Value) -> Result<(), LearnerError> {
+        let context = || format!("writing {}", self.path.display());
+        serde_json::to_writer(&mut self.file, value).map_err(|e| LearnerError::Io {
+            context: context(),
+            source: e.into(),
+        })?;
+        self.file
+            .write_all(b"\n")
+            .map_err(LearnerError::io(context()))?;
+        self.file.flush().map_err(LearnerError::io(context()))
+    }
+}
+
+/// One JSON record of an update window.
+pub fn update_record(m: &LiveMetrics, replay: Option<&ReplayStats>) -> serde_json::Value {
+    let mut v = serde_json::json!({
+        "event": "update",
+        "unix_s": unix_seconds(),
+        "updates": m.updates,
+        "loss": m.last_loss,
+        "mean_q": m.mean_q,
+        "updates_per_second": m.updates_per_second,
+        "data_wait_fraction": m.data_wait_fraction,
+        "main_version": m.main_version,
+        "target_version": m.target_version,
+        "policy_lag_mean": m.policy_lag_mean,
+        "episodes": m.episodes,
+    });
+    if let Some(r) = replay {
+        v["replay_size"] = r.size.into();
+        v["replay_insert_rate"] = r.insert_rate.into();
+        v["replay_sample_rate"] = r.sample_rate.into();
+        v["replay_insert_blocked_seconds"] = r.insert_blocked_seconds.into();
+        v["replay_sample_blocked_seconds"] = r.sample_blocked_seconds.into();
+    }
+    v
+}
+
+/// One JSON record of an episode report.
+pub fn episode_record(e: &EpisodeReport) -> serde_json::Value {
+    serde_json::json!({
+        "event": "episode",
+        "unix_s": unix_seconds(),
+        "actor_id": e.actor_id,
+        "env_id": e.env_id,
+        "episode": e.episode,
+        "ratio": format!("{}:{}", e.ratio_a, e.ratio_b),
+        "accumulated_outflow": e.accumulated_outflow,
+        "raw_exits": e.raw_exits,
+        "steps": e.steps,
+        "epsilon": e.epsilon,
+        "weights_version": e.weights_version,
+        "seed": e.seed,
+    })
+}
+
+fn unix_seconds() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// The Prometheus text exposition of the learner's and replay's figures.
+pub fn prometheus_text(m: &LiveMetrics, replay: Option<&ReplayStats>) -> String {
+    let mut out = String::new();
+    let mut metric = |name: &str, kind: &str, help: &str, value: f64| {
+        out.push_str(&format!(
+            "# HELP pedreg_{name} {help}\n# TYPE pedreg_{name} {kind}\npedreg_{name} {value}\n"
+        ));
+    };
+    metric(
+        "learner_updates_total",
+        "counter",
+        "Double-DQN updates done.",
+        m.updates as f64,
+    );
+    metric(
+        "learner_loss",
+        "gauge",
+        "Loss of the last update.",
+        m.last_loss,
+    );
+    metric(
+        "learner_mean_q",
+        "gauge",
+        "Mean Q(x,u) of the last batch.",
+        m.mean_q,
+    );
+    metric(
+        "learner_updates_per_second",
+        "gauge",
+        "Updates per second over the last window.",
+        m.updates_per_second,
+    );
+    metric(
+        "learner_data_wait_fraction",
+        "gauge",
+        "Share of learner time spent waiting for batches.",
+        m.data_wait_fraction,
+    );
+    metric(
+        "learner_data_wait_seconds_total",
+        "counter",
+        "Seconds the learner waited for batches.",
+        m.data_wait_seconds,
+    );
+    metric(
+        "learner_main_version",
+        "gauge",
+        "Newest published main-weights version.",
+        m.main_version as f64,
+    );
+    metric(
+        "learner_target_version",
+        "gauge",
+        "Newest target-weights version.",
+        m.target_version as f64,
+    );
+    metric(
+        "learner_policy_lag_mean",
+        "gauge",
+        "Learner version minus the version that acted, batch mean.",
+        m.policy_lag_mean,
+    );
+    metric(
+        "learner_episodes_total",
+        "counter",
+        "Episode reports received from actors.",
+        m.episodes as f64,
+    );
+    metric(
+        "learner_recent_accumulated_outflow",
+        "gauge",
+        "Mean accumulated outflow of recent episodes.",
+        m.recent_accumulated_outflow,
+    );
+    if let Some(r) = replay {
+        metric("replay_size", "gauge", "Transitions stored.", r.size as f64);
+        metric(
+            "replay_bytes",
+            "gauge",
+            "Bytes held by the replay.",
+            r.bytes as f64,
+        );
+        metric(
+            "replay_inserted_total",
+            "counter",
+            "Transitions accepted.",
+            r.inserted_total as f64,
+        );
+        metric(
+            "replay_sampled_total",
+            "counter",
+            "Transitions sampled.",
+            r.sampled_total as f64,
+        );
+        metric(
+            "replay_rejected_total",
+            "counter",
+            "Malformed items refused.",
+            r.rejected_total as f64,
+        );
+        metric(
+            "replay_insert_rate",
+            "gauge",
+            "Transitions inserted per second.",
+            r.insert_rate,
+        );
+        metric(
+            "replay_sample_rate",
+            "gauge",
+            "Transitions sampled per second.",
+            r.sample_rate,
+        );
+        metric(
+            "replay_insert_blocked_seconds_total",
+            "counter",
+            "Seconds inserts waited on the rate limiter.",
+            r.insert_blocked_seconds,
+        );
+        metric(
+            "replay_sample_blocked_seconds_total",
+            "counter",
+            "Seconds samples waited on the rate limiter.",
+            r.sample_blocked_seconds,
+        );
+    }
+    out
+}
+
+/// Draws accumulated outflow per epoch (episode, in arrival order) with a moving average.
+pub fn draw_training_curve(path: &Path, outflows: &[f64]) -> Result<(), LearnerError> {
+    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+        let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let n = outflows.len().max(1);
+        let (lo, hi) = outflows
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
+                (l.min(v), h.max(v))
+            });
+        let (lo, hi) = if lo.is_finite() {
+            (lo.min(0.0), hi.max(lo + 1.0) * 1.05)
+        } else {
+            (0.0, 1.0)
+        };
+        let mut chart = ChartBuilder::on(&root)
+            .caption("Accumulated outflow per epoch", ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0..n, lo..hi)?;
+        chart
+            .configure_mesh()
+            .x_desc("epoch")
+            .y_desc("accumulated outflow")
+            .draw()?;
+        chart.draw_series(
+            outflows
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| Circle::new((i, v), 2, BLUE.mix(0.4).filled())),
+        )?;
+        let window = 50.min(n);
+        let average: Vec<(usize, f64)> = (0..outflows.len())
+            .map(|i| {
+                let from = (i + 1).saturating_sub(window);
+                let slice = &outflows[from..=i];
+                (i, slice.iter().sum::<f64>() / slice.len() as f64)
+            })
+            .collect();
+        chart
+            .draw_series(LineSeries::new(average, RED.stroke_width(2)))?
+            .label(format!("mean of last {window}"));
+        root.present()?;
+        Ok(())
+    };
+    draw().map_err(|e| LearnerError::Io {
+        context: format!("drawing {}", path.display()),
+        source: std::io::Error::other(e.to_string()),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn outputs_are_well_formed() {
+        let m = LiveMetrics {
+            updates: 5,
+            last_loss: 0.25,
+            ..Default::default()
+        };
+        let text = prometheus_text(
+            &m,
+            Some(&ReplayStats {
+                size: 9,
+                ..Default::default()
+            }),
+        );
+        assert!(text.contains("pedreg_learner_updates_total 5\n"));
+        assert!(text.contains("pedreg_replay_size 9\n"));
+        let dir = tempfile::tempdir().unwrap();
+        let mut lines = JsonLines::open(&dir.path().join("m.jsonl")).unwrap();
+        lines.write(&update_record(&m, None)).unwrap();
+        lines
+            .write(&episode_record(&EpisodeReport::default()))
+            .unwrap();
+        let text = std::fs::read_to_string(dir.path().join("m.jsonl")).unwrap();
+        let parsed: Vec<serde_json::Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(parsed[0]["updates"], 5);
+        assert_eq!(parsed[1]["event"], "episode");
+        let png = dir.path().join("curve.png");
+        let outflows: Vec<f64> = (0..120).map(|i| 5000.0 + (i as f64) * 3.0).collect();
+        draw_training_curve(&png, &outflows).unwrap();
+        let bytes = std::fs::read(&png).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+    }
+}

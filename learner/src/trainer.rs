@@ -1,0 +1,317 @@
+//! The update loop: batches from the prefetcher, double-DQN updates, priority updates,
+//! weights publication, metrics and checkpoints. Runs on its own thread (libtorch blocks).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use pedreg_proto::v1::WeightsKind;
+
+use crate::board::Board;
+use crate::checkpoint::{CheckpointState, write_checkpoint};
+use crate::metrics::{JsonLines, draw_training_curve, episode_record, update_record};
+use crate::{BatchSource, DoubleDqn, LearnerError, Prefetcher, UpdateStats};
+
+/// How the loop publishes, logs and checkpoints.
+#[derive(Debug, Clone)]
+pub struct LoopOptions {
+    pub batch_size: usize,
+    pub prefetch: usize,
+    pub min_replay: u64,
+    pub publish_every: u64,
+    pub log_every: u64,
+    pub max_updates: u64,
+    pub priority_eps: f64,
+    /// Where checkpoints go; `None` writes none.
+    pub checkpoint_dir: Option<PathBuf>,
+    pub checkpoint_every: Option<Duration>,
+    pub checkpoints_kept: usize,
+    /// Snapshot the source's data into each checkpoint (the embedded replay).
+    pub snapshot_source: bool,
+    pub metrics_jsonl: Option<PathBuf>,
+    pub curve_png: Option<PathBuf>,
+    pub curve_every: Duration,
+}
+
+/// What a finished loop hands back.
+pub struct LoopOutcome {
+    pub dqn: DoubleDqn,
+    /// Loss of every update, in order (for tests and the bench).
+    pub losses: Vec<f64>,
+    pub checkpoint: Option<PathBuf>,
+    /// Seconds waiting for batches and seconds in total, from the first batch on.
+    pub wait_seconds: f64,
+    pub loop_seconds: f64,
+}
+
+/// Owns the networks while it runs.
+pub struct Trainer {
+    dqn: DoubleDqn,
+    source: Arc<dyn BatchSource>,
+    board: Arc<Board>,
+    options: LoopOptions,
+    main_version: u64,
+    episodes: u64,
+    outflows: Vec<f64>,
+}
+
+impl Trainer {
+    /// `main_version` and `episodes` come from a resumed checkpoint (0 for a fresh start).
+    pub fn new(
+        dqn: DoubleDqn,
+        source: Arc<dyn BatchSource>,
+        board: Arc<Board>,
+        options: LoopOptions,
+        main_version: u64,
+        episodes: u64,
+    ) -> Self {
+        let trainer = Self {
+            dqn,
+            source,
+            board,
+            options,
+            main_version,
+            episodes,
+            outflows: Vec::new(),
+        };
+        trainer.publish_main();
+        trainer.publish_target();
+        trainer
+    }
+
+    fn publish_main(&self) {
+        self.board.publish(
+            WeightsKind::WeightsMain,
+            self.main_version,
+            self.dqn.updates(),
+            self.dqn.main().to_safetensors(),
+        );
+        self.board
+            .update_metrics(|m| m.main_version = self.main_version);
+    }
+
+    fn publish_target(&self) {
+        let version = self.dqn.target_version();
+        self.board.publish(
+            WeightsKind::WeightsTarget,
+            version,
+            self.dqn.updates(),
+            self.dqn.target().to_safetensors(),
+        );
+        self.board.update_metrics(|m| m.target_version = version);
+    }
+
+    fn checkpoint(&self) -> Result<Option<PathBuf>, LearnerError> {
+        let Some(dir) = &self.options.checkpoint_dir else {
+            return Ok(None);
+        };
+        let state = CheckpointState {
+            counters: self.dqn.counters(),
+            main_version: self.main_version,
+            episodes: self.episodes,
+            network: *self.dqn.main().config(),
+        };
+        let source = self.options.snapshot_source.then_some(&*self.source);
+        let started = Instant::now();
+        let path = write_checkpoint(
+            dir,
+            &self.dqn,
+            &state,
+            source,
+            self.options.checkpoints_kept,
+        )?;
+        tracing::info!(path = %path.display(), updates = state.counters.updates, seconds = started.elapsed().as_secs_f64(), "checkpoint written");
+        Ok(Some(path))
+    }
+
+    fn take_episodes(&mut self, lines: &mut Option<JsonLines>) -> Result<(), LearnerError> {
+        let reports = self.source.drain_episode_reports();
+        if reports.is_empty() {
+            return Ok(());
+        }
+        for report in &reports {
+            tracing::info!(
+                actor = report.actor_id,
+                env = report.env_id,
+                accumulated_outflow = report.accumulated_outflow,
+                raw_exits = report.raw_exits,
+                weights_version = report.weights_version,
+                epsilon = report.epsilon,
+                "episode reported"
+            );
+            if let Some(lines) = lines {
+                lines.write(&episode_record(report))?;
+            }
+            self.outflows.push(report.accumulated_outflow);
+        }
+        self.episodes += reports.len() as u64;
+        let recent = &self.outflows[self.outflows.len().saturating_sub(20)..];
+        let mean = recent.iter().sum::<f64>() / recent.len() as f64;
+        let episodes = self.episodes;
+        self.board.update_metrics(|m| {
+            m.episodes = episodes;
+            m.recent_accumulated_outflow = mean;
+        });
+        Ok(())
+    }
+
+    /// Runs until `stop` is set or `max_updates` is reached, then writes a final checkpoint.
+    pub fn run(mut self, stop: &AtomicBool) -> Result<LoopOutcome, LearnerError> {
+        let o = self.options.clone();
+        let prefetch = Prefetcher::start(
+            self.source.clone(),
+            o.batch_size,
+            o.prefetch,
+            o.min_replay,
+            self.dqn.device(),
+        );
+        let mut lines = o
+            .metrics_jsonl
+            .as_deref()
+            .map(JsonLines::open)
+            .transpose()?;
+        let mut losses = Vec::new();
+        let (mut wait, mut first_batch) = (Duration::ZERO, None::<Instant>);
+        let mut window = (Instant::now(), self.dqn.updates(), Duration::ZERO);
+        let mut last_checkpoint = Instant::now();
+        let mut last_curve = Instant::now();
+        let mut last_episodes = Instant::now();
+        let poll = Duration::from_millis(50);
+        while !stop.load(Ordering::Relaxed)
+            && (o.max_updates == 0 || self.dqn.updates() < o.max_updates)
+        {
+            let asked = Instant::now();
+            let batch = prefetch.next(poll)?;
+            let waited = asked.elapsed();
+            if first_batch.is_some() {
+                wait += waited;
+                window.2 += waited;
+            }
+            if last_episodes.elapsed() >= Duration::from_millis(500) {
+                self.take_episodes(&mut lines)?;
+                last_episodes = Instant::now();
+            }
+            if let (Some(every), Some(_)) = (o.checkpoint_every, &o.checkpoint_dir)
+                && last_checkpoint.elapsed() >= every
+            {
+                self.checkpoint()?;
+                last_checkpoint = Instant::now();
+            }
+            if let Some(png) = &o.curve_png
+                && last_curve.elapsed() >= o.curve_every
+                && !self.outflows.is_empty()
+            {
+                if let Err(e) = draw_training_curve(png, &self.outflows) {
+                    tracing::warn!(error = %e, "training curve not drawn");
+                }
+                last_curve = Instant::now();
+            }
+            let Some(batch) = batch else { continue };
+            if first_batch.is_none() {
+                first_batch = Some(Instant::now());
+                window = (Instant::now(), self.dqn.updates(), Duration::ZERO);
+                tracing::info!(replay = self.source.len(), "first batch: training starts");
+            }
+            let stats = self.dqn.update(&batch)?;
+            if self.source.prioritized() {
+                let priorities: Vec<f32> = stats
+                    .td_abs
+                    .iter()
+                    .map(|&d| d + o.priority_eps as f32)
+                    .collect();
+                self.source.update_priorities(&batch.keys, &priorities)?;
+            }
+            losses.push(stats.loss);
+            self.after_update(&stats, &batch.weights_versions, &o, &mut window, &mut lines)?;
+        }
+        drop(prefetch);
+        self.take_episodes(&mut lines)?;
+        if let Some(png) = &o.curve_png
+            && !self.outflows.is_empty()
+            && let Err(e) = draw_training_curve(png, &self.outflows)
+        {
+            tracing::warn!(error = %e, "training curve not drawn");
+        }
+        // The final weights reach subscribers before the loop ends.
+        self.main_version = self.main_version.max(self.dqn.updates());
+        self.publish_main();
+        self.publish_target();
+        let checkpoint = self.checkpoint()?;
+        let loop_seconds = first_batch.map_or(0.0, |t| t.elapsed().as_secs_f64());
+        Ok(LoopOutcome {
+            dqn: self.dqn,
+            losses,
+            checkpoint,
+            wait_seconds: wait.as_secs_f64(),
+            loop_seconds,
+        })
+    }
+
+    fn after_update(
+        &mut self,
+        stats: &UpdateStats,
+        acted: &[u64],
+        o: &LoopOptions,
+        window: &mut (Instant, u64, Duration),
+        lines: &mut Option<JsonLines>,
+    ) -> Result<(), LearnerError> {
+        if stats.updates.is_multiple_of(o.publish_every) {
+            self.main_version = stats.updates;
+            self.publish_main();
+        }
+        if stats.target_synced {
+            self.publish_target();
+        }
+        let lag = if acted.is_empty() {
+            0.0
+        } else {
+            acted
+                .iter()
+                .map(|&v| self.main_version.saturating_sub(v) as f64)
+                .sum::<f64>()
+                / acted.len() as f64
+        };
+        if stats.updates.is_multiple_of(o.log_every) {
+            let elapsed = window.0.elapsed();
+            let done = stats.updates - window.1;
+            let rate = done as f64 / elapsed.as_secs_f64().max(1e-9);
+            let wait_fraction = window.2.as_secs_f64() / elapsed.as_secs_f64().max(1e-9);
+            let total_wait = window.2.as_secs_f64();
+            *window = (Instant::now(), stats.updates, Duration::ZERO);
+            self.board.update_metrics(|m| {
+                m.updates = stats.updates;
+                m.last_loss = stats.loss;
+                m.mean_q = stats.mean_q;
+                m.updates_per_second = rate;
+                m.data_wait_fraction = wait_fraction;
+                m.data_wait_seconds += total_wait;
+                m.policy_lag_mean = lag;
+            });
+            let metrics = self.board.metrics();
+            let replay = self.source.stats();
+            tracing::info!(
+                updates = stats.updates,
+                loss = stats.loss,
+                mean_q = stats.mean_q,
+                updates_per_second = rate,
+                data_wait_fraction = wait_fraction,
+                policy_lag = lag,
+                main_version = metrics.main_version,
+                replay_size = replay.as_ref().map_or(0, |r| r.size),
+                "learner progress"
+            );
+            if let Some(lines) = lines {
+                lines.write(&update_record(&metrics, replay.as_ref()))?;
+            }
+        } else {
+            self.board.update_metrics(|m| {
+                m.updates = stats.updates;
+                m.last_loss = stats.loss;
+                m.mean_q = stats.mean_q;
+                m.policy_lag_mean = lag;
+            });
+        }
+        Ok(())
+    }
+}

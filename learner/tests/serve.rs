@@ -1,0 +1,258 @@
+//! `learner serve` in process on 127.0.0.1: auth, weights subscription, Plan, checkpoint on
+//! shutdown and a bit-identical resume.
+
+use std::time::Duration;
+
+use pedreg_learner::{LearnerConfig, ServeOptions, serve};
+use pedreg_proto::WeightsAssembler;
+use pedreg_proto::auth::with_token;
+use pedreg_proto::v1::learner_client::LearnerClient;
+use pedreg_proto::v1::replay_client::ReplayClient;
+use pedreg_proto::v1::*;
+use tokio_stream::StreamExt;
+use tonic::Code;
+
+const ACTOR: &str = "actor-secret";
+const ROBOT: &str = "robot-secret";
+const SIZE: u32 = 36;
+
+fn config(dir: &std::path::Path, max_updates: u64) -> LearnerConfig {
+    let mut c = LearnerConfig::cpu();
+    c.network = pedreg_qnet::NetConfig::paper(SIZE);
+    c.replay.frame.size = SIZE;
+    c.replay.min_size_to_sample = 8;
+    c.replay.capacity = 1000;
+    c.train.min_replay = 8;
+    c.train.batch_size = 8;
+    c.train.max_updates = max_updates;
+    c.train.target_sync_every = 4;
+    c.train.device = pedreg_learner::DeviceChoice::Cpu;
+    c.server.publish_every = 2;
+    c.server.actor_token = ACTOR.into();
+    c.server.robot_token = ROBOT.into();
+    c.output.dir = dir.to_owned();
+    c.output.prometheus_listen = String::new();
+    c.output.log_every = 5;
+    c.replay_source.shm = false;
+    c
+}
+
+fn frame(v: u8) -> Frame {
+    Frame {
+        channels: 3,
+        height: SIZE,
+        width: SIZE,
+        data: vec![v; (3 * SIZE * SIZE) as usize],
+    }
+}
+
+fn episode(steps: u32) -> Vec<InsertRequest> {
+    (0..steps)
+        .map(|step| InsertRequest {
+            item: Some(insert_request::Item::Transition(Transition {
+                step,
+                observation: (step == 0).then(|| frame(0)),
+                next_observation: Some(frame((step * 7 % 250) as u8)),
+                action: step % 4,
+                reward: (step % 3) as f32,
+                done: step + 1 == steps,
+                ..Default::default()
+            })),
+        })
+        .collect()
+}
+
+async fn start(
+    config: LearnerConfig,
+    resume: bool,
+) -> (
+    String,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<pedreg_learner::ServeOutcome>,
+) {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = format!("http://{}", listener.local_addr().unwrap());
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let handle = tokio::spawn(async move {
+        serve(config, ServeOptions { resume }, listener, async {
+            let _ = rx.await;
+        })
+        .await
+        .unwrap()
+    });
+    (addr, tx, handle)
+}
+
+async fn fetch(
+    client: &mut LearnerClient<tonic::transport::Channel>,
+    token: &str,
+) -> (WeightsInfo, Vec<u8>) {
+    let request = with_token(
+        tonic::Request::new(GetWeightsRequest {
+            kind: 0,
+            min_version: 0,
+        }),
+        Some(token),
+    )
+    .unwrap();
+    let mut stream = client.get_weights(request).await.unwrap().into_inner();
+    let mut assembler = WeightsAssembler::default();
+    while let Some(chunk) = stream.next().await {
+        if let Some(done) = assembler.push(chunk.unwrap()).unwrap() {
+            return done;
+        }
+    }
+    panic!("no complete blob");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serve_authenticates_streams_increasing_versions_and_resumes_bit_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    let (addr, stop, handle) = start(config(dir.path(), 0), false).await;
+    let channel = loop {
+        match tonic::transport::Endpoint::new(addr.clone())
+            .unwrap()
+            .connect()
+            .await
+        {
+            Ok(c) => break c,
+            Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
+        }
+    };
+    let mut learner = LearnerClient::new(channel.clone());
+    let mut replay = ReplayClient::new(channel);
+
+    // Missing or wrong tokens: UNAUTHENTICATED; the robot token reads but cannot insert.
+    let status = learner.status(StatusRequest {}).await.unwrap_err();
+    assert_eq!(status.code(), Code::Unauthenticated);
+    let wrong = with_token(tonic::Request::new(StatusRequest {}), Some("nope")).unwrap();
+    assert_eq!(
+        learner.status(wrong).await.unwrap_err().code(),
+        Code::Unauthenticated
+    );
+    let robot = with_token(tonic::Request::new(StatusRequest {}), Some(ROBOT)).unwrap();
+    assert_eq!(
+        learner
+            .status(robot)
+            .await
+            .unwrap()
+            .into_inner()
+            .network
+            .unwrap()
+            .input_size,
+        SIZE
+    );
+    let robot_insert = with_token(
+        tonic::Request::new(tokio_stream::iter(episode(3))),
+        Some(ROBOT),
+    )
+    .unwrap();
+    let denied = replay.insert(robot_insert).await.unwrap_err();
+    assert_eq!(denied.code(), Code::PermissionDenied, "{denied:?}");
+    let no_token_insert = tonic::Request::new(tokio_stream::iter(episode(3)));
+    assert_eq!(
+        replay.insert(no_token_insert).await.unwrap_err().code(),
+        Code::Unauthenticated
+    );
+
+    // Subscribe (robot token) before data arrives: version 0 first, then strictly increasing.
+    let subscribe = with_token(
+        tonic::Request::new(SubscribeWeightsRequest {
+            kind: 0,
+            after_version: 0,
+        }),
+        Some(ROBOT),
+    )
+    .unwrap();
+    let mut chunks = learner
+        .subscribe_weights(subscribe)
+        .await
+        .unwrap()
+        .into_inner();
+    let inserted = with_token(
+        tonic::Request::new(tokio_stream::iter(episode(20))),
+        Some(ACTOR),
+    )
+    .unwrap();
+    let summary = replay.insert(inserted).await.unwrap().into_inner();
+    assert_eq!(summary.transitions_accepted, 20);
+    let mut assembler = WeightsAssembler::default();
+    let mut versions = Vec::new();
+    while versions.len() < 4 {
+        let chunk = tokio::time::timeout(Duration::from_secs(30), chunks.next())
+            .await
+            .expect("a new version within 30 s")
+            .unwrap()
+            .unwrap();
+        if let Some((info, blob)) = assembler.push(chunk).unwrap() {
+            assert!(pedreg_qnet::QNet::from_safetensors(&blob, tch::Device::Cpu).is_ok());
+            versions.push(info.version);
+        }
+    }
+    assert_eq!(versions[0], 0);
+    assert!(versions.windows(2).all(|w| w[0] < w[1]), "{versions:?}");
+
+    // Plan agrees with qnet on the published weights.
+    let (info, blob) = fetch(&mut learner, ROBOT).await;
+    let image = frame(77);
+    let plan = with_token(
+        tonic::Request::new(PlanRequest {
+            image: Some(image.clone()),
+        }),
+        Some(ROBOT),
+    )
+    .unwrap();
+    let plan = learner.plan(plan).await.unwrap().into_inner();
+    if plan.weights_version == info.version {
+        let net = pedreg_qnet::QNet::from_safetensors(&blob, tch::Device::Cpu).unwrap();
+        assert_eq!(plan.q_values, net.q_values(&image.data, 1));
+    }
+    let bad = with_token(
+        tonic::Request::new(PlanRequest {
+            image: Some(frame(1)).map(|mut f| {
+                f.data.pop();
+                f
+            }),
+        }),
+        Some(ROBOT),
+    )
+    .unwrap();
+    assert_eq!(
+        learner.plan(bad).await.unwrap_err().code(),
+        Code::InvalidArgument
+    );
+
+    // Shutdown writes a checkpoint; the final weights are published first.
+    stop.send(()).unwrap();
+    let outcome = handle.await.unwrap();
+    let checkpoint = outcome.checkpoint.expect("a checkpoint on shutdown");
+    assert!(checkpoint.join("replay").is_dir());
+    let saved_main = std::fs::read(checkpoint.join("main.safetensors")).unwrap();
+
+    // --resume: same counters, bit-identical weights, replay data back (training goes on).
+    let mut resumed_config = config(dir.path(), 0);
+    resumed_config.train.min_replay = 10_000; // no updates after resuming: compare as saved
+    resumed_config.replay.capacity = 20_000;
+    let (addr, stop, handle) = start(resumed_config, true).await;
+    let channel = loop {
+        match tonic::transport::Endpoint::new(addr.clone())
+            .unwrap()
+            .connect()
+            .await
+        {
+            Ok(c) => break c,
+            Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
+        }
+    };
+    let mut learner = LearnerClient::new(channel);
+    let (info, blob) = fetch(&mut learner, ACTOR).await;
+    assert!(blob == saved_main, "resumed main weights are bit-identical");
+    assert_eq!(info.updates, outcome.updates);
+    let status = with_token(tonic::Request::new(StatusRequest {}), Some(ACTOR)).unwrap();
+    let status = learner.status(status).await.unwrap().into_inner();
+    assert_eq!(status.main_version, info.version);
+    assert_eq!(status.replay.unwrap().size, 20);
+    stop.send(()).unwrap();
+    let again = handle.await.unwrap();
+    assert_eq!(again.updates, outcome.updates);
+}

@@ -1,0 +1,121 @@
+//! The learner learns: a 4 × 4 grid world drawn as 36 px images (the robot a 9 px square on
+//! channel 2), reward 1 for reaching the goal corner, which ends the episode. With every
+//! (state, action) in the replay, the optimal greedy policy is known: every move must shorten
+//! the Manhattan distance to the goal. The test runs the real loop (prefetcher, double DQN,
+//! target syncs, publication) on the CPU.
+
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use pedreg_learner::{
+    Board, DoubleDqn, LoopOptions, MemorySource, MemoryTransition, TrainConfig, Trainer,
+};
+use pedreg_qnet::{NetConfig, QNet};
+use tch::Device;
+
+const SIDE: i32 = 4;
+const CELL: usize = 9;
+const GOAL: (i32, i32) = (3, 3);
+
+fn render((x, y): (i32, i32)) -> Vec<u8> {
+    let size = SIDE as usize * CELL;
+    let mut image = vec![0u8; 3 * size * size];
+    let row0 = (SIDE - 1 - y) as usize * CELL;
+    let col0 = x as usize * CELL;
+    for r in row0..row0 + CELL {
+        for c in col0..col0 + CELL {
+            image[2 * size * size + r * size + c] = 255;
+        }
+    }
+    image
+}
+
+fn step((x, y): (i32, i32), action: u32) -> (i32, i32) {
+    let (dx, dy) = [(0, 1), (0, -1), (-1, 0), (1, 0)][action as usize];
+    ((x + dx).clamp(0, SIDE - 1), (y + dy).clamp(0, SIDE - 1))
+}
+
+fn distance((x, y): (i32, i32)) -> i32 {
+    (GOAL.0 - x).abs() + (GOAL.1 - y).abs()
+}
+
+fn states() -> Vec<(i32, i32)> {
+    (0..SIDE)
+        .flat_map(|x| (0..SIDE).map(move |y| (x, y)))
+        .filter(|&s| s != GOAL)
+        .collect()
+}
+
+#[test]
+fn loss_falls_and_the_greedy_policy_reaches_the_optimum() {
+    tch::manual_seed(5);
+    let mut transitions = Vec::new();
+    for s in states() {
+        for action in 0..4 {
+            let next = step(s, action);
+            transitions.push(MemoryTransition {
+                observation: render(s),
+                action,
+                reward: if next == GOAL { 1.0 } else { 0.0 },
+                next_observation: render(next),
+                done: next == GOAL,
+            });
+        }
+    }
+    let source = Arc::new(MemorySource::new(transitions, 3, 36, 11));
+    let config = TrainConfig {
+        gamma: 0.8,
+        learning_rate: 1e-3,
+        target_sync_every: 50,
+        device: pedreg_learner::DeviceChoice::Cpu,
+        ..TrainConfig::default()
+    };
+    let net = QNet::new(NetConfig::paper(36), Device::Cpu).unwrap();
+    let dqn = DoubleDqn::new(net, &config).unwrap();
+    let board = Board::new(NetConfig::paper(36));
+    let options = LoopOptions {
+        batch_size: 32,
+        prefetch: 4,
+        min_replay: 32,
+        publish_every: 100,
+        log_every: 100,
+        max_updates: 1500,
+        priority_eps: 1e-6,
+        checkpoint_dir: None,
+        checkpoint_every: None,
+        checkpoints_kept: 1,
+        snapshot_source: false,
+        metrics_jsonl: None,
+        curve_png: None,
+        curve_every: std::time::Duration::from_secs(60),
+    };
+    let trainer = Trainer::new(dqn, source, board.clone(), options, 0, 0);
+    let outcome = trainer.run(&AtomicBool::new(false)).unwrap();
+    assert_eq!(outcome.dqn.updates(), 1500);
+    let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
+    let (early, late) = (mean(&outcome.losses[..100]), mean(&outcome.losses[1400..]));
+    assert!(late < early / 3.0, "loss fell from {early} to {late}");
+
+    let net = outcome.dqn.main();
+    let mut wrong = Vec::new();
+    for s in states() {
+        let q = net.q_values(&render(s), 1);
+        let action = pedreg_qnet::argmax(&q);
+        let best = q[action as usize];
+        if distance(step(s, action)) >= distance(s) {
+            wrong.push((s, action, q));
+        }
+        // The optimal value is γ^(d − 1) for a state d moves from the goal.
+        let optimal = 0.8f32.powi(distance(s) - 1);
+        assert!(
+            (best - optimal).abs() < 0.15,
+            "state {s:?}: max Q {best}, optimum {optimal}"
+        );
+    }
+    assert!(wrong.is_empty(), "non-optimal greedy moves: {wrong:?}");
+    // Weights were published at the end with the final update count as the version.
+    let published = board
+        .current(pedreg_proto::v1::WeightsKind::WeightsMain)
+        .unwrap();
+    assert_eq!(published.info.version, 1500);
+}

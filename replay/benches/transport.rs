@@ -1,0 +1,302 @@
+//! Replay and transport benchmarks, each against a plain memcpy of the same bytes measured in the
+//! same run. Frames are real simulator frames (`pedreg_sim::Env`, case 2, 200 px).
+//!
+//! `cargo bench -p pedreg-replay --bench transport` (environment: `BENCH_SHM_N`, `BENCH_GRPC_N`,
+//! `BENCH_SHM_PRODUCERS` to change the sizes).
+
+use std::io::Write;
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use pedreg_proto::auth::Tokens;
+use pedreg_proto::v1::{Frame, Transition};
+use pedreg_replay::{FrameShape, ReplayConfig, ReplayStore, ShmIngest};
+use pedreg_sim::{Action, Env, RobotMode, Scenario, SimConfig};
+
+const PRODUCER: &str = env!("CARGO_BIN_EXE_replay-test-producer");
+const SIZE: u32 = 200;
+const FB: usize = 3 * 200 * 200;
+
+fn env_usize(name: &str, default: usize) -> usize {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// Frames of real episodes: x_0 .. x_steps of case 2 with the robot moving around.
+fn sim_frames(seed: u64, steps: usize) -> Vec<Vec<u8>> {
+    let mut env = Env::new(SimConfig::default()).expect("sim config");
+    let scenario = Scenario::case2().robot(RobotMode::Controlled { x: 2.0, y: 2.0 });
+    let mut frames = vec![env.reset(seed, &scenario).expect("reset").to_vec()];
+    let actions = [Action::Up, Action::Right, Action::Down, Action::Left];
+    for t in 0..steps {
+        let step = env.step(actions[(t / 3) % 4]);
+        frames.push(step.observation.to_vec());
+    }
+    frames
+}
+
+fn frame(data: &[u8]) -> Frame {
+    Frame {
+        channels: 3,
+        height: SIZE,
+        width: SIZE,
+        data: data.to_vec(),
+    }
+}
+
+/// Copies `n` frames (cycling through the pool) into one buffer; transitions/s.
+fn memcpy_rate(frames: &[Vec<u8>], n: usize) -> f64 {
+    let mut dst = vec![0u8; FB];
+    let start = Instant::now();
+    for i in 0..n {
+        dst.copy_from_slice(&frames[i % frames.len()]);
+        std::hint::black_box(&mut dst);
+    }
+    n as f64 / start.elapsed().as_secs_f64()
+}
+
+fn config(capacity: usize) -> ReplayConfig {
+    ReplayConfig {
+        capacity,
+        min_size_to_sample: 1,
+        frame: FrameShape {
+            channels: 3,
+            size: SIZE,
+        },
+        max_actors: 16,
+        ..ReplayConfig::default()
+    }
+}
+
+fn report(name: &str, n: usize, secs: f64, memcpy: f64) {
+    let rate = n as f64 / secs;
+    println!(
+        "{name:<44} {rate:>10.0} transitions/s {:>8.0} MB/s   memcpy of the same bytes {memcpy:>10.0}/s ({:>6.0} MB/s)  = {:>5.1}% of memcpy",
+        rate * FB as f64 / 1e6,
+        memcpy * FB as f64 / 1e6,
+        100.0 * rate / memcpy
+    );
+}
+
+/// Waits until the store has `target` insertions; returns seconds from the first to the last.
+fn time_ingest(store: &ReplayStore, target: u64, limit: Duration) -> f64 {
+    let deadline = Instant::now() + limit;
+    while store.stats().inserted_total == 0 {
+        assert!(Instant::now() < deadline, "nothing arrived");
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    let start = Instant::now();
+    while store.stats().inserted_total < target {
+        assert!(
+            Instant::now() < deadline,
+            "only {} of {target} arrived",
+            store.stats().inserted_total
+        );
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    start.elapsed().as_secs_f64()
+}
+
+fn producer(
+    transport: &str,
+    target: &str,
+    actor: u32,
+    frames_file: &str,
+    n: usize,
+) -> std::process::Child {
+    let steps = 400usize;
+    let episodes = n.div_ceil(steps);
+    let target_flag = if transport == "shm" {
+        "--service"
+    } else {
+        "--endpoint"
+    };
+    Command::new(PRODUCER)
+        .args(["--transport", transport, target_flag, target])
+        .args(["--actor-id", &actor.to_string(), "--envs", "1"])
+        .args([
+            "--episodes",
+            &episodes.to_string(),
+            "--steps",
+            &steps.to_string(),
+        ])
+        .args(["--size", &SIZE.to_string(), "--frames", frames_file])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start the producer")
+}
+
+fn main() {
+    // Cargo passes `--bench`; no other arguments are taken.
+    let shm_n = env_usize("BENCH_SHM_N", 40_000);
+    let grpc_n = env_usize("BENCH_GRPC_N", 10_000);
+    let shm_producers = env_usize("BENCH_SHM_PRODUCERS", 2);
+
+    let t = Instant::now();
+    let mut frames = sim_frames(1, 400);
+    frames.extend(sim_frames(2, 400));
+    println!(
+        "frames: {} real simulator frames at {SIZE} px (case 2, two episodes) in {:.1} s",
+        frames.len(),
+        t.elapsed().as_secs_f64()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let frames_file = dir.path().join("frames.raw");
+    {
+        let mut f = std::fs::File::create(&frames_file).unwrap();
+        for fr in &frames {
+            f.write_all(fr).unwrap();
+        }
+    }
+    let frames_file = frames_file.to_str().unwrap().to_string();
+
+    // 1. Memory per stored transition on real frames.
+    let store = ReplayStore::new(config(100_000)).unwrap();
+    for (ep, chunk) in [&frames[..401], &frames[401..]].into_iter().enumerate() {
+        for (s, next) in chunk[1..].iter().enumerate() {
+            store
+                .insert(Transition {
+                    env_id: 0,
+                    episode: ep as u64,
+                    step: s as u32,
+                    observation: (s == 0).then(|| frame(&chunk[0])),
+                    next_observation: Some(frame(next)),
+                    done: s + 1 == chunk.len() - 1,
+                    ..Default::default()
+                })
+                .unwrap();
+        }
+    }
+    let st = store.stats();
+    println!(
+        "memory: {:.0} bytes per stored transition at {SIZE} px ({} transitions, {} frames; naive storage of two raw frames: {} bytes, {:.0}x more)",
+        st.mean_bytes_per_transition,
+        st.size,
+        store.frames_stored(),
+        2 * FB,
+        2.0 * FB as f64 / st.mean_bytes_per_transition
+    );
+    println!(
+        "memory: 100 000 transitions would take {:.2} GB (naive: {:.1} GB)",
+        st.mean_bytes_per_transition * 1e5 / 1e9,
+        2.0 * FB as f64 * 1e5 / 1e9
+    );
+
+    // 2. Insert into the store directly (validation + compression + linking), one thread.
+    let n = 20_000;
+    let memcpy = memcpy_rate(&frames, n);
+    let store = ReplayStore::new(config(100_000)).unwrap();
+    let items: Vec<Transition> = (0..n)
+        .map(|i| {
+            let s = (i % 400) as u32;
+            Transition {
+                episode: (i / 400) as u64,
+                step: s,
+                observation: (s == 0).then(|| frame(&frames[i % frames.len()])),
+                next_observation: Some(frame(&frames[(i + 1) % frames.len()])),
+                done: s == 399,
+                ..Default::default()
+            }
+        })
+        .take(2000)
+        .collect();
+    let start = Instant::now();
+    let mut done = 0;
+    while done < n {
+        for t in &items {
+            store.insert(t.clone()).unwrap();
+        }
+        done += items.len();
+    }
+    report(
+        "store.insert (in process, 1 thread)",
+        done,
+        start.elapsed().as_secs_f64(),
+        memcpy,
+    );
+
+    // 3. Over shared memory from producer processes.
+    let memcpy = memcpy_rate(&frames, shm_n);
+    let store = Arc::new(ReplayStore::new(config(100_000)).unwrap());
+    let service = format!("pedreg-bench/{}", std::process::id());
+    let ingest = ShmIngest::start(store.clone(), &service).unwrap();
+    let per = shm_n / shm_producers;
+    let children: Vec<_> = (0..shm_producers)
+        .map(|a| producer("shm", &service, a as u32, &frames_file, per))
+        .collect();
+    let expected = (per.div_ceil(400) * 400 * shm_producers) as u64;
+    let secs = time_ingest(&store, expected, Duration::from_secs(300));
+    for c in children {
+        let out = c.wait_with_output().unwrap();
+        assert!(out.status.success());
+    }
+    report(
+        &format!("iceoryx2, {shm_producers} producer processes -> store"),
+        expected as usize,
+        secs,
+        memcpy,
+    );
+    ingest.stop();
+    drop(store);
+
+    // 4. Over gRPC on loopback from one producer process.
+    let memcpy = memcpy_rate(&frames, grpc_n);
+    let store = Arc::new(ReplayStore::new(config(100_000)).unwrap());
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = rt.spawn(pedreg_replay::grpc::serve(
+        listener,
+        store.clone(),
+        Tokens::disabled(),
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    let child = producer("grpc", &addr, 0, &frames_file, grpc_n);
+    let expected = (grpc_n.div_ceil(400) * 400) as u64;
+    let secs = time_ingest(&store, expected, Duration::from_secs(300));
+    assert!(child.wait_with_output().unwrap().status.success());
+    report(
+        "gRPC loopback, 1 producer process -> store",
+        expected as usize,
+        secs,
+        memcpy,
+    );
+    let _ = stop_tx.send(());
+    let _ = rt.block_on(server);
+
+    // 5. Sampling batches of 32, decoded to u8 and to f32.
+    let memcpy = memcpy_rate(&frames, 20_000);
+    for as_f32 in [false, true] {
+        let start = Instant::now();
+        let mut batches = 0usize;
+        while start.elapsed() < Duration::from_secs(3) {
+            let b = store.sample(32).unwrap();
+            if as_f32 {
+                std::hint::black_box(b.observations_f32());
+                std::hint::black_box(b.next_observations_f32());
+            }
+            std::hint::black_box(&b);
+            batches += 1;
+        }
+        let secs = start.elapsed().as_secs_f64();
+        println!(
+            "sample batch 32 -> {:<4} {:>10.0} batches/s ({:.0} frames/s decoded; memcpy of the same 64 frames per batch: {:.0} batches/s)",
+            if as_f32 { "f32" } else { "u8" },
+            batches as f64 / secs,
+            64.0 * batches as f64 / secs,
+            memcpy / 64.0
+        );
+    }
+}

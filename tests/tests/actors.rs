@@ -1,0 +1,243 @@
+//! `learner serve` and `actor --count 2` on loopback, over shared memory and over gRPC: the
+//! learner sees transitions from both actors, makes updates, publishes rising weights versions,
+//! and the actors act with newer ones. Then the failure cases: an actor killed with SIGKILL is
+//! replaced, and a restarted learner gets its actors back.
+
+use pedreg_proto::v1::{LearnerStatus, StatusRequest};
+use pedreg_tests::{Process, binary, free_port, log_tail, wait_for};
+use std::path::Path;
+use std::time::Duration;
+
+const DEADLINE: Duration = Duration::from_secs(150);
+
+/// A learner small enough to train within seconds on two cores.
+fn start_learner(
+    name: &str,
+    port: u16,
+    run_dir: &Path,
+    shm_service: &str,
+    extra: &[&str],
+) -> Process {
+    let listen = format!("127.0.0.1:{port}");
+    let dir = run_dir.to_str().unwrap().to_string();
+    let shm = format!("replay_source.shm_service={shm_service}");
+    let mut args = vec![
+        "serve",
+        "--preset",
+        "cpu",
+        "--insecure-no-auth",
+        "--listen",
+        &listen,
+        "--run-dir",
+        &dir,
+        "--prometheus",
+        "",
+        "--set",
+        "network.input_size=36",
+        "--set",
+        "replay.frame.size=36",
+        "--set",
+        "replay.capacity=2000",
+        "--set",
+        "replay.min_size_to_sample=32",
+        "--set",
+        "train.min_replay=32",
+        "--set",
+        "server.publish_every=5",
+        "--set",
+        "train.target_sync_every=20",
+        "--set",
+        &shm,
+    ];
+    args.extend_from_slice(extra);
+    Process::start(
+        name,
+        &binary("pedreg-learner", "learner"),
+        &args,
+        &[("RUST_LOG", "info")],
+        run_dir,
+    )
+}
+
+fn start_actors(
+    name: &str,
+    port: u16,
+    transport: &str,
+    shm_service: &str,
+    log_dir: &Path,
+) -> Process {
+    let learner = format!("127.0.0.1:{port}");
+    let transport = format!("--transport={transport}");
+    let shm = format!("--shm-service={shm_service}");
+    let args = [
+        "--count",
+        "2",
+        "--learner",
+        &learner,
+        &transport,
+        &shm,
+        "--seconds",
+        "20",
+        "--hang-timeout-s",
+        "30",
+    ];
+    Process::start(
+        name,
+        &binary("pedreg-actor", "actor"),
+        &args,
+        &[("RUST_LOG", "info")],
+        log_dir,
+    )
+}
+
+fn status(port: u16) -> Option<LearnerStatus> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    runtime.block_on(async {
+        let channel = pedreg_proto::client::connect(&format!("127.0.0.1:{port}"))
+            .await
+            .ok()?;
+        let mut client = pedreg_proto::client::learner_client(channel);
+        client
+            .status(StatusRequest {})
+            .await
+            .ok()
+            .map(|r| r.into_inner())
+    })
+}
+
+/// Transitions from each actor id, per the learner's replay.
+fn per_actor(status: &LearnerStatus) -> Vec<(u32, u64, u64)> {
+    let mut actors: Vec<(u32, u64, u64)> = status
+        .replay
+        .as_ref()
+        .map(|r| {
+            r.actors
+                .iter()
+                .map(|a| (a.actor_id, a.transitions, a.last_weights_version))
+                .collect()
+        })
+        .unwrap_or_default();
+    actors.sort();
+    actors
+}
+
+fn both_actors_train(transport: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let shm = format!("pedreg-test-{}-{transport}", std::process::id());
+    let _learner = start_learner("learner", port, dir.path(), &shm, &[]);
+    let _actors = start_actors("actors", port, transport, &shm, dir.path());
+    let context = || {
+        format!(
+            "{}\n---\n{}",
+            log_tail(dir.path(), "learner", 15),
+            log_tail(dir.path(), "actors", 15)
+        )
+    };
+
+    let first = wait_for(DEADLINE, "transitions from both actors and updates", || {
+        let s = status(port)?;
+        let actors = per_actor(&s);
+        (actors.len() == 2 && actors.iter().all(|a| a.1 > 0) && s.updates > 0 && s.main_version > 0)
+            .then_some(s)
+    });
+    let later = wait_for(
+        DEADLINE,
+        "weights versions rising and actors on a newer version",
+        || {
+            let s = status(port)?;
+            let newer = per_actor(&s).iter().all(|a| a.2 > 0);
+            (s.main_version > first.main_version && newer).then_some(s)
+        },
+    );
+    assert!(later.updates > first.updates, "{}", context());
+    assert_eq!(
+        per_actor(&later).iter().map(|a| a.0).collect::<Vec<_>>(),
+        [0, 1]
+    );
+}
+
+#[test]
+fn actors_feed_the_learner_over_shared_memory() {
+    both_actors_train("shm");
+}
+
+#[test]
+fn actors_feed_the_learner_over_grpc() {
+    both_actors_train("grpc");
+}
+
+/// Pids of the supervisor's worker processes for actor `index`.
+fn worker_pids(supervisor: u32, index: u32) -> Vec<u32> {
+    let needle = format!("--index={index}");
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|pid| {
+            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+            let parent = stat
+                .rsplit(')')
+                .next()
+                .and_then(|r| r.split_whitespace().nth(1))
+                .and_then(|p| p.parse::<u32>().ok());
+            let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+            let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+            parent == Some(supervisor) && cmdline.contains(" worker ") && cmdline.contains(&needle)
+        })
+        .collect()
+}
+
+fn transitions_of(port: u16, actor: u32) -> Option<u64> {
+    per_actor(&status(port)?)
+        .into_iter()
+        .find(|a| a.0 == actor)
+        .map(|a| a.1)
+}
+
+#[test]
+fn a_killed_actor_is_replaced_and_a_restarted_learner_gets_its_actors_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let shm = format!("pedreg-test-{}-restart", std::process::id());
+    let mut learner = start_learner("learner", port, dir.path(), &shm, &[]);
+    let actors = start_actors("actors", port, "grpc", &shm, dir.path());
+    wait_for(DEADLINE, "both actors streaming", || {
+        let s = status(port)?;
+        (per_actor(&s).iter().filter(|a| a.1 > 0).count() == 2).then_some(())
+    });
+
+    // SIGKILL one actor process: the supervisor replaces it and its count keeps rising.
+    let victims = worker_pids(actors.id(), 0);
+    assert_eq!(victims.len(), 1, "one worker process for actor 0");
+    let before = transitions_of(port, 0).unwrap();
+    // SAFETY: kill(2) on a process this test found as a child of its own supervisor.
+    unsafe { libc::kill(victims[0] as libc::pid_t, libc::SIGKILL) };
+    let replacement = wait_for(Duration::from_secs(30), "a replacement actor 0", || {
+        let pids = worker_pids(actors.id(), 0);
+        (pids.len() == 1 && pids[0] != victims[0]).then(|| pids[0])
+    });
+    wait_for(DEADLINE, "the replacement streaming", || {
+        (transitions_of(port, 0)? > before).then_some(())
+    });
+    assert_ne!(replacement, victims[0]);
+
+    // Restart the learner on the same port: the actors reconnect and stream to the new one.
+    assert!(
+        learner.terminate(Duration::from_secs(30)).is_some(),
+        "learner stops on SIGTERM"
+    );
+    drop(learner);
+    learner = start_learner("learner-2", port, dir.path(), &shm, &["--resume"]);
+    wait_for(
+        DEADLINE,
+        "both actors back on the restarted learner",
+        || {
+            let s = status(port)?;
+            (per_actor(&s).iter().filter(|a| a.1 > 0).count() == 2).then_some(())
+        },
+    );
+    drop(learner);
+}
