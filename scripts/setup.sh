@@ -81,12 +81,12 @@ if [ "$with_python" = 1 ]; then
     echo "setup: creating Python environment $pyvenv"
     "$python" -m venv "$pyvenv"
   fi
-  if [ ! -f "$pyvenv/.pedreg-ready" ]; then
+  if [ ! -f "$pyvenv/.pedreg-ready-2" ]; then
     "$pyvenv/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip
     "$pyvenv/bin/python" -m pip install --quiet --disable-pip-version-check \
-      "torch==$TORCH_VERSION" numpy safetensors grpcio grpcio-tools protobuf
+      "torch==$TORCH_VERSION" numpy safetensors grpcio grpcio-tools protobuf kubernetes-validate
     "$pyvenv/bin/python" -c "import torch, grpc, grpc_tools, safetensors, numpy"
-    touch "$pyvenv/.pedreg-ready"
+    touch "$pyvenv/.pedreg-ready-2"
   fi
   ln -sfn "$pyvenv" "$repo/.venv-python"
   echo "setup: Python with torch $TORCH_VERSION at $pyvenv (.venv-python)"

@@ -1,4 +1,5 @@
-# The learner's TOML configuration (see `learner serve --help` and learner/presets/).
+# The learner's TOML configuration, overlaid on the preset named on its command line (see
+# `learner serve --help` for every key and its default). Tokens come from the Secret.
 apiVersion: v1
 kind: ConfigMap
 metadata:
@@ -6,6 +7,13 @@ metadata:
   namespace: pedreg
 data:
   learner.toml: |
-    preset = "cpu"
+    [server]
     listen = "0.0.0.0:50051"
-    checkpoint_dir = "/var/lib/pedreg/checkpoints"
+
+    [output]
+    dir = "/var/lib/pedreg/run"
+    prometheus_listen = "0.0.0.0:9464"
+
+    [replay_source]
+    # Actors run in other pods: transitions arrive over gRPC only.
+    shm = false

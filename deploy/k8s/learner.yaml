@@ -24,7 +24,7 @@ spec:
         - name: learner
           image: pedreg:latest
           command: ["/usr/local/bin/learner"]
-          args: ["serve", "--config", "/etc/pedreg/learner.toml", "--resume"]
+          args: ["serve", "--preset", "cpu", "--config", "/etc/pedreg/learner.toml", "--resume"]
           env:
             - name: PEDREG_ACTOR_TOKEN
               valueFrom:

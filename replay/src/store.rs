@@ -553,19 +553,11 @@ pub(crate) enum Wait<'a> {
 }
 
 pub(crate) fn compress(data: &[u8]) -> Arc<[u8]> {
-    Arc::from(lz4_flex::block::compress(data))
+    Arc::from(crate::codec::encode(data))
 }
 
 fn decompress_into(data: &[u8], out: &mut [u8]) -> Result<(), ReplayError> {
-    let n = lz4_flex::block::decompress_into(data, out)
-        .map_err(|e| ReplayError::Corrupt(format!("stored frame does not decompress: {e}")))?;
-    if n != out.len() {
-        return Err(ReplayError::Corrupt(format!(
-            "stored frame decompresses to {n} bytes, {} expected",
-            out.len()
-        )));
-    }
-    Ok(())
+    crate::codec::decode(data, out)
 }
 
 fn lock(m: &Mutex<Inner>) -> MutexGuard<'_, Inner> {

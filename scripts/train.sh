@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# The main job: train on this machine with the embedded defaults. Builds the release binaries,
+# then runs `learner serve` (CPU preset, replay embedded, loopback only, no tokens) with its
+# actors (`--spawn-actors`). Ctrl-C stops learner and actors together and leaves a checkpoint in
+# the run directory; running this again resumes from it.
+#
+#   scripts/train.sh                       2 actors, run directory runs/cpu
+#   PEDREG_ACTORS=4 scripts/train.sh       more actors
+#   scripts/train.sh --set train.gamma=1   any `learner serve` flag is passed through
+set -euo pipefail
+cd "$(dirname "$0")/.."
+actors=${PEDREG_ACTORS:-2}
+run_dir=${PEDREG_RUN_DIR:-runs/cpu}
+cargo build --release -p pedreg-learner -p pedreg-actor
+exec target/release/learner serve --preset "${PEDREG_PRESET:-cpu}" --insecure-no-auth \
+  --listen 127.0.0.1:50051 --run-dir "$run_dir" --spawn-actors "$actors" --resume "$@"
