@@ -72,6 +72,11 @@ struct Common {
     /// Episodes per environment before the actor exits (0: until stopped).
     #[arg(long, default_value_t = 0)]
     max_episodes: u64,
+    /// Actor id of this host's first process: its N processes are actors K .. K+N-1 (actor ids
+    /// and seeds). Give each actor host of a fleet its own range (host h: h*N); ε still uses the
+    /// process's place 0 .. N-1 on this host.
+    #[arg(long, default_value_t = 0, env = "PEDREG_FIRST_INDEX")]
+    first_index: u32,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -81,7 +86,15 @@ enum Exploration {
 }
 
 impl Common {
+    /// `index` is the actor id (`first_index` + the process's place on this host).
     fn worker_config(&self, index: u32, count: u32) -> anyhow::Result<WorkerConfig> {
+        if index < self.first_index || index - self.first_index >= count {
+            bail!(
+                "--index {index} is outside this host's actors {} .. {}",
+                self.first_index,
+                u64::from(self.first_index) + u64::from(count)
+            );
+        }
         if !(1..=64).contains(&self.envs_per_actor) {
             bail!(
                 "--envs-per-actor {} is out of range: use 1..=64",
@@ -103,6 +116,7 @@ impl Common {
         };
         Ok(WorkerConfig {
             index,
+            first_index: self.first_index,
             count,
             learner,
             token: self.token.clone(),
@@ -125,6 +139,7 @@ impl Common {
             format!("--run-seed={}", self.run_seed),
             format!("--seconds={}", self.seconds),
             format!("--max-episodes={}", self.max_episodes),
+            format!("--first-index={}", self.first_index),
             format!(
                 "--exploration={}",
                 match self.exploration {
@@ -212,17 +227,27 @@ fn main() -> anyhow::Result<()> {
             if !(cli.hang_timeout_s.is_finite() && cli.hang_timeout_s >= 1.0) {
                 bail!("--hang-timeout-s {} must be at least 1", cli.hang_timeout_s);
             }
+            if cli.common.first_index.checked_add(cli.count).is_none() {
+                bail!(
+                    "--first-index {} + --count {} overflows the actor ids",
+                    cli.common.first_index,
+                    cli.count
+                );
+            }
             // Validate once here, so a bad flag fails now rather than in N restarting children.
-            let first = cli.common.worker_config(0, cli.count)?;
-            tracing::info!(count = cli.count, learner = %first.learner, transport = ?first.transport, "starting actors");
+            let first = cli
+                .common
+                .worker_config(cli.common.first_index, cli.count)?;
+            tracing::info!(count = cli.count, first_index = first.index, learner = %first.learner, transport = ?first.transport, "starting actors");
             let exe = std::env::current_exe().context("cannot find the actor executable")?;
             let (common, count) = (cli.common.clone(), cli.count);
+            let first_index = cli.common.first_index;
             let config = SupervisorConfig {
                 count,
                 worker_command: Arc::new(move |index| {
                     let mut args = vec![
                         "worker".into(),
-                        format!("--index={index}"),
+                        format!("--index={}", first_index + index),
                         format!("--count={count}"),
                     ];
                     args.extend(common.to_args());

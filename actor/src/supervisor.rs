@@ -14,8 +14,60 @@ use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::{Child, Command};
 use tokio_util::sync::CancellationToken;
 
-/// Prefix of a worker's heartbeat line; the rest is its transition count so far.
+/// Prefix of a worker's heartbeat line.
 pub const HEARTBEAT: &str = "pedreg-actor-heartbeat";
+
+/// What a worker reports in each heartbeat: its transitions so far and where its time went
+/// (cumulative nanoseconds). A line `<HEARTBEAT> waiting` says it is alive but retrying.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct Heartbeat {
+    pub transitions: u64,
+    pub step_ns: u64,
+    pub render_ns: u64,
+    pub infer_ns: u64,
+    pub send_ns: u64,
+}
+
+impl Heartbeat {
+    pub fn line(&self) -> String {
+        format!(
+            "{HEARTBEAT} {} {} {} {} {}",
+            self.transitions, self.step_ns, self.render_ns, self.infer_ns, self.send_ns
+        )
+    }
+
+    /// `None` for a `waiting` line or anything else.
+    pub fn parse(line: &str) -> Option<Self> {
+        let mut fields = line
+            .strip_prefix(HEARTBEAT)?
+            .split_whitespace()
+            .map(|f| f.parse::<u64>());
+        let mut next = || fields.next()?.ok();
+        Some(Self {
+            transitions: next()?,
+            step_ns: next()?,
+            render_ns: next()?,
+            infer_ns: next()?,
+            send_ns: next()?,
+        })
+    }
+}
+
+/// The first and the latest heartbeat of a slot's current process, with when they came.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct SlotProgress {
+    pub first: Option<(tokio::time::Instant, Heartbeat)>,
+    pub last: Option<(tokio::time::Instant, Heartbeat)>,
+}
+
+impl SlotProgress {
+    /// Transitions per second between the first and the latest heartbeat.
+    pub fn rate(&self) -> Option<f64> {
+        let ((t0, h0), (t1, h1)) = (self.first?, self.last?);
+        let seconds = (t1 - t0).as_secs_f64();
+        (seconds > 0.0).then(|| (h1.transitions - h0.transitions) as f64 / seconds)
+    }
+}
 
 /// The program and arguments that start worker `i`, given `i`.
 pub type WorkerCommand = Arc<dyn Fn(u32) -> (std::path::PathBuf, Vec<String>) + Send + Sync>;
@@ -38,6 +90,8 @@ pub struct SupervisorConfig {
 pub struct SupervisorStats {
     pub restarts: AtomicU64,
     pub transitions: AtomicU64,
+    /// One entry per slot, reset when its process is replaced.
+    pub slots: std::sync::Mutex<Vec<SlotProgress>>,
 }
 
 /// Runs until `shutdown` is cancelled, then stops every worker.
@@ -46,6 +100,7 @@ pub async fn supervise(
     shutdown: CancellationToken,
     stats: Arc<SupervisorStats>,
 ) {
+    *stats.slots.lock().expect("slots lock") = vec![SlotProgress::default(); config.count as usize];
     let mut slots = tokio::task::JoinSet::new();
     for index in 0..config.count {
         slots.spawn(run_slot(
@@ -127,6 +182,14 @@ async fn watch(
     shutdown: &CancellationToken,
     stats: &SupervisorStats,
 ) -> Ended {
+    if let Some(slot) = stats
+        .slots
+        .lock()
+        .expect("slots lock")
+        .get_mut(index as usize)
+    {
+        *slot = SlotProgress::default();
+    }
     let stdout = child.stdout.take().expect("stdout is piped");
     let mut lines = BufReader::new(stdout).lines();
     let mut last_count = 0u64;
@@ -142,9 +205,15 @@ async fn watch(
                         return Ended::Hung;
                     }
                     Ok(Ok(Some(line))) => {
-                        if let Some(count) = line.strip_prefix(HEARTBEAT).and_then(|r| r.trim().parse::<u64>().ok()) {
+                        if let Some(beat) = Heartbeat::parse(&line) {
+                            let count = beat.transitions;
                             stats.transitions.fetch_add(count.saturating_sub(last_count), Ordering::Relaxed);
                             last_count = count;
+                            let now = tokio::time::Instant::now();
+                            if let Some(slot) = stats.slots.lock().expect("slots lock").get_mut(index as usize) {
+                                slot.first.get_or_insert((now, beat));
+                                slot.last = Some((now, beat));
+                            }
                         }
                     }
                     // stdout closed: the process is exiting; wait for its status.
@@ -180,6 +249,21 @@ async fn stop(index: u32, mut child: Child, grace: Duration) {
 mod tests {
     use super::*;
 
+    #[test]
+    fn heartbeats_round_trip_and_waiting_lines_are_not_progress() {
+        let beat = Heartbeat {
+            transitions: 12,
+            step_ns: 3,
+            render_ns: 1,
+            infer_ns: 2,
+            send_ns: 9,
+        };
+        assert_eq!(Heartbeat::parse(&beat.line()), Some(beat));
+        assert_eq!(Heartbeat::parse(&format!("{HEARTBEAT} waiting")), None);
+        assert_eq!(Heartbeat::parse("some log line"), None);
+        assert_eq!(Heartbeat::parse(&format!("{HEARTBEAT} 1 2 3")), None);
+    }
+
     fn shell(script: &'static str) -> SupervisorConfig {
         SupervisorConfig {
             count: 2,
@@ -199,7 +283,7 @@ mod tests {
 
     #[tokio::test]
     async fn workers_that_exit_are_restarted() {
-        let config = shell("echo pedreg-actor-heartbeat 5; exit 3");
+        let config = shell("echo pedreg-actor-heartbeat 5 0 0 0 0; exit 3");
         let (shutdown, stats) = (
             CancellationToken::new(),
             Arc::new(SupervisorStats::default()),
@@ -235,7 +319,8 @@ mod tests {
     #[tokio::test]
     async fn shutdown_stops_healthy_workers_with_sigterm() {
         // Heartbeats keep it alive; SIGTERM ends it (sh's default action).
-        let config = shell("while true; do echo pedreg-actor-heartbeat 1; sleep 0.05; done");
+        let config =
+            shell("while true; do echo pedreg-actor-heartbeat 1 0 0 0 0; sleep 0.05; done");
         let (shutdown, stats) = (
             CancellationToken::new(),
             Arc::new(SupervisorStats::default()),

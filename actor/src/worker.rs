@@ -5,7 +5,7 @@
 //! subscription and hands each new network over through a slot the loop checks once per decision.
 
 use crate::schedule::{EpsilonSchedule, episode_seed};
-use crate::supervisor::HEARTBEAT;
+use crate::supervisor::{HEARTBEAT, Heartbeat};
 use anyhow::{Context, bail};
 use pedreg_proto::v1::{
     EpisodeReport, Frame, InsertRequest, Transition, WeightsKind, insert_request::Item,
@@ -31,7 +31,10 @@ pub enum Transport {
 /// Everything one worker needs; built and validated by the binary.
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
+    /// The actor id: `first_index` + this process's place on its host.
     pub index: u32,
+    /// The host's first actor id (`actor --first-index`); ε uses `index - first_index` of `count`.
+    pub first_index: u32,
     pub count: u32,
     pub learner: String,
     pub token: Option<String>,
@@ -48,10 +51,28 @@ pub struct WorkerConfig {
 /// Where the time of a worker goes, summed since start.
 #[derive(Debug, Default, Clone, Copy)]
 pub struct StageTimes {
-    pub simulate: Duration,
+    /// `Env::step`: the physics and the rendering of the next observation.
+    pub step: Duration,
+    /// The rendering part of `step`, estimated by timing a re-render every
+    /// [`RENDER_SAMPLE_EVERY`] steps (the simulator is pure and keeps no timers).
+    pub render: Duration,
     pub infer: Duration,
     pub send: Duration,
     pub steps: u64,
+}
+
+/// One step in this many has its rendering timed; the cost of the extra render is 1/16 of
+/// rendering, itself a small share of a step.
+pub const RENDER_SAMPLE_EVERY: u64 = 16;
+
+impl StageTimes {
+    /// Shares of (simulation, rendering, inference, sending) in the time of these four.
+    pub fn shares(&self) -> [f64; 4] {
+        let simulate = self.step.saturating_sub(self.render);
+        let parts = [simulate, self.render, self.infer, self.send].map(|d| d.as_secs_f64());
+        let total = parts.iter().sum::<f64>().max(1e-12);
+        parts.map(|p| p / total)
+    }
 }
 
 /// The newest network from the subscription, waiting to be picked up by the loop.
@@ -102,13 +123,16 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageT
     let mut last_beat = Instant::now() - Duration::from_secs(1);
     let frame_bytes = (3 * resolution * resolution) as usize;
     let mut batch = vec![0u8; frame_bytes * envs.len()];
+    let mut render_scratch = vec![0u8; frame_bytes];
 
     'episodes: for episode in 0.. {
         if config.max_episodes > 0 && episode >= config.max_episodes {
             break;
         }
-        let epoch = episode * u64::from(config.count) + u64::from(config.index);
-        let epsilon = config.schedule.epsilon(config.index, config.count, epoch) as f32;
+        // ε by the process's place on this host (0 .. count), ids and seeds by the actor id.
+        let local = config.index - config.first_index;
+        let epoch = episode * u64::from(config.count) + u64::from(local);
+        let epsilon = config.schedule.epsilon(local, config.count, epoch) as f32;
         let mut starts = Vec::with_capacity(envs.len());
         for (env_id, env) in envs.iter_mut().enumerate() {
             let env_seed = episode_seed(seed, env_id as u32, episode);
@@ -154,9 +178,16 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageT
                 });
                 let started = Instant::now();
                 let outcome = env.step(action);
-                times.simulate += started.elapsed();
+                times.step += started.elapsed();
                 batch[env_id * frame_bytes..(env_id + 1) * frame_bytes]
                     .copy_from_slice(outcome.observation);
+                let (reward, outcome_done, info) = (outcome.reward, outcome.done, outcome.info);
+                if times.steps % RENDER_SAMPLE_EVERY == 0 {
+                    let started = Instant::now();
+                    pedreg_sim::render_into(&env.frame(), resolution, &mut render_scratch)
+                        .context("re-render for timing")?;
+                    times.render += started.elapsed() * RENDER_SAMPLE_EVERY as u32;
+                }
                 acted[env_id] = acted[env_id].max(version);
                 let transition = Transition {
                     actor_id: config.index,
@@ -165,13 +196,15 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageT
                     step,
                     observation,
                     action: action.index(),
-                    reward: outcome.reward,
-                    next_observation: Some(frame(outcome.observation, resolution)),
-                    done: outcome.done || step + 1 == config.seconds,
+                    reward,
+                    next_observation: Some(frame(
+                        &batch[env_id * frame_bytes..(env_id + 1) * frame_bytes],
+                        resolution,
+                    )),
+                    done: outcome_done || step + 1 == config.seconds,
                     weights_version: version,
                     epsilon,
                 };
-                let info = outcome.info;
                 let done = transition.done;
                 let started = Instant::now();
                 let delivered = runtime.block_on(sink.send(InsertRequest {
@@ -222,13 +255,13 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageT
                 }
             }
             if last_beat.elapsed() >= Duration::from_millis(200) {
-                heartbeat(sent);
+                heartbeat(sent, &times);
                 last_beat = Instant::now();
             }
         }
         log_times(config.index, &times);
     }
-    heartbeat(sent);
+    heartbeat(sent, &times);
     runtime.block_on(sink.finish());
     Ok(times)
 }
@@ -252,21 +285,30 @@ fn frame(data: &[u8], resolution: u32) -> Frame {
     }
 }
 
-fn heartbeat(sent: u64) {
+fn heartbeat(sent: u64, t: &StageTimes) {
+    let ns = |d: Duration| d.as_nanos() as u64;
+    let beat = Heartbeat {
+        transitions: sent,
+        step_ns: ns(t.step),
+        render_ns: ns(t.render),
+        infer_ns: ns(t.infer),
+        send_ns: ns(t.send),
+    };
     let mut out = std::io::stdout().lock();
     // A closed stdout means the supervisor is gone; the worker carries on regardless.
-    let _ = writeln!(out, "{HEARTBEAT} {sent}");
+    let _ = writeln!(out, "{}", beat.line());
     let _ = out.flush();
 }
 
 fn log_times(index: u32, t: &StageTimes) {
-    let total = (t.simulate + t.infer + t.send).as_secs_f64().max(1e-9);
+    let [simulate, render, infer, send] = t.shares();
     tracing::info!(
         actor = index,
         steps = t.steps,
-        simulate_share = t.simulate.as_secs_f64() / total,
-        infer_share = t.infer.as_secs_f64() / total,
-        send_share = t.send.as_secs_f64() / total,
+        simulate_share = simulate,
+        render_share = render,
+        infer_share = infer,
+        send_share = send,
         "actor time split"
     );
 }
