@@ -24,6 +24,10 @@ struct Cli {
     /// Seconds without a heartbeat after which an actor counts as hung and is replaced.
     #[arg(long, default_value_t = 60.0, env = "PEDREG_HANG_TIMEOUT_S")]
     hang_timeout_s: f64,
+    /// Stop after this many seconds and print a JSON summary of throughput and time split on
+    /// stdout (0: run until Ctrl-C or SIGTERM). Used by scripts/bench-actors.sh.
+    #[arg(long, default_value_t = 0.0)]
+    duration_s: f64,
     #[command(flatten)]
     common: Common,
 }
@@ -227,6 +231,12 @@ fn main() -> anyhow::Result<()> {
             if !(cli.hang_timeout_s.is_finite() && cli.hang_timeout_s >= 1.0) {
                 bail!("--hang-timeout-s {} must be at least 1", cli.hang_timeout_s);
             }
+            if !(cli.duration_s.is_finite() && cli.duration_s >= 0.0) {
+                bail!(
+                    "--duration-s {} must be a number of seconds >= 0",
+                    cli.duration_s
+                );
+            }
             if cli.common.first_index.checked_add(cli.count).is_none() {
                 bail!(
                     "--first-index {} + --count {} overflows the actor ids",
@@ -260,10 +270,19 @@ fn main() -> anyhow::Result<()> {
                 healthy_after: Duration::from_secs(30),
             };
             let runtime = tokio::runtime::Runtime::new()?;
+            let duration = (cli.duration_s > 0.0).then(|| Duration::from_secs_f64(cli.duration_s));
+            let stats = Arc::new(SupervisorStats::default());
+            let supervised = stats.clone();
             runtime.block_on(async move {
                 let shutdown = tokio_util::sync::CancellationToken::new();
-                let stats = Arc::new(SupervisorStats::default());
                 let signals = shutdown.clone();
+                if let Some(duration) = duration {
+                    let timer = shutdown.clone();
+                    tokio::spawn(async move {
+                        tokio::time::sleep(duration).await;
+                        timer.cancel();
+                    });
+                }
                 tokio::spawn(async move {
                     let mut term =
                         tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
@@ -275,9 +294,37 @@ fn main() -> anyhow::Result<()> {
                     tracing::info!("stopping actors");
                     signals.cancel();
                 });
-                supervise(config, shutdown, stats).await;
+                supervise(config, shutdown, supervised).await;
             });
+            if duration.is_some() {
+                println!("{}", summary(&stats, count));
+            }
             Ok(())
         }
     }
+}
+
+/// Throughput and time split of a timed run, as one JSON line.
+fn summary(stats: &SupervisorStats, count: u32) -> String {
+    let slots = stats.slots.lock().expect("slots lock");
+    let rates: Vec<f64> = slots.iter().map(|s| s.rate().unwrap_or(0.0)).collect();
+    let mut ns = [0u64; 4];
+    for beat in slots.iter().filter_map(|s| s.last.map(|(_, b)| b)) {
+        ns[0] += beat.step_ns.saturating_sub(beat.render_ns);
+        ns[1] += beat.render_ns;
+        ns[2] += beat.infer_ns;
+        ns[3] += beat.send_ns;
+    }
+    let total = ns.iter().sum::<u64>().max(1) as f64;
+    serde_json::json!({
+        "actors": count,
+        "steps_per_s_total": rates.iter().sum::<f64>(),
+        "steps_per_s_per_actor": rates,
+        "share_simulate": ns[0] as f64 / total,
+        "share_render": ns[1] as f64 / total,
+        "share_infer": ns[2] as f64 / total,
+        "share_send": ns[3] as f64 / total,
+        "restarts": stats.restarts.load(std::sync::atomic::Ordering::Relaxed),
+    })
+    .to_string()
 }

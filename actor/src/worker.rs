@@ -85,6 +85,8 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageT
         .enable_all()
         .build()
         .context("cannot start the actor's I/O runtime")?;
+    // Many actor processes share the cores: one intra-op thread each avoids oversubscription.
+    tch::set_num_threads(1);
     let seed = crate::schedule::actor_seed(config.run_seed, config.index);
     tracing::info!(
         actor = config.index,
