@@ -185,6 +185,73 @@ fn main() {
         2.0 * FB as f64 * 1e5 / 1e9
     );
 
+    let nonzero = frames
+        .iter()
+        .map(|f| f.iter().filter(|&&b| b != 0).count())
+        .sum::<usize>() as f64
+        / (frames.len() * FB) as f64;
+    let blocks_nonzero = frames
+        .iter()
+        .map(|f| {
+            f.chunks_exact(pedreg_replay::codec::BLOCK)
+                .filter(|b| b.iter().any(|&x| x != 0))
+                .count()
+        })
+        .sum::<usize>() as f64
+        / (frames.len() * FB / pedreg_replay::codec::BLOCK) as f64;
+    let mut values = [0usize; 256];
+    for b in frames[400].iter() {
+        values[*b as usize] += 1;
+    }
+    let distinct = values.iter().filter(|&&c| c > 0).count();
+    println!(
+        "frames: {:.1}% of bytes non-zero, {:.1}% of {}-byte blocks non-zero, {distinct} distinct byte values",
+        100.0 * nonzero,
+        100.0 * blocks_nonzero,
+        pedreg_replay::codec::BLOCK
+    );
+
+    // Codec alone, per frame.
+    let reps = 3;
+    let start = Instant::now();
+    let encoded: Vec<Vec<u8>> = (0..reps)
+        .flat_map(|_| frames.iter().map(|f| pedreg_replay::codec::encode(f)))
+        .collect();
+    let enc_us = start.elapsed().as_secs_f64() * 1e6 / encoded.len() as f64;
+    let mut out = vec![0u8; FB];
+    let start = Instant::now();
+    for e in &encoded {
+        pedreg_replay::codec::decode(e, &mut out).unwrap();
+        std::hint::black_box(&mut out);
+    }
+    let dec_us = start.elapsed().as_secs_f64() * 1e6 / encoded.len() as f64;
+    let start = Instant::now();
+    let lz: Vec<Vec<u8>> = frames
+        .iter()
+        .map(|f| lz4_flex::block::compress(f))
+        .collect();
+    let lz_us = start.elapsed().as_secs_f64() * 1e6 / frames.len() as f64;
+    let binary = encoded.iter().filter(|e| e[0] == 1).count();
+    println!(
+        "codec: {binary} of {} frames use the binary encoding",
+        encoded.len()
+    );
+    let start = Instant::now();
+    for f in &frames {
+        std::hint::black_box(f.iter().copied().find(|&b| b != 0));
+    }
+    println!(
+        "codec: first non-zero scan {:.1} us",
+        start.elapsed().as_secs_f64() * 1e6 / frames.len() as f64
+    );
+    let mean = |v: &[Vec<u8>]| v.iter().map(Vec::len).sum::<usize>() as f64 / v.len() as f64;
+    let memcpy_us = 1e6 / memcpy_rate(&frames, 20_000);
+    println!(
+        "codec: zero-block filter + lz4 encode {enc_us:.1} us, decode {dec_us:.1} us, {:.0} bytes/frame; plain lz4 encode {lz_us:.1} us, {:.0} bytes/frame; memcpy {memcpy_us:.1} us",
+        mean(&encoded),
+        mean(&lz)
+    );
+
     // 2. Insert into the store directly (validation + compression + linking), one thread.
     let n = 20_000;
     let memcpy = memcpy_rate(&frames, n);

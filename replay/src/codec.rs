@@ -1,18 +1,21 @@
-//! Frame compression: a zero-block filter, then lz4.
+//! Frame compression, lossless for any bytes, fast for rendered frames.
 //!
-//! Rendered frames are mostly zero (empty floor between pedestrians' discs). Scanning for
-//! all-zero blocks runs at memory speed, so the encoder first keeps only the non-zero
-//! [`BLOCK`]-byte blocks (with a bitmap saying which) and lz4-compresses just that; the decoder
-//! zero-fills and copies the blocks back. On simulator frames this is several times faster
-//! than lz4 over the whole frame and about as small.
+//! The simulator renders binary images (every byte 0 or 255, mostly 0). Two encodings, both
+//! finished by lz4 (block format):
 //!
-//! Layout: `raw_len: u32 LE`, `packed_len: u32 LE`, then lz4 (block format) of
-//! `bitmap (ceil(blocks / 8) bytes) ++ non-zero blocks ++ tail (raw_len % BLOCK bytes)`.
+//! - **binary** (tag 1): when every byte is 0 or one value `v`, the frame is packed to one bit
+//!   per byte (8 bytes per 64-bit word, with a multiply-gather), and the 15 KB bit plane of a
+//!   200 px frame is lz4-compressed. Decoding expands bits through a lookup table. Both run at
+//!   a few times memcpy time.
+//! - **blocks** (tag 0), for anything else: all-zero [`BLOCK`]-byte blocks are dropped (with a
+//!   bitmap saying which), the rest is lz4-compressed.
+//!
+//! Layout: `tag: u8`, `value: u8` (binary) or 0, `raw_len: u32 LE`, `packed_len: u32 LE`, lz4.
 
 use crate::ReplayError;
 
 /// Bytes per block of the zero filter.
-pub(crate) const BLOCK: usize = 32;
+pub const BLOCK: usize = 32;
 
 fn is_zero(block: &[u8]) -> bool {
     let mut acc = 0u64;
@@ -22,8 +25,96 @@ fn is_zero(block: &[u8]) -> bool {
     acc == 0
 }
 
-/// Compresses one frame.
-pub(crate) fn encode(raw: &[u8]) -> Vec<u8> {
+const HEADER: usize = 10;
+const TAG_BLOCKS: u8 = 0;
+const TAG_BINARY: u8 = 1;
+
+/// Byte j of `EXPAND[m]` is 0xFF when bit j of `m` is set.
+const EXPAND: [u64; 256] = {
+    let mut t = [0u64; 256];
+    let mut m = 0;
+    while m < 256 {
+        let mut j = 0;
+        while j < 8 {
+            if m & (1 << j) != 0 {
+                t[m] |= 0xFF << (8 * j);
+            }
+            j += 1;
+        }
+        m += 1;
+    }
+    t
+};
+
+const LOW7: u64 = 0x7f7f_7f7f_7f7f_7f7f;
+const ONES: u64 = 0x0101_0101_0101_0101;
+
+/// One bit per byte of `w` (bit j set when byte j is non-zero), and the mask of non-zero bytes.
+fn gather(w: u64) -> (u8, u64) {
+    let high = (((w & LOW7).wrapping_add(LOW7)) | w) & !LOW7;
+    let flags = high >> 7;
+    (
+        (flags.wrapping_mul(0x0102_0408_1020_4080) >> 56) as u8,
+        flags.wrapping_mul(0xFF),
+    )
+}
+
+/// The bit plane of `raw`, if every byte is 0 or `v`.
+fn pack_binary(raw: &[u8], v: u8) -> Option<Vec<u8>> {
+    let mut bits = Vec::with_capacity(raw.len().div_ceil(8));
+    let mut bad = false;
+    let chunks = raw.chunks_exact(16);
+    let tail = chunks.remainder();
+    for c in chunks {
+        let (mask, wrong) = pack16(c.try_into().expect("16 bytes"), v);
+        bad |= wrong;
+        bits.extend_from_slice(&mask.to_le_bytes());
+    }
+    let vv = u64::from(v).wrapping_mul(ONES);
+    for w in tail.chunks(8) {
+        let mut last = [0u8; 8];
+        last[..w.len()].copy_from_slice(w);
+        let w = u64::from_le_bytes(last);
+        let (b, mask) = gather(w);
+        bad |= w ^ (vv & mask) != 0;
+        bits.push(b);
+    }
+    (!bad).then_some(bits)
+}
+
+/// Bit j set when byte j is non-zero; whether any byte is neither 0 nor `v`.
+#[cfg(target_arch = "x86_64")]
+fn pack16(chunk: &[u8; 16], v: u8) -> (u16, bool) {
+    use std::arch::x86_64::{
+        __m128i, _mm_cmpeq_epi8, _mm_loadu_si128, _mm_movemask_epi8, _mm_set1_epi8,
+        _mm_setzero_si128,
+    };
+    // SAFETY: SSE2 is part of the x86_64 baseline, and the load reads exactly the 16 bytes of
+    // `chunk` (unaligned load).
+    unsafe {
+        let x = _mm_loadu_si128(chunk.as_ptr().cast::<__m128i>());
+        let zero = _mm_movemask_epi8(_mm_cmpeq_epi8(x, _mm_setzero_si128())) as u16;
+        let is_v = _mm_movemask_epi8(_mm_cmpeq_epi8(x, _mm_set1_epi8(v as i8))) as u16;
+        (!zero, (zero | is_v) != u16::MAX)
+    }
+}
+
+/// Portable version of the SSE2 one.
+#[cfg(not(target_arch = "x86_64"))]
+fn pack16(chunk: &[u8; 16], v: u8) -> (u16, bool) {
+    let vv = u64::from(v).wrapping_mul(ONES);
+    let mut out = 0u16;
+    let mut bad = false;
+    for (k, w) in chunk.chunks_exact(8).enumerate() {
+        let w = u64::from_le_bytes(w.try_into().expect("8 bytes"));
+        let (b, mask) = gather(w);
+        bad |= w ^ (vv & mask) != 0;
+        out |= u16::from(b) << (8 * k);
+    }
+    (out, bad)
+}
+
+fn pack_blocks(raw: &[u8]) -> Vec<u8> {
     let blocks = raw.len() / BLOCK;
     let bitmap_len = blocks.div_ceil(8);
     let mut packed = Vec::with_capacity(bitmap_len + raw.len() / 4);
@@ -35,8 +126,20 @@ pub(crate) fn encode(raw: &[u8]) -> Vec<u8> {
         }
     }
     packed.extend_from_slice(&raw[blocks * BLOCK..]);
+    packed
+}
+
+/// Compresses one frame (any bytes).
+pub fn encode(raw: &[u8]) -> Vec<u8> {
+    let v = raw.iter().copied().find(|&b| b != 0).unwrap_or(0);
+    let (tag, value, packed) = match pack_binary(raw, v) {
+        Some(bits) => (TAG_BINARY, v, bits),
+        None => (TAG_BLOCKS, 0, pack_blocks(raw)),
+    };
     let body = lz4_flex::block::compress(&packed);
-    let mut out = Vec::with_capacity(8 + body.len());
+    let mut out = Vec::with_capacity(HEADER + body.len());
+    out.push(tag);
+    out.push(value);
     out.extend_from_slice(&(raw.len() as u32).to_le_bytes());
     out.extend_from_slice(&(packed.len() as u32).to_le_bytes());
     out.extend_from_slice(&body);
@@ -44,30 +147,59 @@ pub(crate) fn encode(raw: &[u8]) -> Vec<u8> {
 }
 
 /// Decompresses into `out`, which must have the frame's length.
-pub(crate) fn decode(data: &[u8], out: &mut [u8]) -> Result<(), ReplayError> {
+pub fn decode(data: &[u8], out: &mut [u8]) -> Result<(), ReplayError> {
     let corrupt = |why: String| ReplayError::Corrupt(format!("stored frame: {why}"));
-    if data.len() < 8 {
+    if data.len() < HEADER {
         return Err(corrupt("shorter than its header".into()));
     }
-    let raw_len = u32::from_le_bytes(data[0..4].try_into().expect("4 bytes")) as usize;
-    let packed_len = u32::from_le_bytes(data[4..8].try_into().expect("4 bytes")) as usize;
+    let (tag, value) = (data[0], data[1]);
+    let raw_len = u32::from_le_bytes(data[2..6].try_into().expect("4 bytes")) as usize;
+    let packed_len = u32::from_le_bytes(data[6..10].try_into().expect("4 bytes")) as usize;
     if raw_len != out.len() {
         return Err(corrupt(format!(
             "holds {raw_len} bytes, {} expected",
             out.len()
         )));
     }
-    let blocks = raw_len / BLOCK;
-    let bitmap_len = blocks.div_ceil(8);
-    let tail = raw_len - blocks * BLOCK;
-    if packed_len < bitmap_len + tail || packed_len > bitmap_len + raw_len {
-        return Err(corrupt(format!("packed length {packed_len} is impossible")));
+    let check_len = |expected_min: usize, expected_max: usize| {
+        if packed_len < expected_min || packed_len > expected_max {
+            Err(corrupt(format!("packed length {packed_len} is impossible")))
+        } else {
+            Ok(())
+        }
+    };
+    match tag {
+        TAG_BINARY => check_len(raw_len.div_ceil(8), raw_len.div_ceil(8))?,
+        TAG_BLOCKS => {
+            let blocks = raw_len / BLOCK;
+            let min = blocks.div_ceil(8) + (raw_len - blocks * BLOCK);
+            check_len(min, min + raw_len)?;
+        }
+        t => return Err(corrupt(format!("unknown encoding {t}"))),
     }
-    let packed = lz4_flex::block::decompress(&data[8..], packed_len)
+    let packed = lz4_flex::block::decompress(&data[HEADER..], packed_len)
         .map_err(|e| corrupt(format!("lz4: {e}")))?;
     if packed.len() != packed_len {
         return Err(corrupt("lz4 output has the wrong length".into()));
     }
+    if tag == TAG_BINARY {
+        let vv = u64::from(value).wrapping_mul(ONES);
+        let mut words = out.chunks_exact_mut(8);
+        for (w, &b) in (&mut words).zip(&packed) {
+            w.copy_from_slice(&(EXPAND[b as usize] & vv).to_le_bytes());
+        }
+        let tail = words.into_remainder();
+        if !tail.is_empty() {
+            let b = packed[packed.len() - 1];
+            let bytes = (EXPAND[b as usize] & vv).to_le_bytes();
+            let n = tail.len();
+            tail.copy_from_slice(&bytes[..n]);
+        }
+        return Ok(());
+    }
+    let blocks = raw_len / BLOCK;
+    let bitmap_len = blocks.div_ceil(8);
+    let tail = raw_len - blocks * BLOCK;
     let (bitmap, mut rest) = packed.split_at(bitmap_len);
     let set: usize = bitmap.iter().map(|b| b.count_ones() as usize).sum();
     if rest.len() != set * BLOCK + tail {
@@ -100,6 +232,29 @@ mod tests {
             decode(&enc, &mut out).unwrap();
             prop_assert_eq!(out, raw);
         }
+    }
+
+    proptest! {
+        #[test]
+        fn round_trips_binary_images(
+            raw in prop::collection::vec(prop_oneof![3 => Just(0u8), 1 => Just(255u8)], 0..3000),
+            v in 1u8..,
+        ) {
+            let raw: Vec<u8> = raw.into_iter().map(|b| if b == 0 { 0 } else { v }).collect();
+            let enc = encode(&raw);
+            prop_assert_eq!(enc[0], TAG_BINARY);
+            let mut out = vec![0xAA; raw.len()];
+            decode(&enc, &mut out).unwrap();
+            prop_assert_eq!(out, raw);
+        }
+    }
+
+    #[test]
+    fn gather_packs_one_bit_per_byte() {
+        let w = u64::from_le_bytes([0, 7, 0, 0, 255, 0, 0, 1]);
+        let (bits, mask) = gather(w);
+        assert_eq!(bits, 0b1001_0010);
+        assert_eq!(mask.to_le_bytes(), [0, 255, 0, 0, 255, 0, 0, 255]);
     }
 
     #[test]

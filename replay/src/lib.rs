@@ -38,7 +38,7 @@
 //! assert_eq!(batch.observations.len(), 32 * 192);
 //! ```
 
-mod codec;
+pub mod codec;
 mod config;
 mod error;
 pub mod grpc;

@@ -255,8 +255,10 @@ fn main() -> anyhow::Result<()> {
                         Err(e) => Err(e),
                     };
                     match result {
-                        Err(ReplayError::Remote { code, message })
-                            if code == tonic::Code::InvalidArgument =>
+                        Err(ReplayError::Remote {
+                            code: tonic::Code::InvalidArgument,
+                            message,
+                        }) =>
                         {
                             eprintln!("rejected as expected: {message}");
                         }
