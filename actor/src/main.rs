@@ -3,7 +3,7 @@
 use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
 use pedreg_actor::schedule::EpsilonSchedule;
-use pedreg_actor::supervisor::{SupervisorConfig, SupervisorStats, supervise};
+use pedreg_actor::supervisor::{SUPERVISOR_PID_ENV, SupervisorConfig, SupervisorStats, supervise};
 use pedreg_actor::worker::{self, Transport, WorkerConfig};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -81,6 +81,10 @@ struct Common {
     /// process's place 0 .. N-1 on this host.
     #[arg(long, default_value_t = 0, env = "PEDREG_FIRST_INDEX")]
     first_index: u32,
+    /// This host's place in a fleet of actor hosts: sets --first-index to H * --count (for
+    /// Kubernetes, the StatefulSet pod index).
+    #[arg(long, env = "PEDREG_HOST_INDEX", conflicts_with = "first_index")]
+    host_index: Option<u32>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -220,13 +224,23 @@ fn main() -> anyhow::Result<()> {
                 signal_hook::flag::register(signal, stop.clone())
                     .context("cannot install signal handlers")?;
             }
+            stop_with_supervisor(&stop);
             let times = worker::run(config, stop)?;
             tracing::info!(actor = index, steps = times.steps, "actor exiting");
             Ok(())
         }
         None => {
+            let mut cli = cli;
             if !(1..=256).contains(&cli.count) {
                 bail!("--count {} is out of range: use 1..=256", cli.count);
+            }
+            if let Some(host) = cli.common.host_index.take() {
+                cli.common.first_index = host.checked_mul(cli.count).with_context(|| {
+                    format!(
+                        "--host-index {host} * --count {} overflows the actor ids",
+                        cli.count
+                    )
+                })?;
             }
             if !(cli.hang_timeout_s.is_finite() && cli.hang_timeout_s >= 1.0) {
                 bail!("--hang-timeout-s {} must be at least 1", cli.hang_timeout_s);
@@ -327,4 +341,17 @@ fn summary(stats: &SupervisorStats, count: u32) -> String {
         "restarts": stats.restarts.load(std::sync::atomic::Ordering::Relaxed),
     })
     .to_string()
+}
+
+/// Makes the kernel send this worker SIGTERM when its supervisor dies, even by SIGKILL, so no
+/// worker outlives it; and stops at once if the supervisor is already gone.
+fn stop_with_supervisor(stop: &AtomicBool) {
+    // SAFETY: prctl(PR_SET_PDEATHSIG) only sets a flag of the calling process.
+    unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) };
+    let expected = std::env::var(SUPERVISOR_PID_ENV)
+        .ok()
+        .and_then(|p| p.parse::<u32>().ok());
+    if expected.is_some_and(|pid| pid != std::os::unix::process::parent_id()) {
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
 }

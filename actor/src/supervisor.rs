@@ -14,6 +14,10 @@ use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::{Child, Command};
 use tokio_util::sync::CancellationToken;
 
+/// Environment variable holding the supervisor's pid, so a worker can tell whether the process
+/// that started it is still its parent.
+pub const SUPERVISOR_PID_ENV: &str = "PEDREG_SUPERVISOR_PID";
+
 /// Prefix of a worker's heartbeat line.
 pub const HEARTBEAT: &str = "pedreg-actor-heartbeat";
 
@@ -132,6 +136,7 @@ async fn run_slot(
         let started = tokio::time::Instant::now();
         let child = Command::new(&program)
             .args(&args)
+            .env(SUPERVISOR_PID_ENV, std::process::id().to_string())
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())

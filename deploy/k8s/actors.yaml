@@ -1,7 +1,9 @@
-# The actor fleet: replicas is the number of actor hosts (pods); each runs `actor --count N`.
-# Across pods transitions travel over gRPC (shared memory only works within one host).
+# The actor fleet: one pod per actor host, each running `actor --count 2` (the replica count is
+# the number of hosts). A StatefulSet rather than a Deployment because every host needs its own
+# range of actor ids (and seeds): pod k runs actors 2k and 2k+1 via --host-index from the pod
+# index label. Across pods transitions travel over gRPC (shared memory only works within a host).
 apiVersion: apps/v1
-kind: Deployment
+kind: StatefulSet
 metadata:
   name: pedreg-actors
   namespace: pedreg
@@ -9,7 +11,9 @@ metadata:
     app.kubernetes.io/name: pedreg-actors
     app.kubernetes.io/part-of: pedreg
 spec:
+  serviceName: pedreg-actors
   replicas: 4
+  podManagementPolicy: Parallel
   selector:
     matchLabels:
       app.kubernetes.io/name: pedreg-actors
@@ -26,6 +30,10 @@ spec:
           command: ["/usr/local/bin/actor"]
           args: ["--count", "2", "--transport", "grpc", "--learner", "http://pedreg-learner:50051"]
           env:
+            - name: PEDREG_HOST_INDEX
+              valueFrom:
+                fieldRef:
+                  fieldPath: metadata.labels['apps.kubernetes.io/pod-index']
             - name: PEDREG_ACTOR_TOKEN
               valueFrom:
                 secretKeyRef: {name: pedreg-tokens, key: actor-token}
@@ -41,3 +49,21 @@ spec:
               memory: 1Gi
             limits:
               memory: 2Gi
+---
+# Headless: gives the actor pods their stable identities; nothing connects to actors.
+apiVersion: v1
+kind: Service
+metadata:
+  name: pedreg-actors
+  namespace: pedreg
+  labels:
+    app.kubernetes.io/name: pedreg-actors
+    app.kubernetes.io/part-of: pedreg
+spec:
+  clusterIP: None
+  selector:
+    app.kubernetes.io/name: pedreg-actors
+  ports:
+    - name: none
+      port: 9
+      protocol: TCP
