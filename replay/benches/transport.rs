@@ -247,7 +247,7 @@ fn main() {
     let mean = |v: &[Vec<u8>]| v.iter().map(Vec::len).sum::<usize>() as f64 / v.len() as f64;
     let memcpy_us = 1e6 / memcpy_rate(&frames, 20_000);
     println!(
-        "codec: zero-block filter + lz4 encode {enc_us:.1} us, decode {dec_us:.1} us, {:.0} bytes/frame; plain lz4 encode {lz_us:.1} us, {:.0} bytes/frame; memcpy {memcpy_us:.1} us",
+        "codec: pedreg codec (bit plane or zero blocks, then lz4) encode {enc_us:.1} us, decode {dec_us:.1} us, {:.0} bytes/frame; plain lz4 encode {lz_us:.1} us, {:.0} bytes/frame; memcpy {memcpy_us:.1} us",
         mean(&encoded),
         mean(&lz)
     );

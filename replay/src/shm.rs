@@ -19,6 +19,14 @@
 //! dead nodes' ports from the service and deletes their resources; no manual step is needed.
 //! If a service is left unopenable (e.g. created by an incompatible build), stop all pedreg
 //! processes and remove `/dev/shm/iox2_*` and `/tmp/iceoryx2` by hand.
+//!
+//! Known issue (open): in a topology with many short-lived publishers on one service (the replay
+//! crate's end-to-end test starts a dozen producer processes), SIGKILLing one of them sometimes
+//! leaves the ingest's subscriber unable to connect to publishers created afterwards: iceoryx2
+//! logs "Unable to establish connection to new sender" and those publishers' sends report a
+//! recipient although the ingest never receives them, so their items are lost. With actors
+//! (`tests/tests/actors.rs` kills one streaming over shm) the replacement's transitions arrive.
+//! Until this is understood, fleets that must not lose a transition after a crash use gRPC.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};

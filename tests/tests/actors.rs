@@ -199,11 +199,20 @@ fn transitions_of(port: u16, actor: u32) -> Option<u64> {
 
 #[test]
 fn a_killed_actor_is_replaced_and_a_restarted_learner_gets_its_actors_back() {
+    killed_and_restarted("grpc");
+}
+
+#[test]
+fn over_shared_memory_a_killed_actor_is_replaced_and_a_restarted_learner_gets_its_actors_back() {
+    killed_and_restarted("shm");
+}
+
+fn killed_and_restarted(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
-    let shm = format!("pedreg-test-{}-restart", std::process::id());
+    let shm = format!("pedreg-test-{}-restart-{transport}", std::process::id());
     let mut learner = start_learner("learner", port, dir.path(), &shm, &[]);
-    let actors = start_actors("actors", port, "grpc", &shm, dir.path());
+    let actors = start_actors("actors", port, transport, &shm, dir.path());
     wait_for(DEADLINE, "both actors streaming", || {
         let s = status(port)?;
         (per_actor(&s).iter().filter(|a| a.1 > 0).count() == 2).then_some(())
