@@ -13,17 +13,7 @@ use rand::{Rng, SeedableRng};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use std::collections::HashMap;
 
-/// Tensor names in the order of the network's layers.
-pub const TENSOR_NAMES: [&str; 8] = [
-    "conv1.weight",
-    "conv1.bias",
-    "conv2.weight",
-    "conv2.bias",
-    "fc1.weight",
-    "fc1.bias",
-    "fc2.weight",
-    "fc2.bias",
-];
+pub use pedreg_proto::{NETWORK_METADATA_KEY, TENSOR_NAMES};
 
 /// Plain f32 weights of one network, row-major in PyTorch's layout.
 #[derive(Clone, PartialEq)]
@@ -41,10 +31,6 @@ impl std::fmt::Debug for Weights {
             .finish()
     }
 }
-
-/// Metadata key holding the network config as a JSON object of `NetworkConfig` field names
-/// (the key `pedreg-qnet` writes, so blobs from the learner and from this crate are alike).
-pub const NETWORK_METADATA_KEY: &str = "pedreg_network";
 
 /// Reads the network config from safetensors metadata. `Ok(None)` when the metadata has no
 /// [`NETWORK_METADATA_KEY`]; an error names what is wrong with one that is there.

@@ -20,6 +20,22 @@ mod weights;
 
 pub use weights::{WEIGHTS_CHUNK_BYTES, WeightsAssembler, WeightsError, chunk_weights};
 
+/// Names of the Q-network's tensors in a weights blob, in layer order (PyTorch's `state_dict`
+/// names, so `safetensors.torch.load` gives a loadable state dict).
+pub const TENSOR_NAMES: [&str; 8] = [
+    "conv1.weight",
+    "conv1.bias",
+    "conv2.weight",
+    "conv2.bias",
+    "fc1.weight",
+    "fc1.bias",
+    "fc2.weight",
+    "fc2.bias",
+];
+
+/// Safetensors metadata key holding the network config as JSON.
+pub const NETWORK_METADATA_KEY: &str = "pedreg_network";
+
 /// The generated code of package `pedreg.v1`.
 pub mod v1 {
     tonic::include_proto!("pedreg.v1");

@@ -9,20 +9,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::{NetConfig, QNet, QNetError};
 
-/// Metadata key holding the network config as JSON (one key, so the header is deterministic).
-pub const NETWORK_METADATA_KEY: &str = "pedreg_network";
-
-/// The variables of the paper network in PyTorch's `state_dict` order.
-pub const TENSOR_NAMES: [&str; 8] = [
-    "conv1.weight",
-    "conv1.bias",
-    "conv2.weight",
-    "conv2.bias",
-    "fc1.weight",
-    "fc1.bias",
-    "fc2.weight",
-    "fc2.bias",
-];
+pub use pedreg_proto::{NETWORK_METADATA_KEY, TENSOR_NAMES};
 
 /// Serialises named f32 tensors (any device) to safetensors bytes with optional metadata.
 pub fn tensors_to_safetensors(
