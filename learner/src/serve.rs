@@ -353,13 +353,8 @@ fn spawn_actors(
 
 fn stop_child(child: &mut std::process::Child) {
     // SIGTERM first so the supervisor can stop its workers; then wait a little and kill.
-    #[cfg(unix)]
-    {
-        let _ = std::process::Command::new("kill")
-            .arg("-TERM")
-            .arg(child.id().to_string())
-            .status();
-    }
+    // SAFETY: kill(2) on our own child, not yet reaped (try_wait below reaps it).
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
     for _ in 0..50 {
         if let Ok(Some(_)) = child.try_wait() {
             return;
