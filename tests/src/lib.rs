@@ -99,6 +99,21 @@ impl Drop for Process {
     }
 }
 
+/// `--set` overrides that make `learner serve --preset cpu` train within seconds on two cores:
+/// tiny replay, training from 32 transitions, weights published every 5 updates.
+pub const TINY_LEARNER_SETTINGS: [&str; 10] = [
+    "--set",
+    "replay.capacity=2000",
+    "--set",
+    "replay.min_size_to_sample=32",
+    "--set",
+    "train.min_replay=32",
+    "--set",
+    "server.publish_every=5",
+    "--set",
+    "train.target_sync_every=20",
+];
+
 /// A free TCP port on 127.0.0.1 (bound, then released for the process under test).
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")

@@ -4,7 +4,7 @@
 //! replaced, and a restarted learner gets its actors back.
 
 use pedreg_proto::v1::{LearnerStatus, StatusRequest};
-use pedreg_tests::{Process, binary, free_port, log_tail, wait_for};
+use pedreg_tests::{Process, TINY_LEARNER_SETTINGS, binary, free_port, log_tail, wait_for};
 use std::path::Path;
 use std::time::Duration;
 
@@ -37,18 +37,9 @@ fn start_learner(
         "--set",
         "replay.frame.size=36",
         "--set",
-        "replay.capacity=2000",
-        "--set",
-        "replay.min_size_to_sample=32",
-        "--set",
-        "train.min_replay=32",
-        "--set",
-        "server.publish_every=5",
-        "--set",
-        "train.target_sync_every=20",
-        "--set",
         &shm,
     ];
+    args.extend_from_slice(&TINY_LEARNER_SETTINGS);
     args.extend_from_slice(extra);
     Process::start(
         name,

@@ -21,7 +21,7 @@
 use pedreg_proto::auth::with_token;
 use pedreg_proto::v1::replay_client::ReplayClient;
 use pedreg_proto::v1::{InsertRequest, LearnerStatus, StatusRequest};
-use pedreg_tests::{Process, binary, log_tail, strip_ansi, wait_for_with};
+use pedreg_tests::{Process, TINY_LEARNER_SETTINGS, binary, log_tail, strip_ansi, wait_for_with};
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::os::fd::AsRawFd;
@@ -312,7 +312,7 @@ fn start_learner(host: &Host, listen: &str, size: u32, dir: &Path) -> Process {
     let run_dir = dir.join("run");
     let size_net = format!("network.input_size={size}");
     let size_frame = format!("replay.frame.size={size}");
-    let args = [
+    let mut args = vec![
         "serve",
         "--preset",
         "cpu",
@@ -327,18 +327,9 @@ fn start_learner(host: &Host, listen: &str, size: u32, dir: &Path) -> Process {
         "--set",
         &size_frame,
         "--set",
-        "replay.capacity=2000",
-        "--set",
-        "replay.min_size_to_sample=32",
-        "--set",
-        "train.min_replay=32",
-        "--set",
-        "server.publish_every=5",
-        "--set",
-        "train.target_sync_every=20",
-        "--set",
         "replay_source.shm=false",
     ];
+    args.extend_from_slice(&TINY_LEARNER_SETTINGS);
     start_in(
         host,
         "learner",
