@@ -174,12 +174,17 @@ impl Default for OutputConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReplaySourceConfig {
-    /// Address of an external `replay serve` (e.g. "http://10.0.0.2:50052"); empty embeds
-    /// the replay store in the learner.
+    /// Address of an external `replay serve` (host:port or http://host:port, e.g.
+    /// "10.0.0.2:50052"); empty embeds the replay store in the learner. With one, the learner
+    /// samples over its `Sample` stream (and sends priorities back when that replay is
+    /// prioritized), `[replay]` is unused except `replay.frame`, which must still match the
+    /// network, checkpoints hold no replay (that replay snapshots itself), and the learner's own
+    /// Replay service forwards inserts and status to it, so actors keep one address.
     pub external: String,
     /// Token for the external replay (PEDREG_REPLAY_TOKEN); the actor token when empty.
     pub external_token: String,
-    /// Shared-memory (iceoryx2) ingest into the embedded replay.
+    /// Shared-memory (iceoryx2) ingest into the embedded replay (off with an external replay,
+    /// whose own ingest same-host actors use).
     pub shm: bool,
     /// iceoryx2 service name of that ingest; actors pass the same with `--shm-service`.
     pub shm_service: String,
@@ -408,6 +413,15 @@ impl LearnerConfig {
         if s.publish_every == 0 {
             return bad("server.publish_every", "0".into(), ">= 1");
         }
+        let r = &self.replay_source;
+        if !r.external.is_empty() {
+            crate::source::replay_uri(&r.external)?;
+        }
+        if !r.external_token.is_empty() && !r.external_token.bytes().all(|b| b.is_ascii_graphic()) {
+            return Err(LearnerError::Config(
+                "replay_source.external_token must be printable ASCII without spaces (it travels in a header)".into(),
+            ));
+        }
         let frame = self.replay.frame;
         if frame.channels != self.network.input_channels || frame.size != self.network.input_size {
             return Err(LearnerError::Config(format!(
@@ -524,6 +538,26 @@ mod tests {
                 .to_string()
                 .contains("loopback")
         );
+        for (external, message) in [
+            ("https://10.0.0.2:50052", "TLS"),
+            ("10.0.0.2", "host and a port"),
+            ("ftp://10.0.0.2:50052", "scheme"),
+            ("10.0.0.2:50052/x", "path"),
+        ] {
+            let mut c = dev();
+            c.replay_source.external = external.into();
+            let err = c.validate().unwrap_err().to_string();
+            assert!(err.contains(message), "{external}: {err}");
+        }
+        let mut c = dev();
+        c.replay_source.external = "10.0.0.2:50052".into();
+        c.validate().unwrap();
+        assert_eq!(
+            crate::source::replay_uri(&c.replay_source.external).unwrap(),
+            "http://10.0.0.2:50052"
+        );
+        c.replay_source.external_token = "a b".into();
+        assert!(c.validate().is_err());
         let mut no_tokens = LearnerConfig::cpu();
         no_tokens.server.insecure_no_auth = false;
         assert!(no_tokens.validate().is_err());

@@ -1,7 +1,8 @@
 //! The double-DQN learner (paper Algorithm 1) and `learner serve`.
 //!
-//! The update loop samples through [`BatchSource`] (the embedded replay store, a remote replay,
-//! or [`MemorySource`]) behind a [`Prefetcher`] thread, and updates a [`DoubleDqn`].
+//! The update loop samples through [`BatchSource`] (the embedded replay store, an external
+//! `replay serve` as [`RemoteReplay`], or [`MemorySource`]) behind a [`Prefetcher`] thread, and
+//! updates a [`DoubleDqn`].
 //!
 //! ```
 //! use std::sync::Arc;
@@ -42,5 +43,7 @@ pub use error::LearnerError;
 pub use metrics::{JsonLines, draw_training_curve, prometheus_text};
 pub use serve::{ServeOptions, ServeOutcome, checkpoint_dir, has_checkpoint, serve};
 pub use service::LearnerService;
-pub use source::{BatchSource, MemorySource, MemoryTransition, Prefetcher, TrainBatch};
+pub use source::{
+    BatchSource, MemorySource, MemoryTransition, Prefetcher, RemoteReplay, TrainBatch, replay_uri,
+};
 pub use trainer::{LoopOptions, LoopOutcome, Trainer};

@@ -70,9 +70,13 @@ struct ConfigArgs {
     /// output.prometheus_listen ("" turns it off)
     #[arg(long)]
     prometheus: Option<String>,
-    /// replay_source.external: sample from an external `replay serve` (not built yet)
-    #[arg(long)]
+    /// replay_source.external: sample from an external `replay serve` at ADDR (host:port);
+    /// this learner's Replay service then forwards inserts and status to it
+    #[arg(long, value_name = "ADDR", env = "PEDREG_REPLAY")]
     replay: Option<String>,
+    /// replay_source.external_token: that replay's actor (write) token; the actor token when unset
+    #[arg(long, env = "PEDREG_REPLAY_TOKEN", hide_env_values = true)]
+    replay_token: Option<String>,
     /// spawn_actors: start `actor --count N --learner <this server>`
     #[arg(long)]
     spawn_actors: Option<u32>,
@@ -164,6 +168,9 @@ fn resolve(args: &ConfigArgs) -> anyhow::Result<LearnerConfig> {
     }
     if let Some(v) = &args.robot_token {
         config.server.robot_token = v.clone();
+    }
+    if let Some(v) = &args.replay_token {
+        config.replay_source.external_token = v.clone();
     }
     config.validate()?;
     Ok(config)
@@ -261,6 +268,7 @@ fn main() -> anyhow::Result<()> {
             let mut config = resolve(&args)?;
             config.server.actor_token = String::new();
             config.server.robot_token = String::new();
+            config.replay_source.external_token = String::new();
             print!("{}", config.to_toml());
             Ok(())
         }

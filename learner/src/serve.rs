@@ -1,6 +1,11 @@
-//! `learner serve`: the embedded replay, the trainer thread, and one gRPC port with the
-//! Learner, Replay and health services; Prometheus text on its own port; checkpoints on an
-//! interval and on shutdown; `--resume` from the newest checkpoint.
+//! `learner serve`: the embedded replay (or a client of an external `replay serve`), the trainer
+//! thread, and one gRPC port with the Learner, Replay and health services; Prometheus text on its
+//! own port; checkpoints on an interval and on shutdown; `--resume` from the newest checkpoint.
+//!
+//! With `replay_source.external` set, the learner samples from that replay, and its own Replay
+//! service forwards every call there (inserts, sampling, priorities, status) with the learner's
+//! token for it, so actors keep pointing at the learner for weights and inserts alike; same-host
+//! actors on shared memory use that replay's shm service instead.
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -9,19 +14,32 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use pedreg_proto::auth::Tokens;
+use std::pin::Pin;
+
+use pedreg_proto::auth::{Access, Tokens, with_token};
+use pedreg_proto::v1::insert_request::Item;
+use pedreg_proto::v1::replay_client::ReplayClient;
+use pedreg_proto::v1::replay_server::{Replay, ReplayServer};
+use pedreg_proto::v1::{
+    InsertRequest, InsertSummary, ReplayStats, SampleBatch, SampleRequest, StatusRequest,
+    UpdatePrioritiesRequest, UpdatePrioritiesResponse,
+};
 use pedreg_qnet::QNet;
 use pedreg_replay::{OnMismatch, ReplayStore};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
+use tokio_stream::{Stream, StreamExt};
 use tokio_util::sync::CancellationToken;
+use tonic::transport::Channel;
+use tonic::{Request, Response, Status, Streaming};
 
 use crate::board::Board;
 use crate::embedded::EmbeddedReplay;
-use crate::service::LearnerService;
+use crate::service::{LearnerService, ReplayStatsFn};
+use crate::source::{describe_status, replay_client, replay_endpoint};
 use crate::{
-    BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, Trainer, latest_checkpoint,
-    load_checkpoint, prometheus_text,
+    BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, RemoteReplay, Trainer,
+    latest_checkpoint, load_checkpoint, prometheus_text,
 };
 
 /// Choices of one run that are not hyper-parameters.
@@ -52,12 +70,7 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<ServeOutcome, LearnerError> {
     config.validate()?;
-    if !config.replay_source.external.is_empty() {
-        return Err(LearnerError::Config(format!(
-            "replay_source.external = {:?}: sampling from an external replay is not built yet; leave it empty to embed the replay",
-            config.replay_source.external
-        )));
-    }
+    let external = !config.replay_source.external.is_empty();
     let device = config.train.device.device()?;
     if config.train.threads > 0 {
         tch::set_num_threads(config.train.threads as i32);
@@ -84,33 +97,58 @@ pub async fn serve(
     let net = QNet::new(config.network, device).map_err(pedreg_qnet::QNetError::from)?;
     let mut dqn = DoubleDqn::new(net, &config.train)?;
     let (mut main_version, mut episodes) = (0, 0);
-    let store = match &resume_from {
+    let mut replay_snapshot = None;
+    match &resume_from {
         Some(path) => {
             let state = load_checkpoint(path, &mut dqn)?;
             main_version = state.main_version;
             episodes = state.episodes;
             tracing::info!(path = %path.display(), updates = state.counters.updates, "resumed from checkpoint");
-            let replay_dir = path.join("replay");
-            if replay_dir.is_dir() {
-                ReplayStore::load_snapshot(&replay_dir, config.replay.clone(), OnMismatch::Adapt)
-                    .map_err(|e| LearnerError::Replay(e.to_string()))?
-            } else {
-                ReplayStore::new(config.replay.clone())
-                    .map_err(|e| LearnerError::Replay(e.to_string()))?
-            }
+            replay_snapshot = Some(path.join("replay")).filter(|dir| dir.is_dir());
         }
-        None => {
-            if options.resume {
-                tracing::info!(dir = %ckpt_dir.display(), "no checkpoint to resume from: fresh start");
-            }
-            ReplayStore::new(config.replay.clone())
-                .map_err(|e| LearnerError::Replay(e.to_string()))?
+        None if options.resume => {
+            tracing::info!(dir = %ckpt_dir.display(), "no checkpoint to resume from: fresh start");
         }
+        None => {}
+    }
+    let replay = if external {
+        if let Some(dir) = &replay_snapshot {
+            tracing::info!(dir = %dir.display(), "the checkpoint's replay snapshot is not loaded: the replay is external");
+        }
+        // The replay's write token: its own when given, else the learner's actor token.
+        let token = [
+            &config.replay_source.external_token,
+            &config.server.actor_token,
+        ]
+        .into_iter()
+        .find(|t| !t.is_empty())
+        .cloned();
+        ReplayBackend::External {
+            remote: Arc::new(RemoteReplay::start(
+                &config.replay_source.external,
+                token.clone(),
+                config.train.batch_size,
+                config.train.prefetch,
+                config.network,
+            )?),
+            token,
+        }
+    } else {
+        let store = match &replay_snapshot {
+            Some(dir) => ReplayStore::load_snapshot(dir, config.replay.clone(), OnMismatch::Adapt),
+            None => ReplayStore::new(config.replay.clone()),
+        }
+        .map_err(|e| LearnerError::Replay(e.to_string()))?;
+        ReplayBackend::Embedded(Arc::new(store))
     };
-    let store = Arc::new(store);
-    let source: Arc<dyn BatchSource> = Arc::new(EmbeddedReplay(store.clone()));
+    let source: Arc<dyn BatchSource> = match &replay {
+        ReplayBackend::Embedded(store) => Arc::new(EmbeddedReplay(store.clone())),
+        ReplayBackend::External { remote, .. } => remote.clone(),
+    };
 
-    let shm = if config.replay_source.shm {
+    let shm = if let ReplayBackend::Embedded(store) = &replay
+        && config.replay_source.shm
+    {
         match pedreg_replay::ShmIngest::start(store.clone(), &config.replay_source.shm_service) {
             Ok(ingest) => Some(ingest),
             Err(e) => {
@@ -119,6 +157,11 @@ pub async fn serve(
             }
         }
     } else {
+        if external && config.replay_source.shm {
+            tracing::info!(
+                "no shared-memory ingest here: same-host actors use the external replay's"
+            );
+        }
         None
     };
 
@@ -135,7 +178,8 @@ pub async fn serve(
         checkpoint_every: (config.output.checkpoint_every_s > 0)
             .then(|| Duration::from_secs(config.output.checkpoint_every_s)),
         checkpoints_kept: config.output.checkpoints_kept,
-        snapshot_source: true,
+        // An external replay snapshots itself.
+        snapshot_source: !external,
         metrics_jsonl: Some(config.output.dir.join("metrics.jsonl")),
         curve_png: Some(config.output.dir.join("training-curve.png")),
         curve_every: Duration::from_secs(config.output.curve_every_s),
@@ -170,15 +214,27 @@ pub async fn serve(
     let (health, health_service) = tonic_health::server::health_reporter();
     let server_stop = CancellationToken::new();
     let replay_stats = {
-        let store = store.clone();
-        Arc::new(move || Some(store.stats())) as crate::service::ReplayStatsFn
+        let source = source.clone();
+        Arc::new(move || source.stats()) as ReplayStatsFn
     };
     let learner_service = LearnerService::new(
         board.clone(),
         tokens.clone(),
-        replay_stats,
+        replay_stats.clone(),
         server_stop.clone(),
     );
+    let (embedded_service, forward_service) = match &replay {
+        ReplayBackend::Embedded(store) => (
+            Some(pedreg_replay::grpc_service(store.clone(), tokens.clone())),
+            None,
+        ),
+        ReplayBackend::External { remote, token } => (
+            None,
+            Some(
+                ForwardReplay::start(remote.clone(), tokens.clone(), token.clone())?.into_server(),
+            ),
+        ),
+    };
     health
         .set_serving::<pedreg_proto::v1::learner_server::LearnerServer<LearnerService>>()
         .await;
@@ -196,13 +252,18 @@ pub async fn serve(
     let server = builder
         .add_service(health_service)
         .add_service(learner_service.into_server())
-        .add_service(pedreg_replay::grpc_service(store.clone(), tokens))
+        .add_optional_service(embedded_service)
+        .add_optional_service(forward_service)
         .serve_with_incoming_shutdown(pedreg_replay::grpc::nodelay_incoming(listener), {
             let server_stop = server_stop.clone();
             async move { server_stop.cancelled().await }
         });
     let server = tokio::spawn(server);
-    tracing::info!(%addr, tls = !config.server.tls_cert.is_empty(), network = ?config.network, "learner serving");
+    let replay_at = match &replay {
+        ReplayBackend::Embedded(_) => "embedded".to_owned(),
+        ReplayBackend::External { remote, .. } => remote.uri().to_owned(),
+    };
+    tracing::info!(%addr, tls = !config.server.tls_cert.is_empty(), replay = %replay_at, network = ?config.network, "learner serving");
 
     let prometheus = if config.output.prometheus_listen.is_empty() {
         None
@@ -217,7 +278,7 @@ pub async fn serve(
         Some(tokio::spawn(serve_prometheus(
             listener,
             board.clone(),
-            store.clone(),
+            replay_stats,
             cancel.clone(),
         )))
     };
@@ -270,7 +331,7 @@ pub async fn serve(
 async fn serve_prometheus(
     listener: TcpListener,
     board: Arc<Board>,
-    store: Arc<ReplayStore>,
+    replay_stats: ReplayStatsFn,
     cancel: CancellationToken,
 ) {
     loop {
@@ -281,7 +342,7 @@ async fn serve_prometheus(
         let Ok((mut stream, _)) = accepted else {
             continue;
         };
-        let (board, store) = (board.clone(), store.clone());
+        let (board, replay_stats) = (board.clone(), replay_stats.clone());
         tokio::spawn(async move {
             let mut buf = [0u8; 2048];
             let Ok(Ok(n)) =
@@ -291,8 +352,8 @@ async fn serve_prometheus(
             };
             let request = String::from_utf8_lossy(&buf[..n]);
             let (status, body) = if request.starts_with("GET /metrics") {
-                let stats = store.stats();
-                ("200 OK", prometheus_text(&board.metrics(), Some(&stats)))
+                let stats = replay_stats();
+                ("200 OK", prometheus_text(&board.metrics(), stats.as_ref()))
             } else {
                 ("404 Not Found", "try GET /metrics\n".to_owned())
             };
@@ -341,6 +402,11 @@ fn spawn_actors(
         .arg(format!("{scheme}://{host}:{}", addr.port()))
         .arg("--shm-service")
         .arg(&config.replay_source.shm_service);
+    if !config.replay_source.external.is_empty() {
+        // Through the learner, which forwards inserts to the external replay (the learner's shm
+        // service does not exist then).
+        command.arg("--transport").arg("grpc");
+    }
     if !config.server.actor_token.is_empty() {
         command.env("PEDREG_ACTOR_TOKEN", &config.server.actor_token);
     }
@@ -368,4 +434,144 @@ fn stop_child(child: &mut std::process::Child) {
 /// Whether `dir` holds a checkpoint `--resume` would pick.
 pub fn has_checkpoint(dir: &Path) -> bool {
     latest_checkpoint(dir).ok().flatten().is_some()
+}
+
+/// The replay a serve runs with.
+enum ReplayBackend {
+    Embedded(Arc<ReplayStore>),
+    /// `token` is what the learner presents to that replay.
+    External {
+        remote: Arc<RemoteReplay>,
+        token: Option<String>,
+    },
+}
+
+/// The learner's Replay service when the replay is external: each call, once the learner's own
+/// tokens allow it, goes on to that replay with the learner's token for it, and its answer (or
+/// error, prefixed with the replay's address) comes back. Episode reports in forwarded inserts
+/// are also kept for the trainer's metrics and training curve.
+struct ForwardReplay {
+    client: ReplayClient<Channel>,
+    remote: Arc<RemoteReplay>,
+    tokens: Tokens,
+    token: Option<String>,
+}
+
+impl ForwardReplay {
+    /// Its own connection (lazily made, remade after an outage), so inserts do not queue behind
+    /// sample batches.
+    fn start(
+        remote: Arc<RemoteReplay>,
+        tokens: Tokens,
+        token: Option<String>,
+    ) -> Result<Self, LearnerError> {
+        let client = replay_client(replay_endpoint(remote.uri())?.connect_lazy());
+        Ok(Self {
+            client,
+            remote,
+            tokens,
+            token,
+        })
+    }
+
+    fn into_server(self) -> ReplayServer<Self> {
+        ReplayServer::new(self)
+            .max_decoding_message_size(pedreg_proto::MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(pedreg_proto::MAX_MESSAGE_BYTES)
+    }
+
+    fn onward<T>(&self, message: T) -> Result<Request<T>, Status> {
+        with_token(Request::new(message), self.token.as_deref())
+    }
+
+    /// The replay's status, saying where it came from.
+    fn relay(&self, status: Status) -> Status {
+        let uri = self.remote.uri();
+        match status.code() {
+            tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled => {
+                Status::unavailable(format!(
+                    "this learner's replay is the external `replay serve` at {uri}, which is unreachable now ({}); retry later, or send transitions to it directly",
+                    describe_status(&status)
+                ))
+            }
+            code => Status::new(
+                code,
+                format!("external replay at {uri}: {}", status.message()),
+            ),
+        }
+    }
+}
+
+type SampleStream = Pin<Box<dyn Stream<Item = Result<SampleBatch, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Replay for ForwardReplay {
+    async fn insert(
+        &self,
+        request: Request<Streaming<InsertRequest>>,
+    ) -> Result<Response<InsertSummary>, Status> {
+        self.tokens.authorize(&request, Access::Write)?;
+        let remote = self.remote.clone();
+        // Items flow as the replay takes them, so its backpressure reaches the actor. An actor
+        // that goes away mid-stream ends the onward stream too.
+        let items = request.into_inner().map_while(move |item| {
+            let item = item.ok()?;
+            if let Some(Item::Episode(report)) = &item.item
+                && report.accumulated_outflow.is_finite()
+            {
+                remote.record_episode(report.clone());
+            }
+            Some(item)
+        });
+        let onward = self.onward(items)?;
+        self.client
+            .clone()
+            .insert(onward)
+            .await
+            .map_err(|s| self.relay(s))
+    }
+
+    type SampleStream = SampleStream;
+
+    async fn sample(
+        &self,
+        request: Request<SampleRequest>,
+    ) -> Result<Response<SampleStream>, Status> {
+        self.tokens.authorize(&request, Access::Write)?;
+        let onward = self.onward(request.into_inner())?;
+        let stream = self
+            .client
+            .clone()
+            .sample(onward)
+            .await
+            .map_err(|s| self.relay(s))?
+            .into_inner();
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn update_priorities(
+        &self,
+        request: Request<UpdatePrioritiesRequest>,
+    ) -> Result<Response<UpdatePrioritiesResponse>, Status> {
+        self.tokens.authorize(&request, Access::Write)?;
+        let onward = self.onward(request.into_inner())?;
+        self.client
+            .clone()
+            .update_priorities(onward)
+            .await
+            .map_err(|s| self.relay(s))
+    }
+
+    async fn replay_status(
+        &self,
+        request: Request<StatusRequest>,
+    ) -> Result<Response<ReplayStats>, Status> {
+        self.tokens.authorize(&request, Access::Read)?;
+        let onward = self.onward(StatusRequest {})?;
+        self.client
+            .clone()
+            .replay_status(onward)
+            .await
+            .map_err(|s| self.relay(s))
+    }
 }

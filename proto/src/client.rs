@@ -8,7 +8,7 @@ use crate::{MAX_MESSAGE_BYTES, WeightsAssembler};
 use std::pin::Pin;
 use std::time::Duration;
 use tokio_stream::{Stream, StreamExt};
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 use tonic::{Request, Status};
 
 /// A whole weights blob: its description and the safetensors bytes.
@@ -16,18 +16,32 @@ pub type Weights = (WeightsInfo, Vec<u8>);
 
 /// Connects to a pedreg server (`http://host:port`, or `host:port`) with a connect timeout.
 pub async fn connect(endpoint: &str) -> Result<Channel, tonic::transport::Error> {
-    let uri = if endpoint.contains("://") {
-        endpoint.to_string()
-    } else {
-        format!("http://{endpoint}")
+    connect_with_ca(endpoint, None).await
+}
+
+/// Like [`connect`], for a server with TLS: `https://host:port` (or a bare `host:port`, which
+/// means https here) verified against the PEM CA certificate(s) in `ca_pem`, the certificate
+/// that signed the server's (pedreg builds trust no public roots). The host in the address must
+/// be a name or IP in the server certificate. An explicit `http://` stays plain text.
+pub async fn connect_with_ca(
+    endpoint: &str,
+    ca_pem: Option<&[u8]>,
+) -> Result<Channel, tonic::transport::Error> {
+    let uri = match (endpoint.contains("://"), ca_pem) {
+        (true, _) => endpoint.to_string(),
+        (false, None) => format!("http://{endpoint}"),
+        (false, Some(_)) => format!("https://{endpoint}"),
     };
-    Endpoint::from_shared(uri)?
+    let mut builder = Endpoint::from_shared(uri)?
         .connect_timeout(Duration::from_secs(3))
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(10))
-        .keep_alive_timeout(Duration::from_secs(10))
-        .connect()
-        .await
+        .keep_alive_timeout(Duration::from_secs(10));
+    if let Some(ca) = ca_pem {
+        builder =
+            builder.tls_config(ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca)))?;
+    }
+    builder.connect().await
 }
 
 /// A learner client with pedreg's message limits.
