@@ -5,12 +5,21 @@
 # so the cores go to the actors), runs `actor --count N --duration-s D`, and prints the
 # supervisor's JSON summary line.
 #
-#   scripts/bench-actors.sh [DURATION_S] [COUNTS] [TRANSPORTS]   defaults: 30 "1 2 4" "shm grpc"
+# With TRAIN=1 the learner trains (from 200 transitions on) and publishes new weights every
+# `server.publish_every` updates, so the summary's adoption_ms_* fields measure the policy lag in
+# time: from the learner publishing weights to an actor acting with them (p50, p99, max).
+#
+#   [TRAIN=1] scripts/bench-actors.sh [DURATION_S] [COUNTS] [TRANSPORTS]   defaults: 30 "1 2 4" "shm grpc"
 set -euo pipefail
 cd "$(dirname "$0")/.."
 duration=${1:-30}
 counts=${2:-1 2 4}
 transports=${3:-shm grpc}
+if [[ ${TRAIN:-0} == 1 ]]; then
+  hold=(--set train.min_replay=200 --set replay.min_size_to_sample=200)
+else
+  hold=(--set train.min_replay=100000 --set replay.min_size_to_sample=100000)
+fi
 cargo build --release -q -p pedreg-learner -p pedreg-actor
 run=$(mktemp -d)
 trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$run"' EXIT
@@ -19,8 +28,8 @@ for transport in $transports; do
     port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
     shm="pedreg-bench-$$-$transport-$n"
     target/release/learner serve --preset cpu --insecure-no-auth --listen "127.0.0.1:$port" \
-      --run-dir "$run/$transport-$n" --prometheus "" --set train.min_replay=100000 \
-      --set replay.min_size_to_sample=100000 --set "replay_source.shm_service=$shm" \
+      --run-dir "$run/$transport-$n" --prometheus "" "${hold[@]}" \
+      --set "replay_source.shm_service=$shm" \
       >"$run/learner-$transport-$n.log" 2>&1 &
     learner=$!
     sleep 2

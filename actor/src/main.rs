@@ -330,6 +330,7 @@ fn summary(stats: &SupervisorStats, count: u32) -> String {
         ns[3] += beat.send_ns;
     }
     let total = ns.iter().sum::<u64>().max(1) as f64;
+    let adoption = stats.adoption.lock().expect("adoption lock");
     serde_json::json!({
         "actors": count,
         "steps_per_s_total": rates.iter().sum::<f64>(),
@@ -339,6 +340,11 @@ fn summary(stats: &SupervisorStats, count: u32) -> String {
         "share_infer": ns[2] as f64 / total,
         "share_send": ns[3] as f64 / total,
         "restarts": stats.restarts.load(std::sync::atomic::Ordering::Relaxed),
+        // From the learner publishing weights to an actor acting with them (ms; one clock).
+        "weights_adopted": adoption.count,
+        "adoption_ms_p50": adoption.quantile(0.5),
+        "adoption_ms_p99": adoption.quantile(0.99),
+        "adoption_ms_max": adoption.quantile(1.0),
     })
     .to_string()
 }

@@ -55,6 +55,44 @@ impl Heartbeat {
             send_ns: next()?,
         })
     }
+
+    /// `(version, delay_ms)` of a `<HEARTBEAT> adopted VERSION DELAY_MS` line: the worker acts
+    /// with weights `VERSION`, `DELAY_MS` after the learner published them.
+    pub fn parse_adopted(line: &str) -> Option<(u64, u64)> {
+        let rest = line.strip_prefix(HEARTBEAT)?.trim_start();
+        let mut fields = rest.strip_prefix("adopted")?.split_whitespace();
+        let version = fields.next()?.parse().ok()?;
+        let delay_ms = fields.next()?.parse().ok()?;
+        fields.next().is_none().then_some((version, delay_ms))
+    }
+}
+
+/// Delays (ms) from the learner publishing weights to a worker acting with them, the most
+/// recent [`AdoptionDelays::KEEP`] of them, for percentiles.
+#[derive(Debug, Default)]
+pub struct AdoptionDelays {
+    recent: std::collections::VecDeque<u64>,
+    pub count: u64,
+}
+
+impl AdoptionDelays {
+    pub const KEEP: usize = 100_000;
+
+    pub fn push(&mut self, delay_ms: u64) {
+        if self.recent.len() == Self::KEEP {
+            self.recent.pop_front();
+        }
+        self.recent.push_back(delay_ms);
+        self.count += 1;
+    }
+
+    /// The `q`-quantile (0..=1, nearest rank) of the kept delays; `None` when there are none.
+    pub fn quantile(&self, q: f64) -> Option<u64> {
+        let mut sorted: Vec<u64> = self.recent.iter().copied().collect();
+        sorted.sort_unstable();
+        let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len().max(1));
+        sorted.get(rank - 1).copied()
+    }
 }
 
 /// The first and the latest heartbeat of a slot's current process, with when they came.
@@ -96,6 +134,8 @@ pub struct SupervisorStats {
     pub transitions: AtomicU64,
     /// One entry per slot, reset when its process is replaced.
     pub slots: std::sync::Mutex<Vec<SlotProgress>>,
+    /// Publish-to-act delays of new weights over all workers.
+    pub adoption: std::sync::Mutex<AdoptionDelays>,
 }
 
 /// Runs until `shutdown` is cancelled, then stops every worker.
@@ -210,7 +250,9 @@ async fn watch(
                         return Ended::Hung;
                     }
                     Ok(Ok(Some(line))) => {
-                        if let Some(beat) = Heartbeat::parse(&line) {
+                        if let Some((_, delay_ms)) = Heartbeat::parse_adopted(&line) {
+                            stats.adoption.lock().expect("adoption lock").push(delay_ms);
+                        } else if let Some(beat) = Heartbeat::parse(&line) {
                             let count = beat.transitions;
                             stats.transitions.fetch_add(count.saturating_sub(last_count), Ordering::Relaxed);
                             last_count = count;
@@ -267,6 +309,39 @@ mod tests {
         assert_eq!(Heartbeat::parse(&format!("{HEARTBEAT} waiting")), None);
         assert_eq!(Heartbeat::parse("some log line"), None);
         assert_eq!(Heartbeat::parse(&format!("{HEARTBEAT} 1 2 3")), None);
+        assert_eq!(
+            Heartbeat::parse(&format!("{HEARTBEAT} adopted 7 120")),
+            None
+        );
+    }
+
+    #[test]
+    fn adopted_lines_parse_and_quantiles_use_nearest_rank() {
+        assert_eq!(
+            Heartbeat::parse_adopted(&format!("{HEARTBEAT} adopted 7 120")),
+            Some((7, 120))
+        );
+        assert_eq!(
+            Heartbeat::parse_adopted(&format!("{HEARTBEAT} adopted 7")),
+            None
+        );
+        assert_eq!(
+            Heartbeat::parse_adopted(&format!("{HEARTBEAT} adopted 7 1 2")),
+            None
+        );
+        assert_eq!(
+            Heartbeat::parse_adopted(&format!("{HEARTBEAT} 1 2 3 4 5")),
+            None
+        );
+        let mut delays = AdoptionDelays::default();
+        assert_eq!(delays.quantile(0.99), None);
+        for d in 1..=100 {
+            delays.push(d);
+        }
+        assert_eq!(delays.quantile(0.5), Some(50));
+        assert_eq!(delays.quantile(0.99), Some(99));
+        assert_eq!(delays.quantile(1.0), Some(100));
+        assert_eq!(delays.count, 100);
     }
 
     fn shell(script: &'static str) -> SupervisorConfig {

@@ -76,7 +76,9 @@ impl StageTimes {
 }
 
 /// The newest network from the subscription, waiting to be picked up by the loop.
-type Slot = Arc<Mutex<Option<(u64, QNet)>>>;
+/// A newer network waiting for the loop: its version, when the learner published it (Unix ms,
+/// 0 if unknown), and the network.
+type Slot = Arc<Mutex<Option<(u64, u64, QNet)>>>;
 
 /// Runs until `stop` is set (after finishing the in-flight transition) or `max_episodes` ran.
 pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageTimes> {
@@ -154,7 +156,9 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageT
             if stop.load(Ordering::Relaxed) {
                 break 'episodes;
             }
-            if let Some((new_version, new_net)) = slot.lock().expect("slot lock").take() {
+            if let Some((new_version, published_ms, new_net)) =
+                slot.lock().expect("slot lock").take()
+            {
                 tracing::debug!(
                     actor = config.index,
                     version = new_version,
@@ -162,6 +166,9 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageT
                 );
                 version = new_version;
                 net = new_net;
+                if published_ms > 0 {
+                    heartbeat_adopted(version, unix_ms().saturating_sub(published_ms));
+                }
             }
             let started = Instant::now();
             let q = net.q_values(&batch, envs.len());
@@ -345,6 +352,21 @@ impl Retry {
     }
 }
 
+/// Tells the supervisor the loop now acts with `version`, `delay_ms` after the learner published
+/// it (the policy lag in time; see [`crate::supervisor::Heartbeat::parse_adopted`]).
+fn heartbeat_adopted(version: u64, delay_ms: u64) {
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{HEARTBEAT} adopted {version} {delay_ms}");
+    let _ = out.flush();
+}
+
+/// Milliseconds since the Unix epoch (0 if the clock is before it).
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
 fn heartbeat_waiting() {
     let mut out = std::io::stdout().lock();
     let _ = writeln!(out, "{HEARTBEAT} waiting");
@@ -418,12 +440,13 @@ async fn follow_weights(config: WorkerConfig, mut version: u64, slot: Slot, stop
             match item.map_err(anyhow::Error::from).and_then(|(info, blob)| {
                 Ok((
                     info.version,
+                    info.published_unix_ms,
                     QNet::from_safetensors(&blob, tch::Device::Cpu)?,
                 ))
             }) {
-                Ok((new_version, net)) if new_version > version => {
+                Ok((new_version, published_ms, net)) if new_version > version => {
                     version = new_version;
-                    *slot.lock().expect("slot lock") = Some((new_version, net));
+                    *slot.lock().expect("slot lock") = Some((new_version, published_ms, net));
                     retry = Retry::new();
                 }
                 Ok(_) => {}

@@ -80,6 +80,7 @@ impl Board {
             total_bytes: 0,
             crc32: 0,
             updates,
+            published_unix_ms: unix_ms(),
         };
         let chunks = chunk_weights(info, &blob);
         let info = chunks[0].info.expect("first chunk has the info");
@@ -101,4 +102,11 @@ impl Board {
     pub fn update_metrics(&self, f: impl FnOnce(&mut LiveMetrics)) {
         f(&mut self.metrics.lock().expect("metrics lock"));
     }
+}
+
+/// Milliseconds since the Unix epoch (0 if the clock is before it).
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
 }
