@@ -6,8 +6,8 @@
 # supervisor's JSON summary line.
 #
 # With TRAIN=1 the learner trains (from 200 transitions on) and publishes new weights every
-# `server.publish_every` updates, so the summary's adoption_ms_* fields measure the policy lag in
-# time: from the learner publishing weights to an actor acting with them (p50, p99, max).
+# PUBLISH_EVERY (default 100) updates, so the summary's adoption_ms_* fields measure the policy
+# lag in time: from the learner publishing weights to an actor acting with them (p50, p99, max).
 #
 #   [TRAIN=1] scripts/bench-actors.sh [DURATION_S] [COUNTS] [TRANSPORTS]   defaults: 30 "1 2 4" "shm grpc"
 set -euo pipefail
@@ -16,7 +16,8 @@ duration=${1:-30}
 counts=${2:-1 2 4}
 transports=${3:-shm grpc}
 if [[ ${TRAIN:-0} == 1 ]]; then
-  hold=(--set train.min_replay=200 --set replay.min_size_to_sample=200)
+  hold=(--set train.min_replay=200 --set replay.min_size_to_sample=200
+    --set "server.publish_every=${PUBLISH_EVERY:-100}")
 else
   hold=(--set train.min_replay=100000 --set replay.min_size_to_sample=100000)
 fi
