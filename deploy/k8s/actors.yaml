@@ -43,12 +43,14 @@ spec:
               command: ["/bin/sh", "-c", "pgrep -f 'actor worker' >/dev/null"]
             initialDelaySeconds: 60
             periodSeconds: 20
+          # Measured (BENCHMARKS.md, "Memory footprint"): supervisor 114 MiB + 157 MiB per
+          # worker process (peak), 428 MiB for --count 2; one CPU per worker.
           resources:
             requests:
               cpu: "2"
-              memory: 1Gi
+              memory: 512Mi
             limits:
-              memory: 2Gi
+              memory: 1Gi
 ---
 # Headless: gives the actor pods their stable identities; nothing connects to actors.
 apiVersion: v1

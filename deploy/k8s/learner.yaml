@@ -46,12 +46,15 @@ spec:
             initialDelaySeconds: 30
             periodSeconds: 10
             failureThreshold: 6
+          # Measured (BENCHMARKS.md, "Memory footprint"): 312 MiB RSS at 76 000 transitions of
+          # the cpu preset, 1.1 KiB more per transition, so about 340 MiB with the full
+          # 100 000-transition replay; requests leave room for checkpoint writes.
           resources:
             requests:
               cpu: "2"
-              memory: 4Gi
+              memory: 1Gi
             limits:
-              memory: 8Gi
+              memory: 2Gi
           volumeMounts:
             - name: config
               mountPath: /etc/pedreg
