@@ -10,23 +10,38 @@
 //! queued sample) and publishers retry a full queue (backpressure) until
 //! [`SHM_SEND_TIMEOUT`] passes, then fail the send with a timeout error instead of blocking
 //! forever on a dead or stuck subscriber. The ingest thread validates and counts exactly like
-//! the gRPC path (it calls the same [`ReplayStore::insert`]); a store that is rate-limited makes
-//! the ingest thread wait, which fills the queue, which slows the publishers.
+//! the gRPC path (the same [`ReplayStore`] validation); a store that is rate-limited makes the
+//! ingest thread wait, which fills the queue, which slows the publishers.
+//!
+//! Handshake and flush. iceoryx2 0.10 lets a publisher's `send` succeed (and report one
+//! recipient) into the queue of a connection the subscriber has not opened yet; the subscriber
+//! opens it on its next `receive`. A publisher that is dropped (its process exits, or is killed)
+//! before that removes the connection and its data segment, and every item in that queue is lost
+//! without an error on either side; the subscriber only logs "Unable to establish connection to
+//! new sender" because the sender's data segment is already gone. A short-lived producer that
+//! sends fewer items than the queue holds and exits hits this every time the ingest thread is
+//! not scheduled in between (`short_lived_publishers_lose_nothing` reproduces it without the
+//! handshake). So every [`ShmSink`] synchronises with the ingest: [`ShmSink::connect`] sends a
+//! sync message and returns only once the ingest has acknowledged it (the subscriber is attached
+//! from then on), and [`ShmSink::flush`] (also run, bounded, when a sink with unacknowledged
+//! items is dropped) does the same later: an acknowledgement means every item sent before it
+//! was received and validated, then stored or counted as rejected. Acknowledgements travel over
+//! a per-publisher event service `<name>/ack/<publisher id>`: the sink owns its listener (the
+//! receiving side of an iceoryx2 event exists before anyone notifies it, so no such window).
+//!
+//! Throughput. The ingest thread takes up to [`INGEST_BATCH`] queued samples at a time and
+//! validates and compresses them on a small thread pool, borrowing the payloads straight out of
+//! shared memory; it then releases the samples and commits the results in the order received,
+//! so per-publisher order, counts and the store's episode linking are as with one thread. The
+//! queue stays bounded: iceoryx2's per-publisher queue plus the borrowed batch.
 //!
 //! Stale resources: a process killed mid-write (SIGKILL) leaves its node's files under
 //! `/dev/shm/iox2_*` and `/tmp/iceoryx2/`. Every node created here (the ingest at start and once
 //! a second, each [`ShmSink`] on connect) calls `Node::try_cleanup_dead_nodes`, which removes
 //! dead nodes' ports from the service and deletes their resources; no manual step is needed.
-//! If a service is left unopenable (e.g. created by an incompatible build), stop all pedreg
-//! processes and remove `/dev/shm/iox2_*` and `/tmp/iceoryx2` by hand.
-//!
-//! Known issue (open): in a topology with many short-lived publishers on one service (the replay
-//! crate's end-to-end test starts a dozen producer processes), SIGKILLing one of them sometimes
-//! leaves the ingest's subscriber unable to connect to publishers created afterwards: iceoryx2
-//! logs "Unable to establish connection to new sender" and those publishers' sends report a
-//! recipient although the ingest never receives them, so their items are lost. With actors
-//! (`tests/tests/actors.rs` kills one streaming over shm) the replacement's transitions arrive.
-//! Until this is understood, fleets that must not lose a transition after a crash use gRPC.
+//! Items a killed producer had already sent into the attached queue are still received. If a
+//! service is left unopenable (e.g. created by an incompatible build), stop all pedreg processes
+//! and remove `/dev/shm/iox2_*` and `/tmp/iceoryx2` by hand.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -34,6 +49,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use iceoryx2::node::NodeBuilder;
+use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo, DegradationAction};
@@ -42,6 +58,7 @@ use iceoryx2::signal_handling_mode::SignalHandlingMode;
 use pedreg_proto::v1::insert_request::Item;
 use pedreg_proto::v1::{EpisodeReport, Frame, InsertRequest, Transition};
 use prost::Message;
+use rayon::prelude::*;
 
 use crate::store::Wait;
 use crate::{FrameRef, ReplayError, ReplayStore};
@@ -52,6 +69,13 @@ pub const DEFAULT_SHM_SERVICE: &str = "pedreg/transitions";
 pub const SHM_SEND_TIMEOUT: Duration = Duration::from_secs(30);
 /// Samples a subscriber queues per publisher.
 const QUEUE: usize = 64;
+/// Samples the ingest borrows at once (per publisher) and prepares in parallel.
+pub const INGEST_BATCH: usize = 16;
+/// How often a sink waiting for an acknowledgement sends its sync message again (in case the
+/// replay's subscriber was replaced meanwhile).
+const RESYNC: Duration = Duration::from_secs(1);
+/// Longest a dropped sink waits for the replay to confirm its last items.
+const DROP_FLUSH: Duration = Duration::from_secs(5);
 /// Publishers (actor processes) one service admits.
 const MAX_PUBLISHERS: usize = 64;
 /// Initial slice capacity: two 3 x 200 x 200 frames; larger frames grow the segment.
@@ -61,6 +85,9 @@ type Svc = ipc_threadsafe::Service;
 
 const KIND_TRANSITION: u32 = 1;
 const KIND_EPISODE: u32 = 2;
+/// A sync request: `episode` carries the token the ingest acknowledges (an event id 1..=255 on
+/// the sender's ack service).
+const KIND_SYNC: u32 = 3;
 
 /// The fixed-layout header of every shared-memory message.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -130,7 +157,7 @@ fn services(
         .user_header::<ShmHeader>()
         .enable_safe_overflow(false)
         .subscriber_max_buffer_size(QUEUE)
-        .subscriber_max_borrowed_samples(4)
+        .subscriber_max_borrowed_samples(INGEST_BATCH)
         .history_size(0)
         .max_publishers(MAX_PUBLISHERS)
         .max_subscribers(4)
@@ -148,6 +175,35 @@ fn services(
         .open_or_create()
         .map_err(|e| transport(&format!("event service {service_name}/wake"), e))?;
     Ok((pubsub, events))
+}
+
+fn ack_service_name(service_name: &str, publisher: u128) -> String {
+    format!("{service_name}/ack/{publisher}")
+}
+
+/// Tells the sink that published `publisher`'s sync message `token` that it was handled. A sink
+/// that is gone (its service no longer exists) is not an error.
+fn acknowledge(node: &iceoryx2::node::Node<Svc>, service_name: &str, publisher: u128, token: u64) {
+    let result = (|| {
+        let name = ServiceName::new(&ack_service_name(service_name, publisher))
+            .map_err(|e| transport("service name", e))?;
+        let service = node
+            .service_builder(&name)
+            .event()
+            .open()
+            .map_err(|e| transport("ack service", e))?;
+        let notifier = service
+            .notifier_builder()
+            .create()
+            .map_err(|e| transport("ack notifier", e))?;
+        notifier
+            .notify_with_custom_event_id(EventId::new(token as usize))
+            .map_err(|e| transport("ack", e))?;
+        Ok::<_, ReplayError>(())
+    })();
+    if let Err(e) = result {
+        tracing::debug!(error = %e, publisher, "sync not acknowledged (is the sink gone?)");
+    }
 }
 
 /// Counts of one ingest.
@@ -169,9 +225,42 @@ pub struct ShmIngest {
 
 impl ShmIngest {
     /// Opens (or creates) the service, cleans up stale resources of dead processes and starts the
-    /// ingest thread. Returns once the subscriber exists, so publishers that connect afterwards
-    /// are delivered to.
+    /// ingest thread with [`ShmIngest::default_threads`] preparing threads. Returns once the
+    /// subscriber exists, so publishers that connect afterwards are delivered to.
     pub fn start(store: Arc<ReplayStore>, service_name: &str) -> Result<Self, ReplayError> {
+        Self::start_with_threads(store, service_name, Self::default_threads())
+    }
+
+    /// Threads that validate and compress: the machine's cores, at most 4.
+    pub fn default_threads() -> usize {
+        std::thread::available_parallelism().map_or(1, |n| n.get().min(4))
+    }
+
+    /// [`ShmIngest::start`] with `threads` validating and compressing in parallel (1: all on the
+    /// ingest thread).
+    pub fn start_with_threads(
+        store: Arc<ReplayStore>,
+        service_name: &str,
+        threads: usize,
+    ) -> Result<Self, ReplayError> {
+        if threads == 0 {
+            return Err(ReplayError::Transport(
+                "the shared-memory ingest needs at least one thread".into(),
+            ));
+        }
+        let pool = if threads > 1 {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("replay-shm-prep-{i}"))
+                    .build()
+                    .map_err(|e| {
+                        ReplayError::Transport(format!("cannot start the ingest pool: {e}"))
+                    })?,
+            )
+        } else {
+            None
+        };
         let stop = Arc::new(AtomicBool::new(false));
         let counters = Arc::new(ShmCounters::default());
         let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel(1);
@@ -199,7 +288,15 @@ impl ShmIngest {
                     Ok((node, subscriber, listener, pubsub)) => {
                         let _ = ready_tx.send(Ok(()));
                         drop(pubsub);
-                        ingest_loop(&node, &subscriber, &listener, &store, &stop2, &counters2);
+                        let ingest = Ingest {
+                            node: &node,
+                            service_name: &name,
+                            store: &store,
+                            stop: &stop2,
+                            counters: &counters2,
+                            pool: pool.as_ref(),
+                        };
+                        ingest.run(&subscriber, &listener);
                     }
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
@@ -247,68 +344,120 @@ impl Drop for ShmIngest {
     }
 }
 
-fn ingest_loop(
-    node: &iceoryx2::node::Node<Svc>,
-    subscriber: &iceoryx2::port::subscriber::Subscriber<Svc, [u8], ShmHeader>,
-    listener: &iceoryx2::port::listener::Listener<Svc>,
-    store: &ReplayStore,
-    stop: &AtomicBool,
-    counters: &ShmCounters,
-) {
-    let mut last_cleanup = Instant::now();
-    while !stop.load(Ordering::Relaxed) {
-        loop {
-            let prepared = match subscriber.receive() {
-                // Validated and compressed straight from shared memory; the sample is released
-                // before the store may block, so its slot is free again.
-                Ok(Some(sample)) => prepare(sample.user_header(), sample.payload(), store),
-                Ok(None) => break,
-                Err(e) => {
-                    tracing::warn!(error = ?e, "shared-memory receive failed");
+/// What the ingest thread works with.
+struct Ingest<'a> {
+    node: &'a iceoryx2::node::Node<Svc>,
+    service_name: &'a str,
+    store: &'a ReplayStore,
+    stop: &'a AtomicBool,
+    counters: &'a ShmCounters,
+    pool: Option<&'a rayon::ThreadPool>,
+}
+
+/// One received message, borrowed from shared memory for the length of a batch.
+struct View<'s> {
+    header: ShmHeader,
+    payload: &'s [u8],
+    publisher: u128,
+}
+
+impl Ingest<'_> {
+    fn run(
+        &self,
+        subscriber: &iceoryx2::port::subscriber::Subscriber<Svc, [u8], ShmHeader>,
+        listener: &iceoryx2::port::listener::Listener<Svc>,
+    ) {
+        let mut last_cleanup = Instant::now();
+        let mut samples = Vec::with_capacity(INGEST_BATCH);
+        while !self.stop.load(Ordering::Relaxed) {
+            loop {
+                while samples.len() < INGEST_BATCH {
+                    match subscriber.receive() {
+                        Ok(Some(sample)) => samples.push(sample),
+                        Ok(None) => break,
+                        // Every queue we read holds its share of the batch already.
+                        Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => break,
+                        Err(e) => {
+                            tracing::warn!(error = ?e, "shared-memory receive failed");
+                            break;
+                        }
+                    }
+                }
+                if samples.is_empty() {
                     break;
                 }
-            };
-            match prepared {
-                Ok(Prepared::Transition(p)) => {
-                    // Backpressure: wait for the rate limiter as long as it takes (the queue
-                    // fills and the publishers wait), but stop when asked to.
-                    match store.commit(*p, Wait::UntilStopped(stop)) {
-                        Ok(()) => {
-                            counters.transitions.fetch_add(1, Ordering::Relaxed);
-                        }
-                        Err(ReplayError::Invalid { .. }) => {
-                            counters.rejected.fetch_add(1, Ordering::Relaxed);
-                        }
-                        Err(e) => tracing::warn!(error = %e, "shared-memory transition not stored"),
+                let views: Vec<View<'_>> = samples
+                    .iter()
+                    .map(|s| View {
+                        header: *s.user_header(),
+                        payload: s.payload(),
+                        publisher: s.header().publisher_id().value(),
+                    })
+                    .collect();
+                // Validated and compressed straight from shared memory, in parallel; results in
+                // the order received.
+                let prepared: Vec<Result<Prepared, Rejected>> = match self.pool {
+                    Some(pool) if views.len() > 1 => {
+                        pool.install(|| views.par_iter().map(|v| prepare(v, self.store)).collect())
+                    }
+                    _ => views.iter().map(|v| prepare(v, self.store)).collect(),
+                };
+                // The samples are released before the store may block, so their slots are free.
+                drop(views);
+                samples.clear();
+                for p in prepared {
+                    self.commit(p);
+                    if self.stop.load(Ordering::Relaxed) {
+                        return;
                     }
                 }
-                Ok(Prepared::Episode(e)) => match store.report_episode(e) {
+            }
+            if last_cleanup.elapsed() > Duration::from_secs(1) {
+                cleanup(self.node);
+                last_cleanup = Instant::now();
+            }
+            if let Err(e) = listener.timed_wait(|_| {}, Duration::from_millis(100)) {
+                tracing::warn!(error = ?e, "shared-memory wake-up wait failed");
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+    }
+
+    fn commit(&self, prepared: Result<Prepared, Rejected>) {
+        let counters = self.counters;
+        match prepared {
+            Ok(Prepared::Transition(p)) => {
+                // Backpressure: wait for the rate limiter as long as it takes (the queue fills
+                // and the publishers wait), but stop when asked to.
+                match self.store.commit(*p, Wait::UntilStopped(self.stop)) {
                     Ok(()) => {
-                        counters.episodes.fetch_add(1, Ordering::Relaxed);
+                        counters.transitions.fetch_add(1, Ordering::Relaxed);
                     }
-                    Err(_) => {
+                    Err(ReplayError::Invalid { .. }) => {
                         counters.rejected.fetch_add(1, Ordering::Relaxed);
                     }
-                },
-                Err(Rejected::Counted) => {
-                    counters.rejected.fetch_add(1, Ordering::Relaxed);
-                }
-                Err(Rejected::Layout(field, reason)) => {
-                    counters.rejected.fetch_add(1, Ordering::Relaxed);
-                    store.record_rejected(field, &reason);
+                    Err(e) => tracing::warn!(error = %e, "shared-memory transition not stored"),
                 }
             }
-            if stop.load(Ordering::Relaxed) {
-                return;
+            Ok(Prepared::Episode(e)) => match self.store.report_episode(e) {
+                Ok(()) => {
+                    counters.episodes.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(_) => {
+                    counters.rejected.fetch_add(1, Ordering::Relaxed);
+                }
+            },
+            // Everything this publisher sent before it has been handled above.
+            Ok(Prepared::Sync { publisher, token }) => {
+                acknowledge(self.node, self.service_name, publisher, token);
             }
-        }
-        if last_cleanup.elapsed() > Duration::from_secs(1) {
-            cleanup(node);
-            last_cleanup = Instant::now();
-        }
-        if let Err(e) = listener.timed_wait(|_| {}, Duration::from_millis(100)) {
-            tracing::warn!(error = ?e, "shared-memory wake-up wait failed");
-            std::thread::sleep(Duration::from_millis(10));
+            Err(Rejected::Counted) => {
+                counters.rejected.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(Rejected::Layout(field, reason)) => {
+                counters.rejected.fetch_add(1, Ordering::Relaxed);
+                self.store.record_rejected(field, &reason);
+            }
         }
     }
 }
@@ -316,6 +465,7 @@ fn ingest_loop(
 enum Prepared {
     Transition(Box<crate::store::Prepared>),
     Episode(EpisodeReport),
+    Sync { publisher: u128, token: u64 },
 }
 
 enum Rejected {
@@ -326,7 +476,8 @@ enum Rejected {
 }
 
 /// Validates a message and compresses its frames, borrowing them from shared memory.
-fn prepare(h: &ShmHeader, payload: &[u8], store: &ReplayStore) -> Result<Prepared, Rejected> {
+fn prepare(v: &View<'_>, store: &ReplayStore) -> Result<Prepared, Rejected> {
+    let (h, payload) = (&v.header, v.payload);
     match h.kind {
         KIND_TRANSITION => {
             let (o, n) = (h.obs_len as usize, h.next_len as usize);
@@ -372,9 +523,13 @@ fn prepare(h: &ShmHeader, payload: &[u8], store: &ReplayStore) -> Result<Prepare
         KIND_EPISODE => EpisodeReport::decode(payload)
             .map(Prepared::Episode)
             .map_err(|e| Rejected::Layout("episode", format!("does not decode: {e}"))),
+        KIND_SYNC => Ok(Prepared::Sync {
+            publisher: v.publisher,
+            token: h.episode,
+        }),
         k => Err(Rejected::Layout(
             "kind",
-            format!("{k} is not a known message kind (1 transition, 2 episode report)"),
+            format!("{k} is not a known message kind (1 transition, 2 episode report, 3 sync)"),
         )),
     }
 }
@@ -385,26 +540,34 @@ pub struct ShmSink {
     service: PubSub,
     publisher: Publisher<Svc, [u8], ShmHeader>,
     notifier: Notifier<Svc>,
+    _ack_service: Events,
+    ack: Listener<Svc>,
     actor_id: u32,
     timeout: Duration,
+    /// The last sync token sent (1..=255).
+    token: u64,
+    /// Items sent since the last acknowledged sync.
+    unconfirmed: u64,
 }
 
 impl std::fmt::Debug for ShmSink {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("ShmSink")
             .field("actor_id", &self.actor_id)
+            .field("unconfirmed", &self.unconfirmed)
             .finish_non_exhaustive()
     }
 }
 
 impl ShmSink {
-    /// Opens (or creates) the service and a publisher on it. The replay's [`ShmIngest`] must be
-    /// running for `send` to succeed: with no subscriber a send fails instead of vanishing.
+    /// Opens (or creates) the service and a publisher on it, and waits until the replay's
+    /// [`ShmIngest`] has attached to the publisher (a sync handshake, see the module docs).
+    /// Fails when no replay subscribes, or after [`SHM_SEND_TIMEOUT`] without an answer.
     pub fn connect(service_name: &str, actor_id: u32) -> Result<Self, ReplayError> {
         Self::connect_with_timeout(service_name, actor_id, SHM_SEND_TIMEOUT)
     }
 
-    /// [`ShmSink::connect`] with a chosen backpressure timeout.
+    /// [`ShmSink::connect`] with a chosen backpressure (and handshake) timeout.
     pub fn connect_with_timeout(
         service_name: &str,
         actor_id: u32,
@@ -432,19 +595,42 @@ impl ShmSink {
             .notifier_builder()
             .create()
             .map_err(|e| transport("notifier", e))?;
-        Ok(Self {
+        let ack_name = ack_service_name(service_name, publisher.id().value());
+        let ack_service = node
+            .service_builder(
+                &ServiceName::new(&ack_name).map_err(|e| transport("service name", e))?,
+            )
+            .event()
+            .max_listeners(1)
+            .max_notifiers(4)
+            .max_nodes(4)
+            .event_id_max_value(255)
+            .open_or_create()
+            .map_err(|e| transport(&format!("event service {ack_name}"), e))?;
+        let ack = ack_service
+            .listener_builder()
+            .create()
+            .map_err(|e| transport("ack listener", e))?;
+        let mut sink = Self {
             _node: node,
             service: pubsub,
             publisher,
             notifier,
+            _ack_service: ack_service,
+            ack,
             actor_id,
             timeout,
-        })
+            token: 0,
+            unconfirmed: 0,
+        };
+        sink.sync(timeout)?;
+        Ok(sink)
     }
 
     /// Publishes one item. Waits (backpressure) while the replay's queue is full; fails with a
     /// timeout after the configured time, or when no replay subscribes. Validation happens on
-    /// the replay side, exactly as for gRPC.
+    /// the replay side, exactly as for gRPC. Received for certain once a later
+    /// [`ShmSink::flush`] returns.
     pub fn send(&mut self, item: InsertRequest) -> Result<(), ReplayError> {
         let empty = Frame::default();
         let encoded;
@@ -496,6 +682,79 @@ impl ShmSink {
                 [&[][..], &[][..]],
             ),
         };
+        self.deliver(header, parts, self.timeout)?;
+        self.unconfirmed += 1;
+        Ok(())
+    }
+
+    /// Waits until the replay has received and handled (stored, or counted as rejected) every
+    /// item sent so far. Fails like [`ShmSink::send`], or with a timeout when no acknowledgement
+    /// comes within the configured timeout.
+    pub fn flush(&mut self) -> Result<(), ReplayError> {
+        self.sync(self.timeout)
+    }
+
+    /// Items sent since the last acknowledged sync (0 after a successful [`ShmSink::flush`]).
+    pub fn unconfirmed(&self) -> u64 {
+        self.unconfirmed
+    }
+
+    /// Sends a sync message and waits for its acknowledgement, sending it again every
+    /// [`RESYNC`] (a replay that restarted never saw the first one).
+    fn sync(&mut self, within: Duration) -> Result<(), ReplayError> {
+        self.token = self.token % 255 + 1;
+        let token = self.token;
+        let header = ShmHeader {
+            kind: KIND_SYNC,
+            actor_id: self.actor_id,
+            episode: token,
+            ..Default::default()
+        };
+        let start = Instant::now();
+        loop {
+            let left = within.saturating_sub(start.elapsed());
+            self.deliver(header, [&[][..], &[][..]], left)?;
+            let sent = Instant::now();
+            loop {
+                let mut acked = false;
+                let wait = within
+                    .saturating_sub(start.elapsed())
+                    .min(RESYNC.saturating_sub(sent.elapsed()));
+                self.ack
+                    .timed_wait(
+                        |a| acked |= a.id.as_value() as u64 == token,
+                        wait.max(Duration::from_millis(1)),
+                    )
+                    .map_err(|e| transport("ack wait", e))?;
+                if acked {
+                    self.unconfirmed = 0;
+                    return Ok(());
+                }
+                if start.elapsed() >= within {
+                    return Err(ReplayError::Timeout {
+                        what: "shared-memory sync",
+                        waited: start.elapsed(),
+                        detail: format!(
+                            "the replay did not confirm receipt ({} items unconfirmed; is it stuck, rate-limited or gone?)",
+                            self.unconfirmed
+                        ),
+                    });
+                }
+                if sent.elapsed() >= RESYNC {
+                    break;
+                }
+            }
+        }
+    }
+
+    /// Sends one message, retrying while the replay's subscriber has not taken it, for up to
+    /// `within`; wakes the ingest.
+    fn deliver(
+        &self,
+        header: ShmHeader,
+        parts: [&[u8]; 2],
+        within: Duration,
+    ) -> Result<(), ReplayError> {
         let start = Instant::now();
         let mut pause = Duration::from_micros(100);
         loop {
@@ -510,7 +769,7 @@ impl ShmSink {
                             "no replay service subscribes to shared memory (is `replay serve` or `learner serve` running with shared-memory ingest?)".into(),
                         ));
                     }
-                    if start.elapsed() >= self.timeout {
+                    if start.elapsed() >= within {
                         return Err(ReplayError::Timeout {
                             what: "shared-memory send",
                             waited: start.elapsed(),
@@ -556,6 +815,19 @@ impl ShmSink {
                 detail: "the replay's queue stayed full (is the replay stuck or dead?)".into(),
             }),
             Err(e) => Err(transport("send", e)),
+        }
+    }
+}
+
+impl Drop for ShmSink {
+    /// Waits (bounded) for the replay to confirm what it has not yet confirmed, so that a
+    /// producer that exits right after its last send loses nothing.
+    fn drop(&mut self) {
+        if self.unconfirmed > 0 {
+            let n = self.unconfirmed;
+            if let Err(e) = self.sync(self.timeout.min(DROP_FLUSH)) {
+                tracing::warn!(error = %e, unconfirmed = n, "shared-memory sink closed without the replay confirming its last items");
+            }
         }
     }
 }
@@ -632,5 +904,111 @@ mod tests {
         assert_eq!(ingest.counters().rejected.load(Ordering::Relaxed), 1);
         store.check_consistency().unwrap();
         ingest.stop();
+    }
+
+    fn transition(actor: u32, step: u32) -> InsertRequest {
+        InsertRequest {
+            item: Some(Item::Transition(Transition {
+                actor_id: actor,
+                step,
+                observation: (step == 0).then(|| frame(0)),
+                next_observation: Some(frame((step % 200) as u8 + 1)),
+                ..Default::default()
+            })),
+        }
+    }
+
+    /// Producers that send fewer items than the queue holds and go away at once: without the
+    /// handshake and flush, iceoryx2 dropped the items of those the ingest had not attached to
+    /// yet (e.g. 140 of 150 arrived here).
+    #[test]
+    fn short_lived_publishers_lose_nothing() {
+        let store = Arc::new(
+            ReplayStore::new(ReplayConfig {
+                capacity: 10_000,
+                min_size_to_sample: 1,
+                frame: FrameShape {
+                    channels: 3,
+                    size: 16,
+                },
+                max_actors: 64,
+                ..ReplayConfig::default()
+            })
+            .unwrap(),
+        );
+        let name = format!("pedreg-test/{}/short", std::process::id());
+        let ingest = ShmIngest::start(store.clone(), &name).unwrap();
+        let mut sent = 0u64;
+        for actor in 0..30u32 {
+            let mut sink = ShmSink::connect(&name, actor).unwrap();
+            for step in 0..5u32 {
+                sink.send(transition(actor, step)).unwrap();
+                sent += 1;
+            }
+            if actor % 2 == 0 {
+                sink.flush().unwrap();
+                assert_eq!(sink.unconfirmed(), 0);
+                // Confirmed means stored: no waiting needed.
+                assert_eq!(store.stats().inserted_total, sent);
+            }
+            // Odd actors rely on the flush when the sink is dropped.
+        }
+        assert_eq!(store.stats().inserted_total, sent);
+        assert_eq!(ingest.counters().transitions.load(Ordering::Relaxed), sent);
+        store.check_consistency().unwrap();
+        ingest.stop();
+    }
+
+    /// Many items through the parallel preparation: order per publisher (the store refuses a
+    /// step whose predecessor it has not linked) and exact counts, with one and with four threads.
+    #[test]
+    fn parallel_preparation_keeps_order_and_counts() {
+        for threads in [1, 4] {
+            let store = Arc::new(
+                ReplayStore::new(ReplayConfig {
+                    capacity: 10_000,
+                    min_size_to_sample: 1,
+                    frame: FrameShape {
+                        channels: 3,
+                        size: 16,
+                    },
+                    ..ReplayConfig::default()
+                })
+                .unwrap(),
+            );
+            let name = format!("pedreg-test/{}/par{threads}", std::process::id());
+            let ingest = ShmIngest::start_with_threads(store.clone(), &name, threads).unwrap();
+            let senders: Vec<_> = (0..2u32)
+                .map(|actor| {
+                    let name = name.clone();
+                    std::thread::spawn(move || {
+                        let mut sink = ShmSink::connect(&name, actor).unwrap();
+                        for step in 0..1000u32 {
+                            sink.send(transition(actor, step)).unwrap();
+                        }
+                        sink.flush().unwrap();
+                    })
+                })
+                .collect();
+            for s in senders {
+                s.join().unwrap();
+            }
+            let st = store.stats();
+            assert_eq!(
+                (st.inserted_total, st.rejected_total),
+                (2000, 0),
+                "{threads} threads"
+            );
+            store.check_consistency().unwrap();
+            ingest.stop();
+        }
+        assert!(
+            ShmIngest::start_with_threads(
+                Arc::new(ReplayStore::new(ReplayConfig::default()).unwrap()),
+                "pedreg-test/zero",
+                0
+            )
+            .is_err()
+        );
     }
 }

@@ -197,37 +197,63 @@ fn shm_and_grpc_producers_add_up_and_a_killed_producer_is_survived() {
     let mut victim = victim;
     victim.kill().unwrap(); // SIGKILL
     victim.wait().unwrap();
-    std::thread::sleep(Duration::from_millis(200));
+    // What the victim had queued before it died is still received; wait until that has settled.
+    let mut last = (actor_transitions(&store, 4), Instant::now());
+    wait_for(
+        "the victim's queue to drain",
+        Duration::from_secs(20),
+        || {
+            let now = actor_transitions(&store, 4);
+            if now != last.0 {
+                last = (now, Instant::now());
+            }
+            last.1.elapsed() > Duration::from_millis(500)
+        },
+    );
     store.check_consistency().unwrap();
     let before = store.stats().inserted_total;
-    // The next producer streams over gRPC: the service keeps accepting and counting exactly.
-    // (A new shared-memory producer after a SIGKILL is covered where it matters, by
-    // tests/tests/actors.rs, which kills an actor process streaming over shm and sees its
-    // replacement's transitions arrive. In this test's topology — a dozen short-lived publishers
-    // on one service — iceoryx2 0.10's subscriber sometimes logs "Unable to establish connection
-    // to new sender" after the kill and then receives nothing from later shm publishers: a known,
-    // open bug, noted in the replay crate docs.)
-    let after_kill = producer(&[
-        "--transport",
-        "grpc",
-        "--endpoint",
-        &addr,
-        "--actor-id",
-        "5",
-        "--envs",
-        "1",
-        "--episodes",
-        "2",
-        "--steps",
-        "10",
-    ]);
-    finish(after_kill);
-    wait_for(
-        "the next producer's 20 transitions",
-        Duration::from_secs(20),
-        || actor_transitions(&store, 5) == 20,
+    // The next producers, one over shared memory and one over gRPC at the same time: the service
+    // keeps accepting and counting exactly. A producer process exits only once the replay has
+    // confirmed its items (`ShmSink::flush`; the gRPC stream's summary), so the counts are exact
+    // as soon as both have exited.
+    let after_kill = |transport: &str, actor: &str| {
+        let target: [&str; 2] = if transport == "shm" {
+            ["--service", &service]
+        } else {
+            ["--endpoint", &addr]
+        };
+        producer(
+            &[
+                &["--transport", transport][..],
+                &target,
+                &[
+                    "--actor-id",
+                    actor,
+                    "--envs",
+                    "1",
+                    "--episodes",
+                    "2",
+                    "--steps",
+                    "10",
+                ],
+            ]
+            .concat(),
+        )
+    };
+    let shm5 = after_kill("shm", "5");
+    let grpc6 = after_kill("grpc", "6");
+    for child in [shm5, grpc6] {
+        let line = finish(child);
+        assert!(line.contains("transitions=20 episodes=2"), "{line}");
+    }
+    assert_eq!(actor_transitions(&store, 5), 20, "over shared memory");
+    assert_eq!(actor_transitions(&store, 6), 20, "over gRPC");
+    assert_eq!(store.stats().inserted_total, before + 40);
+    assert_eq!(
+        c.transitions.load(std::sync::atomic::Ordering::Relaxed),
+        120 + actor_transitions(&store, 4) + 20,
+        "the shared-memory ingest counted the victim's and the next producer's transitions"
     );
-    assert_eq!(store.stats().inserted_total, before + 20);
     store.check_consistency().unwrap();
     // The gRPC side still answers.
     let status = rt.block_on(async {
@@ -238,7 +264,7 @@ fn shm_and_grpc_producers_add_up_and_a_killed_producer_is_survived() {
             .unwrap()
             .into_inner()
     });
-    assert_eq!(status.inserted_total, before + 20);
+    assert_eq!(status.inserted_total, before + 40);
 
     ingest.stop();
     let _ = stop_tx.send(());

@@ -227,6 +227,9 @@ fn main() -> anyhow::Result<()> {
                 sink.send(malformed(&args, bad))?;
                 bad += 1;
             }
+            // Returns once the replay has handled every item: nothing is left in flight when
+            // this process exits.
+            sink.flush().context("shared-memory flush")?;
         }
         Transport::Grpc => {
             let rt = tokio::runtime::Builder::new_current_thread()
