@@ -519,7 +519,7 @@ impl Replay for ForwardReplay {
             if let Some(Item::Episode(report)) = &item.item
                 && report.accumulated_outflow.is_finite()
             {
-                remote.record_episode(report.clone());
+                remote.record_episode(*report);
             }
             Some(item)
         });

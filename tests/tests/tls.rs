@@ -1,0 +1,174 @@
+//! `learner serve` with TLS (tonic's rustls) on loopback: a CA and a server certificate for
+//! 127.0.0.1 and localhost are made at test time; a client that trusts the CA fetches weights
+//! over https (by IP and by name), while a plain-text client and a client trusting another CA get
+//! nothing.
+
+use std::path::Path;
+use std::time::Duration;
+
+use pedreg_proto::client::{connect, connect_with_ca, fetch_weights, learner_client};
+use pedreg_proto::v1::WeightsKind;
+use pedreg_tests::{Process, TINY_LEARNER_SETTINGS, binary, free_port, log_tail, wait_for_with};
+use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair, KeyUsagePurpose};
+
+const ROBOT: &str = "tls-test-robot";
+const ACTOR: &str = "tls-test-actor";
+
+/// A CA certificate (PEM) and its issuer, which signs server certificates.
+fn certificate_authority(name: &str) -> CertifiedIssuer<'static, KeyPair> {
+    let mut params = CertificateParams::new(Vec::<String>::new()).expect("CA params");
+    params
+        .distinguished_name
+        .push(rcgen::DnType::CommonName, name);
+    params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    params.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign];
+    CertifiedIssuer::self_signed(params, KeyPair::generate().expect("CA key")).expect("CA cert")
+}
+
+/// Writes `ca.pem`, `server.pem` and `server.key` (for 127.0.0.1 and localhost) into `dir`.
+fn write_certificates(dir: &Path) -> Vec<u8> {
+    let ca = certificate_authority("pedreg test CA");
+    let key = KeyPair::generate().expect("server key");
+    let cert = CertificateParams::new(vec!["127.0.0.1".to_string(), "localhost".to_string()])
+        .expect("server params")
+        .signed_by(&key, &ca)
+        .expect("server cert");
+    std::fs::write(dir.join("ca.pem"), ca.pem()).unwrap();
+    std::fs::write(dir.join("server.pem"), cert.pem()).unwrap();
+    std::fs::write(dir.join("server.key"), key.serialize_pem()).unwrap();
+    ca.pem().into_bytes()
+}
+
+/// Fetches the main weights; the error as text.
+async fn fetch(endpoint: &str, ca: Option<&[u8]>) -> Result<(u64, usize), String> {
+    let channel = connect_with_ca(endpoint, ca)
+        .await
+        .map_err(|e| format!("connect: {e:?}"))?;
+    let mut client = learner_client(channel);
+    let (info, blob) = tokio::time::timeout(
+        Duration::from_secs(20),
+        fetch_weights(&mut client, WeightsKind::WeightsMain, 0, Some(ROBOT)),
+    )
+    .await
+    .map_err(|_| "timed out".to_string())?
+    .map_err(|s| format!("{:?}: {}", s.code(), s.message()))?;
+    Ok((info.version, blob.len()))
+}
+
+#[test]
+fn learner_serves_weights_over_tls_to_clients_that_trust_its_ca_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let ca_pem = write_certificates(dir.path());
+    let port = free_port();
+    let listen = format!("127.0.0.1:{port}");
+    let run_dir = dir.path().join("run");
+    let (cert, key) = (dir.path().join("server.pem"), dir.path().join("server.key"));
+    let (run, cert, key) = (
+        run_dir.to_str().unwrap().to_string(),
+        cert.to_str().unwrap().to_string(),
+        key.to_str().unwrap().to_string(),
+    );
+    let mut args = vec![
+        "serve",
+        "--preset",
+        "cpu",
+        "--listen",
+        &listen,
+        "--run-dir",
+        &run,
+        "--prometheus",
+        "",
+        "--tls-cert",
+        &cert,
+        "--tls-key",
+        &key,
+        "--set",
+        "network.input_size=36",
+        "--set",
+        "replay.frame.size=36",
+        "--set",
+        "replay_source.shm=false",
+    ];
+    args.extend_from_slice(&TINY_LEARNER_SETTINGS);
+    let mut learner = Process::start(
+        "learner",
+        &binary("pedreg-learner", "learner"),
+        &args,
+        &[
+            ("RUST_LOG", "info"),
+            ("PEDREG_ACTOR_TOKEN", ACTOR),
+            ("PEDREG_ROBOT_TOKEN", ROBOT),
+        ],
+        dir.path(),
+    );
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let by_ip = format!("https://127.0.0.1:{port}");
+    let context = || log_tail(dir.path(), "learner", 30);
+
+    // The weights published at start (version 0), over https with the CA.
+    let (version, bytes) = wait_for_with(
+        Duration::from_secs(120),
+        "weights over https",
+        context,
+        || {
+            assert!(
+                learner.try_wait().is_none(),
+                "learner exited:\n{}",
+                context()
+            );
+            runtime.block_on(fetch(&by_ip, Some(&ca_pem))).ok()
+        },
+    );
+    assert_eq!(version, 0);
+    assert!(bytes > 100_000, "a weights blob of {bytes} bytes");
+    // The certificate names localhost too; a bare host:port with a CA means https.
+    let by_name = runtime
+        .block_on(fetch(&format!("localhost:{port}"), Some(&ca_pem)))
+        .expect("https by name");
+    assert_eq!(by_name, (version, bytes));
+
+    // Plain text to the TLS port: no weights.
+    for plain in [
+        format!("127.0.0.1:{port}"),
+        format!("http://127.0.0.1:{port}"),
+    ] {
+        let err = runtime
+            .block_on(fetch(&plain, None))
+            .expect_err("a plain-text client got weights from the TLS port");
+        eprintln!("plain text {plain}: {err}");
+        assert!(!err.contains("Unauthenticated"), "refused for the token, not TLS: {err}");
+    }
+    // https without a CA, and with a CA that did not sign the server's certificate: refused.
+    let plain_connect = runtime.block_on(async {
+        match connect(&by_ip).await {
+            Ok(channel) => fetch_weights(
+                &mut learner_client(channel),
+                WeightsKind::WeightsMain,
+                0,
+                Some(ROBOT),
+            )
+            .await
+            .map(|_| ())
+            .map_err(|s| s.to_string()),
+            Err(e) => Err(format!("{e:?}")),
+        }
+    });
+    assert!(plain_connect.is_err(), "https without a CA got weights");
+    let other_ca = certificate_authority("another CA").pem().into_bytes();
+    let err = runtime
+        .block_on(fetch(&by_ip, Some(&other_ca)))
+        .expect_err("a client trusting another CA got weights");
+    eprintln!("another CA: {err}");
+    assert!(err.contains("Certificate"), "not refused for its certificate: {err}");
+
+    // Still serving after the refused handshakes.
+    assert_eq!(
+        runtime.block_on(fetch(&by_ip, Some(&ca_pem))).unwrap(),
+        (version, bytes)
+    );
+    assert!(learner.terminate(Duration::from_secs(30)).is_some());
+}
