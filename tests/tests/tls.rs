@@ -140,7 +140,10 @@ fn learner_serves_weights_over_tls_to_clients_that_trust_its_ca_only() {
             .block_on(fetch(&plain, None))
             .expect_err("a plain-text client got weights from the TLS port");
         eprintln!("plain text {plain}: {err}");
-        assert!(!err.contains("Unauthenticated"), "refused for the token, not TLS: {err}");
+        assert!(
+            !err.contains("Unauthenticated"),
+            "refused for the token, not TLS: {err}"
+        );
     }
     // https without a CA, and with a CA that did not sign the server's certificate: refused.
     let plain_connect = runtime.block_on(async {
@@ -163,7 +166,10 @@ fn learner_serves_weights_over_tls_to_clients_that_trust_its_ca_only() {
         .block_on(fetch(&by_ip, Some(&other_ca)))
         .expect_err("a client trusting another CA got weights");
     eprintln!("another CA: {err}");
-    assert!(err.contains("Certificate"), "not refused for its certificate: {err}");
+    assert!(
+        err.contains("Certificate"),
+        "not refused for its certificate: {err}"
+    );
 
     // Still serving after the refused handshakes.
     assert_eq!(
