@@ -393,7 +393,11 @@ pub(crate) fn describe_status(status: &Status) -> String {
     let mut out = format!("{:?}: {}", status.code(), status.message());
     let mut source = std::error::Error::source(status);
     while let Some(e) = source {
-        out.push_str(&format!(": {e}"));
+        // hyper and tonic often repeat the text of the error they wrap.
+        let text = e.to_string();
+        if !out.ends_with(&text) {
+            out.push_str(&format!(": {text}"));
+        }
         source = e.source();
     }
     out
