@@ -129,8 +129,20 @@ fn producer(
         .expect("start the producer")
 }
 
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .unwrap_or_default()
+        .trim()
+        .to_string()
+}
+
 fn main() {
     // Cargo passes `--bench`; no other arguments are taken.
+    println!(
+        "load average at start: {} ({} cores)",
+        loadavg(),
+        std::thread::available_parallelism().map_or(0, |n| n.get())
+    );
     let shm_n = env_usize("BENCH_SHM_N", 40_000);
     let grpc_n = env_usize("BENCH_GRPC_N", 10_000);
     let shm_producers = env_usize("BENCH_SHM_PRODUCERS", 2);
@@ -285,29 +297,34 @@ fn main() {
         memcpy,
     );
 
-    // 3. Over shared memory from producer processes.
+    // 3. Over shared memory from producer processes, into an ingest that prepares (validates
+    // and compresses) on one thread, then on its default pool.
     let memcpy = memcpy_rate(&frames, shm_n);
-    let store = Arc::new(ReplayStore::new(config(100_000)).unwrap());
-    let service = format!("pedreg-bench/{}", std::process::id());
-    let ingest = ShmIngest::start(store.clone(), &service).unwrap();
-    let per = shm_n / shm_producers;
-    let children: Vec<_> = (0..shm_producers)
-        .map(|a| producer("shm", &service, a as u32, &frames_file, per))
-        .collect();
-    let expected = (per.div_ceil(400) * 400 * shm_producers) as u64;
-    let secs = time_ingest(&store, expected, Duration::from_secs(300));
-    for c in children {
-        let out = c.wait_with_output().unwrap();
-        assert!(out.status.success());
+    let mut thread_counts = vec![1, ShmIngest::default_threads()];
+    thread_counts.dedup();
+    for threads in thread_counts {
+        let store = Arc::new(ReplayStore::new(config(100_000)).unwrap());
+        let service = format!("pedreg-bench/{}/{threads}", std::process::id());
+        let ingest = ShmIngest::start_with_threads(store.clone(), &service, threads).unwrap();
+        let per = shm_n / shm_producers;
+        let children: Vec<_> = (0..shm_producers)
+            .map(|a| producer("shm", &service, a as u32, &frames_file, per))
+            .collect();
+        let expected = (per.div_ceil(400) * 400 * shm_producers) as u64;
+        let secs = time_ingest(&store, expected, Duration::from_secs(300));
+        for c in children {
+            let out = c.wait_with_output().unwrap();
+            assert!(out.status.success());
+        }
+        assert_eq!(store.stats().inserted_total, expected, "every item arrived");
+        report(
+            &format!("iceoryx2, {shm_producers} producers -> store, {threads} prep thr"),
+            expected as usize,
+            secs,
+            memcpy,
+        );
+        ingest.stop();
     }
-    report(
-        &format!("iceoryx2, {shm_producers} producer processes -> store"),
-        expected as usize,
-        secs,
-        memcpy,
-    );
-    ingest.stop();
-    drop(store);
 
     // 4. Over gRPC on loopback from one producer process.
     let memcpy = memcpy_rate(&frames, grpc_n);
@@ -366,4 +383,5 @@ fn main() {
             memcpy / 64.0
         );
     }
+    println!("load average at end: {}", loadavg());
 }

@@ -4,7 +4,8 @@
 //! finished by lz4 (block format):
 //!
 //! - **binary** (tag 1): when every byte is 0 or one value `v`, the frame is packed to one bit
-//!   per byte (8 bytes per 64-bit word, with a multiply-gather), and the 15 KB bit plane of a
+//!   per byte (SSE2 compare + movemask, 64 bytes at a time; a multiply-gather per 64-bit word
+//!   elsewhere), and the 15 KB bit plane of a
 //!   200 px frame is lz4-compressed. Decoding expands bits through a lookup table. Both run at
 //!   a few times memcpy time.
 //! - **blocks** (tag 0), for anything else: all-zero [`BLOCK`]-byte blocks are dropped (with a
@@ -61,55 +62,63 @@ fn gather(w: u64) -> (u8, u64) {
 
 /// The bit plane of `raw`, if every byte is 0 or `v`.
 fn pack_binary(raw: &[u8], v: u8) -> Option<Vec<u8>> {
-    let mut bits = Vec::with_capacity(raw.len().div_ceil(8));
+    // Written in place, 8 bytes (64 source bytes) at a time: no per-chunk capacity checks.
+    let mut bits = vec![0u8; raw.len().div_ceil(8)];
     let mut bad = false;
-    let chunks = raw.chunks_exact(16);
+    let chunks = raw.chunks_exact(64);
     let tail = chunks.remainder();
-    for c in chunks {
-        let (mask, wrong) = pack16(c.try_into().expect("16 bytes"), v);
+    for (c, out) in chunks.zip(bits.chunks_exact_mut(8)) {
+        let (mask, wrong) = pack64(c.try_into().expect("64 bytes"), v);
         bad |= wrong;
-        bits.extend_from_slice(&mask.to_le_bytes());
+        out.copy_from_slice(&mask.to_le_bytes());
     }
     let vv = u64::from(v).wrapping_mul(ONES);
-    for w in tail.chunks(8) {
+    let base = (raw.len() / 64) * 8;
+    for (k, w) in tail.chunks(8).enumerate() {
         let mut last = [0u8; 8];
         last[..w.len()].copy_from_slice(w);
         let w = u64::from_le_bytes(last);
         let (b, mask) = gather(w);
         bad |= w ^ (vv & mask) != 0;
-        bits.push(b);
+        bits[base + k] = b;
     }
     (!bad).then_some(bits)
 }
 
 /// Bit j set when byte j is non-zero; whether any byte is neither 0 nor `v`.
 #[cfg(target_arch = "x86_64")]
-fn pack16(chunk: &[u8; 16], v: u8) -> (u16, bool) {
+fn pack64(chunk: &[u8; 64], v: u8) -> (u64, bool) {
     use std::arch::x86_64::{
         __m128i, _mm_cmpeq_epi8, _mm_loadu_si128, _mm_movemask_epi8, _mm_set1_epi8,
         _mm_setzero_si128,
     };
-    // SAFETY: SSE2 is part of the x86_64 baseline, and the load reads exactly the 16 bytes of
-    // `chunk` (unaligned load).
+    let mut zero = 0u64;
+    let mut is_v = 0u64;
+    // SAFETY: SSE2 is part of the x86_64 baseline, and each unaligned load reads 16 bytes inside
+    // `chunk` (offsets 0, 16, 32, 48 of 64).
     unsafe {
-        let x = _mm_loadu_si128(chunk.as_ptr().cast::<__m128i>());
-        let zero = _mm_movemask_epi8(_mm_cmpeq_epi8(x, _mm_setzero_si128())) as u16;
-        let is_v = _mm_movemask_epi8(_mm_cmpeq_epi8(x, _mm_set1_epi8(v as i8))) as u16;
-        (!zero, (zero | is_v) != u16::MAX)
+        let vs = _mm_set1_epi8(v as i8);
+        let zs = _mm_setzero_si128();
+        for k in 0..4 {
+            let x = _mm_loadu_si128(chunk.as_ptr().add(16 * k).cast::<__m128i>());
+            zero |= u64::from(_mm_movemask_epi8(_mm_cmpeq_epi8(x, zs)) as u16) << (16 * k);
+            is_v |= u64::from(_mm_movemask_epi8(_mm_cmpeq_epi8(x, vs)) as u16) << (16 * k);
+        }
     }
+    (!zero, (zero | is_v) != u64::MAX)
 }
 
 /// Portable version of the SSE2 one.
 #[cfg(not(target_arch = "x86_64"))]
-fn pack16(chunk: &[u8; 16], v: u8) -> (u16, bool) {
+fn pack64(chunk: &[u8; 64], v: u8) -> (u64, bool) {
     let vv = u64::from(v).wrapping_mul(ONES);
-    let mut out = 0u16;
+    let mut out = 0u64;
     let mut bad = false;
     for (k, w) in chunk.chunks_exact(8).enumerate() {
         let w = u64::from_le_bytes(w.try_into().expect("8 bytes"));
         let (b, mask) = gather(w);
         bad |= w ^ (vv & mask) != 0;
-        out |= u16::from(b) << (8 * k);
+        out |= u64::from(b) << (8 * k);
     }
     (out, bad)
 }
@@ -246,6 +255,25 @@ mod tests {
             let mut out = vec![0xAA; raw.len()];
             decode(&enc, &mut out).unwrap();
             prop_assert_eq!(out, raw);
+        }
+    }
+
+    proptest! {
+        /// The SIMD packer and the portable per-word one agree (bits and the "not binary" flag).
+        #[test]
+        fn pack64_matches_gather(
+            raw in prop::collection::vec(prop_oneof![6 => Just(0u8), 3 => Just(9u8), 1 => any::<u8>()], 64),
+        ) {
+            let (mask, bad) = pack64(raw.as_slice().try_into().unwrap(), 9);
+            let mut want = 0u64;
+            let mut want_bad = false;
+            for (k, w) in raw.chunks_exact(8).enumerate() {
+                let w = u64::from_le_bytes(w.try_into().unwrap());
+                let (b, m) = gather(w);
+                want_bad |= w ^ (9u64.wrapping_mul(ONES) & m) != 0;
+                want |= u64::from(b) << (8 * k);
+            }
+            prop_assert_eq!((mask, bad), (want, want_bad));
         }
     }
 
