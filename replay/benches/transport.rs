@@ -2,7 +2,7 @@
 //! same run. Frames are real simulator frames (`pedreg_sim::Env`, case 2, 200 px).
 //!
 //! `cargo bench -p pedreg-replay --bench transport` (environment: `BENCH_SHM_N`, `BENCH_GRPC_N`,
-//! `BENCH_SHM_PRODUCERS` to change the sizes).
+//! `BENCH_SHM_PRODUCERS` to change the sizes, `BENCH_SHM_REPS` to repeat the shared-memory pair).
 
 use std::io::Write;
 use std::process::{Command, Stdio};
@@ -302,7 +302,8 @@ fn main() {
     let memcpy = memcpy_rate(&frames, shm_n);
     let mut thread_counts = vec![1, ShmIngest::default_threads()];
     thread_counts.dedup();
-    for threads in thread_counts {
+    let reps = env_usize("BENCH_SHM_REPS", 1);
+    for threads in (0..reps).flat_map(|_| thread_counts.iter().copied()) {
         let store = Arc::new(ReplayStore::new(config(100_000)).unwrap());
         let service = format!("pedreg-bench/{}/{threads}", std::process::id());
         let ingest = ShmIngest::start_with_threads(store.clone(), &service, threads).unwrap();

@@ -74,6 +74,9 @@ pub const INGEST_BATCH: usize = 16;
 /// How often a sink waiting for an acknowledgement sends its sync message again (in case the
 /// replay's subscriber was replaced meanwhile).
 const RESYNC: Duration = Duration::from_secs(1);
+/// Retries of a full queue before a blocked publisher naps between retries, and the nap.
+const BACKPRESSURE_SPINS: u64 = 16;
+const BACKPRESSURE_NAP: Duration = Duration::from_micros(100);
 /// Longest a dropped sink waits for the replay to confirm its last items.
 const DROP_FLUSH: Duration = Duration::from_secs(5);
 /// Publishers (actor processes) one service admits.
@@ -586,6 +589,11 @@ impl ShmSink {
                 if info.elapsed_time >= timeout {
                     BackpressureAction::DiscardDataAndFail
                 } else {
+                    // iceoryx2 calls sched_yield up to 10 000 times before it sleeps; on a small
+                    // machine that spinning takes the CPU the ingest needs to drain the queue.
+                    if info.retries >= BACKPRESSURE_SPINS {
+                        std::thread::sleep(BACKPRESSURE_NAP);
+                    }
                     BackpressureAction::Retry
                 }
             })
