@@ -40,7 +40,7 @@ pub struct LoopOutcome {
     /// Loss of every update, in order (for tests and the bench).
     pub losses: Vec<f64>,
     pub checkpoint: Option<PathBuf>,
-    /// Seconds waiting for batches and seconds in total, from the first batch on.
+    /// Seconds waiting for batches and seconds in the update loop, from the first batch on.
     pub wait_seconds: f64,
     pub loop_seconds: f64,
 }
@@ -225,6 +225,8 @@ impl Trainer {
             losses.push(stats.loss);
             self.after_update(&stats, &batch.weights_versions, &o, &mut window, &mut lines)?;
         }
+        // The updates' time only: the final publication and checkpoint below are not updates.
+        let loop_seconds = first_batch.map_or(0.0, |t| t.elapsed().as_secs_f64());
         drop(prefetch);
         self.take_episodes(&mut lines)?;
         if let Some(png) = &o.curve_png
@@ -238,7 +240,6 @@ impl Trainer {
         self.publish_main();
         self.publish_target();
         let checkpoint = self.checkpoint()?;
-        let loop_seconds = first_batch.map_or(0.0, |t| t.elapsed().as_secs_f64());
         Ok(LoopOutcome {
             dqn: self.dqn,
             losses,

@@ -30,7 +30,7 @@ pub use codec::{
     tensors_to_safetensors,
 };
 pub use error::QNetError;
-pub use network::{ConfigError, NetConfig, QNet, u8_images_to_input};
+pub use network::{ConfigError, NetConfig, QNet, u8_bytes_to_input, u8_images_to_input};
 pub use select::{argmax, epsilon_greedy_row, tensor_to_vec};
 
 /// CUDA when libtorch sees a GPU, the CPU otherwise.

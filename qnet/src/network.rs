@@ -107,6 +107,44 @@ pub fn u8_images_to_input(images: &Tensor, device: Device) -> Tensor {
         .divide_scalar(255.0)
 }
 
+/// u8 images `[batch, C, H, W]` given as bytes, as f32 network input in [0, 1] on `device`: the
+/// same values as [`u8_images_to_input`] (x / 255 in f32). On the CPU this is one pass from the
+/// bytes into the output tensor, where the tensor route copies the bytes into a u8 tensor, then
+/// converts, then divides (three passes over the batch and two temporaries: about a third of a
+/// 200 px update's conversion time); on a GPU the u8 bytes are uploaded (4× fewer than f32) and
+/// converted there.
+pub fn u8_bytes_to_input(
+    bytes: &[u8],
+    shape: [i64; 4],
+    device: Device,
+) -> Result<Tensor, QNetError> {
+    let expected = shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(usize::try_from(d).ok()?));
+    if expected != Some(bytes.len()) {
+        return Err(QNetError::ImageBytes {
+            got: bytes.len(),
+            batch: usize::try_from(shape[0]).unwrap_or(0),
+            expected: expected.unwrap_or(usize::MAX),
+        });
+    }
+    if device != Device::Cpu {
+        let images = Tensor::f_from_data_size(bytes, &shape, tch::Kind::Uint8)?;
+        return Ok(u8_images_to_input(&images, device));
+    }
+    let out = Tensor::f_empty(shape, (tch::Kind::Float, Device::Cpu))?;
+    if bytes.is_empty() {
+        return Ok(out);
+    }
+    // SAFETY: `out` was just allocated as a contiguous f32 CPU tensor of `bytes.len()` elements
+    // (checked above), and nothing else refers to its storage yet.
+    let dst = unsafe { std::slice::from_raw_parts_mut(out.data_ptr().cast::<f32>(), bytes.len()) };
+    for (d, &b) in dst.iter_mut().zip(bytes) {
+        *d = f32::from(b) / 255.0;
+    }
+    Ok(out)
+}
+
 /// The Q-network and the variables it owns.
 pub struct QNet {
     config: NetConfig,
@@ -221,10 +259,7 @@ impl QNet {
         }
         let size = self.config.input_size as i64;
         let shape = [batch as i64, self.config.input_channels as i64, size, size];
-        Ok(u8_images_to_input(
-            &Tensor::from_data_size(images_u8, &shape, tch::Kind::Uint8),
-            self.device(),
-        ))
+        u8_bytes_to_input(images_u8, shape, self.device())
     }
 
     /// Q-values `[batch, actions]` for float images `[batch, C, H, W]` (already scaled).
@@ -276,6 +311,30 @@ mod tests {
             params,
             16 * 3 * 64 + 16 + 32 * 16 * 16 + 32 + 16_928 * 256 + 256 + 256 * 4 + 4
         );
+    }
+
+    #[test]
+    fn byte_conversion_equals_the_tensor_route_for_every_value() {
+        let bytes: Vec<u8> = (0..2 * 3 * 16 * 16).map(|i| (i * 7 % 256) as u8).collect();
+        let shape = [2, 3, 16, 16];
+        let direct = u8_bytes_to_input(&bytes, shape, Device::Cpu).unwrap();
+        let via = u8_images_to_input(
+            &Tensor::from_data_size(&bytes, &shape, Kind::Uint8),
+            Device::Cpu,
+        );
+        assert_eq!(direct.size(), shape);
+        assert_eq!(direct.kind(), Kind::Float);
+        let flat = |t: &Tensor| Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
+        let (a, b) = (flat(&direct), flat(&via));
+        assert!(
+            (0..=255u8).all(|v| bytes.contains(&v)),
+            "every byte value is covered"
+        );
+        assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert!(matches!(
+            u8_bytes_to_input(&bytes[1..], shape, Device::Cpu),
+            Err(QNetError::ImageBytes { batch: 2, .. })
+        ));
     }
 
     #[test]
