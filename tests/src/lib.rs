@@ -183,3 +183,22 @@ pub fn strip_ansi(text: &str) -> String {
     }
     out
 }
+
+/// The learner's `Status` on loopback `port`; `None` while it does not answer.
+pub fn learner_status(port: u16) -> Option<pedreg_proto::v1::LearnerStatus> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("a tokio runtime");
+    runtime.block_on(async {
+        let channel = pedreg_proto::client::connect(&format!("127.0.0.1:{port}"))
+            .await
+            .ok()?;
+        let mut client = pedreg_proto::client::learner_client(channel);
+        client
+            .status(pedreg_proto::v1::StatusRequest {})
+            .await
+            .ok()
+            .map(|r| r.into_inner())
+    })
+}

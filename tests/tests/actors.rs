@@ -3,8 +3,10 @@
 //! and the actors act with newer ones. Then the failure cases: an actor killed with SIGKILL is
 //! replaced, and a restarted learner gets its actors back.
 
-use pedreg_proto::v1::{LearnerStatus, StatusRequest};
-use pedreg_tests::{Process, TINY_LEARNER_SETTINGS, binary, free_port, log_tail, wait_for};
+use pedreg_proto::v1::LearnerStatus;
+use pedreg_tests::{
+    Process, TINY_LEARNER_SETTINGS, binary, free_port, learner_status, log_tail, wait_for,
+};
 use std::path::Path;
 use std::time::Duration;
 
@@ -81,24 +83,6 @@ fn start_actors(
     )
 }
 
-fn status(port: u16) -> Option<LearnerStatus> {
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    runtime.block_on(async {
-        let channel = pedreg_proto::client::connect(&format!("127.0.0.1:{port}"))
-            .await
-            .ok()?;
-        let mut client = pedreg_proto::client::learner_client(channel);
-        client
-            .status(StatusRequest {})
-            .await
-            .ok()
-            .map(|r| r.into_inner())
-    })
-}
-
 /// Transitions from each actor id, per the learner's replay.
 fn per_actor(status: &LearnerStatus) -> Vec<(u32, u64, u64)> {
     let mut actors: Vec<(u32, u64, u64)> = status
@@ -130,7 +114,7 @@ fn both_actors_train(transport: &str) {
     };
 
     let first = wait_for(DEADLINE, "transitions from both actors and updates", || {
-        let s = status(port)?;
+        let s = learner_status(port)?;
         let actors = per_actor(&s);
         (actors.len() == 2 && actors.iter().all(|a| a.1 > 0) && s.updates > 0 && s.main_version > 0)
             .then_some(s)
@@ -139,7 +123,7 @@ fn both_actors_train(transport: &str) {
         DEADLINE,
         "weights versions rising and actors on a newer version",
         || {
-            let s = status(port)?;
+            let s = learner_status(port)?;
             let newer = per_actor(&s).iter().all(|a| a.2 > 0);
             (s.main_version > first.main_version && newer).then_some(s)
         },
@@ -182,7 +166,7 @@ fn worker_pids(supervisor: u32, index: u32) -> Vec<u32> {
 }
 
 fn transitions_of(port: u16, actor: u32) -> Option<u64> {
-    per_actor(&status(port)?)
+    per_actor(&learner_status(port)?)
         .into_iter()
         .find(|a| a.0 == actor)
         .map(|a| a.1)
@@ -205,7 +189,7 @@ fn killed_and_restarted(transport: &str) {
     let mut learner = start_learner("learner", port, dir.path(), &shm, &[]);
     let actors = start_actors("actors", port, transport, &shm, dir.path());
     wait_for(DEADLINE, "both actors streaming", || {
-        let s = status(port)?;
+        let s = learner_status(port)?;
         (per_actor(&s).iter().filter(|a| a.1 > 0).count() == 2).then_some(())
     });
 
@@ -235,7 +219,7 @@ fn killed_and_restarted(transport: &str) {
         DEADLINE,
         "both actors back on the restarted learner",
         || {
-            let s = status(port)?;
+            let s = learner_status(port)?;
             (per_actor(&s).iter().filter(|a| a.1 > 0).count() == 2).then_some(())
         },
     );

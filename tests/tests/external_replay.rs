@@ -9,7 +9,8 @@ use std::time::Duration;
 
 use pedreg_proto::v1::{LearnerStatus, ReplayStats, StatusRequest};
 use pedreg_tests::{
-    Process, TINY_LEARNER_SETTINGS, binary, free_port, log_tail, strip_ansi, wait_for_with,
+    Process, TINY_LEARNER_SETTINGS, binary, free_port, learner_status, log_tail, strip_ansi,
+    wait_for_with,
 };
 
 const DEADLINE: Duration = Duration::from_secs(150);
@@ -107,20 +108,6 @@ fn runtime() -> tokio::runtime::Runtime {
         .unwrap()
 }
 
-fn status(port: u16) -> Option<LearnerStatus> {
-    runtime().block_on(async {
-        let channel = pedreg_proto::client::connect(&format!("127.0.0.1:{port}"))
-            .await
-            .ok()?;
-        let mut client = pedreg_proto::client::learner_client(channel);
-        client
-            .status(StatusRequest {})
-            .await
-            .ok()
-            .map(|r| r.into_inner())
-    })
-}
-
 /// The Replay service's status on `port` (the replay itself, or the learner forwarding to it).
 fn replay_status(port: u16) -> Result<ReplayStats, String> {
     runtime().block_on(async {
@@ -164,7 +151,7 @@ fn the_learner_trains_from_an_external_replay_and_forwards_inserts_to_it() {
         "updates from the external replay",
         context,
         || {
-            let s = status(learner_port)?;
+            let s = learner_status(learner_port)?;
             (s.updates >= 10 && s.main_version > 0).then_some(s)
         },
     );
@@ -177,7 +164,7 @@ fn the_learner_trains_from_an_external_replay_and_forwards_inserts_to_it() {
         context()
     );
     let later = wait_for_with(DEADLINE, "weights versions rising", context, || {
-        let s = status(learner_port)?;
+        let s = learner_status(learner_port)?;
         (s.main_version > first.main_version && replay_of(&s).sampled_total > 0).then_some(s)
     });
     assert!(later.updates > first.updates);
@@ -199,7 +186,7 @@ fn the_learner_trains_from_an_external_replay_and_forwards_inserts_to_it() {
         (140, REPLAY_CAPACITY)
     );
     wait_for_with(DEADLINE, "forwarded episode reports", context, || {
-        (status(learner_port)?.episodes == 2).then_some(())
+        (learner_status(learner_port)?.episodes == 2).then_some(())
     });
 
     // A clean stop; the checkpoint has no replay in it (the replay keeps its own).
@@ -236,7 +223,7 @@ fn the_learner_waits_for_a_restarted_external_replay_and_trains_on() {
         DEADLINE,
         "updates from the external replay",
         context,
-        || (status(learner_port)?.updates > 0).then_some(()),
+        || (learner_status(learner_port)?.updates > 0).then_some(()),
     );
 
     // Killed (SIGKILL): the learner says so, keeps serving, and updates stop for want of data.
@@ -252,7 +239,8 @@ fn the_learner_waits_for_a_restarted_external_replay_and_trains_on() {
         "learner exited:\n{}",
         context()
     );
-    let during = status(learner_port).expect("the learner answers while the replay is away");
+    let during =
+        learner_status(learner_port).expect("the learner answers while the replay is away");
     let forwarded = replay_status(learner_port).unwrap_err();
     assert!(forwarded.contains(&address), "{forwarded}");
 
@@ -261,7 +249,7 @@ fn the_learner_waits_for_a_restarted_external_replay_and_trains_on() {
     let _replay = start_replay("replay-again", replay_port, dir.path());
     produce(replay_port, 0, 2, 20);
     let after = wait_for_with(DEADLINE, "updates after the restart", context, || {
-        let s = status(learner_port)?;
+        let s = learner_status(learner_port)?;
         let fresh = replay_of(&s).inserted_total == 80 && replay_of(&s).sampled_total > 0;
         (fresh && s.updates > during.updates + 10).then_some(s)
     });
