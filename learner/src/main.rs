@@ -172,7 +172,6 @@ fn resolve(args: &ConfigArgs) -> anyhow::Result<LearnerConfig> {
     if let Some(v) = &args.replay_token {
         config.replay_source.external_token = v.clone();
     }
-    config.validate()?;
     Ok(config)
 }
 
@@ -266,6 +265,14 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::PrintConfig(args) => {
             let mut config = resolve(&args)?;
+            // Everything but the tokens, which are secrets and usually come from the
+            // environment only where the learner runs.
+            let mut check = config.clone();
+            if !check.server.insecure_no_auth {
+                check.server.actor_token = "token-not-shown".into();
+                check.server.robot_token = "other-token-not-shown".into();
+            }
+            check.validate()?;
             config.server.actor_token = String::new();
             config.server.robot_token = String::new();
             config.replay_source.external_token = String::new();
@@ -275,6 +282,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(args) => bench(&args),
         Command::Serve(args) => {
             let config = resolve(&args.config)?;
+            config.validate()?;
             let runtime = tokio::runtime::Runtime::new()?;
             runtime.block_on(async move {
                 let listener = tokio::net::TcpListener::bind(&config.server.listen)
