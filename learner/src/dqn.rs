@@ -299,6 +299,35 @@ fn fusable(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor) -> bool {
         })
 }
 
+/// Makes glibc keep freed tensor memory for reuse instead of handing it back to the kernel.
+///
+/// An update allocates and frees buffers of 5–17 MB at 200 px (the input batches, conv
+/// activations, fc1's gradient). glibc serves blocks that large with mmap and returns them on
+/// free, or trims the heap top once 2× its adaptive threshold is free, so every update faulted in
+/// and zeroed about 47 MB of fresh pages (12 000 page faults, about 9 ms of a 200 px backward on
+/// this machine). With blocks up to 32 MB (glibc's maximum) from the heap and 256 MB of slack
+/// before a trim, the same memory is reused; the cost is up to 256 MB kept after a peak.
+/// Process-wide and idempotent; a no-op outside glibc.
+fn keep_freed_tensor_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            // SAFETY: mallopt only changes glibc's allocation thresholds, under its own lock;
+            // memory already handed out is unaffected.
+            let set = unsafe {
+                libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20)
+                    & libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20)
+            };
+            if set != 1 {
+                tracing::warn!(
+                    "mallopt refused the allocation thresholds; updates will page-fault more"
+                );
+            }
+        });
+    }
+}
+
 /// The main network θ, the target θ̄, Adam, and the counters.
 pub struct DoubleDqn {
     main: QNet,
@@ -320,6 +349,7 @@ pub struct DqnCounters {
 impl DoubleDqn {
     /// θ freshly initialised, θ̄ = θ (Algorithm 1, lines 1–2).
     pub fn new(main: QNet, config: &TrainConfig) -> Result<Self, LearnerError> {
+        keep_freed_tensor_memory();
         let mut target =
             QNet::new(*main.config(), main.device()).map_err(pedreg_qnet::QNetError::from)?;
         target.copy_from(&main)?;
