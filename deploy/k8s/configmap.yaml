@@ -10,6 +10,11 @@ data:
     [server]
     listen = "0.0.0.0:50051"
 
+    [train]
+    # The learner pod has its 2 CPUs to itself (the cpu preset's 1 thread is for sharing cores
+    # with actors on one machine).
+    threads = 2
+
     [output]
     dir = "/var/lib/pedreg/run"
     prometheus_listen = "0.0.0.0:9464"

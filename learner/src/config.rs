@@ -246,11 +246,14 @@ impl LearnerConfig {
         }
     }
 
-    /// The same network at 84 px, for training on a few CPU cores.
+    /// The same network at 84 px, for training on a few CPU cores. One libtorch thread: the
+    /// actors share these cores, and two OpenMP threads under load spend most of their time
+    /// waiting for each other (BENCHMARKS.md, "Learner": 4-20x slower than one thread).
     pub fn cpu() -> Self {
         let mut config = Self::paper();
         config.network = NetConfig::paper(84);
         config.replay.frame.size = 84;
+        config.train.threads = 1;
         config
     }
 
