@@ -114,6 +114,30 @@ pub const TINY_LEARNER_SETTINGS: [&str; 10] = [
     "train.target_sync_every=20",
 ];
 
+/// `learner serve --preset cpu` at 36 px on `listen` with its run directory `run_dir`, no
+/// Prometheus, and [`TINY_LEARNER_SETTINGS`]; callers add the auth and transport flags.
+pub fn tiny_learner_args(listen: &str, run_dir: &str) -> Vec<String> {
+    let mut args: Vec<String> = [
+        "serve",
+        "--preset",
+        "cpu",
+        "--listen",
+        listen,
+        "--run-dir",
+        run_dir,
+        "--prometheus",
+        "",
+        "--set",
+        "network.input_size=36",
+        "--set",
+        "replay.frame.size=36",
+    ]
+    .map(String::from)
+    .into();
+    args.extend(TINY_LEARNER_SETTINGS.map(String::from));
+    args
+}
+
 /// A free TCP port on 127.0.0.1 (bound, then released for the process under test).
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")

@@ -5,7 +5,7 @@
 
 use pedreg_proto::v1::LearnerStatus;
 use pedreg_tests::{
-    Process, TINY_LEARNER_SETTINGS, binary, free_port, learner_status, log_tail, wait_for,
+    Process, binary, free_port, learner_status, log_tail, tiny_learner_args, wait_for,
 };
 use std::path::Path;
 use std::time::Duration;
@@ -23,26 +23,10 @@ fn start_learner(
     let listen = format!("127.0.0.1:{port}");
     let dir = run_dir.to_str().unwrap().to_string();
     let shm = format!("replay_source.shm_service={shm_service}");
-    let mut args = vec![
-        "serve",
-        "--preset",
-        "cpu",
-        "--insecure-no-auth",
-        "--listen",
-        &listen,
-        "--run-dir",
-        &dir,
-        "--prometheus",
-        "",
-        "--set",
-        "network.input_size=36",
-        "--set",
-        "replay.frame.size=36",
-        "--set",
-        &shm,
-    ];
-    args.extend_from_slice(&TINY_LEARNER_SETTINGS);
-    args.extend_from_slice(extra);
+    let mut args = tiny_learner_args(&listen, &dir);
+    args.extend(["--insecure-no-auth", "--set", &shm].map(String::from));
+    args.extend(extra.iter().map(|a| a.to_string()));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     Process::start(
         name,
         &binary("pedreg-learner", "learner"),

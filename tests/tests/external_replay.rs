@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use pedreg_proto::v1::{LearnerStatus, ReplayStats, StatusRequest};
 use pedreg_tests::{
-    Process, TINY_LEARNER_SETTINGS, binary, free_port, learner_status, log_tail, strip_ansi,
+    Process, binary, free_port, learner_status, log_tail, strip_ansi, tiny_learner_args,
     wait_for_with,
 };
 
@@ -74,24 +74,10 @@ fn produce(port: u16, actor: u32, episodes: u32, steps: u32) {
 fn start_learner(port: u16, dir: &Path, replay: &[&str]) -> Process {
     let listen = format!("127.0.0.1:{port}");
     let run = dir.join("run").to_str().unwrap().to_string();
-    let mut args = vec![
-        "serve",
-        "--preset",
-        "cpu",
-        "--insecure-no-auth",
-        "--listen",
-        &listen,
-        "--run-dir",
-        &run,
-        "--prometheus",
-        "",
-        "--set",
-        "network.input_size=36",
-        "--set",
-        "replay.frame.size=36",
-    ];
-    args.extend_from_slice(&TINY_LEARNER_SETTINGS);
-    args.extend_from_slice(replay);
+    let mut args = tiny_learner_args(&listen, &run);
+    args.push("--insecure-no-auth".into());
+    args.extend(replay.iter().map(|a| a.to_string()));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     Process::start(
         "learner",
         &binary("pedreg-learner", "learner"),

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use pedreg_proto::client::{connect, connect_with_ca, fetch_weights, learner_client};
 use pedreg_proto::v1::WeightsKind;
-use pedreg_tests::{Process, TINY_LEARNER_SETTINGS, binary, free_port, log_tail, wait_for_with};
+use pedreg_tests::{Process, binary, free_port, log_tail, tiny_learner_args, wait_for_with};
 use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair, KeyUsagePurpose};
 
 const ROBOT: &str = "tls-test-robot";
@@ -68,28 +68,19 @@ fn learner_serves_weights_over_tls_to_clients_that_trust_its_ca_only() {
         cert.to_str().unwrap().to_string(),
         key.to_str().unwrap().to_string(),
     );
-    let mut args = vec![
-        "serve",
-        "--preset",
-        "cpu",
-        "--listen",
-        &listen,
-        "--run-dir",
-        &run,
-        "--prometheus",
-        "",
-        "--tls-cert",
-        &cert,
-        "--tls-key",
-        &key,
-        "--set",
-        "network.input_size=36",
-        "--set",
-        "replay.frame.size=36",
-        "--set",
-        "replay_source.shm=false",
-    ];
-    args.extend_from_slice(&TINY_LEARNER_SETTINGS);
+    let mut args = tiny_learner_args(&listen, &run);
+    args.extend(
+        [
+            "--tls-cert",
+            &cert,
+            "--tls-key",
+            &key,
+            "--set",
+            "replay_source.shm=false",
+        ]
+        .map(String::from),
+    );
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let mut learner = Process::start(
         "learner",
         &binary("pedreg-learner", "learner"),
