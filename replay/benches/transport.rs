@@ -243,9 +243,10 @@ fn main() {
         .map(|f| lz4_flex::block::compress(f))
         .collect();
     let lz_us = start.elapsed().as_secs_f64() * 1e6 / frames.len() as f64;
-    let binary = encoded.iter().filter(|e| e[0] == 1).count();
+    // Tag 0 is the fallback for frames that are not binary images.
+    let binary = encoded.iter().filter(|e| e[0] != 0).count();
     println!(
-        "codec: {binary} of {} frames use the binary encoding",
+        "codec: {binary} of {} frames use a binary encoding",
         encoded.len()
     );
     let start = Instant::now();
@@ -259,7 +260,7 @@ fn main() {
     let mean = |v: &[Vec<u8>]| v.iter().map(Vec::len).sum::<usize>() as f64 / v.len() as f64;
     let memcpy_us = 1e6 / memcpy_rate(&frames, 20_000);
     println!(
-        "codec: pedreg codec (bit plane or zero blocks, then lz4) encode {enc_us:.1} us, decode {dec_us:.1} us, {:.0} bytes/frame; plain lz4 encode {lz_us:.1} us, {:.0} bytes/frame; memcpy {memcpy_us:.1} us",
+        "codec: pedreg codec (sparse bit masks, or zero blocks + lz4) encode {enc_us:.1} us, decode {dec_us:.1} us, {:.0} bytes/frame; plain lz4 encode {lz_us:.1} us, {:.0} bytes/frame; memcpy {memcpy_us:.1} us",
         mean(&encoded),
         mean(&lz)
     );

@@ -1,17 +1,20 @@
 //! Frame compression, lossless for any bytes, fast for rendered frames.
 //!
-//! The simulator renders binary images (every byte 0 or 255, mostly 0). Two encodings, both
-//! finished by lz4 (block format):
+//! The simulator renders binary images (every byte 0 or 255, mostly 0). Encodings:
 //!
-//! - **binary** (tag 1): when every byte is 0 or one value `v`, the frame is packed to one bit
-//!   per byte (SSE2 compare + movemask, 64 bytes at a time; a multiply-gather per 64-bit word
-//!   elsewhere), and the 15 KB bit plane of a
-//!   200 px frame is lz4-compressed. Decoding expands bits through a lookup table. Both run at
-//!   a few times memcpy time.
+//! - **sparse bits** (tag 2): when every byte is 0 or one value `v`, each 64-byte run of the
+//!   frame is packed to a 64-bit mask (SSE2 compare + movemask; a multiply-gather elsewhere), and
+//!   only the non-zero masks are kept, with a bitmap saying which. No entropy coder: on a 200 px
+//!   frame this is about 5.3 KB, against 3.5 KB when the bit plane is also lz4-compressed, but
+//!   lz4 cost more than the packing itself (15 µs of about 25) and bounded the shared-memory
+//!   ingest. Decoding expands bits through a lookup table.
 //! - **blocks** (tag 0), for anything else: all-zero [`BLOCK`]-byte blocks are dropped (with a
 //!   bitmap saying which), the rest is lz4-compressed.
+//! - **binary** (tag 1, decoded only, for snapshots written before tag 2): the whole bit plane,
+//!   lz4-compressed.
 //!
-//! Layout: `tag: u8`, `value: u8` (binary) or 0, `raw_len: u32 LE`, `packed_len: u32 LE`, lz4.
+//! Layout: `tag: u8`, `value: u8` (binary kinds) or 0, `raw_len: u32 LE`, `packed_len: u32 LE`
+//! (the body's length before lz4; for tag 2 the body's own length), then the body.
 
 use crate::ReplayError;
 
@@ -29,6 +32,7 @@ fn is_zero(block: &[u8]) -> bool {
 const HEADER: usize = 10;
 const TAG_BLOCKS: u8 = 0;
 const TAG_BINARY: u8 = 1;
+const TAG_SPARSE_BITS: u8 = 2;
 
 /// Byte j of `EXPAND[m]` is 0xFF when bit j of `m` is set.
 const EXPAND: [u64; 256] = {
@@ -60,29 +64,42 @@ fn gather(w: u64) -> (u8, u64) {
     )
 }
 
-/// The bit plane of `raw`, if every byte is 0 or `v`.
-fn pack_binary(raw: &[u8], v: u8) -> Option<Vec<u8>> {
-    // Written in place, 8 bytes (64 source bytes) at a time: no per-chunk capacity checks.
-    let mut bits = vec![0u8; raw.len().div_ceil(8)];
+/// The sparse bit plane of `raw` (see the module doc), if every byte is 0 or `v`.
+fn pack_sparse_bits(raw: &[u8], v: u8) -> Option<Vec<u8>> {
+    let words = raw.len().div_ceil(64);
+    let bitmap_len = words.div_ceil(8);
+    // Room for a typical rendered frame (about a third of the words set) without regrowing.
+    let mut out = Vec::with_capacity(bitmap_len + 8 * (words / 3 + 1));
+    out.resize(bitmap_len, 0);
     let mut bad = false;
+    let keep = |out: &mut Vec<u8>, i: usize, mask: u64| {
+        if mask != 0 {
+            out[i / 8] |= 1 << (i % 8);
+            out.extend_from_slice(&mask.to_le_bytes());
+        }
+    };
     let chunks = raw.chunks_exact(64);
     let tail = chunks.remainder();
-    for (c, out) in chunks.zip(bits.chunks_exact_mut(8)) {
+    let full = raw.len() / 64;
+    for (i, c) in chunks.enumerate() {
         let (mask, wrong) = pack64(c.try_into().expect("64 bytes"), v);
         bad |= wrong;
-        out.copy_from_slice(&mask.to_le_bytes());
+        keep(&mut out, i, mask);
     }
-    let vv = u64::from(v).wrapping_mul(ONES);
-    let base = (raw.len() / 64) * 8;
-    for (k, w) in tail.chunks(8).enumerate() {
-        let mut last = [0u8; 8];
-        last[..w.len()].copy_from_slice(w);
-        let w = u64::from_le_bytes(last);
-        let (b, mask) = gather(w);
-        bad |= w ^ (vv & mask) != 0;
-        bits[base + k] = b;
+    if !tail.is_empty() {
+        let vv = u64::from(v).wrapping_mul(ONES);
+        let mut mask = 0u64;
+        for (k, w) in tail.chunks(8).enumerate() {
+            let mut last = [0u8; 8];
+            last[..w.len()].copy_from_slice(w);
+            let w = u64::from_le_bytes(last);
+            let (b, m) = gather(w);
+            bad |= w ^ (vv & m) != 0;
+            mask |= u64::from(b) << (8 * k);
+        }
+        keep(&mut out, full, mask);
     }
-    (!bad).then_some(bits)
+    (!bad).then_some(out)
 }
 
 /// Bit j set when byte j is non-zero; whether any byte is neither 0 nor `v`.
@@ -141,18 +158,53 @@ fn pack_blocks(raw: &[u8]) -> Vec<u8> {
 /// Compresses one frame (any bytes).
 pub fn encode(raw: &[u8]) -> Vec<u8> {
     let v = raw.iter().copied().find(|&b| b != 0).unwrap_or(0);
-    let (tag, value, packed) = match pack_binary(raw, v) {
-        Some(bits) => (TAG_BINARY, v, bits),
-        None => (TAG_BLOCKS, 0, pack_blocks(raw)),
+    let (tag, value, packed_len, body) = match pack_sparse_bits(raw, v) {
+        Some(bits) => (TAG_SPARSE_BITS, v, bits.len(), bits),
+        None => {
+            let packed = pack_blocks(raw);
+            (
+                TAG_BLOCKS,
+                0,
+                packed.len(),
+                lz4_flex::block::compress(&packed),
+            )
+        }
     };
-    let body = lz4_flex::block::compress(&packed);
     let mut out = Vec::with_capacity(HEADER + body.len());
     out.push(tag);
     out.push(value);
     out.extend_from_slice(&(raw.len() as u32).to_le_bytes());
-    out.extend_from_slice(&(packed.len() as u32).to_le_bytes());
+    out.extend_from_slice(&(packed_len as u32).to_le_bytes());
     out.extend_from_slice(&body);
     out
+}
+
+/// Expands a tag-2 body into `out`.
+fn unpack_sparse_bits(body: &[u8], value: u8, out: &mut [u8]) -> Result<(), String> {
+    let words = out.len().div_ceil(64);
+    let bitmap_len = words.div_ceil(8);
+    if body.len() < bitmap_len {
+        return Err("shorter than its bitmap".into());
+    }
+    let (bitmap, mut rest) = body.split_at(bitmap_len);
+    let set: usize = bitmap.iter().map(|b| b.count_ones() as usize).sum();
+    if rest.len() != 8 * set {
+        return Err("word count does not match its bitmap".into());
+    }
+    let vv = u64::from(value).wrapping_mul(ONES);
+    for (i, chunk) in out.chunks_mut(64).enumerate() {
+        if bitmap[i / 8] & (1 << (i % 8)) == 0 {
+            chunk.fill(0);
+            continue;
+        }
+        let (mask, more) = rest.split_at(8);
+        rest = more;
+        for (dst, &b) in chunk.chunks_mut(8).zip(mask) {
+            let bytes = (EXPAND[b as usize] & vv).to_le_bytes();
+            dst.copy_from_slice(&bytes[..dst.len()]);
+        }
+    }
+    Ok(())
 }
 
 /// Decompresses into `out`, which must have the frame's length.
@@ -178,6 +230,14 @@ pub fn decode(data: &[u8], out: &mut [u8]) -> Result<(), ReplayError> {
         }
     };
     match tag {
+        TAG_SPARSE_BITS => {
+            let words = raw_len.div_ceil(64);
+            check_len(words.div_ceil(8), words.div_ceil(8) + 8 * words)?;
+            if data.len() != HEADER + packed_len {
+                return Err(corrupt("body length differs from its header".into()));
+            }
+            return unpack_sparse_bits(&data[HEADER..], value, out).map_err(corrupt);
+        }
         TAG_BINARY => check_len(raw_len.div_ceil(8), raw_len.div_ceil(8))?,
         TAG_BLOCKS => {
             let blocks = raw_len / BLOCK;
@@ -251,7 +311,7 @@ mod tests {
         ) {
             let raw: Vec<u8> = raw.into_iter().map(|b| if b == 0 { 0 } else { v }).collect();
             let enc = encode(&raw);
-            prop_assert_eq!(enc[0], TAG_BINARY);
+            prop_assert_eq!(enc[0], TAG_SPARSE_BITS);
             let mut out = vec![0xAA; raw.len()];
             decode(&enc, &mut out).unwrap();
             prop_assert_eq!(out, raw);
@@ -277,6 +337,28 @@ mod tests {
         }
     }
 
+    proptest! {
+        /// Frames stored as tag 1 (whole bit plane + lz4) by earlier builds still decode.
+        #[test]
+        fn legacy_binary_frames_decode(
+            raw in prop::collection::vec(prop_oneof![3 => Just(0u8), 1 => Just(255u8)], 0..3000),
+        ) {
+            let mut plane = vec![];
+            for w in raw.chunks(8) {
+                let mut last = [0u8; 8];
+                last[..w.len()].copy_from_slice(w);
+                plane.push(gather(u64::from_le_bytes(last)).0);
+            }
+            let mut enc = vec![TAG_BINARY, 255];
+            enc.extend_from_slice(&(raw.len() as u32).to_le_bytes());
+            enc.extend_from_slice(&(plane.len() as u32).to_le_bytes());
+            enc.extend_from_slice(&lz4_flex::block::compress(&plane));
+            let mut out = vec![0xAA; raw.len()];
+            decode(&enc, &mut out).unwrap();
+            prop_assert_eq!(out, raw);
+        }
+    }
+
     #[test]
     fn gather_packs_one_bit_per_byte() {
         let w = u64::from_le_bytes([0, 7, 0, 0, 255, 0, 0, 1]);
@@ -298,5 +380,17 @@ mod tests {
         let mut out = vec![0u8; raw.len()];
         assert!(decode(&enc[..enc.len() / 2], &mut out).is_err());
         assert!(decode(&[1, 2, 3], &mut out).is_err());
+        // A body one byte short or long, and a bitmap claiming more words than the body holds.
+        assert_eq!(enc[0], TAG_SPARSE_BITS);
+        assert!(decode(&enc[..enc.len() - 1], &mut out).is_err());
+        let mut long = enc.clone();
+        long.push(0);
+        assert!(decode(&long, &mut out).is_err());
+        let mut lying = enc.clone();
+        let zero_bit = (0..8)
+            .find(|b| lying[HEADER] & (1 << b) == 0)
+            .expect("an unset word");
+        lying[HEADER] |= 1 << zero_bit;
+        assert!(decode(&lying, &mut out).is_err());
     }
 }

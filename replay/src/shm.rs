@@ -806,15 +806,22 @@ impl ShmSink {
             .map_err(|e| transport("loan", e))?;
         *sample.user_header_mut() = header;
         let payload = sample.payload_mut();
-        let (a, b) = payload.split_at_mut(parts[0].len());
-        for (d, s) in a.iter_mut().zip(parts[0]) {
-            d.write(*s);
-        }
-        for (d, s) in b.iter_mut().zip(parts[1]) {
-            d.write(*s);
-        }
-        // SAFETY: every element of the payload was written just above (`a` and `b` cover it).
-        let sample = unsafe { sample.assume_init() };
+        debug_assert_eq!(payload.len(), len);
+        // Two memcpys: a per-element `MaybeUninit::write` loop is not turned into one, and was a
+        // third of the producer's time in the transport bench.
+        let dst = payload.as_mut_ptr().cast::<u8>();
+        // SAFETY: the payload holds exactly `len` bytes, `parts[0]` goes to its start and
+        // `parts[1]` right after, so both copies stay inside it; a loaned sample cannot overlap
+        // the caller's slices. After the copies every byte is written, so `assume_init` holds.
+        let sample = unsafe {
+            std::ptr::copy_nonoverlapping(parts[0].as_ptr(), dst, parts[0].len());
+            std::ptr::copy_nonoverlapping(
+                parts[1].as_ptr(),
+                dst.add(parts[0].len()),
+                parts[1].len(),
+            );
+            sample.assume_init()
+        };
         match sample.send() {
             Ok(n) => Ok(n),
             Err(iceoryx2::port::SendError::UnableToDeliver) => Err(ReplayError::Timeout {
