@@ -50,6 +50,14 @@ impl DeviceChoice {
 pub struct TrainConfig {
     /// Discount γ of the double-DQN target (the paper uses 1; SPEC §4 default 0.99). [0, 1].
     pub gamma: f64,
+    /// The TD target uses (q − reward_offset) · reward_scale instead of the raw outflow q
+    /// (paper: 0 and 1). The greedy policy is the same as long as episodes end at a fixed time,
+    /// which they do; centring on the typical outflow keeps Q near 0, so the positions'
+    /// differences are not lost under the hundreds of target copies Q = q / (1 − γ) needs.
+    /// Q-values (and the `mean_q` metric) are in these units. Finite.
+    pub reward_offset: f64,
+    /// See `reward_offset`. > 0, finite.
+    pub reward_scale: f64,
     /// Adam learning rate (paper: 1e-4). > 0.
     pub learning_rate: f64,
     /// Adam β1, β2 in [0, 1), ε > 0.
@@ -86,6 +94,8 @@ impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             gamma: 0.99,
+            reward_offset: 0.0,
+            reward_scale: 1.0,
             learning_rate: 1e-4,
             adam_beta1: 0.9,
             adam_beta2: 0.999,
@@ -341,6 +351,16 @@ impl LearnerConfig {
         if !(0.0..=1.0).contains(&t.gamma) {
             return bad("train.gamma", t.gamma.to_string(), "in [0, 1]");
         }
+        if !t.reward_offset.is_finite() {
+            return bad("train.reward_offset", t.reward_offset.to_string(), "finite");
+        }
+        if !(t.reward_scale > 0.0 && t.reward_scale.is_finite()) {
+            return bad(
+                "train.reward_scale",
+                t.reward_scale.to_string(),
+                "> 0 and finite",
+            );
+        }
         if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
             return bad("train.learning_rate", t.learning_rate.to_string(), "> 0");
         }
@@ -520,6 +540,8 @@ mod tests {
         assert!(dev().with_overrides(&["train.nope=1".into()]).is_err());
         for (key, message) in [
             ("train.gamma=1.5", "train.gamma = 1.5"),
+            ("train.reward_scale=0", "train.reward_scale = 0"),
+            ("train.reward_offset=nan", "train.reward_offset"),
             ("train.batch_size=0", "train.batch_size"),
             ("train.target_sync_every=0", "target_sync_every"),
             ("network.input_size=10", "network"),

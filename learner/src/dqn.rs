@@ -408,7 +408,8 @@ impl DoubleDqn {
                 .forward(next_observations)
                 .gather(1, &best, false)
                 .squeeze_dim(1);
-            rewards + evaluated * not_done * self.config.gamma
+            (rewards - self.config.reward_offset) * self.config.reward_scale
+                + evaluated * not_done * self.config.gamma
         })
     }
 
@@ -553,6 +554,22 @@ mod tests {
         assert!((stats.loss - loss).abs() < 1e-4, "{} vs {loss}", stats.loss);
         assert!((stats.mean_q - 2.0).abs() < 1e-6);
         assert_eq!(stats.td_abs, vec![10.0, 3.0, 0.5]);
+    }
+
+    #[test]
+    fn the_reward_is_centred_and_scaled_in_the_target() {
+        let config = TrainConfig {
+            gamma: 0.5,
+            reward_offset: 20.0,
+            reward_scale: 0.25,
+            ..TrainConfig::default()
+        };
+        let dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
+        let batch = host_batch(&[24.0, 16.0], &[false, true], &[0, 1]);
+        let b = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
+        let y = tensor_to_vec(&dqn.td_target(&b.next_observations, &b.rewards, &b.not_done));
+        // (24 − 20) · 0.25 + 0.5 · 5 and (16 − 20) · 0.25 (done).
+        assert_eq!(y.unwrap(), vec![3.5, -1.0]);
     }
 
     #[test]
