@@ -54,6 +54,10 @@ struct Common {
     /// The actor (write) token, if the learner checks tokens.
     #[arg(long, env = "PEDREG_ACTOR_TOKEN", hide_env_values = true)]
     token: Option<String>,
+    /// PEM CA certificate that signed a TLS learner's certificate: connect over https (a bare
+    /// host:port then means https://host:port).
+    #[arg(long, env = "PEDREG_TLS_CA")]
+    tls_ca: Option<std::path::PathBuf>,
     /// How transitions travel: shm (iceoryx2, learner on this host) or grpc. Default: shm when the
     /// learner's address is loopback, grpc otherwise.
     #[arg(long, value_enum, env = "PEDREG_TRANSPORT")]
@@ -112,7 +116,11 @@ impl Common {
         if !(1..=3600).contains(&self.seconds) {
             bail!("--seconds {} is out of range: use 1..=3600", self.seconds);
         }
-        let learner = normalise_address(&self.learner)?;
+        let tls_ca = match &self.tls_ca {
+            Some(path) => Some(pedreg_proto::client::read_ca_pem(path)?),
+            None => None,
+        };
+        let learner = normalise_address(&self.learner, tls_ca.is_some())?;
         let transport = self.transport.unwrap_or(if is_loopback(&learner) {
             Transport::Shm
         } else {
@@ -128,6 +136,7 @@ impl Common {
             count,
             learner,
             token: self.token.clone(),
+            tls_ca,
             transport,
             shm_service: self.shm_service.clone(),
             envs: self.envs_per_actor,
@@ -156,6 +165,9 @@ impl Common {
                 }
             ),
         ];
+        if let Some(ca) = &self.tls_ca {
+            args.push(format!("--tls-ca={}", ca.display()));
+        }
         if let Some(transport) = self.transport {
             args.push(format!(
                 "--transport={}",
@@ -171,11 +183,12 @@ impl Common {
     }
 }
 
-fn normalise_address(address: &str) -> anyhow::Result<String> {
-    let with_scheme = if address.contains("://") {
-        address.to_string()
-    } else {
-        format!("http://{address}")
+/// `address` as a URL: a bare host:port gets https:// with `tls`, http:// without.
+fn normalise_address(address: &str, tls: bool) -> anyhow::Result<String> {
+    let with_scheme = match (address.contains("://"), tls) {
+        (true, _) => address.to_string(),
+        (false, false) => format!("http://{address}"),
+        (false, true) => format!("https://{address}"),
     };
     let uri: http_uri::Uri = with_scheme
         .parse()

@@ -198,6 +198,11 @@ async fn run_slot(
                 tracing::info!(actor = index, %status, "actor stopped");
                 return;
             }
+            // A worker exits 0 only when it is done (its --max-episodes): not a failure to undo.
+            Ended::Exited(status) if status.success() => {
+                tracing::info!(actor = index, "actor finished its episodes");
+                return;
+            }
             Ended::Exited(status) => {
                 tracing::warn!(actor = index, %status, ?backoff, "actor exited; restarting")
             }
@@ -238,9 +243,38 @@ async fn watch(
     let stdout = child.stdout.take().expect("stdout is piped");
     let mut lines = BufReader::new(stdout).lines();
     let mut last_count = 0u64;
+    let mut record = |line: &str| {
+        if let Some((_, delay_ms)) = Heartbeat::parse_adopted(line) {
+            stats.adoption.lock().expect("adoption lock").push(delay_ms);
+        } else if let Some(beat) = Heartbeat::parse(line) {
+            let count = beat.transitions;
+            stats
+                .transitions
+                .fetch_add(count.saturating_sub(last_count), Ordering::Relaxed);
+            last_count = count;
+            let now = tokio::time::Instant::now();
+            if let Some(slot) = stats
+                .slots
+                .lock()
+                .expect("slots lock")
+                .get_mut(index as usize)
+            {
+                slot.first.get_or_insert((now, beat));
+                slot.last = Some((now, beat));
+            }
+        }
+    };
     loop {
         tokio::select! {
             status = child.wait() => {
+                // The exit can be seen before its last heartbeats are read: read what is left
+                // in the pipe, so the final counts are not lost.
+                let drain = async {
+                    while let Ok(Some(line)) = lines.next_line().await {
+                        record(&line);
+                    }
+                };
+                let _ = tokio::time::timeout(Duration::from_secs(1), drain).await;
                 return Ended::Exited(status.unwrap_or_default());
             }
             line = tokio::time::timeout(config.hang_timeout, lines.next_line()) => {
@@ -249,20 +283,7 @@ async fn watch(
                         let _ = child.kill().await;
                         return Ended::Hung;
                     }
-                    Ok(Ok(Some(line))) => {
-                        if let Some((_, delay_ms)) = Heartbeat::parse_adopted(&line) {
-                            stats.adoption.lock().expect("adoption lock").push(delay_ms);
-                        } else if let Some(beat) = Heartbeat::parse(&line) {
-                            let count = beat.transitions;
-                            stats.transitions.fetch_add(count.saturating_sub(last_count), Ordering::Relaxed);
-                            last_count = count;
-                            let now = tokio::time::Instant::now();
-                            if let Some(slot) = stats.slots.lock().expect("slots lock").get_mut(index as usize) {
-                                slot.first.get_or_insert((now, beat));
-                                slot.last = Some((now, beat));
-                            }
-                        }
-                    }
+                    Ok(Ok(Some(line))) => record(&line),
                     // stdout closed: the process is exiting; wait for its status.
                     Ok(Ok(None)) | Ok(Err(_)) => {
                         return Ended::Exited(child.wait().await.unwrap_or_default());
@@ -377,6 +398,20 @@ mod tests {
             "two slots restarted repeatedly"
         );
         assert!(stats.transitions.load(Ordering::Relaxed) >= 10);
+    }
+
+    #[tokio::test]
+    async fn workers_that_finish_are_not_restarted() {
+        let config = shell("echo pedreg-actor-heartbeat 5 0 0 0 0; exit 0");
+        let stats = Arc::new(SupervisorStats::default());
+        tokio::time::timeout(
+            Duration::from_secs(5),
+            supervise(config, CancellationToken::new(), stats.clone()),
+        )
+        .await
+        .expect("the supervisor returns once every worker has finished");
+        assert_eq!(stats.restarts.load(Ordering::Relaxed), 0);
+        assert_eq!(stats.transitions.load(Ordering::Relaxed), 10);
     }
 
     #[tokio::test]

@@ -38,6 +38,8 @@ pub struct WorkerConfig {
     pub count: u32,
     pub learner: String,
     pub token: Option<String>,
+    /// PEM CA certificate of a TLS learner (`--tls-ca`).
+    pub tls_ca: Option<Vec<u8>>,
     pub transport: Transport,
     pub shm_service: String,
     pub envs: u32,
@@ -374,7 +376,8 @@ fn heartbeat_waiting() {
 }
 
 async fn fetch(config: &WorkerConfig, min_version: u64) -> anyhow::Result<(u64, QNet)> {
-    let channel = pedreg_proto::client::connect(&config.learner).await?;
+    let channel =
+        pedreg_proto::client::connect_with_ca(&config.learner, config.tls_ca.as_deref()).await?;
     let mut client = pedreg_proto::client::learner_client(channel);
     let (info, blob) = pedreg_proto::client::fetch_weights(
         &mut client,
@@ -417,7 +420,9 @@ async fn follow_weights(config: WorkerConfig, mut version: u64, slot: Slot, stop
     let mut retry = Retry::new();
     while !stop.load(Ordering::Relaxed) {
         let stream = async {
-            let channel = pedreg_proto::client::connect(&config.learner).await?;
+            let channel =
+                pedreg_proto::client::connect_with_ca(&config.learner, config.tls_ca.as_deref())
+                    .await?;
             let client = pedreg_proto::client::learner_client(channel);
             anyhow::Ok(pedreg_proto::client::subscribe_weights(
                 client,
@@ -479,11 +484,13 @@ impl Sink {
                     pedreg_replay::ShmSink::connect(&config.shm_service, config.index)
                         .map(|sink| Sink::Shm(Box::new(sink)))
                 }
-                Transport::Grpc => {
-                    pedreg_replay::GrpcSink::connect(&config.learner, config.token.clone())
-                        .await
-                        .map(Sink::Grpc)
-                }
+                Transport::Grpc => pedreg_replay::GrpcSink::connect(
+                    &config.learner,
+                    config.token.clone(),
+                    config.tls_ca.as_deref(),
+                )
+                .await
+                .map(Sink::Grpc),
             };
             match sink {
                 Ok(sink) => return Ok(sink),

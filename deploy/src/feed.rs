@@ -20,6 +20,8 @@ pub struct FeedConfig {
     pub addr: String,
     /// The robot (read-only) or actor token; `None` for a learner with authorisation off.
     pub token: Option<String>,
+    /// PEM CA certificate of a TLS learner; a bare `host:port` then means https.
+    pub tls_ca: Option<Vec<u8>>,
     pub kind: WeightsKind,
     pub connect_timeout: Duration,
     /// First wait after a failure; doubled after each further failure up to `backoff_max`.
@@ -32,6 +34,7 @@ impl FeedConfig {
         Self {
             addr: addr.into(),
             token,
+            tls_ca: None,
             kind: WeightsKind::WeightsMain,
             connect_timeout: Duration::from_secs(5),
             backoff_min: Duration::from_millis(500),
@@ -39,13 +42,16 @@ impl FeedConfig {
         }
     }
 
-    /// The address as a URL tonic accepts.
-    pub fn url(&self) -> String {
-        if self.addr.contains("://") {
-            self.addr.clone()
-        } else {
-            format!("http://{}", self.addr)
-        }
+    /// The same, for a TLS learner whose certificate `ca_pem` signed (none: plain text).
+    pub fn with_tls_ca(mut self, ca_pem: Option<Vec<u8>>) -> Self {
+        self.tls_ca = ca_pem;
+        self
+    }
+
+    /// The endpoint to the learner (pedreg's client settings, TLS when configured).
+    pub(crate) fn endpoint(&self) -> Result<Endpoint, String> {
+        pedreg_proto::client::endpoint(&self.addr, self.tls_ca.as_deref(), self.connect_timeout)
+            .map_err(|e| format!("address {:?} is not usable: {}", self.addr, error_chain(&e)))
     }
 }
 
@@ -236,13 +242,8 @@ async fn session(
 }
 
 async fn connect(config: &FeedConfig) -> Result<LearnerClient<Channel>, String> {
-    let endpoint = Endpoint::from_shared(config.url())
-        .map_err(|e| format!("address {:?} is not a valid URL: {e}", config.addr))?
-        .connect_timeout(config.connect_timeout)
-        .http2_keep_alive_interval(Duration::from_secs(10))
-        .keep_alive_timeout(Duration::from_secs(10))
-        .keep_alive_while_idle(true);
-    let channel = endpoint
+    let channel = config
+        .endpoint()?
         .connect()
         .await
         .map_err(|e| format!("cannot connect: {}", error_chain(&e)))?;

@@ -52,6 +52,9 @@ struct RunArgs {
     /// Robot (read-only) token for the learner.
     #[arg(long, env = "PEDREG_TOKEN", hide_env_values = true)]
     token: Option<String>,
+    /// PEM CA certificate that signed a TLS learner's certificate (then host:port means https).
+    #[arg(long, env = "PEDREG_TLS_CA", requires = "learner")]
+    tls_ca: Option<PathBuf>,
     /// A safetensors checkpoint instead of the learner.
     #[arg(long, conflicts_with = "learner")]
     weights: Option<PathBuf>,
@@ -107,6 +110,9 @@ struct EvalArgs {
     /// Token for `learner:` policies.
     #[arg(long, env = "PEDREG_TOKEN", hide_env_values = true)]
     token: Option<String>,
+    /// PEM CA certificate of a TLS learner, for `learner:` policies.
+    #[arg(long, env = "PEDREG_TLS_CA")]
+    tls_ca: Option<PathBuf>,
     /// Baselines: any of `none` (no robot), `random`, `oracle` (needs --hri-map), comma separated.
     #[arg(long, default_value = "none,random,oracle")]
     baselines: String,
@@ -231,10 +237,11 @@ fn run(a: RunArgs) -> Result<()> {
         .worker_threads(1)
         .enable_all()
         .build()?;
+    let tls_ca = read_tls_ca(a.tls_ca.as_deref())?;
     let feed_config = a
         .learner
         .as_ref()
-        .map(|addr| FeedConfig::new(addr.clone(), a.token.clone()));
+        .map(|addr| FeedConfig::new(addr.clone(), a.token.clone()).with_tls_ca(tls_ca));
     let mut feed = None;
     let mut brain = if remote {
         let config = feed_config
@@ -431,12 +438,23 @@ fn run(a: RunArgs) -> Result<()> {
 // ------------------------------------------------------------------------------------------
 // deploy eval
 
-fn fetch_once(addr: &str, token: Option<String>) -> Result<(Weights, u64)> {
+fn read_tls_ca(path: Option<&Path>) -> Result<Option<Vec<u8>>> {
+    Ok(match path {
+        Some(path) => Some(pedreg_proto::client::read_ca_pem(path)?),
+        None => None,
+    })
+}
+
+fn fetch_once(
+    addr: &str,
+    token: Option<String>,
+    tls_ca: Option<Vec<u8>>,
+) -> Result<(Weights, u64)> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     runtime.block_on(async {
-        let mut feed = WeightsFeed::spawn(FeedConfig::new(addr, token));
+        let mut feed = WeightsFeed::spawn(FeedConfig::new(addr, token).with_tls_ca(tls_ca));
         let got = tokio::time::timeout(Duration::from_secs(60), feed.wait_for_version(0))
             .await
             .map_err(|_| {
@@ -449,7 +467,12 @@ fn fetch_once(addr: &str, token: Option<String>) -> Result<(Weights, u64)> {
     })
 }
 
-fn policy_from(spec: &str, token: &Option<String>, resolution: u32) -> Result<Policy> {
+fn policy_from(
+    spec: &str,
+    token: &Option<String>,
+    tls_ca: &Option<Vec<u8>>,
+    resolution: u32,
+) -> Result<Policy> {
     let (kind, arg) = spec.split_once(':').unwrap_or((spec, ""));
     let (name, weights) = match kind {
         "checkpoint" => {
@@ -464,7 +487,7 @@ fn policy_from(spec: &str, token: &Option<String>, resolution: u32) -> Result<Po
             )
         }
         "learner" => {
-            let (w, version) = fetch_once(arg, token.clone())?;
+            let (w, version) = fetch_once(arg, token.clone(), tls_ca.clone())?;
             (format!("network learner v{version}"), w)
         }
         "untrained" => {
@@ -532,8 +555,9 @@ fn eval(a: EvalArgs) -> Result<()> {
             policies.push(Policy::Oracle);
         }
     }
+    let tls_ca = read_tls_ca(a.tls_ca.as_deref())?;
     for spec in &a.policies {
-        policies.push(policy_from(spec, &a.token, a.resolution)?);
+        policies.push(policy_from(spec, &a.token, &tls_ca, a.resolution)?);
     }
     let mut starts = paper_starts();
     starts.extend(boundary_starts(a.boundary_starts, a.seed));

@@ -7,7 +7,7 @@ use pedreg_proto::auth::with_token;
 use pedreg_proto::v1::learner_client::LearnerClient;
 use pedreg_proto::v1::{Frame, PlanRequest};
 use std::time::Duration;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 
 /// A client of `Learner.Plan`.
 #[derive(Debug, Clone)]
@@ -21,12 +21,12 @@ impl RemotePlanner {
     /// A lazily connecting client: an unreachable learner shows up as an error per decision, and
     /// the client reconnects by itself once the learner is back.
     pub fn new(config: FeedConfig, timeout: Duration) -> Result<Self, DeployError> {
-        let channel = Endpoint::from_shared(config.url())
-            .map_err(|e| DeployError::Learner {
+        let channel = config
+            .endpoint()
+            .map_err(|message| DeployError::Learner {
                 addr: config.addr.clone(),
-                message: format!("not a valid URL: {e}"),
+                message,
             })?
-            .connect_timeout(config.connect_timeout)
             .connect_lazy();
         Ok(Self {
             client: LearnerClient::new(channel)

@@ -27,21 +27,60 @@ pub async fn connect_with_ca(
     endpoint: &str,
     ca_pem: Option<&[u8]>,
 ) -> Result<Channel, tonic::transport::Error> {
-    let uri = match (endpoint.contains("://"), ca_pem) {
-        (true, _) => endpoint.to_string(),
-        (false, None) => format!("http://{endpoint}"),
-        (false, Some(_)) => format!("https://{endpoint}"),
+    self::endpoint(endpoint, ca_pem, Duration::from_secs(3))?
+        .connect()
+        .await
+}
+
+/// The endpoint every pedreg client builds (actors, robots, replay sinks), not yet connected:
+/// the scheme rules of [`connect_with_ca`], a connect timeout, `TCP_NODELAY`, and HTTP/2
+/// keepalive pings every 10 s (also while idle) so a dead peer is noticed within about 20 s.
+pub fn endpoint(
+    address: &str,
+    ca_pem: Option<&[u8]>,
+    connect_timeout: Duration,
+) -> Result<Endpoint, tonic::transport::Error> {
+    let uri = match (address.contains("://"), ca_pem) {
+        (true, _) => address.to_string(),
+        (false, None) => format!("http://{address}"),
+        (false, Some(_)) => format!("https://{address}"),
     };
-    let mut builder = Endpoint::from_shared(uri)?
-        .connect_timeout(Duration::from_secs(3))
+    let builder = Endpoint::from_shared(uri)?
+        .connect_timeout(connect_timeout)
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(10))
-        .keep_alive_timeout(Duration::from_secs(10));
-    if let Some(ca) = ca_pem {
-        builder =
-            builder.tls_config(ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca)))?;
+        .keep_alive_timeout(Duration::from_secs(10))
+        .keep_alive_while_idle(true);
+    match ca_pem {
+        Some(ca) => {
+            builder.tls_config(ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca)))
+        }
+        None => Ok(builder),
     }
-    builder.connect().await
+}
+
+/// Reads the PEM CA certificate a client should trust (the `--tls-ca` flags), refusing a file
+/// that holds no certificate with a message that names it.
+pub fn read_ca_pem(path: &std::path::Path) -> std::io::Result<Vec<u8>> {
+    let pem = std::fs::read(path).map_err(|e| {
+        std::io::Error::new(
+            e.kind(),
+            format!("cannot read the TLS CA certificate {}: {e}", path.display()),
+        )
+    })?;
+    if !pem
+        .windows(b"-----BEGIN CERTIFICATE-----".len())
+        .any(|w| w == b"-----BEGIN CERTIFICATE-----")
+    {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!(
+                "{} holds no PEM certificate (no `-----BEGIN CERTIFICATE-----` line); pass the CA certificate that signed the server's",
+                path.display()
+            ),
+        ));
+    }
+    Ok(pem)
 }
 
 /// A learner client with pedreg's message limits.

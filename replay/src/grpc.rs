@@ -3,6 +3,7 @@
 
 use std::future::Future;
 use std::sync::Arc;
+use std::time::Duration;
 
 use pedreg_proto::MAX_MESSAGE_BYTES;
 use pedreg_proto::auth::{Access, Tokens, with_token};
@@ -248,34 +249,31 @@ pub struct GrpcSink {
 }
 
 /// `host:port` or a full URI.
-fn endpoint_uri(endpoint: &str) -> String {
-    if endpoint.contains("://") {
-        endpoint.to_string()
-    } else {
-        format!("http://{endpoint}")
-    }
-}
-
-/// A connected `Replay` client with pedreg's message limits and `TCP_NODELAY`.
+/// A connected `Replay` client with pedreg's message limits and `TCP_NODELAY`. `endpoint` is
+/// `host:port` or a URL; with `ca_pem` (PEM CA certificate) it is TLS, as
+/// [`pedreg_proto::client::connect_with_ca`] describes.
 pub async fn connect_client(
     endpoint: &str,
+    ca_pem: Option<&[u8]>,
 ) -> Result<ReplayClient<tonic::transport::Channel>, ReplayError> {
-    let uri = endpoint_uri(endpoint);
-    let channel = tonic::transport::Endpoint::from_shared(uri.clone())
-        .map_err(|e| ReplayError::Transport(format!("bad endpoint {uri}: {e}")))?
-        .tcp_nodelay(true)
+    let channel = pedreg_proto::client::endpoint(endpoint, ca_pem, Duration::from_secs(3))
+        .map_err(|e| ReplayError::Transport(format!("bad endpoint {endpoint}: {e}")))?
         .connect()
         .await
-        .map_err(|e| ReplayError::Transport(format!("cannot connect to {uri}: {e}")))?;
+        .map_err(|e| ReplayError::Transport(format!("cannot connect to {endpoint}: {e}")))?;
     Ok(ReplayClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))
 }
 
 impl GrpcSink {
-    /// Connects and opens the insert stream. `endpoint` is `host:port` or `http://host:port`.
-    pub async fn connect(endpoint: &str, token: Option<String>) -> Result<Self, ReplayError> {
-        let mut client = connect_client(endpoint).await?;
+    /// Connects and opens the insert stream. `endpoint` and `ca_pem` as for [`connect_client`].
+    pub async fn connect(
+        endpoint: &str,
+        token: Option<String>,
+        ca_pem: Option<&[u8]>,
+    ) -> Result<Self, ReplayError> {
+        let mut client = connect_client(endpoint, ca_pem).await?;
         let (tx, rx) = mpsc::channel(SINK_QUEUE);
         let request = with_token(Request::new(ReceiverStream::new(rx)), token.as_deref())?;
         let call =

@@ -257,7 +257,9 @@ fn shm_and_grpc_producers_add_up_and_a_killed_producer_is_survived() {
     store.check_consistency().unwrap();
     // The gRPC side still answers.
     let status = rt.block_on(async {
-        let mut client = pedreg_replay::grpc::connect_client(&addr).await.unwrap();
+        let mut client = pedreg_replay::grpc::connect_client(&addr, None)
+            .await
+            .unwrap();
         client
             .replay_status(StatusRequest {})
             .await
@@ -387,9 +389,10 @@ fn replay_serve_snapshots_on_shutdown_and_restores_with_auth() {
     assert!(out.contains("transitions=40"), "{out}");
     // The robot token may read but not write; no token is refused.
     block_on(async {
-        let sink = pedreg_replay::GrpcSink::connect(&served.addr, Some("robot-secret".into()))
-            .await
-            .unwrap();
+        let sink =
+            pedreg_replay::GrpcSink::connect(&served.addr, Some("robot-secret".into()), None)
+                .await
+                .unwrap();
         let err = sink.finish().await.unwrap_err();
         assert!(
             matches!(
@@ -401,7 +404,7 @@ fn replay_serve_snapshots_on_shutdown_and_restores_with_auth() {
             ),
             "{err}"
         );
-        let mut client = pedreg_replay::grpc::connect_client(&served.addr)
+        let mut client = pedreg_replay::grpc::connect_client(&served.addr, None)
             .await
             .unwrap();
         let err = client.replay_status(StatusRequest {}).await.unwrap_err();
@@ -430,7 +433,7 @@ fn replay_serve_snapshots_on_shutdown_and_restores_with_auth() {
     // Restart: the store and its counters come back.
     let served = replay_serve(&[&base[..], &["--restore"]].concat());
     block_on(async {
-        let mut client = pedreg_replay::grpc::connect_client(&served.addr)
+        let mut client = pedreg_replay::grpc::connect_client(&served.addr, None)
             .await
             .unwrap();
         let req = pedreg_proto::auth::with_token(

@@ -90,6 +90,18 @@ impl Process {
     pub fn try_wait(&mut self) -> Option<std::process::ExitStatus> {
         self.child.try_wait().ok().flatten()
     }
+
+    /// Waits up to `timeout` for the process to exit by itself; `None` if it is still running.
+    pub fn wait_timeout(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            if let Some(status) = self.try_wait() {
+                return Some(status);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
+    }
 }
 
 impl Drop for Process {
@@ -210,19 +222,30 @@ pub fn strip_ansi(text: &str) -> String {
 
 /// The learner's `Status` on loopback `port`; `None` while it does not answer.
 pub fn learner_status(port: u16) -> Option<pedreg_proto::v1::LearnerStatus> {
+    learner_status_at(&format!("127.0.0.1:{port}"), None, None)
+}
+
+/// The learner's `Status` at `endpoint`, over TLS when `ca_pem` is given, with `token` when the
+/// learner checks tokens; `None` while it does not answer.
+pub fn learner_status_at(
+    endpoint: &str,
+    ca_pem: Option<&[u8]>,
+    token: Option<&str>,
+) -> Option<pedreg_proto::v1::LearnerStatus> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .expect("a tokio runtime");
     runtime.block_on(async {
-        let channel = pedreg_proto::client::connect(&format!("127.0.0.1:{port}"))
+        let channel = pedreg_proto::client::connect_with_ca(endpoint, ca_pem)
             .await
             .ok()?;
         let mut client = pedreg_proto::client::learner_client(channel);
-        client
-            .status(pedreg_proto::v1::StatusRequest {})
-            .await
-            .ok()
-            .map(|r| r.into_inner())
+        let request = pedreg_proto::auth::with_token(
+            tonic::Request::new(pedreg_proto::v1::StatusRequest {}),
+            token,
+        )
+        .ok()?;
+        client.status(request).await.ok().map(|r| r.into_inner())
     })
 }

@@ -1,14 +1,17 @@
 //! `learner serve` with TLS (tonic's rustls) on loopback: a CA and a server certificate for
 //! 127.0.0.1 and localhost are made at test time; a client that trusts the CA fetches weights
 //! over https (by IP and by name), while a plain-text client and a client trusting another CA get
-//! nothing.
+//! nothing. An actor (`--tls-ca`, transitions over gRPC) feeds it over TLS, and `deploy run
+//! --tls-ca` plans with its weights; a CA file that holds no certificate is refused by name.
 
 use std::path::Path;
 use std::time::Duration;
 
 use pedreg_proto::client::{connect, connect_with_ca, fetch_weights, learner_client};
 use pedreg_proto::v1::WeightsKind;
-use pedreg_tests::{Process, binary, free_port, log_tail, tiny_learner_args, wait_for_with};
+use pedreg_tests::{
+    Process, binary, free_port, learner_status_at, log_tail, tiny_learner_args, wait_for_with,
+};
 use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair, KeyUsagePurpose};
 
 const ROBOT: &str = "tls-test-robot";
@@ -166,6 +169,115 @@ fn learner_serves_weights_over_tls_to_clients_that_trust_its_ca_only() {
     assert_eq!(
         runtime.block_on(fetch(&by_ip, Some(&ca_pem))).unwrap(),
         (version, bytes)
+    );
+
+    // An actor trusting the CA: weights and transitions both travel over TLS (gRPC transport).
+    let ca_file = dir.path().join("ca.pem");
+    let ca_arg = ca_file.to_str().unwrap();
+    let by_name = format!("localhost:{port}");
+    let mut actor = Process::start(
+        "actor",
+        &binary("pedreg-actor", "actor"),
+        &[
+            "--count",
+            "1",
+            "--learner",
+            &by_name,
+            "--tls-ca",
+            ca_arg,
+            "--transport",
+            "grpc",
+            "--seconds",
+            "20",
+            "--max-episodes",
+            "2",
+        ],
+        &[("RUST_LOG", "info"), ("PEDREG_ACTOR_TOKEN", ACTOR)],
+        dir.path(),
+    );
+    let both = || {
+        format!(
+            "{}\n--- actor ---\n{}",
+            context(),
+            log_tail(dir.path(), "actor", 30)
+        )
+    };
+    let stored = wait_for_with(
+        Duration::from_secs(180),
+        "transitions over TLS",
+        both,
+        || {
+            let s = learner_status_at(&by_ip, Some(&ca_pem), Some(ROBOT))?;
+            let inserted = s.replay?.inserted_total;
+            (inserted >= 40).then_some(inserted)
+        },
+    );
+    assert!(stored >= 40, "{stored} transitions stored");
+    let status = actor
+        .wait_timeout(Duration::from_secs(120))
+        .unwrap_or_else(|| panic!("the actor did not finish its 2 episodes:\n{}", both()));
+    assert!(status.success(), "actor over TLS: {status}\n{}", both());
+
+    // A robot trusting the CA plans 3 decisions with the learner's weights.
+    let deploy = binary("pedreg-deploy", "deploy");
+    let robot_args = [
+        "run",
+        "--learner",
+        &by_name,
+        "--tls-ca",
+        ca_arg,
+        "--source",
+        "sim",
+        "--seconds",
+        "5",
+        "--steps",
+        "3",
+        "--period-ms",
+        "0",
+        "--wait-weights",
+        "60",
+    ];
+    let mut robot = Process::start(
+        "deploy",
+        &deploy,
+        &robot_args,
+        &[("PEDREG_TOKEN", ROBOT)],
+        dir.path(),
+    );
+    let status = robot
+        .wait_timeout(Duration::from_secs(120))
+        .expect("deploy run over TLS did not finish");
+    let log = log_tail(dir.path(), "deploy", 30);
+    assert!(
+        status.success() && log.contains("weights=v"),
+        "deploy run over TLS: {status}\n{log}"
+    );
+
+    // A "CA" file without a certificate: refused at start, naming the file.
+    let not_pem = dir.path().join("server.key");
+    let mut bad = Process::start(
+        "deploy-bad-ca",
+        &deploy,
+        &[
+            "run",
+            "--learner",
+            &by_name,
+            "--tls-ca",
+            not_pem.to_str().unwrap(),
+            "--steps",
+            "1",
+        ],
+        // The message, not a backtrace, in the log's tail.
+        &[("PEDREG_TOKEN", ROBOT), ("RUST_BACKTRACE", "0")],
+        dir.path(),
+    );
+    let status = bad
+        .wait_timeout(Duration::from_secs(60))
+        .expect("deploy run with a bad CA file did not exit");
+    let log = log_tail(dir.path(), "deploy-bad-ca", 30);
+    assert!(
+        !status.success() && log.contains("server.key") && log.contains("no PEM certificate"),
+        "bad CA file: {status}\n{log}"
     );
     assert!(learner.terminate(Duration::from_secs(30)).is_some());
 }

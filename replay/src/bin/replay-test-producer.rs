@@ -236,7 +236,7 @@ fn main() -> anyhow::Result<()> {
                 .enable_all()
                 .build()?;
             rt.block_on(async {
-                let mut sink = GrpcSink::connect(&args.endpoint, args.token.clone()).await?;
+                let mut sink = GrpcSink::connect(&args.endpoint, args.token.clone(), None).await?;
                 for item in items {
                     sink.send(item).await.context("gRPC send")?;
                     if !pause.is_zero() {
@@ -251,7 +251,7 @@ fn main() -> anyhow::Result<()> {
                 );
                 // A malformed item ends its stream with INVALID_ARGUMENT: one stream each.
                 for i in 0..args.malformed {
-                    let mut sink = GrpcSink::connect(&args.endpoint, args.token.clone()).await?;
+                    let mut sink = GrpcSink::connect(&args.endpoint, args.token.clone(), None).await?;
                     let sent = sink.send(malformed(&args, i)).await;
                     let result = match sent {
                         Ok(()) => sink.finish().await.map(|_| ()),
