@@ -310,14 +310,11 @@ fn main() -> anyhow::Result<()> {
                         timer.cancel();
                     });
                 }
+                // Installed before the workers start, so an early SIGTERM stops them cleanly.
+                let caught = pedreg_proto::shutdown::ShutdownSignals::install()
+                    .expect("installing the SIGINT/SIGTERM handlers");
                 tokio::spawn(async move {
-                    let mut term =
-                        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-                            .expect("SIGTERM handler");
-                    tokio::select! {
-                        _ = tokio::signal::ctrl_c() => {}
-                        _ = term.recv() => {}
-                    }
+                    caught.recv().await;
                     tracing::info!("stopping actors");
                     signals.cancel();
                 });

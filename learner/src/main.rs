@@ -175,21 +175,6 @@ fn resolve(args: &ConfigArgs) -> anyhow::Result<LearnerConfig> {
     Ok(config)
 }
 
-async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
-    #[cfg(unix)]
-    {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .expect("installing the SIGTERM handler");
-        tokio::select! {
-            _ = ctrl_c => {},
-            _ = term.recv() => {},
-        }
-    }
-    #[cfg(not(unix))]
-    let _ = ctrl_c.await;
-}
-
 fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     if args.threads > 0 {
         tch::set_num_threads(args.threads);
@@ -285,6 +270,9 @@ fn main() -> anyhow::Result<()> {
             config.validate()?;
             let runtime = tokio::runtime::Runtime::new()?;
             runtime.block_on(async move {
+                // Before anything is served: a SIGTERM from then on stops with a checkpoint.
+                let signals = pedreg_proto::shutdown::ShutdownSignals::install()
+                    .context("installing the SIGINT/SIGTERM handlers")?;
                 let listener = tokio::net::TcpListener::bind(&config.server.listen)
                     .await
                     .with_context(|| format!("binding {}", config.server.listen))?;
@@ -292,7 +280,7 @@ fn main() -> anyhow::Result<()> {
                     config,
                     ServeOptions { resume: args.resume },
                     listener,
-                    shutdown_signal(),
+                    signals.recv(),
                 )
                 .await?;
                 tracing::info!(updates = outcome.updates, checkpoint = ?outcome.checkpoint, "learner stopped");

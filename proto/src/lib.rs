@@ -16,6 +16,7 @@
 
 pub mod auth;
 pub mod client;
+pub mod shutdown;
 mod weights;
 
 pub use weights::{WEIGHTS_CHUNK_BYTES, WeightsAssembler, WeightsError, chunk_weights};

@@ -182,6 +182,9 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     runtime.block_on(async {
+        // Before the address is announced: a SIGTERM from then on shuts down gracefully.
+        let signals = pedreg_proto::shutdown::ShutdownSignals::install()
+            .context("installing the SIGINT/SIGTERM handlers")?;
         let listener = tokio::net::TcpListener::bind(args.listen)
             .await
             .with_context(|| format!("binding {}", args.listen))?;
@@ -189,7 +192,7 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         // The one line on stdout: scripts and tests read the bound address from it.
         println!("replay listening on {addr}");
         tracing::info!(%addr, shm = !args.no_shm, "replay serving");
-        pedreg_replay::grpc::serve(listener, store.clone(), tokens, shutdown_signal()).await?;
+        pedreg_replay::grpc::serve(listener, store.clone(), tokens, signals.recv()).await?;
         anyhow::Ok(())
     })?;
     runtime.shutdown_timeout(Duration::from_secs(5));
@@ -214,25 +217,4 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         "replay stopped"
     );
     Ok(())
-}
-
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        () = ctrl_c => {},
-        () = term => {},
-    }
 }
