@@ -10,6 +10,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 actors=${PEDREG_ACTORS:-2}
+# Ape-X exploration (actor i of N at its own constant ε, one nearly greedy): the curve shows the
+# policy from the start. PEDREG_EXPLORATION=paper gives the paper's epoch schedule.
+export PEDREG_EXPLORATION=${PEDREG_EXPLORATION:-ape-x}
 run_dir=${PEDREG_RUN_DIR:-runs/cpu}
 cargo build --release -p pedreg-learner -p pedreg-actor
 exec target/release/learner serve --preset "${PEDREG_PRESET:-cpu}" --insecure-no-auth \

@@ -259,11 +259,18 @@ impl LearnerConfig {
     /// The same network at 84 px, for training on a few CPU cores. One libtorch thread: the
     /// actors share these cores, and two OpenMP threads under load spend most of their time
     /// waiting for each other (BENCHMARKS.md, "Learner": 4-20x slower than one thread).
+    /// Rewards centred on a typical outflow (20 persons/s) and scaled by 0.2, γ = 0.95 and a
+    /// target copy every 250 updates: with the raw outflow and γ = 0.99 a 24-minute run stayed
+    /// flat, with these an 80-minute one improved steadily (docs/training/).
     pub fn cpu() -> Self {
         let mut config = Self::paper();
         config.network = NetConfig::paper(84);
         config.replay.frame.size = 84;
         config.train.threads = 1;
+        config.train.reward_offset = 20.0;
+        config.train.reward_scale = 0.2;
+        config.train.gamma = 0.95;
+        config.train.target_sync_every = 250;
         config
     }
 
