@@ -116,10 +116,11 @@ impl Common {
         if !(1..=3600).contains(&self.seconds) {
             bail!("--seconds {} is out of range: use 1..=3600", self.seconds);
         }
-        let tls_ca = match &self.tls_ca {
-            Some(path) => Some(pedreg_proto::client::read_ca_pem(path)?),
-            None => None,
-        };
+        let tls_ca = self
+            .tls_ca
+            .as_deref()
+            .map(pedreg_proto::client::read_ca_pem)
+            .transpose()?;
         let learner = normalise_address(&self.learner, tls_ca.is_some())?;
         let transport = self.transport.unwrap_or(if is_loopback(&learner) {
             Transport::Shm
@@ -183,13 +184,9 @@ impl Common {
     }
 }
 
-/// `address` as a URL: a bare host:port gets https:// with `tls`, http:// without.
+/// `address` as a URL (see [`pedreg_proto::client::url`]), checked to have a host and a port.
 fn normalise_address(address: &str, tls: bool) -> anyhow::Result<String> {
-    let with_scheme = match (address.contains("://"), tls) {
-        (true, _) => address.to_string(),
-        (false, false) => format!("http://{address}"),
-        (false, true) => format!("https://{address}"),
-    };
+    let with_scheme = pedreg_proto::client::url(address, tls);
     let uri: http_uri::Uri = with_scheme
         .parse()
         .with_context(|| format!("--learner {address:?} is not an address; use host:port"))?;

@@ -237,7 +237,11 @@ fn run(a: RunArgs) -> Result<()> {
         .worker_threads(1)
         .enable_all()
         .build()?;
-    let tls_ca = read_tls_ca(a.tls_ca.as_deref())?;
+    let tls_ca = a
+        .tls_ca
+        .as_deref()
+        .map(pedreg_proto::client::read_ca_pem)
+        .transpose()?;
     let feed_config = a
         .learner
         .as_ref()
@@ -438,13 +442,6 @@ fn run(a: RunArgs) -> Result<()> {
 // ------------------------------------------------------------------------------------------
 // deploy eval
 
-fn read_tls_ca(path: Option<&Path>) -> Result<Option<Vec<u8>>> {
-    Ok(match path {
-        Some(path) => Some(pedreg_proto::client::read_ca_pem(path)?),
-        None => None,
-    })
-}
-
 fn fetch_once(
     addr: &str,
     token: Option<String>,
@@ -555,7 +552,11 @@ fn eval(a: EvalArgs) -> Result<()> {
             policies.push(Policy::Oracle);
         }
     }
-    let tls_ca = read_tls_ca(a.tls_ca.as_deref())?;
+    let tls_ca = a
+        .tls_ca
+        .as_deref()
+        .map(pedreg_proto::client::read_ca_pem)
+        .transpose()?;
     for spec in &a.policies {
         policies.push(policy_from(spec, &a.token, &tls_ca, a.resolution)?);
     }

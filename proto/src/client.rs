@@ -40,12 +40,7 @@ pub fn endpoint(
     ca_pem: Option<&[u8]>,
     connect_timeout: Duration,
 ) -> Result<Endpoint, tonic::transport::Error> {
-    let uri = match (address.contains("://"), ca_pem) {
-        (true, _) => address.to_string(),
-        (false, None) => format!("http://{address}"),
-        (false, Some(_)) => format!("https://{address}"),
-    };
-    let builder = Endpoint::from_shared(uri)?
+    let builder = Endpoint::from_shared(url(address, ca_pem.is_some()))?
         .connect_timeout(connect_timeout)
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(10))
@@ -56,6 +51,15 @@ pub fn endpoint(
             builder.tls_config(ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca)))
         }
         None => Ok(builder),
+    }
+}
+
+/// `address` as a URL: kept when it has a scheme, else `https://` with `tls`, `http://` without.
+pub fn url(address: &str, tls: bool) -> String {
+    match (address.contains("://"), tls) {
+        (true, _) => address.to_string(),
+        (false, false) => format!("http://{address}"),
+        (false, true) => format!("https://{address}"),
     }
 }
 

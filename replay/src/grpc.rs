@@ -248,7 +248,6 @@ pub struct GrpcSink {
     call: Option<tokio::task::JoinHandle<Result<InsertSummary, Status>>>,
 }
 
-/// `host:port` or a full URI.
 /// A connected `Replay` client with pedreg's message limits and `TCP_NODELAY`. `endpoint` is
 /// `host:port` or a URL; with `ca_pem` (PEM CA certificate) it is TLS, as
 /// [`pedreg_proto::client::connect_with_ca`] describes.

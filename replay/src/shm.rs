@@ -806,7 +806,12 @@ impl ShmSink {
             .map_err(|e| transport("loan", e))?;
         *sample.user_header_mut() = header;
         let payload = sample.payload_mut();
-        debug_assert_eq!(payload.len(), len);
+        // The copies below rely on it (iceoryx2 loans exactly `len`); one compare per send.
+        assert_eq!(
+            payload.len(),
+            len,
+            "iceoryx2 loaned a payload of another length"
+        );
         // Two memcpys: a per-element `MaybeUninit::write` loop is not turned into one, and was a
         // third of the producer's time in the transport bench.
         let dst = payload.as_mut_ptr().cast::<u8>();

@@ -129,6 +129,11 @@ pub const TINY_LEARNER_SETTINGS: [&str; 10] = [
 /// `learner serve --preset cpu` at 36 px on `listen` with its run directory `run_dir`, no
 /// Prometheus, and [`TINY_LEARNER_SETTINGS`]; callers add the auth and transport flags.
 pub fn tiny_learner_args(listen: &str, run_dir: &str) -> Vec<String> {
+    learner_args_at_size(listen, run_dir, 36)
+}
+
+/// [`tiny_learner_args`] with a network and frames of `size` px.
+pub fn learner_args_at_size(listen: &str, run_dir: &str, size: u32) -> Vec<String> {
     let mut args: Vec<String> = [
         "serve",
         "--preset",
@@ -139,13 +144,12 @@ pub fn tiny_learner_args(listen: &str, run_dir: &str) -> Vec<String> {
         run_dir,
         "--prometheus",
         "",
-        "--set",
-        "network.input_size=36",
-        "--set",
-        "replay.frame.size=36",
     ]
     .map(String::from)
     .into();
+    for key in ["network.input_size", "replay.frame.size"] {
+        args.extend(["--set".to_string(), format!("{key}={size}")]);
+    }
     args.extend(TINY_LEARNER_SETTINGS.map(String::from));
     args
 }

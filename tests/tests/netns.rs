@@ -21,7 +21,7 @@
 use pedreg_proto::auth::with_token;
 use pedreg_proto::v1::replay_client::ReplayClient;
 use pedreg_proto::v1::{InsertRequest, LearnerStatus, StatusRequest};
-use pedreg_tests::{Process, TINY_LEARNER_SETTINGS, binary, log_tail, strip_ansi, wait_for_with};
+use pedreg_tests::{Process, binary, learner_args_at_size, log_tail, strip_ansi, wait_for_with};
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::os::fd::AsRawFd;
@@ -310,26 +310,9 @@ fn start_in(
 
 fn start_learner(host: &Host, listen: &str, size: u32, dir: &Path) -> Process {
     let run_dir = dir.join("run");
-    let size_net = format!("network.input_size={size}");
-    let size_frame = format!("replay.frame.size={size}");
-    let mut args = vec![
-        "serve",
-        "--preset",
-        "cpu",
-        "--listen",
-        listen,
-        "--run-dir",
-        run_dir.to_str().unwrap(),
-        "--prometheus",
-        "",
-        "--set",
-        &size_net,
-        "--set",
-        &size_frame,
-        "--set",
-        "replay_source.shm=false",
-    ];
-    args.extend_from_slice(&TINY_LEARNER_SETTINGS);
+    let mut args = learner_args_at_size(listen, run_dir.to_str().unwrap(), size);
+    args.extend(["--set", "replay_source.shm=false"].map(String::from));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     start_in(
         host,
         "learner",
