@@ -119,11 +119,18 @@ pub(crate) struct World {
     cell_start: Vec<u32>,
     cursor: Vec<u32>,
     sorted: Vec<u32>,
+    /// x, y, r of the agents in `sorted` order.
+    sorted_xyr: Vec<[f32; 3]>,
     grid: Grid,
     /// Grid cell → index among the cells that touch the walkable area (u32::MAX: none).
     compact: Vec<u32>,
     /// Per compact cell: its forward half-stencil neighbours E, NW, N, NE (u32::MAX: none).
     fwd: Vec<[u32; 4]>,
+    /// The step's neighbour pairs (see `PairBuf`).
+    pairs: PairBuf,
+    /// Grid cell → bit set of the walls whose reach can touch a point of the cell (every wall in
+    /// the grid's border cells, where clamped positions land).
+    wall_cells: Vec<u32>,
 }
 
 /// Distance beyond a pedestrian's radius within which the position guard checks walls: more
@@ -131,13 +138,31 @@ pub(crate) struct World {
 /// same travel plus the robot's own 0.2 m/s · dt).
 const GUARD_REACH: f32 = 0.3;
 
-/// The pair force kernel over the columns (one struct so that it inlines into the cell loop).
-struct PairKernel<'a> {
-    /// Per agent: x, y, vx, vy, r (one bounds check per agent instead of five).
-    cols: &'a [[f32; 5]],
-    /// Per agent: the implicit matrix m11, m12, m22 and the right-hand side bx, by.
-    acc: &'a mut [[f32; 5]],
-    cutoff: f32,
+/// The neighbour pairs of one step in three passes, struct of arrays: `collect` keeps the pairs in
+/// interaction range (branch-free), `compute` evaluates the force terms of all of them in one
+/// loop the compiler vectorises, `scatter` adds them to both agents in the original pair order.
+/// Every pair's arithmetic is the scalar expression, and every agent's sums are taken in the same
+/// order as a single loop over the pairs would take them, so the results are bit-identical to it
+/// (the published HRI maps depend on that).
+///
+/// The buffers grow to the largest pair count seen and are then reused: no allocation in a
+/// steady-state step.
+#[derive(Debug, Clone, Default)]
+struct PairBuf {
+    len: usize,
+    /// The agents (i, j) of each kept pair.
+    ij: Vec<[u32; 2]>,
+    // Outputs of `compute`: the implicit matrix P and the force f·n of each pair.
+    p11: Vec<f32>,
+    p12: Vec<f32>,
+    p22: Vec<f32>,
+    fx: Vec<f32>,
+    fy: Vec<f32>,
+}
+
+/// The force-law constants the pair terms need.
+#[derive(Debug, Clone, Copy)]
+struct PairLaw {
     a: f32,
     k: f32,
     kappa: f32,
@@ -145,58 +170,194 @@ struct PairKernel<'a> {
     e_cut: f32,
     kn_exp: f32,
     kn_body: f32,
-    pairs: u64,
 }
 
-impl PairKernel<'_> {
+impl PairBuf {
+    /// Room for `more` candidates beyond the kept ones (one slot of slack for the branch-free
+    /// append, which writes before it knows whether to keep).
+    #[inline]
+    fn reserve(&mut self, more: usize) {
+        let need = self.len + more + 1;
+        if need > self.ij.len() {
+            let size = need.max(2 * self.ij.len()).max(1024);
+            self.ij.resize(size, [0; 2]);
+            for v in [
+                &mut self.p11,
+                &mut self.p12,
+                &mut self.p22,
+                &mut self.fx,
+                &mut self.fy,
+            ] {
+                v.resize(size, 0.0);
+            }
+        }
+    }
+
+    /// Appends agent `i` (x, y, r) paired with each agent of a run of the cell-sorted order,
+    /// keeping the pairs inside the interaction range.
     #[inline(always)]
-    fn pair(&mut self, i: usize, j: usize) {
-        let dx = self.cols[i][0] - self.cols[j][0];
-        let dy = self.cols[i][1] - self.cols[j][1];
-        let rij = self.cols[i][4] + self.cols[j][4];
-        let reach = rij + self.cutoff;
-        let d2 = dx * dx + dy * dy;
-        if d2 >= reach * reach {
-            return;
+    fn push_run(&mut self, i: usize, xyr: [f32; 3], run: &[[f32; 3]], ids: &[u32], cutoff: f32) {
+        let ij = &mut self.ij[self.len..self.len + run.len() + 1];
+        let mut kept = 0;
+        for (other, &j) in run.iter().zip(ids) {
+            let dx = xyr[0] - other[0];
+            let dy = xyr[1] - other[1];
+            let reach = xyr[2] + other[2] + cutoff;
+            let d2 = dx * dx + dy * dy;
+            ij[kept] = [i as u32, j];
+            kept += usize::from(d2 < reach * reach);
         }
-        self.pairs += 1;
-        let d = d2.sqrt();
-        let (nx, ny) = if d > 1e-6 {
-            (dx / d, dy / d)
-        } else {
+        self.len += kept;
+    }
+
+    /// Force terms of every kept pair: P = c (I − n nᵀ) + kn n nᵀ and f n.
+    #[inline(never)]
+    fn compute(&mut self, cols: &[[f32; 5]], law: PairLaw) {
+        let n = self.len;
+        let (p11, p12, p22) = (&mut self.p11[..n], &mut self.p12[..n], &mut self.p22[..n]);
+        let (fx, fy) = (&mut self.fx[..n], &mut self.fy[..n]);
+        // Gather dx, dy (into fx, fy) and r_i + r_j (into p11) first, so that the arithmetic
+        // below runs over plain arrays and vectorises.
+        for (q, &[i, j]) in self.ij[..n].iter().enumerate() {
+            let (ci, cj) = (&cols[i as usize], &cols[j as usize]);
+            fx[q] = ci[0] - cj[0];
+            fy[q] = ci[1] - cj[1];
+            p11[q] = ci[4] + cj[4];
+        }
+        for q in 0..n {
+            let (dx, dy, rij) = (fx[q], fy[q], p11[q]);
+            let d = (dx * dx + dy * dy).sqrt();
             // Coincident centres: a fixed direction keeps this deterministic.
-            (1.0, 0.0)
-        };
-        let gap = d - rij;
-        let e = fast_exp(-gap * self.inv_b);
-        let mut f = self.a * (e - self.e_cut);
-        let mut kn = self.kn_exp * e;
-        let mut c = 0.0;
-        if gap < 0.0 {
-            f -= self.k * gap;
-            kn += self.kn_body;
-            c = -self.kappa * gap;
+            let apart = d > 1e-6;
+            let nx = if apart { dx / d } else { 1.0 };
+            let ny = if apart { dy / d } else { 0.0 };
+            let gap = d - rij;
+            let e = fast_exp(-gap * law.inv_b);
+            let touching = gap < 0.0;
+            let f = law.a * (e - law.e_cut);
+            let f = if touching { f - law.k * gap } else { f };
+            let kn = law.kn_exp * e;
+            let kn = if touching { kn + law.kn_body } else { kn };
+            let c = if touching { -law.kappa * gap } else { 0.0 };
+            let s = kn - c;
+            p11[q] = c + s * nx * nx;
+            p12[q] = s * nx * ny;
+            p22[q] = c + s * ny * ny;
+            fx[q] = f * nx;
+            fy[q] = f * ny;
         }
-        // P = c (I − n nᵀ) + kn n nᵀ.
-        let q = kn - c;
-        let p11 = c + q * nx * nx;
-        let p12 = q * nx * ny;
-        let p22 = c + q * ny * ny;
-        self.acc[i][0] += p11;
-        self.acc[i][1] += p12;
-        self.acc[i][2] += p22;
-        self.acc[j][0] += p11;
-        self.acc[j][1] += p12;
-        self.acc[j][2] += p22;
-        self.acc[i][3] += f * nx + p11 * self.cols[j][2] + p12 * self.cols[j][3];
-        self.acc[i][4] += f * ny + p12 * self.cols[j][2] + p22 * self.cols[j][3];
-        self.acc[j][3] += -f * nx + p11 * self.cols[i][2] + p12 * self.cols[i][3];
-        self.acc[j][4] += -f * ny + p12 * self.cols[i][2] + p22 * self.cols[i][3];
+    }
+
+    /// Adds every kept pair's terms to both of its agents, in pair order.
+    #[inline(never)]
+    fn scatter(&self, cols: &[[f32; 5]], acc: &mut [[f32; 5]]) {
+        for q in 0..self.len {
+            let (i, j) = (self.ij[q][0] as usize, self.ij[q][1] as usize);
+            let (p11, p12, p22) = (self.p11[q], self.p12[q], self.p22[q]);
+            let (fx, fy) = (self.fx[q], self.fy[q]);
+            acc[i][0] += p11;
+            acc[i][1] += p12;
+            acc[i][2] += p22;
+            acc[j][0] += p11;
+            acc[j][1] += p12;
+            acc[j][2] += p22;
+            acc[i][3] += fx + p11 * cols[j][2] + p12 * cols[j][3];
+            acc[i][4] += fy + p12 * cols[j][2] + p22 * cols[j][3];
+            acc[j][3] += -fx + p11 * cols[i][2] + p12 * cols[i][3];
+            acc[j][4] += -fy + p12 * cols[i][2] + p22 * cols[i][3];
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// The single loop over the pairs that `PairBuf`'s three passes replaced: the reference they
+    /// must match bit for bit.
+    fn single_loop_pairs(w: &World, law: PairLaw, acc: &mut [[f32; 5]]) {
+        let cols = &w.cols;
+        let mut pair = |i: usize, j: usize| {
+            let dx = cols[i][0] - cols[j][0];
+            let dy = cols[i][1] - cols[j][1];
+            let rij = cols[i][4] + cols[j][4];
+            let reach = rij + w.p.cutoff_gap;
+            let d2 = dx * dx + dy * dy;
+            if d2 >= reach * reach {
+                return;
+            }
+            let d = d2.sqrt();
+            let (nx, ny) = if d > 1e-6 {
+                (dx / d, dy / d)
+            } else {
+                (1.0, 0.0)
+            };
+            let gap = d - rij;
+            let e = fast_exp(-gap * law.inv_b);
+            let mut f = law.a * (e - law.e_cut);
+            let mut kn = law.kn_exp * e;
+            let mut c = 0.0;
+            if gap < 0.0 {
+                f -= law.k * gap;
+                kn += law.kn_body;
+                c = -law.kappa * gap;
+            }
+            let q = kn - c;
+            let (p11, p12, p22) = (c + q * nx * nx, q * nx * ny, c + q * ny * ny);
+            for k in [i, j] {
+                acc[k][0] += p11;
+                acc[k][1] += p12;
+                acc[k][2] += p22;
+            }
+            acc[i][3] += f * nx + p11 * cols[j][2] + p12 * cols[j][3];
+            acc[i][4] += f * ny + p12 * cols[j][2] + p22 * cols[j][3];
+            acc[j][3] += -f * nx + p11 * cols[i][2] + p12 * cols[i][3];
+            acc[j][4] += -f * ny + p12 * cols[i][2] + p22 * cols[i][3];
+        };
+        let cell = |c: usize| w.cell_start[c] as usize..w.cell_start[c + 1] as usize;
+        for (c, fwd) in w.fwd.iter().enumerate() {
+            for a in cell(c) {
+                let i = w.sorted[a] as usize;
+                for &j in &w.sorted[a + 1..cell(c).end] {
+                    pair(i, j as usize);
+                }
+                for &q in fwd.iter().filter(|&&q| q != u32::MAX) {
+                    for &j in &w.sorted[cell(q as usize)] {
+                        pair(i, j as usize);
+                    }
+                }
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(12))]
+        /// The published HRI maps were computed with the single loop: the passes must not change
+        /// a bit of any agent's sums, in any crowd.
+        #[test]
+        fn pair_passes_match_the_single_loop(
+            seed in 0u64..10_000,
+            ratio in 0..Ratio::TRAINING.len(),
+            steps in 50usize..8000,
+        ) {
+            let mut w = World::new(SimParams::default());
+            w.reset(seed, Ratio::TRAINING[ratio], Some((2.0, 3.0)));
+            for _ in 0..steps {
+                w.substep();
+            }
+            let law = w.prepare_forces();
+            let n = w.len();
+            let mut expected = w.acc[..n].to_vec();
+            single_loop_pairs(&w, law, &mut expected);
+            w.pair_forces(law);
+            prop_assert!(w.pairs.len > n, "too few pairs to test: {} for {n} agents", w.pairs.len);
+            for (i, (got, want)) in w.acc[..n].iter().zip(&expected).enumerate() {
+                prop_assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits), "agent {}", i);
+            }
+        }
+    }
+
     #[test]
     fn fast_exp_is_accurate() {
         let mut worst = 0.0f64;
@@ -267,6 +428,28 @@ impl World {
             }
         }
         let ncompact = ncompact as usize;
+        assert!(
+            geom.walls.len() <= 32,
+            "wall bit sets hold at most 32 walls"
+        );
+        // The farthest a pedestrian's wall test reaches, with a margin for rounding.
+        let far = p.radius_max + p.cutoff_gap.max(GUARD_REACH) + 0.05;
+        let mut wall_cells = vec![0u32; nx * ny];
+        for cy in 0..ny {
+            for cx in 0..nx {
+                let (ax, ay) = (x0 + cx as f32 * cs, y0 + cy as f32 * cs);
+                let border = cx == 0 || cy == 0 || cx == nx - 1 || cy == ny - 1;
+                for (k, w) in geom.walls.iter().enumerate() {
+                    let touches = ax <= w.a.0.max(w.b.0) + far
+                        && ax + cs >= w.a.0.min(w.b.0) - far
+                        && ay <= w.a.1.max(w.b.1) + far
+                        && ay + cs >= w.a.1.min(w.b.1) - far;
+                    if border || touches {
+                        wall_cells[cy * nx + cx] |= 1 << k;
+                    }
+                }
+            }
+        }
         World {
             p,
             geom,
@@ -294,7 +477,10 @@ impl World {
             cursor: vec![0; ncompact],
             compact,
             fwd,
+            pairs: PairBuf::default(),
+            wall_cells,
             sorted: vec![0; cap],
+            sorted_xyr: vec![[0.0; 3]; cap],
             grid: Grid {
                 x0,
                 y0,
@@ -378,6 +564,14 @@ impl World {
 
     #[inline(never)]
     fn forces(&mut self) {
+        let law = self.prepare_forces();
+        self.pair_forces(law);
+        self.boundary_forces(law);
+    }
+
+    /// Builds the cell list, starts every agent's implicit system with its own terms (inertia,
+    /// drive) and returns the force-law constants.
+    fn prepare_forces(&mut self) -> PairLaw {
         self.build_cells();
         let n = self.len();
         let p = self.p;
@@ -404,18 +598,7 @@ impl World {
             0.0
         };
         let kn_body = if p.implicit_contact { dt * p.k } else { 0.0 };
-        let World {
-            cols,
-            acc,
-            cell_start,
-            sorted,
-            fwd,
-            ..
-        } = &mut *self;
-        let mut k = PairKernel {
-            cols: &cols[..n],
-            acc: &mut acc[..n],
-            cutoff: p.cutoff_gap,
+        PairLaw {
             a: p.a,
             k: p.k,
             kappa: p.kappa,
@@ -423,43 +606,92 @@ impl World {
             e_cut,
             kn_exp,
             kn_body,
-            pairs: 0,
+        }
+    }
+
+    /// Adds the pair terms of every neighbour pair to `acc` (the cell list must be current).
+    #[inline(never)]
+    fn pair_forces(&mut self, law: PairLaw) {
+        let n = self.len();
+        let cutoff = self.p.cutoff_gap;
+        let World {
+            cols,
+            acc,
+            cell_start,
+            sorted,
+            fwd,
+            pairs,
+            sorted_xyr,
+            ..
+        } = &mut *self;
+        let cols = &cols[..n];
+        // x, y, r in cell-sorted order, so that each cell's agents are one contiguous run.
+        for (slot, &i) in sorted_xyr[..n].iter_mut().zip(&sorted[..n]) {
+            let c = &cols[i as usize];
+            *slot = [c[0], c[1], c[4]];
+        }
+        let xyr = &sorted_xyr[..n];
+        pairs.len = 0;
+        let cell = |c: u32| {
+            (
+                cell_start[c as usize] as usize,
+                cell_start[c as usize + 1] as usize,
+            )
         };
-        let mut pair = |i: usize, j: usize| k.pair(i, j);
         for (c, fwd) in fwd.iter().enumerate() {
             let (s, e) = (cell_start[c] as usize, cell_start[c + 1] as usize);
             if s == e {
                 continue;
             }
-            for a in s..e {
-                let i = sorted[a] as usize;
-                for &j in &sorted[a + 1..e] {
-                    pair(i, j as usize);
+            let mut stencil = [(0usize, 0usize); 4];
+            let mut reach = 0;
+            for (slot, &q) in stencil.iter_mut().zip(fwd) {
+                if q != u32::MAX {
+                    *slot = cell(q);
+                    reach += slot.1 - slot.0;
                 }
-                for &q in fwd {
-                    if q == u32::MAX {
-                        continue;
-                    }
-                    let (qs, qe) = (
-                        cell_start[q as usize] as usize,
-                        cell_start[q as usize + 1] as usize,
-                    );
-                    for &j in &sorted[qs..qe] {
-                        pair(i, j as usize);
-                    }
+            }
+            for a in s..e {
+                pairs.reserve(e - a - 1 + reach);
+                let i = sorted[a] as usize;
+                pairs.push_run(i, xyr[a], &xyr[a + 1..e], &sorted[a + 1..e], cutoff);
+                for &(qs, qe) in &stencil {
+                    pairs.push_run(i, xyr[a], &xyr[qs..qe], &sorted[qs..qe], cutoff);
                 }
             }
         }
-        let pairs = k.pairs;
-        self.counters.pairs += pairs;
-        // Walls (static) and the robot (moving, passive).
+        pairs.compute(cols, law);
+        pairs.scatter(cols, &mut acc[..n]);
+        self.counters.pairs += self.pairs.len as u64;
+    }
+
+    /// Walls (static) and the robot (moving, passive): their terms and the near-wall flags.
+    #[inline(never)]
+    fn boundary_forces(&mut self, law: PairLaw) {
+        let n = self.len();
+        let p = self.p;
+        let dt = p.dt;
+        let PairLaw {
+            inv_b,
+            e_cut,
+            kn_exp,
+            kn_body,
+            ..
+        } = law;
         for i in 0..n {
             let (px, py, ri) = (self.x[i], self.y[i], self.r[i]);
             let reach = ri + p.cutoff_gap;
             let guard_reach = ri + GUARD_REACH;
             let mut near = false;
             let far = reach.max(guard_reach);
-            for w in &self.geom.walls {
+            let g = self.grid;
+            let cx = (((px - g.x0) * g.inv) as usize).min(g.nx - 1);
+            let cy = (((py - g.y0) * g.inv) as usize).min(g.ny - 1);
+            // Only the walls that can be in reach from this cell, in wall order.
+            let mut candidates = self.wall_cells[cy * g.nx + cx];
+            while candidates != 0 {
+                let w = &self.geom.walls[candidates.trailing_zeros() as usize];
+                candidates &= candidates - 1;
                 // Cheap reject by the wall's bounding box.
                 if px < w.a.0.min(w.b.0) - far
                     || px > w.a.0.max(w.b.0) + far
