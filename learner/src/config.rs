@@ -193,6 +193,10 @@ pub struct ReplaySourceConfig {
     pub external: String,
     /// Token for the external replay (PEDREG_REPLAY_TOKEN); the actor token when empty.
     pub external_token: String,
+    /// CA certificate (PEM file) that signed the external replay's TLS certificate (`replay
+    /// serve --tls-cert`); with it the learner connects over TLS (a bare host:port means https).
+    /// Empty: plain text.
+    pub external_ca: String,
     /// Shared-memory (iceoryx2) ingest into the embedded replay (off with an external replay,
     /// whose own ingest same-host actors use).
     pub shm: bool,
@@ -205,6 +209,7 @@ impl Default for ReplaySourceConfig {
         Self {
             external: String::new(),
             external_token: String::new(),
+            external_ca: String::new(),
             shm: true,
             shm_service: pedreg_replay::DEFAULT_SHM_SERVICE.to_string(),
         }
@@ -261,7 +266,7 @@ impl LearnerConfig {
     /// waiting for each other (BENCHMARKS.md, "Learner": 4-20x slower than one thread).
     /// Rewards centred on a typical outflow (20 persons/s) and scaled by 0.2, γ = 0.95 and a
     /// target copy every 250 updates: with the raw outflow and γ = 0.99 a 24-minute run stayed
-    /// flat, with these an 80-minute one improved steadily (docs/training/).
+    /// flat, with these a 68-minute one improved steadily (docs/training/).
     pub fn cpu() -> Self {
         let mut config = Self::paper();
         config.network = NetConfig::paper(84);
@@ -445,7 +450,11 @@ impl LearnerConfig {
         }
         let r = &self.replay_source;
         if !r.external.is_empty() {
-            crate::source::replay_uri(&r.external)?;
+            crate::source::replay_uri(&r.external, !r.external_ca.is_empty())?;
+        } else if !r.external_ca.is_empty() {
+            return Err(LearnerError::Config(
+                "replay_source.external_ca is set but replay_source.external is empty; set the external replay's address too, or drop the CA".into(),
+            ));
         }
         if !r.external_token.is_empty() && !r.external_token.bytes().all(|b| b.is_ascii_graphic()) {
             return Err(LearnerError::Config(
@@ -571,7 +580,7 @@ mod tests {
                 .contains("loopback")
         );
         for (external, message) in [
-            ("https://10.0.0.2:50052", "TLS"),
+            ("https://10.0.0.2:50052", "external_ca is empty"),
             ("10.0.0.2", "host and a port"),
             ("ftp://10.0.0.2:50052", "scheme"),
             ("10.0.0.2:50052/x", "path"),
@@ -585,9 +594,21 @@ mod tests {
         c.replay_source.external = "10.0.0.2:50052".into();
         c.validate().unwrap();
         assert_eq!(
-            crate::source::replay_uri(&c.replay_source.external).unwrap(),
+            crate::source::replay_uri(&c.replay_source.external, false).unwrap(),
             "http://10.0.0.2:50052"
         );
+        // With the replay's CA, a bare address means TLS and https is accepted.
+        c.replay_source.external_ca = "ca.pem".into();
+        c.validate().unwrap();
+        assert_eq!(
+            crate::source::replay_uri(&c.replay_source.external, true).unwrap(),
+            "https://10.0.0.2:50052"
+        );
+        c.replay_source.external = String::new();
+        let err = c.validate().unwrap_err().to_string();
+        assert!(err.contains("replay_source.external is empty"), "{err}");
+        c.replay_source.external = "10.0.0.2:50052".into();
+        c.replay_source.external_ca = String::new();
         c.replay_source.external_token = "a b".into();
         assert!(c.validate().is_err());
         let mut no_tokens = LearnerConfig::cpu();

@@ -36,7 +36,7 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::board::Board;
 use crate::embedded::EmbeddedReplay;
 use crate::service::{LearnerService, ReplayStatsFn};
-use crate::source::{describe_status, replay_client, replay_endpoint};
+use crate::source::{describe_status, replay_client};
 use crate::{
     BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, RemoteReplay, Trainer,
     latest_checkpoint, load_checkpoint, prometheus_text,
@@ -115,6 +115,11 @@ pub async fn serve(
         if let Some(dir) = &replay_snapshot {
             tracing::info!(dir = %dir.display(), "the checkpoint's replay snapshot is not loaded: the replay is external");
         }
+        let external_ca = Some(&config.replay_source.external_ca)
+            .filter(|path| !path.is_empty())
+            .map(|path| pedreg_proto::client::read_ca_pem(Path::new(path)))
+            .transpose()
+            .map_err(LearnerError::io("replay_source.external_ca"))?;
         // The replay's write token: its own when given, else the learner's actor token.
         let token = [
             &config.replay_source.external_token,
@@ -126,6 +131,7 @@ pub async fn serve(
         ReplayBackend::External {
             remote: Arc::new(RemoteReplay::start(
                 &config.replay_source.external,
+                external_ca.as_deref(),
                 token.clone(),
                 config.train.batch_size,
                 config.train.prefetch,
@@ -465,7 +471,7 @@ impl ForwardReplay {
         tokens: Tokens,
         token: Option<String>,
     ) -> Result<Self, LearnerError> {
-        let client = replay_client(replay_endpoint(remote.uri())?.connect_lazy());
+        let client = replay_client(remote.endpoint().connect_lazy());
         Ok(Self {
             client,
             remote,

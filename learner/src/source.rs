@@ -46,6 +46,23 @@ pub struct TrainBatch {
 }
 
 impl TrainBatch {
+    /// An empty batch with room for `n` transitions of `channels × size × size` images.
+    pub fn with_capacity(n: usize, channels: u32, size: u32) -> Self {
+        let image = channels as usize * size as usize * size as usize;
+        TrainBatch {
+            keys: Vec::with_capacity(n),
+            observations: Vec::with_capacity(n * image),
+            next_observations: Vec::with_capacity(n * image),
+            actions: Vec::with_capacity(n),
+            rewards: Vec::with_capacity(n),
+            dones: Vec::with_capacity(n),
+            weights: Vec::with_capacity(n),
+            weights_versions: Vec::with_capacity(n),
+            channels,
+            size,
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.actions.len()
     }
@@ -165,19 +182,9 @@ impl BatchSource for MemorySource {
                 .map(|_| rng.random_range(0..self.transitions.len()))
                 .collect()
         };
-        let image = self.channels as usize * self.size as usize * self.size as usize;
-        let mut batch = TrainBatch {
-            keys: Vec::with_capacity(batch_size),
-            observations: Vec::with_capacity(batch_size * image),
-            next_observations: Vec::with_capacity(batch_size * image),
-            actions: Vec::with_capacity(batch_size),
-            rewards: Vec::with_capacity(batch_size),
-            dones: Vec::with_capacity(batch_size),
-            weights: vec![1.0; batch_size],
-            weights_versions: vec![0; batch_size],
-            channels: self.channels,
-            size: self.size,
-        };
+        let mut batch = TrainBatch::with_capacity(batch_size, self.channels, self.size);
+        batch.weights.resize(batch_size, 1.0);
+        batch.weights_versions.resize(batch_size, 0);
         for i in picks {
             let t = &self.transitions[i];
             batch.keys.push(i as u64);
@@ -330,30 +337,28 @@ const PRIORITY_QUEUE: usize = 64;
 /// Episode reports kept for the trainer; the oldest go first.
 const EPISODE_QUEUE: usize = 4096;
 
-/// `host:port` or `http://host:port` as a URI for tonic; refuses what cannot reach a
-/// `replay serve` (no port, another scheme, TLS, which `replay serve` does not offer).
-pub fn replay_uri(endpoint: &str) -> Result<String, LearnerError> {
+/// `host:port`, `http://host:port` or `https://host:port` as a URI for tonic (a bare address
+/// means https when `tls`, i.e. the replay's CA is configured); refuses what cannot reach a
+/// `replay serve`.
+pub fn replay_uri(endpoint: &str, tls: bool) -> Result<String, LearnerError> {
     let endpoint = endpoint.trim();
-    let uri = if endpoint.contains("://") {
-        endpoint.to_owned()
-    } else {
-        format!("http://{endpoint}")
-    };
+    let uri = pedreg_proto::client::url(endpoint, tls);
     let bad = |why: &str| {
         LearnerError::Config(format!(
-            "replay_source.external = {endpoint:?} {why}; give the `replay serve` address as host:port or http://host:port"
+            "replay_source.external = {endpoint:?} {why}; give the `replay serve` address as host:port, http://host:port or (with replay_source.external_ca) https://host:port"
         ))
     };
     let parsed: tonic::codegen::http::Uri = uri.parse().map_err(|_| bad("is not an address"))?;
-    match parsed.scheme_str() {
-        Some("http") => {}
+    let scheme = match parsed.scheme_str() {
+        Some("http") => "http",
+        Some("https") if tls => "https",
         Some("https") => {
             return Err(bad(
-                "asks for TLS, which `replay serve` does not offer (reach it over a private network or a tunnel)",
+                "asks for TLS but replay_source.external_ca is empty: set it to the CA certificate (PEM) that signed the replay's `--tls-cert`",
             ));
         }
-        _ => return Err(bad("has a scheme other than http")),
-    }
+        _ => return Err(bad("has a scheme other than http or https")),
+    };
     if parsed.host().is_none_or(str::is_empty) || parsed.port_u16().is_none() {
         return Err(bad("needs a host and a port"));
     }
@@ -361,22 +366,18 @@ pub fn replay_uri(endpoint: &str) -> Result<String, LearnerError> {
         return Err(bad("has a path; only host and port are used"));
     }
     Ok(format!(
-        "http://{}",
+        "{scheme}://{}",
         parsed.authority().expect("a host was checked")
     ))
 }
 
-/// The channel settings every learner-side client of an external replay uses: a connect timeout
-/// so an outage is seen within seconds, `TCP_NODELAY`, and HTTP/2 keep-alives that notice a peer
-/// that vanished without closing its connection.
-pub(crate) fn replay_endpoint(uri: &str) -> Result<Endpoint, LearnerError> {
-    Ok(Endpoint::from_shared(uri.to_owned())
-        .map_err(|e| LearnerError::Config(format!("replay_source.external {uri}: {e}")))?
-        .connect_timeout(Duration::from_secs(3))
-        .tcp_nodelay(true)
-        .http2_keep_alive_interval(Duration::from_secs(10))
-        .keep_alive_timeout(Duration::from_secs(10))
-        .keep_alive_while_idle(true))
+/// The channel settings every learner-side client of an external replay uses (those of every
+/// pedreg client, [`pedreg_proto::client::endpoint`]: a connect timeout so an outage is seen
+/// within seconds, `TCP_NODELAY`, HTTP/2 keep-alives that notice a peer that vanished), with TLS
+/// when `ca_pem` is given.
+pub(crate) fn replay_endpoint(uri: &str, ca_pem: Option<&[u8]>) -> Result<Endpoint, LearnerError> {
+    pedreg_proto::client::endpoint(uri, ca_pem, Duration::from_secs(3))
+        .map_err(|e| LearnerError::Config(format!("replay_source.external {uri}: {e}")))
 }
 
 /// A replay client with pedreg's message limits on a lazily connected channel (it reconnects by
@@ -446,6 +447,7 @@ pub struct RemoteReplay {
     priorities: async_mpsc::Sender<UpdatePrioritiesRequest>,
     batch_size: usize,
     network: NetConfig,
+    endpoint: Endpoint,
     cancel: CancellationToken,
     runtime: Option<tokio::runtime::Runtime>,
 }
@@ -460,17 +462,19 @@ impl std::fmt::Debug for RemoteReplay {
 }
 
 impl RemoteReplay {
-    /// Starts sampling batches of `batch_size` from `endpoint` (`host:port` or
-    /// `http://host:port`) for a network of shape `network`, keeping up to `queue` batches. Does
-    /// not wait for the replay: it may come up later.
+    /// Starts sampling batches of `batch_size` from `endpoint` (`host:port`, `http://host:port`,
+    /// or over TLS verified against `ca_pem`) for a network of shape `network`, keeping up to
+    /// `queue` batches. Does not wait for the replay: it may come up later.
     pub fn start(
         endpoint: &str,
+        ca_pem: Option<&[u8]>,
         token: Option<String>,
         batch_size: usize,
         queue: usize,
         network: NetConfig,
     ) -> Result<Self, LearnerError> {
-        let uri = replay_uri(endpoint)?;
+        let uri = replay_uri(endpoint, ca_pem.is_some())?;
+        let endpoint = replay_endpoint(&uri, ca_pem)?;
         if !(1..=pedreg_replay::MAX_BATCH).contains(&batch_size) {
             return Err(LearnerError::Config(format!(
                 "batch size {batch_size} is outside 1 ..= {} (what a replay samples)",
@@ -491,7 +495,7 @@ impl RemoteReplay {
             ))?;
         let channel = {
             let _inside = runtime.enter();
-            replay_endpoint(&uri)?.connect_lazy()
+            endpoint.connect_lazy()
         };
         let client = replay_client(channel);
         let shared = Arc::new(Shared {
@@ -529,6 +533,7 @@ impl RemoteReplay {
             priorities: priority_tx,
             batch_size,
             network,
+            endpoint,
             cancel,
             runtime: Some(runtime),
         })
@@ -537,6 +542,11 @@ impl RemoteReplay {
     /// The replay's address, as used.
     pub fn uri(&self) -> &str {
         &self.shared.uri
+    }
+
+    /// The configured endpoint, for another connection to the same replay.
+    pub(crate) fn endpoint(&self) -> &Endpoint {
+        &self.endpoint
     }
 
     /// Keeps an episode report for [`BatchSource::drain_episode_reports`] (the learner sees
@@ -667,19 +677,7 @@ fn decode_batch(
         )));
     }
     let (c, s) = (network.input_channels, network.input_size);
-    let image = c as usize * s as usize * s as usize;
-    let mut out = TrainBatch {
-        keys: Vec::with_capacity(n),
-        observations: Vec::with_capacity(n * image),
-        next_observations: Vec::with_capacity(n * image),
-        actions: Vec::with_capacity(n),
-        rewards: Vec::with_capacity(n),
-        dones: Vec::with_capacity(n),
-        weights: Vec::with_capacity(n),
-        weights_versions: Vec::with_capacity(n),
-        channels: c,
-        size: s,
-    };
+    let mut out = TrainBatch::with_capacity(n, c, s);
     let bad = |i: usize, what: String| {
         LearnerError::Batch(format!(
             "the external replay at {uri} sent a transition (#{i} of a batch) the learner cannot use: {what}"
@@ -1032,6 +1030,7 @@ mod tests {
                     listener,
                     served,
                     tokens,
+                    None,
                     std::future::pending(),
                 ));
                 let _ = stopped.await;
@@ -1105,9 +1104,15 @@ mod tests {
     fn a_remote_replay_samples_whole_batches_and_sends_priorities_back() {
         let served = serve_replay(replay_config(SIZE, true), "127.0.0.1:0", Tokens::disabled());
         fill(&served.store, SIZE, 0, 20, 10);
-        let remote =
-            RemoteReplay::start(&served.addr.to_string(), None, 8, 2, NetConfig::paper(SIZE))
-                .unwrap();
+        let remote = RemoteReplay::start(
+            &served.addr.to_string(),
+            None,
+            None,
+            8,
+            2,
+            NetConfig::paper(SIZE),
+        )
+        .unwrap();
         let batch = next_batch(&remote, Duration::from_secs(20));
         assert_eq!(batch.len(), 8);
         check_columns(&batch, 10);
@@ -1141,7 +1146,8 @@ mod tests {
         let addr = first.addr;
         fill(&first.store, SIZE, 0, 20, 10);
         let remote =
-            RemoteReplay::start(&addr.to_string(), None, 8, 2, NetConfig::paper(SIZE)).unwrap();
+            RemoteReplay::start(&addr.to_string(), None, None, 8, 2, NetConfig::paper(SIZE))
+                .unwrap();
         check_columns(&next_batch(&remote, Duration::from_secs(20)), 10);
         assert!(!remote.prioritized());
         drop(first);
@@ -1176,9 +1182,15 @@ mod tests {
     fn a_remote_replay_refuses_frames_the_network_cannot_take_and_wrong_tokens() {
         let served = serve_replay(replay_config(40, false), "127.0.0.1:0", Tokens::disabled());
         fill(&served.store, 40, 0, 20, 10);
-        let remote =
-            RemoteReplay::start(&served.addr.to_string(), None, 8, 2, NetConfig::paper(SIZE))
-                .unwrap();
+        let remote = RemoteReplay::start(
+            &served.addr.to_string(),
+            None,
+            None,
+            8,
+            2,
+            NetConfig::paper(SIZE),
+        )
+        .unwrap();
         let deadline = Instant::now() + Duration::from_secs(20);
         let err = loop {
             match remote.sample(8) {
@@ -1198,6 +1210,7 @@ mod tests {
         );
         let remote = RemoteReplay::start(
             &guarded.addr.to_string(),
+            None,
             Some("robot-tok".into()),
             8,
             2,

@@ -345,6 +345,7 @@ fn main() {
         listener,
         store.clone(),
         Tokens::disabled(),
+        None,
         async {
             let _ = stop_rx.await;
         },

@@ -43,18 +43,26 @@ pub fn grpc_service(store: Arc<ReplayStore>, tokens: Tokens) -> ReplayServer<Rep
 }
 
 /// Serves the replay service (and gRPC health) on `listener` until `shutdown` completes, then
-/// drains in-flight calls. Every accepted connection gets `TCP_NODELAY` (tonic's own setting is
-/// ignored for a caller's listener, which measured 15x slower).
+/// drains in-flight calls; over TLS with `tls` (the server's certificate and key). Every accepted
+/// connection gets `TCP_NODELAY` (tonic's own setting is ignored for a caller's listener, which
+/// measured 15x slower).
 pub async fn serve(
     listener: TcpListener,
     store: Arc<ReplayStore>,
     tokens: Tokens,
+    tls: Option<tonic::transport::Identity>,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), ReplayError> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ReplayServer<ReplayService>>().await;
     let stop = tokio_util::sync::CancellationToken::new();
-    let server = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(identity) = tls {
+        builder = builder
+            .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
+            .map_err(|e| ReplayError::Transport(format!("TLS: {e}")))?;
+    }
+    let server = builder
         .add_service(health_service)
         .add_service(grpc_service(store, tokens))
         .serve_with_incoming_shutdown(nodelay_incoming(listener), stop.clone().cancelled_owned());

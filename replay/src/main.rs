@@ -77,6 +77,29 @@ struct ServeArgs {
     /// Turn token checks off (loopback development only).
     #[arg(long)]
     insecure_no_auth: bool,
+    /// Serve over TLS with this certificate (PEM); needs --tls-key. Clients then connect with
+    /// https:// and trust the CA that signed it (the learner: replay_source.external_ca; actors:
+    /// --tls-ca).
+    #[arg(long, env = "PEDREG_REPLAY_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, env = "PEDREG_REPLAY_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+}
+
+/// The server identity of --tls-cert and --tls-key, read now so that a missing file fails
+/// before anything starts.
+fn tls_identity(args: &ServeArgs) -> anyhow::Result<Option<tonic::transport::Identity>> {
+    let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) else {
+        return Ok(None);
+    };
+    let read = |p: &PathBuf, what: &str| {
+        std::fs::read(p).with_context(|| format!("reading the TLS {what} {}", p.display()))
+    };
+    Ok(Some(tonic::transport::Identity::from_pem(
+        read(cert, "certificate")?,
+        read(key, "key")?,
+    )))
 }
 
 fn main() -> anyhow::Result<()> {
@@ -131,6 +154,7 @@ fn tokens(args: &ServeArgs) -> anyhow::Result<Tokens> {
 fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let config = load_config(&args)?;
     let tokens = tokens(&args)?;
+    let tls = tls_identity(&args)?;
     let store = match (&args.snapshot_dir, args.restore) {
         (Some(dir), true) => {
             let on_mismatch = match args.on_mismatch {
@@ -191,8 +215,8 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         let addr = listener.local_addr()?;
         // The one line on stdout: scripts and tests read the bound address from it.
         println!("replay listening on {addr}");
-        tracing::info!(%addr, shm = !args.no_shm, "replay serving");
-        pedreg_replay::grpc::serve(listener, store.clone(), tokens, signals.recv()).await?;
+        tracing::info!(%addr, shm = !args.no_shm, tls = tls.is_some(), "replay serving");
+        pedreg_replay::grpc::serve(listener, store.clone(), tokens, tls, signals.recv()).await?;
         anyhow::Ok(())
     })?;
     runtime.shutdown_timeout(Duration::from_secs(5));

@@ -82,6 +82,7 @@ fn shm_and_grpc_producers_add_up_and_a_killed_producer_is_survived() {
         listener,
         store.clone(),
         Tokens::disabled(),
+        None,
         async {
             let _ = stop_rx.await;
         },

@@ -195,6 +195,14 @@ impl Scenario {
         }
     }
 
+    /// The inflow ratio as people write it: `2:1`, or `5:1 then 1:11 at 300 s` with a switch.
+    pub fn ratio_label(&self) -> String {
+        match self.switch {
+            None => self.ratio.to_string(),
+            Some((at, next)) => format!("{} then {next} at {at} s", self.ratio),
+        }
+    }
+
     /// Any ratio, 400 s, no robot.
     pub fn with_ratio(r: Ratio) -> Self {
         Self {
@@ -287,6 +295,8 @@ mod tests {
         let c3 = Scenario::case3();
         assert_eq!(c3.ratio_at(299), Ratio { a: 5, b: 1 });
         assert_eq!(c3.ratio_at(300), Ratio { a: 1, b: 11 });
+        assert_eq!(c3.ratio_label(), "5:1 then 1:11 at 300 s");
+        assert_eq!(Scenario::case2().ratio_label(), "2:1");
         c3.validate().unwrap();
         assert!(Scenario::case1().seconds(0).validate().is_err());
     }

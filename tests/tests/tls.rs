@@ -10,7 +10,8 @@ use std::time::Duration;
 use pedreg_proto::client::{connect, connect_with_ca, fetch_weights, learner_client};
 use pedreg_proto::v1::WeightsKind;
 use pedreg_tests::{
-    Process, binary, free_port, learner_status_at, log_tail, tiny_learner_args, wait_for_with,
+    Process, binary, free_port, learner_status, learner_status_at, log_tail, tiny_learner_args,
+    wait_for_with,
 };
 use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair, KeyUsagePurpose};
 
@@ -280,4 +281,130 @@ fn learner_serves_weights_over_tls_to_clients_that_trust_its_ca_only() {
         "bad CA file: {status}\n{log}"
     );
     assert!(learner.terminate(Duration::from_secs(30)).is_some());
+}
+
+/// `replay serve --tls-cert/--tls-key`: a learner that trusts its CA (`replay_source.external_ca`)
+/// samples from it over TLS and forwards the inserts it receives to it; a plain-text client of the
+/// replay gets nothing.
+#[test]
+fn the_learner_samples_from_a_replay_over_tls() {
+    let dir = tempfile::tempdir().unwrap();
+    write_certificates(dir.path());
+    let file = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let (replay_port, learner_port) = (free_port(), free_port());
+    let replay_listen = format!("127.0.0.1:{replay_port}");
+    let (cert, key) = (file("server.pem"), file("server.key"));
+    let mut replay = Process::start(
+        "replay",
+        &binary("pedreg-replay", "replay"),
+        &[
+            "serve",
+            "--listen",
+            &replay_listen,
+            "--insecure-no-auth",
+            "--no-shm",
+            "--frame-size",
+            "36",
+            "--min-size-to-sample",
+            "32",
+            "--tls-cert",
+            &cert,
+            "--tls-key",
+            &key,
+        ],
+        &[("RUST_LOG", "info")],
+        dir.path(),
+    );
+    let replay_log = || log_tail(dir.path(), "replay", 20);
+    wait_for_with(
+        Duration::from_secs(60),
+        "replay serve to listen",
+        replay_log,
+        || replay_log().contains("replay listening on").then_some(()),
+    );
+
+    let listen = format!("127.0.0.1:{learner_port}");
+    let mut args = tiny_learner_args(&listen, &file("run"));
+    args.extend([
+        "--insecure-no-auth".to_string(),
+        "--set".to_string(),
+        format!("replay_source.external=localhost:{replay_port}"),
+        "--set".to_string(),
+        format!("replay_source.external_ca=\"{}\"", file("ca.pem")),
+    ]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut learner = Process::start(
+        "learner",
+        &binary("pedreg-learner", "learner"),
+        &args,
+        &[("RUST_LOG", "info")],
+        dir.path(),
+    );
+    let context = || {
+        format!(
+            "{}\n--- replay ---\n{}",
+            log_tail(dir.path(), "learner", 30),
+            replay_log()
+        )
+    };
+    // Transitions into the learner (plain text), which forwards them to the replay over TLS.
+    wait_for_with(
+        Duration::from_secs(120),
+        "the learner to serve",
+        context,
+        || {
+            assert!(
+                learner.try_wait().is_none(),
+                "learner exited:\n{}",
+                context()
+            );
+            learner_status(learner_port)
+        },
+    );
+    let output = std::process::Command::new(binary("pedreg-replay", "replay-test-producer"))
+        .args(["--transport", "grpc", "--size", "36", "--envs", "2"])
+        .arg(format!("--endpoint=127.0.0.1:{learner_port}"))
+        .args(["--actor-id=0", "--episodes=3", "--steps=20"])
+        .output()
+        .expect("the producer runs");
+    assert!(
+        output.status.success(),
+        "producer through the learner failed:\n{}\n{}",
+        String::from_utf8_lossy(&output.stderr),
+        context()
+    );
+    // The replay's counts (fetched over TLS) and updates on its batches (sampled over TLS).
+    let (inserted, updates) = wait_for_with(
+        Duration::from_secs(120),
+        "updates from the TLS replay",
+        context,
+        || {
+            let s = learner_status(learner_port)?;
+            let inserted = s.replay.as_ref()?.inserted_total;
+            (inserted >= 120 && s.updates > 0).then_some((inserted, s.updates))
+        },
+    );
+    assert!(inserted >= 120 && updates > 0, "{inserted} {updates}");
+
+    // Plain text to the TLS replay: no status.
+    let plain = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+        .block_on(async {
+            let channel = connect(&format!("http://127.0.0.1:{replay_port}"))
+                .await
+                .map_err(|e| format!("{e:?}"))?;
+            pedreg_proto::v1::replay_client::ReplayClient::new(channel)
+                .replay_status(pedreg_proto::v1::StatusRequest {})
+                .await
+                .map(|r| r.into_inner().size)
+                .map_err(|s| s.to_string())
+        });
+    assert!(
+        plain.is_err(),
+        "a plain-text client read the TLS replay's status: {plain:?}"
+    );
+    assert!(learner.terminate(Duration::from_secs(30)).is_some());
+    assert!(replay.terminate(Duration::from_secs(30)).is_some());
 }

@@ -147,7 +147,13 @@ pub fn hri_map(a: HriArgs) -> Result<()> {
     let meta_path = a.out.join("meta.txt");
     let meta = format!(
         "ratio {}\nseconds {}\nruns {}\nseed_base {}\nstride {}\nresolution {}\nparams {:?}\n",
-        scenario.ratio, seconds, runs, a.seed_base, a.stride, config.resolution, config.params
+        scenario.ratio_label(),
+        seconds,
+        runs,
+        a.seed_base,
+        a.stride,
+        config.resolution,
+        config.params
     );
     if a.plot_only {
         // Drawing only: the rows are what they are.
@@ -238,7 +244,7 @@ pub fn hri_map(a: HriArgs) -> Result<()> {
             pool.current_num_threads()
         );
     }
-    summarise(&a.out, &scenario.ratio.to_string(), seconds, runs, &have)
+    summarise(&a.out, &scenario.ratio_label(), seconds, runs, &have)
 }
 
 fn run_position(

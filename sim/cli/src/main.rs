@@ -133,7 +133,10 @@ fn run(a: RunArgs) -> Result<()> {
     let c = env.counters();
     println!(
         "ratio {}  seconds {}  seed {}  robot {:?}",
-        scenario.ratio, scenario.seconds, a.seed, scenario.robot
+        scenario.ratio_label(),
+        scenario.seconds,
+        a.seed,
+        scenario.robot
     );
     println!("accumulated outflow {:.1}", info.accumulated_outflow);
     println!("raw exits {}", info.raw_exits_total);
@@ -261,7 +264,7 @@ fn convergence(
     let (m1, s1) = stats(1);
     println!(
         "convergence ({} {} s, robot {:?}, {seeds} seeds): dt {} -> mean accumulated outflow {m0:.1} (sd {s0:.1}); dt {} -> {m1:.1} (sd {s1:.1}); change {:+.2}%",
-        scenario.ratio,
+        scenario.ratio_label(),
         scenario.seconds,
         scenario.robot,
         config.params.dt,
