@@ -375,7 +375,7 @@ pub fn replay_uri(endpoint: &str, tls: bool) -> Result<String, LearnerError> {
 /// pedreg client, [`pedreg_proto::client::endpoint`]: a connect timeout so an outage is seen
 /// within seconds, `TCP_NODELAY`, HTTP/2 keep-alives that notice a peer that vanished), with TLS
 /// when `ca_pem` is given.
-pub(crate) fn replay_endpoint(uri: &str, ca_pem: Option<&[u8]>) -> Result<Endpoint, LearnerError> {
+fn replay_endpoint(uri: &str, ca_pem: Option<&[u8]>) -> Result<Endpoint, LearnerError> {
     pedreg_proto::client::endpoint(uri, ca_pem, Duration::from_secs(3))
         .map_err(|e| LearnerError::Config(format!("replay_source.external {uri}: {e}")))
 }

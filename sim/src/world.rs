@@ -138,8 +138,8 @@ pub(crate) struct World {
 /// same travel plus the robot's own 0.2 m/s · dt).
 const GUARD_REACH: f32 = 0.3;
 
-/// The neighbour pairs of one step in three passes, struct of arrays: `collect` keeps the pairs in
-/// interaction range (branch-free), `compute` evaluates the force terms of all of them in one
+/// The neighbour pairs of one step in three passes, struct of arrays: `push_run` keeps the pairs
+/// in interaction range (branch-free), `compute` evaluates the force terms of all of them in one
 /// loop the compiler vectorises, `scatter` adds them to both agents in the original pair order.
 /// Every pair's arithmetic is the scalar expression, and every agent's sums are taken in the same
 /// order as a single loop over the pairs would take them, so the results are bit-identical to it
@@ -643,16 +643,17 @@ impl World {
             if s == e {
                 continue;
             }
+            // The forward cells' runs (empty where there is no cell) and how many agents they hold.
             let mut stencil = [(0usize, 0usize); 4];
-            let mut reach = 0;
+            let mut in_stencil = 0;
             for (slot, &q) in stencil.iter_mut().zip(fwd) {
                 if q != u32::MAX {
                     *slot = cell(q);
-                    reach += slot.1 - slot.0;
+                    in_stencil += slot.1 - slot.0;
                 }
             }
             for a in s..e {
-                pairs.reserve(e - a - 1 + reach);
+                pairs.reserve(e - a - 1 + in_stencil);
                 let i = sorted[a] as usize;
                 pairs.push_run(i, xyr[a], &xyr[a + 1..e], &sorted[a + 1..e], cutoff);
                 for &(qs, qe) in &stencil {
