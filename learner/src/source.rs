@@ -1100,19 +1100,16 @@ mod tests {
         }
     }
 
+    /// A plain-text client of the replay at `addr` for a SIZE px network, batches of 8.
+    fn remote_at(addr: &str) -> RemoteReplay {
+        RemoteReplay::start(addr, None, None, 8, 2, NetConfig::paper(SIZE)).unwrap()
+    }
+
     #[test]
     fn a_remote_replay_samples_whole_batches_and_sends_priorities_back() {
         let served = serve_replay(replay_config(SIZE, true), "127.0.0.1:0", Tokens::disabled());
         fill(&served.store, SIZE, 0, 20, 10);
-        let remote = RemoteReplay::start(
-            &served.addr.to_string(),
-            None,
-            None,
-            8,
-            2,
-            NetConfig::paper(SIZE),
-        )
-        .unwrap();
+        let remote = remote_at(&served.addr.to_string());
         let batch = next_batch(&remote, Duration::from_secs(20));
         assert_eq!(batch.len(), 8);
         check_columns(&batch, 10);
@@ -1145,9 +1142,7 @@ mod tests {
         );
         let addr = first.addr;
         fill(&first.store, SIZE, 0, 20, 10);
-        let remote =
-            RemoteReplay::start(&addr.to_string(), None, None, 8, 2, NetConfig::paper(SIZE))
-                .unwrap();
+        let remote = remote_at(&addr.to_string());
         check_columns(&next_batch(&remote, Duration::from_secs(20)), 10);
         assert!(!remote.prioritized());
         drop(first);
@@ -1182,15 +1177,7 @@ mod tests {
     fn a_remote_replay_refuses_frames_the_network_cannot_take_and_wrong_tokens() {
         let served = serve_replay(replay_config(40, false), "127.0.0.1:0", Tokens::disabled());
         fill(&served.store, 40, 0, 20, 10);
-        let remote = RemoteReplay::start(
-            &served.addr.to_string(),
-            None,
-            None,
-            8,
-            2,
-            NetConfig::paper(SIZE),
-        )
-        .unwrap();
+        let remote = remote_at(&served.addr.to_string());
         let deadline = Instant::now() + Duration::from_secs(20);
         let err = loop {
             match remote.sample(8) {
