@@ -115,6 +115,8 @@ pub(crate) struct World {
     /// Per agent: the implicit 2×2 matrix (m11, m12, m22) and right-hand side (bx, by).
     acc: Vec<[f32; 5]>,
     cell_of: Vec<u32>,
+    /// Per agent: its grid cell (not compacted) at the start of the step, for the wall lookup.
+    grid_of: Vec<u32>,
     near_wall: Vec<bool>,
     cell_start: Vec<u32>,
     cursor: Vec<u32>,
@@ -381,6 +383,16 @@ struct Grid {
     ny: usize,
 }
 
+impl Grid {
+    /// Index of the cell holding (x, y); points beyond the grid land in its border cells.
+    #[inline(always)]
+    fn cell(&self, x: f32, y: f32) -> usize {
+        let cx = (((x - self.x0) * self.inv) as usize).min(self.nx - 1);
+        let cy = (((y - self.y0) * self.inv) as usize).min(self.ny - 1);
+        cy * self.nx + cx
+    }
+}
+
 impl World {
     pub fn new(p: SimParams) -> World {
         let geom = Geometry::new(&p);
@@ -472,6 +484,7 @@ impl World {
             cols: vec![[0.0; 5]; cap],
             acc: vec![[0.0; 5]; cap],
             cell_of: vec![0; cap],
+            grid_of: vec![0; cap],
             near_wall: vec![false; cap],
             cell_start: vec![0; ncompact + 1],
             cursor: vec![0; ncompact],
@@ -543,10 +556,10 @@ impl World {
         let nc = self.fwd.len();
         self.cell_start.fill(0);
         for i in 0..n {
-            let cx = (((self.x[i] - g.x0) * g.inv) as usize).min(g.nx - 1);
-            let cy = (((self.y[i] - g.y0) * g.inv) as usize).min(g.ny - 1);
+            let cell = g.cell(self.x[i], self.y[i]);
+            self.grid_of[i] = cell as u32;
             // Every pedestrian stands on the walkable area, whose cells are all in the table.
-            let c = self.compact[cy * g.nx + cx];
+            let c = self.compact[cell];
             let c = if c == u32::MAX { 0 } else { c as usize };
             self.cell_of[i] = c as u32;
             self.cell_start[c + 1] += 1;
@@ -685,11 +698,8 @@ impl World {
             let guard_reach = ri + GUARD_REACH;
             let mut near = false;
             let far = reach.max(guard_reach);
-            let g = self.grid;
-            let cx = (((px - g.x0) * g.inv) as usize).min(g.nx - 1);
-            let cy = (((py - g.y0) * g.inv) as usize).min(g.ny - 1);
-            // Only the walls that can be in reach from this cell, in wall order.
-            let mut candidates = self.wall_cells[cy * g.nx + cx];
+            // Only the walls that can be in reach from its cell, in wall order.
+            let mut candidates = self.wall_cells[self.grid_of[i] as usize];
             while candidates != 0 {
                 let w = &self.geom.walls[candidates.trailing_zeros() as usize];
                 candidates &= candidates - 1;
