@@ -246,11 +246,11 @@ pub async fn serve(
         .await;
     let mut builder = tonic::transport::Server::builder();
     if !config.server.tls_cert.is_empty() {
-        let read = |p: &str| std::fs::read(p).map_err(LearnerError::io(format!("reading {p}")));
-        let identity = tonic::transport::Identity::from_pem(
-            read(&config.server.tls_cert)?,
-            read(&config.server.tls_key)?,
-        );
+        let identity = pedreg_proto::read_tls_identity(
+            Path::new(&config.server.tls_cert),
+            Path::new(&config.server.tls_key),
+        )
+        .map_err(LearnerError::io("server.tls_cert/tls_key"))?;
         builder = builder
             .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
             .map_err(|e| LearnerError::Config(format!("TLS: {e}")))?;

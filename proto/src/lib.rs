@@ -37,6 +37,26 @@ pub const TENSOR_NAMES: [&str; 8] = [
 /// Safetensors metadata key holding the network config as JSON.
 pub const NETWORK_METADATA_KEY: &str = "pedreg_network";
 
+/// Reads the certificate and private key (PEM) a TLS server presents (`--tls-cert`/`--tls-key`
+/// of `learner serve` and `replay serve`), with a message that names the file that failed.
+pub fn read_tls_identity(
+    cert: &std::path::Path,
+    key: &std::path::Path,
+) -> std::io::Result<tonic::transport::Identity> {
+    let read = |path: &std::path::Path, what: &str| {
+        std::fs::read(path).map_err(|e| {
+            std::io::Error::new(
+                e.kind(),
+                format!("cannot read the TLS {what} {}: {e}", path.display()),
+            )
+        })
+    };
+    Ok(tonic::transport::Identity::from_pem(
+        read(cert, "certificate")?,
+        read(key, "key")?,
+    ))
+}
+
 /// The generated code of package `pedreg.v1`.
 pub mod v1 {
     tonic::include_proto!("pedreg.v1");

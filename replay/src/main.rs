@@ -93,13 +93,7 @@ fn tls_identity(args: &ServeArgs) -> anyhow::Result<Option<tonic::transport::Ide
     let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) else {
         return Ok(None);
     };
-    let read = |p: &PathBuf, what: &str| {
-        std::fs::read(p).with_context(|| format!("reading the TLS {what} {}", p.display()))
-    };
-    Ok(Some(tonic::transport::Identity::from_pem(
-        read(cert, "certificate")?,
-        read(key, "key")?,
-    )))
+    Ok(Some(pedreg_proto::read_tls_identity(cert, key)?))
 }
 
 fn main() -> anyhow::Result<()> {
