@@ -58,6 +58,10 @@ pub struct TrainConfig {
     pub reward_offset: f64,
     /// See `reward_offset`. > 0, finite.
     pub reward_scale: f64,
+    /// α of the advantage-learning target (Bellemare et al. 2016): each action's target is
+    /// lowered by α times its gap to the best action under θ̄. 0 is plain double DQN (the
+    /// paper). In [0, 1).
+    pub advantage_learning: f64,
     /// Adam learning rate (paper: 1e-4). > 0.
     pub learning_rate: f64,
     /// Adam β1, β2 in [0, 1), ε > 0.
@@ -96,6 +100,7 @@ impl Default for TrainConfig {
             gamma: 0.99,
             reward_offset: 0.0,
             reward_scale: 1.0,
+            advantage_learning: 0.0,
             learning_rate: 1e-4,
             adam_beta1: 0.9,
             adam_beta2: 0.999,
@@ -373,6 +378,13 @@ impl LearnerConfig {
                 "> 0 and finite",
             );
         }
+        if !(0.0..1.0).contains(&t.advantage_learning) {
+            return bad(
+                "train.advantage_learning",
+                t.advantage_learning.to_string(),
+                "in [0, 1) (0 turns it off)",
+            );
+        }
         if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
             return bad("train.learning_rate", t.learning_rate.to_string(), "> 0");
         }
@@ -557,6 +569,7 @@ mod tests {
         for (key, message) in [
             ("train.gamma=1.5", "train.gamma = 1.5"),
             ("train.reward_scale=0", "train.reward_scale = 0"),
+            ("train.advantage_learning=1", "train.advantage_learning = 1"),
             ("train.reward_offset=nan", "train.reward_offset"),
             ("train.batch_size=0", "train.batch_size"),
             ("train.target_sync_every=0", "target_sync_every"),

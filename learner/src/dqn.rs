@@ -1,6 +1,7 @@
 //! The double-DQN update (paper Algorithm 1, lines 14–18) with Adam, written against `tch`.
 //!
-//! y = q + γ (1 − done) Q(x', argmax_u Q(x', u; θ); θ̄), computed under `no_grad`; the loss is
+//! y = q + γ (1 − done) Q(x', argmax_u Q(x', u; θ); θ̄), computed under `no_grad` (optionally
+//! with the advantage-learning correction, see [`DoubleDqn::td_target`]); the loss is
 //! the importance-weighted mean of the squared (or Huber) TD error; θ̄ ← θ every S updates.
 //! Adam is implemented here (the same arithmetic as PyTorch's Adam; on the CPU one fused pass
 //! per parameter, like PyTorch's `fused=True`) so that its moments can be checkpointed and
@@ -394,28 +395,31 @@ impl DoubleDqn {
         }
     }
 
-    /// The double-DQN target y for a batch, computed without gradients.
-    pub fn td_target(
-        &self,
-        next_observations: &Tensor,
-        rewards: &Tensor,
-        not_done: &Tensor,
-    ) -> Tensor {
+    /// The double-DQN target y for a batch, computed without gradients. With
+    /// `advantage_learning` α > 0 it is Bellemare et al.'s (2016) advantage-learning target,
+    /// y − α (max_b Q(x, b; θ̄) − Q(x, u; θ̄)): every action but the best one loses α times its
+    /// gap to the best, which widens the gaps between actions without changing which is best.
+    pub fn td_target(&self, batch: &DeviceBatch) -> Tensor {
         tch::no_grad(|| {
-            let best = self.main.forward(next_observations).argmax(1, true);
-            let evaluated = self
-                .target
-                .forward(next_observations)
-                .gather(1, &best, false)
-                .squeeze_dim(1);
-            (rewards - self.config.reward_offset) * self.config.reward_scale
-                + evaluated * not_done * self.config.gamma
+            let next = &batch.next_observations;
+            let best = self.main.forward(next).argmax(1, true);
+            let evaluated = self.target.forward(next).gather(1, &best, false).squeeze_dim(1);
+            let y = (&batch.rewards - self.config.reward_offset) * self.config.reward_scale
+                + evaluated * &batch.not_done * self.config.gamma;
+            let alpha = self.config.advantage_learning;
+            if alpha == 0.0 {
+                return y;
+            }
+            let q = self.target.forward(&batch.observations);
+            let taken = q.gather(1, &batch.actions.unsqueeze(1), false).squeeze_dim(1);
+            let gap = q.amax(1, false) - taken;
+            y - gap * alpha
         })
     }
 
     /// One gradient step on a batch (Algorithm 1, lines 15–18).
     pub fn update(&mut self, batch: &DeviceBatch) -> Result<UpdateStats, LearnerError> {
-        let y = self.td_target(&batch.next_observations, &batch.rewards, &batch.not_done);
+        let y = self.td_target(batch);
         let q = self
             .main
             .forward(&batch.observations)
@@ -540,12 +544,7 @@ mod tests {
             .unwrap();
         let batch = host_batch(&[1.0, -2.0, 0.5], &[false, false, true], &[0, 1, 3]);
         let device_batch = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
-        let y = dqn.td_target(
-            &device_batch.next_observations,
-            &device_batch.rewards,
-            &device_batch.not_done,
-        );
-        let y = tensor_to_vec(&y).unwrap();
+        let y = tensor_to_vec(&dqn.td_target(&device_batch)).unwrap();
         // y = q + γ Q(x', argmax_u Q(x', u; θ); θ̄) = q + 0.5 · 20, and just q when done.
         assert_eq!(y, vec![11.0, 8.0, 0.5]);
         let stats = dqn.update(&device_batch).unwrap();
@@ -567,9 +566,28 @@ mod tests {
         let dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
         let batch = host_batch(&[24.0, 16.0], &[false, true], &[0, 1]);
         let b = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
-        let y = tensor_to_vec(&dqn.td_target(&b.next_observations, &b.rewards, &b.not_done));
+        let y = tensor_to_vec(&dqn.td_target(&b));
         // (24 − 20) · 0.25 + 0.5 · 5 and (16 − 20) · 0.25 (done).
         assert_eq!(y.unwrap(), vec![3.5, -1.0]);
+    }
+
+    #[test]
+    fn advantage_learning_lowers_each_action_by_its_gap_to_the_best() {
+        let config = TrainConfig {
+            gamma: 0.5,
+            advantage_learning: 0.5,
+            ..TrainConfig::default()
+        };
+        let mut dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
+        dqn.target
+            .load_safetensors(&constant_net([10.0, 20.0, 30.0, 40.0]).to_safetensors())
+            .unwrap();
+        let batch = host_batch(&[1.0, -2.0, 0.5], &[false, false, true], &[0, 1, 3]);
+        let b = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
+        let y = tensor_to_vec(&dqn.td_target(&b)).unwrap();
+        // The plain targets 11, 8 and 0.5 (the test above) less 0.5 · (40 − Q(x, u; θ̄)) for
+        // u = 0, 1, 3: gaps 30, 20 and 0 (the best action keeps its target).
+        assert_eq!(y, vec![-4.0, -2.0, 0.5]);
     }
 
     #[test]
