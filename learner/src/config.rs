@@ -58,6 +58,11 @@ pub struct TrainConfig {
     pub reward_offset: f64,
     /// See `reward_offset`. > 0, finite.
     pub reward_scale: f64,
+    /// n of n-step returns: the target sums the rewards of up to n decisions (fewer where the
+    /// episode ends or its later steps have not reached the replay) and bootstraps from the
+    /// state after them with γ^n. 1 is the one-step target (the paper).
+    /// 1 ..= 64 (`pedreg_replay::MAX_RETURN_STEPS`).
+    pub return_steps: u32,
     /// α of the advantage-learning target (Bellemare et al. 2016): each action's target is
     /// lowered by α times its gap to the best action under θ̄. 0 is plain double DQN (the
     /// paper). In [0, 1).
@@ -100,6 +105,7 @@ impl Default for TrainConfig {
             gamma: 0.99,
             reward_offset: 0.0,
             reward_scale: 1.0,
+            return_steps: 1,
             advantage_learning: 0.0,
             learning_rate: 1e-4,
             adam_beta1: 0.9,
@@ -284,6 +290,14 @@ impl LearnerConfig {
         config
     }
 
+    /// What the replay is asked for: `train.return_steps`-step returns discounted by γ.
+    pub fn returns(&self) -> pedreg_replay::Returns {
+        pedreg_replay::Returns {
+            steps: self.train.return_steps,
+            gamma: self.train.gamma as f32,
+        }
+    }
+
     pub fn preset(name: &str) -> Result<Self, LearnerError> {
         match name {
             "paper" => Ok(Self::paper()),
@@ -376,6 +390,13 @@ impl LearnerConfig {
                 "train.reward_scale",
                 t.reward_scale.to_string(),
                 "> 0 and finite",
+            );
+        }
+        if !(1..=pedreg_replay::MAX_RETURN_STEPS).contains(&t.return_steps) {
+            return bad(
+                "train.return_steps",
+                t.return_steps.to_string(),
+                &format!("in 1 ..= {}", pedreg_replay::MAX_RETURN_STEPS),
             );
         }
         if !(0.0..1.0).contains(&t.advantage_learning) {
@@ -570,6 +591,7 @@ mod tests {
             ("train.gamma=1.5", "train.gamma = 1.5"),
             ("train.reward_scale=0", "train.reward_scale = 0"),
             ("train.advantage_learning=1", "train.advantage_learning = 1"),
+            ("train.return_steps=0", "train.return_steps = 0"),
             ("train.reward_offset=nan", "train.reward_offset"),
             ("train.batch_size=0", "train.batch_size"),
             ("train.target_sync_every=0", "target_sync_every"),

@@ -1,7 +1,8 @@
 //! The double-DQN update (paper Algorithm 1, lines 14–18) with Adam, written against `tch`.
 //!
 //! y = q + γ (1 − done) Q(x', argmax_u Q(x', u; θ); θ̄), computed under `no_grad` (optionally
-//! with the advantage-learning correction, see [`DoubleDqn::td_target`]); the loss is
+//! over n-step returns and with the advantage-learning correction, see
+//! [`DoubleDqn::td_target`]); the loss is
 //! the importance-weighted mean of the squared (or Huber) TD error; θ̄ ← θ every S updates.
 //! Adam is implemented here (the same arithmetic as PyTorch's Adam; on the CPU one fused pass
 //! per parameter, like PyTorch's `fused=True`) so that its moments can be checkpointed and
@@ -24,6 +25,8 @@ pub struct DeviceBatch {
     pub rewards: Tensor,
     /// 1 − done, f32 `[B]`.
     pub not_done: Tensor,
+    /// The decisions each reward covers, i64 `[B]`.
+    pub steps: Tensor,
     /// Importance-sampling weights, f32 `[B]`.
     pub weights: Tensor,
     pub keys: Vec<u64>,
@@ -44,6 +47,7 @@ impl DeviceBatch {
         ];
         let images = |bytes: &[u8]| pedreg_qnet::u8_bytes_to_input(bytes, shape, device);
         let actions: Vec<i64> = batch.actions.iter().map(|&a| a as i64).collect();
+        let steps: Vec<i64> = batch.steps.iter().map(|&k| i64::from(k)).collect();
         let not_done: Vec<f32> = batch
             .dones
             .iter()
@@ -55,6 +59,7 @@ impl DeviceBatch {
             actions: Tensor::from_slice(&actions).to_device(device),
             rewards: Tensor::from_slice(&batch.rewards).to_device(device),
             not_done: Tensor::from_slice(&not_done).to_device(device),
+            steps: Tensor::from_slice(&steps).to_device(device),
             weights: Tensor::from_slice(&batch.weights).to_device(device),
             keys: batch.keys.clone(),
             weights_versions: batch.weights_versions.clone(),
@@ -300,6 +305,20 @@ fn fusable(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor) -> bool {
         })
 }
 
+/// γ^k and Σ_{j<k} γ^j for k = 0 ..= [`pedreg_replay::MAX_RETURN_STEPS`], computed in f64
+/// (exactly γ and 1 at k = 1), as f32 tensors on `device`.
+fn return_tables(gamma: f64, device: Device) -> (Tensor, Tensor) {
+    let ks = 0..=pedreg_replay::MAX_RETURN_STEPS as i32;
+    let discounts: Vec<f32> = ks.clone().map(|k| gamma.powi(k) as f32).collect();
+    let weights: Vec<f32> = ks
+        .map(|k| (0..k).map(|j| gamma.powi(j)).sum::<f64>() as f32)
+        .collect();
+    (
+        Tensor::from_slice(&discounts).to_device(device),
+        Tensor::from_slice(&weights).to_device(device),
+    )
+}
+
 /// Makes glibc keep freed tensor memory for reuse instead of handing it back to the kernel.
 ///
 /// An update allocates and frees buffers of 5–17 MB at 200 px (the input batches, conv
@@ -335,6 +354,10 @@ pub struct DoubleDqn {
     target: QNet,
     adam: Adam,
     config: TrainConfig,
+    /// γ^k and Σ_{j<k} γ^j by k = 0 ..= MAX_RETURN_STEPS, on the training device: the
+    /// bootstrap's discount and the reward offset's weight in a k-step return.
+    discounts: Tensor,
+    offset_weights: Tensor,
     updates: u64,
     target_version: u64,
 }
@@ -356,11 +379,14 @@ impl DoubleDqn {
         target.copy_from(&main)?;
         target.freeze();
         let adam = Adam::new(&main, config);
+        let (discounts, offset_weights) = return_tables(config.gamma, main.device());
         Ok(Self {
             main,
             target,
             adam,
             config: config.clone(),
+            discounts,
+            offset_weights,
             updates: 0,
             target_version: 0,
         })
@@ -395,7 +421,10 @@ impl DoubleDqn {
         }
     }
 
-    /// The double-DQN target y for a batch, computed without gradients. With
+    /// The double-DQN target y for a batch, computed without gradients. A reward R over k
+    /// decisions (an n-step return, Σ_{j<k} γ^j q_{t+j}) gives
+    /// y = (R − offset Σ_{j<k} γ^j) · scale + γ^k (1 − done) Q(x_{t+k}, …; θ̄): the centring of
+    /// each q_{t+j}, summed; k = 1 is the one-step target. With
     /// `advantage_learning` α > 0 it is Bellemare et al.'s (2016) advantage-learning target,
     /// y − α (max_b Q(x, b; θ̄) − Q(x, u; θ̄)): every action but the best one loses α times its
     /// gap to the best, which widens the gaps between actions without changing which is best.
@@ -403,15 +432,24 @@ impl DoubleDqn {
         tch::no_grad(|| {
             let next = &batch.next_observations;
             let best = self.main.forward(next).argmax(1, true);
-            let evaluated = self.target.forward(next).gather(1, &best, false).squeeze_dim(1);
-            let y = (&batch.rewards - self.config.reward_offset) * self.config.reward_scale
-                + evaluated * &batch.not_done * self.config.gamma;
+            let evaluated = self
+                .target
+                .forward(next)
+                .gather(1, &best, false)
+                .squeeze_dim(1);
+            let discount = self.discounts.index_select(0, &batch.steps);
+            let offset =
+                self.offset_weights.index_select(0, &batch.steps) * self.config.reward_offset;
+            let y = (&batch.rewards - offset) * self.config.reward_scale
+                + evaluated * &batch.not_done * discount;
             let alpha = self.config.advantage_learning;
             if alpha == 0.0 {
                 return y;
             }
             let q = self.target.forward(&batch.observations);
-            let taken = q.gather(1, &batch.actions.unsqueeze(1), false).squeeze_dim(1);
+            let taken = q
+                .gather(1, &batch.actions.unsqueeze(1), false)
+                .squeeze_dim(1);
             let gap = q.amax(1, false) - taken;
             y - gap * alpha
         })
@@ -524,6 +562,7 @@ mod tests {
             actions: actions.to_vec(),
             rewards: rewards.to_vec(),
             dones: dones.to_vec(),
+            steps: vec![1; n],
             weights: vec![1.0; n],
             weights_versions: vec![0; n],
             channels: 3,
@@ -569,6 +608,26 @@ mod tests {
         let y = tensor_to_vec(&dqn.td_target(&b));
         // (24 − 20) · 0.25 + 0.5 · 5 and (16 − 20) · 0.25 (done).
         assert_eq!(y.unwrap(), vec![3.5, -1.0]);
+    }
+
+    #[test]
+    fn an_n_step_return_is_centred_per_step_and_bootstrapped_with_gamma_to_the_n() {
+        let config = TrainConfig {
+            gamma: 0.5,
+            reward_offset: 20.0,
+            reward_scale: 0.25,
+            ..TrainConfig::default()
+        };
+        let dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
+        // Three decisions of outflow 24: R = 24 + 0.5 · 24 + 0.25 · 24 = 42.
+        let mut batch = host_batch(&[42.0, 42.0, 24.0], &[false, true, false], &[0, 1, 2]);
+        batch.steps = vec![3, 3, 1];
+        let b = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
+        let y = tensor_to_vec(&dqn.td_target(&b)).unwrap();
+        // Σ_j 0.5^j (24 − 20) · 0.25 = 1.75, plus 0.5³ · 5 unless done; one step: 1 + 0.5 · 5.
+        assert_eq!(y, vec![2.375, 1.75, 3.5]);
+        batch.steps = vec![3, 3, 65];
+        assert!(DeviceBatch::from_host(&batch, Device::Cpu).is_err());
     }
 
     #[test]

@@ -4,12 +4,21 @@ use std::path::Path;
 use std::sync::Arc;
 
 use pedreg_proto::v1::{EpisodeReport, ReplayStats};
-use pedreg_replay::{ReplayError, ReplayStore};
+use pedreg_replay::{ReplayError, ReplayStore, Returns};
 
 use crate::{BatchSource, LearnerError, TrainBatch};
 
-/// Samples from a [`ReplayStore`] in this process.
-pub struct EmbeddedReplay(pub Arc<ReplayStore>);
+/// Samples from a [`ReplayStore`] in this process, with the returns the learner trains on.
+pub struct EmbeddedReplay {
+    store: Arc<ReplayStore>,
+    returns: Returns,
+}
+
+impl EmbeddedReplay {
+    pub fn new(store: Arc<ReplayStore>, returns: Returns) -> Self {
+        Self { store, returns }
+    }
+}
 
 fn replay_error(e: ReplayError) -> LearnerError {
     LearnerError::Replay(e.to_string())
@@ -17,7 +26,7 @@ fn replay_error(e: ReplayError) -> LearnerError {
 
 impl BatchSource for EmbeddedReplay {
     fn sample(&self, batch_size: usize) -> Result<Option<TrainBatch>, LearnerError> {
-        match self.0.sample(batch_size) {
+        match self.store.sample_returns(batch_size, self.returns) {
             Ok(b) => Ok(Some(TrainBatch {
                 keys: b.keys,
                 observations: b.observations,
@@ -25,6 +34,7 @@ impl BatchSource for EmbeddedReplay {
                 actions: b.actions,
                 rewards: b.rewards,
                 dones: b.dones,
+                steps: b.steps,
                 weights: b.weights,
                 weights_versions: b.weights_versions,
                 channels: b.shape.channels,
@@ -37,29 +47,32 @@ impl BatchSource for EmbeddedReplay {
     }
 
     fn update_priorities(&self, keys: &[u64], priorities: &[f32]) -> Result<(), LearnerError> {
-        self.0
+        self.store
             .update_priorities(keys, priorities)
             .map(|_| ())
             .map_err(replay_error)
     }
 
     fn prioritized(&self) -> bool {
-        self.0.config().prioritized.is_some()
+        self.store.config().prioritized.is_some()
     }
 
     fn len(&self) -> u64 {
-        self.0.stats().size
+        self.store.stats().size
     }
 
     fn drain_episode_reports(&self) -> Vec<EpisodeReport> {
-        self.0.drain_episode_reports()
+        self.store.drain_episode_reports()
     }
 
     fn stats(&self) -> Option<ReplayStats> {
-        Some(self.0.stats())
+        Some(self.store.stats())
     }
 
     fn write_snapshot(&self, dir: &Path) -> Result<(), LearnerError> {
-        self.0.write_snapshot(dir).map(|_| ()).map_err(replay_error)
+        self.store
+            .write_snapshot(dir)
+            .map(|_| ())
+            .map_err(replay_error)
     }
 }

@@ -134,6 +134,7 @@ pub async fn serve(
                 external_ca.as_deref(),
                 token.clone(),
                 config.train.batch_size,
+                config.returns(),
                 config.train.prefetch,
                 config.network,
             )?),
@@ -148,7 +149,9 @@ pub async fn serve(
         ReplayBackend::Embedded(Arc::new(store))
     };
     let source: Arc<dyn BatchSource> = match &replay {
-        ReplayBackend::Embedded(store) => Arc::new(EmbeddedReplay(store.clone())),
+        ReplayBackend::Embedded(store) => {
+            Arc::new(EmbeddedReplay::new(store.clone(), config.returns()))
+        }
         ReplayBackend::External { remote, .. } => remote.clone(),
     };
 

@@ -17,6 +17,7 @@ use pedreg_proto::v1::{
     EpisodeReport, ReplayStats, SampleBatch, SampleRequest, StatusRequest, UpdatePrioritiesRequest,
 };
 use pedreg_qnet::NetConfig;
+use pedreg_replay::Returns;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::Device;
@@ -35,8 +36,12 @@ pub struct TrainBatch {
     pub observations: Vec<u8>,
     pub next_observations: Vec<u8>,
     pub actions: Vec<u32>,
+    /// q_t, or the discounted return over `steps` decisions (n-step returns).
     pub rewards: Vec<f32>,
+    /// Whether the episode ended at `next_observations`.
     pub dones: Vec<bool>,
+    /// The decisions each reward covers, 1 ..= [`pedreg_replay::MAX_RETURN_STEPS`].
+    pub steps: Vec<u32>,
     /// Importance-sampling weights (1 for uniform sampling).
     pub weights: Vec<f32>,
     /// Main-weights version that chose each action (for policy lag).
@@ -56,6 +61,7 @@ impl TrainBatch {
             actions: Vec::with_capacity(n),
             rewards: Vec::with_capacity(n),
             dones: Vec::with_capacity(n),
+            steps: Vec::with_capacity(n),
             weights: Vec::with_capacity(n),
             weights_versions: Vec::with_capacity(n),
             channels,
@@ -78,6 +84,7 @@ impl TrainBatch {
         let ok = self.keys.len() == n
             && self.rewards.len() == n
             && self.dones.len() == n
+            && self.steps.len() == n
             && self.weights.len() == n
             && self.weights_versions.len() == n
             && self.observations.len() == n * image
@@ -91,6 +98,12 @@ impl TrainBatch {
                 self.channels,
                 self.size,
                 self.size
+            )));
+        }
+        let most = pedreg_replay::MAX_RETURN_STEPS;
+        if let Some(k) = self.steps.iter().find(|k| !(1..=most).contains(*k)) {
+            return Err(LearnerError::Batch(format!(
+                "a transition's reward covers {k} steps; 1 ..= {most} are possible"
             )));
         }
         Ok(())
@@ -185,6 +198,7 @@ impl BatchSource for MemorySource {
         let mut batch = TrainBatch::with_capacity(batch_size, self.channels, self.size);
         batch.weights.resize(batch_size, 1.0);
         batch.weights_versions.resize(batch_size, 0);
+        batch.steps.resize(batch_size, 1);
         for i in picks {
             let t = &self.transitions[i];
             batch.keys.push(i as u64);
@@ -462,14 +476,16 @@ impl std::fmt::Debug for RemoteReplay {
 }
 
 impl RemoteReplay {
-    /// Starts sampling batches of `batch_size` from `endpoint` (`host:port`, `http://host:port`,
-    /// or over TLS verified against `ca_pem`) for a network of shape `network`, keeping up to
-    /// `queue` batches. Does not wait for the replay: it may come up later.
+    /// Starts sampling batches of `batch_size` with `returns` from `endpoint` (`host:port`,
+    /// `http://host:port`, or over TLS verified against `ca_pem`) for a network of shape
+    /// `network`, keeping up to `queue` batches. Does not wait for the replay: it may come up
+    /// later.
     pub fn start(
         endpoint: &str,
         ca_pem: Option<&[u8]>,
         token: Option<String>,
         batch_size: usize,
+        returns: Returns,
         queue: usize,
         network: NetConfig,
     ) -> Result<Self, LearnerError> {
@@ -512,10 +528,16 @@ impl RemoteReplay {
         let (batch_tx, batch_rx) = async_mpsc::channel(queue.max(1));
         let (priority_tx, priority_rx) = async_mpsc::channel(PRIORITY_QUEUE);
         let cancel = CancellationToken::new();
+        let request = SampleRequest {
+            batch_size: batch_size as u32,
+            max_batches: 0,
+            return_steps: returns.steps,
+            gamma: returns.gamma,
+        };
         runtime.spawn(sample_loop(
             shared.clone(),
             client.clone(),
-            batch_size as u32,
+            request,
             batch_tx,
             cancel.clone(),
         ));
@@ -724,6 +746,8 @@ fn decode_batch(
         out.actions.push(t.action);
         out.rewards.push(t.reward);
         out.dones.push(t.done);
+        // 0: a replay older than n-step sampling, whose rewards are one step.
+        out.steps.push(t.steps.max(1));
         out.weights.push(t.weight);
         out.weights_versions.push(t.weights_version);
     }
@@ -804,7 +828,7 @@ impl Outage {
 async fn sample_loop(
     shared: Arc<Shared>,
     mut client: ReplayClient<Channel>,
-    batch_size: u32,
+    request: SampleRequest,
     batches: async_mpsc::Sender<SampleBatch>,
     cancel: CancellationToken,
 ) {
@@ -812,7 +836,7 @@ async fn sample_loop(
     let mut backoff = RECONNECT_MIN;
     loop {
         let ended = tokio::select! {
-            ended = sample_session(&shared, &mut client, batch_size, &batches, &mut outage) => ended,
+            ended = sample_session(&shared, &mut client, request, &batches, &mut outage) => ended,
             () = cancel.cancelled() => return,
         };
         match ended {
@@ -840,7 +864,7 @@ async fn sample_loop(
 async fn sample_session(
     shared: &Shared,
     client: &mut ReplayClient<Channel>,
-    batch_size: u32,
+    request: SampleRequest,
     batches: &async_mpsc::Sender<SampleBatch>,
     outage: &mut Outage,
 ) -> Ended {
@@ -858,10 +882,7 @@ async fn sample_session(
         Err(s) => return classify(uri, "UpdatePriorities", &s, false),
     };
     shared.prioritized.store(prioritized, Ordering::Relaxed);
-    let request = match shared.request(SampleRequest {
-        batch_size,
-        max_batches: 0,
-    }) {
+    let request = match shared.request(request) {
         Ok(r) => r,
         Err(s) => return Ended::Fatal(s.message().to_owned()),
     };
@@ -983,7 +1004,7 @@ mod tests {
 
     use pedreg_proto::auth::Tokens;
     use pedreg_proto::v1::{Frame, Transition};
-    use pedreg_replay::{ReplayConfig, ReplayStore};
+    use pedreg_replay::{ReplayConfig, ReplayStore, Returns};
 
     const SIZE: u32 = 36;
 
@@ -1102,7 +1123,64 @@ mod tests {
 
     /// A plain-text client of the replay at `addr` for a SIZE px network, batches of 8.
     fn remote_at(addr: &str) -> RemoteReplay {
-        RemoteReplay::start(addr, None, None, 8, 2, NetConfig::paper(SIZE)).unwrap()
+        RemoteReplay::start(
+            addr,
+            None,
+            None,
+            8,
+            Returns::ONE_STEP,
+            2,
+            NetConfig::paper(SIZE),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn a_remote_replay_samples_the_n_step_returns_the_learner_asks_for() {
+        let served = serve_replay(
+            replay_config(SIZE, false),
+            "127.0.0.1:0",
+            Tokens::disabled(),
+        );
+        fill(&served.store, SIZE, 0, 20, 10);
+        let returns = Returns {
+            steps: 3,
+            gamma: 0.5,
+        };
+        let addr = served.addr.to_string();
+        let remote =
+            RemoteReplay::start(&addr, None, None, 8, returns, 2, NetConfig::paper(SIZE)).unwrap();
+        let image = (3 * SIZE * SIZE) as usize;
+        for _ in 0..4 {
+            let batch = next_batch(&remote, Duration::from_secs(20));
+            batch.check().unwrap();
+            for i in 0..batch.len() {
+                // Step t of 20 (rewards t) sums k = min(3, 20 − t) steps and ends at x_{t+k}.
+                let t = u32::from(batch.observations[i * image] - 10);
+                let k = 3.min(20 - t);
+                let reward: f32 = (0..k).map(|j| 0.5f32.powi(j as i32) * (t + j) as f32).sum();
+                assert_eq!(batch.steps[i], k, "step {t}");
+                assert_eq!(batch.rewards[i], reward, "step {t}");
+                assert_eq!(batch.dones[i], t + k == 20, "step {t}");
+                assert_eq!(u32::from(batch.next_observations[i * image] - 10), t + k);
+            }
+        }
+
+        // The replay refuses a return the learner should never ask for, and says why.
+        let too_long = Returns {
+            steps: 65,
+            gamma: 0.5,
+        };
+        let remote =
+            RemoteReplay::start(&addr, None, None, 8, too_long, 2, NetConfig::paper(SIZE)).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let err = loop {
+            match remote.sample(8) {
+                Err(e) => break e.to_string(),
+                Ok(_) => assert!(Instant::now() < deadline, "65-step returns were sampled"),
+            }
+        };
+        assert!(err.contains("return_steps 65"), "{err}");
     }
 
     #[test]
@@ -1200,6 +1278,7 @@ mod tests {
             None,
             Some("robot-tok".into()),
             8,
+            Returns::ONE_STEP,
             2,
             NetConfig::paper(SIZE),
         )

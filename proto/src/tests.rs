@@ -72,6 +72,8 @@ fn replay_messages_round_trip() {
     round_trip(&SampleRequest {
         batch_size: 32,
         max_batches: 0,
+        return_steps: 5,
+        gamma: 0.95,
     });
     let batch = SampleBatch {
         transitions: (0..32)
@@ -84,6 +86,7 @@ fn replay_messages_round_trip() {
                 done: i == 31,
                 weight: 0.7,
                 weights_version: i,
+                steps: 1 + (i % 5) as u32,
             })
             .collect(),
     };

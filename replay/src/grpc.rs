@@ -21,7 +21,7 @@ use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::store::MAX_BATCH;
-use crate::{Batch, ReplayError, ReplayStore};
+use crate::{Batch, ReplayError, ReplayStore, Returns};
 
 /// Items an actor's [`GrpcSink`] may have in flight before `send` waits (backpressure).
 pub const SINK_QUEUE: usize = 64;
@@ -125,6 +125,7 @@ pub fn batch_to_proto(b: &Batch) -> SampleBatch {
                 done: b.dones[i],
                 weight: b.weights[i],
                 weights_version: b.weights_versions[i],
+                steps: b.steps[i],
             })
             .collect(),
     }
@@ -196,6 +197,17 @@ impl Replay for ReplayService {
                 req.batch_size
             )));
         }
+        let returns = match req.return_steps {
+            0 | 1 => Returns::ONE_STEP,
+            steps => {
+                let returns = Returns {
+                    steps,
+                    gamma: req.gamma,
+                };
+                returns.validate().map_err(Status::from)?;
+                returns
+            }
+        };
         let (tx, rx) = mpsc::channel(SAMPLE_AHEAD);
         let store = self.store.clone();
         tokio::spawn(async move {
@@ -206,7 +218,9 @@ impl Replay for ReplayService {
                 }
                 let s = store.clone();
                 let bs = req.batch_size as usize;
-                match blocking(move || s.sample(bs).map(|b| batch_to_proto(&b))).await {
+                match blocking(move || s.sample_returns(bs, returns).map(|b| batch_to_proto(&b)))
+                    .await
+                {
                     Ok(batch) => {
                         if tx.send(Ok(batch)).await.is_err() {
                             break;

@@ -21,6 +21,46 @@ pub const NUM_ACTIONS: u32 = 4;
 pub const MAX_EPISODE_REPORTS: usize = 4096;
 /// Largest batch one sample call may ask for.
 pub const MAX_BATCH: usize = 4096;
+/// Most steps an n-step return may sum ([`Returns::steps`]).
+pub const MAX_RETURN_STEPS: u32 = 64;
+/// How far past a transition the sampler looks for the next one of its episode: the slots
+/// between them are the other environments' steps of the same seconds, about one per
+/// environment in the fleet. A successor farther away ends the return there (a shorter n).
+const SUCCESSOR_SCAN: usize = 4096;
+
+/// What one sampled transition's reward covers: `steps` = 1 is the transition as stored; n > 1
+/// gives the n-step return Σ_{j<k} γ^j q_{t+j} up to x_{t+k}, k = n or fewer where the episode
+/// ends or its later steps have not arrived yet (each batch says k in [`Batch::steps`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Returns {
+    pub steps: u32,
+    pub gamma: f32,
+}
+
+impl Returns {
+    /// The stored one-step transitions.
+    pub const ONE_STEP: Returns = Returns {
+        steps: 1,
+        gamma: 1.0,
+    };
+
+    /// Steps in 1 ..= [`MAX_RETURN_STEPS`] and a finite γ in [0, 1].
+    pub fn validate(&self) -> Result<(), ReplayError> {
+        if !(1..=MAX_RETURN_STEPS).contains(&self.steps) {
+            return Err(ReplayError::BadRequest(format!(
+                "return_steps {} is outside 1 ..= {MAX_RETURN_STEPS}",
+                self.steps
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return Err(ReplayError::BadRequest(format!(
+                "gamma {} is outside 0 ..= 1",
+                self.gamma
+            )));
+        }
+        Ok(())
+    }
+}
 
 /// Bookkeeping bytes charged per stored frame (map entry, reference count, `Arc` header).
 pub(crate) const FRAME_OVERHEAD: u64 = 64;
@@ -34,11 +74,15 @@ pub struct Batch {
     pub keys: Vec<u64>,
     /// `batch * C * H * W` u8 values, x_t.
     pub observations: Vec<u8>,
-    /// `batch * C * H * W` u8 values, x_{t+1}.
+    /// `batch * C * H * W` u8 values, x_{t+k}.
     pub next_observations: Vec<u8>,
     pub actions: Vec<u32>,
+    /// q_t, or the discounted k-step return (see [`Returns`]).
     pub rewards: Vec<f32>,
+    /// Whether the episode ended at x_{t+k}.
     pub dones: Vec<bool>,
+    /// k: the steps each reward sums (1 for one-step sampling).
+    pub steps: Vec<u32>,
     /// Importance-sampling weights (all 1 for uniform sampling).
     pub weights: Vec<f32>,
     /// Version of the weights that acted, for policy lag.
@@ -574,6 +618,7 @@ struct Picked {
     action: u8,
     reward: f32,
     done: bool,
+    steps: u32,
     weight: f32,
     weights_version: u64,
 }
@@ -790,6 +835,16 @@ impl ReplayStore {
     /// priority when configured. Blocks until the store holds `min_size_to_sample` transitions
     /// and the rate limiter allows, up to `sample_timeout`.
     pub fn sample(&self, batch_size: usize) -> Result<Batch, ReplayError> {
+        self.sample_returns(batch_size, Returns::ONE_STEP)
+    }
+
+    /// [`ReplayStore::sample`] with each reward the n-step return of `returns`.
+    pub fn sample_returns(
+        &self,
+        batch_size: usize,
+        returns: Returns,
+    ) -> Result<Batch, ReplayError> {
+        returns.validate()?;
         if batch_size == 0 || batch_size > MAX_BATCH {
             return Err(ReplayError::BadRequest(format!(
                 "batch_size {batch_size} is outside 1 ..= {MAX_BATCH}"
@@ -817,7 +872,7 @@ impl ReplayStore {
             }
             g.counters.sample_blocked += start.elapsed();
         }
-        let picked = g.pick(batch_size)?;
+        let picked = g.pick(batch_size, returns)?;
         g.counters.sampled_total += batch_size as u64;
         if g.config.samples_per_insert.is_some() {
             g.limiter_diff -= batch_size as f64;
@@ -832,7 +887,7 @@ impl ReplayStore {
     pub fn get(&self, key: u64) -> Option<Batch> {
         let g = lock(&self.inner);
         let i = g.slot_index(key)?;
-        let picked = g.picked(i, 1.0)?;
+        let picked = g.picked(i, 1.0, Returns::ONE_STEP)?;
         let shape = g.config.frame;
         drop(g);
         decode(vec![picked], shape).ok()
@@ -988,21 +1043,46 @@ impl ReplayStore {
 }
 
 impl Inner {
-    fn picked(&self, i: usize, weight: f32) -> Option<Picked> {
-        let s = self.slots.get(i)?;
+    fn picked(&self, i: usize, weight: f32, returns: Returns) -> Option<Picked> {
+        let first = self.slots.get(i)?;
+        let (mut last, mut at) = (first, i);
+        let (mut reward, mut discount, mut steps) = (first.reward, 1.0f32, 1);
+        while steps < returns.steps && !last.done {
+            let Some(next) = self.successor(at) else {
+                break;
+            };
+            discount *= returns.gamma;
+            reward += discount * self.slots[next].reward;
+            (last, at, steps) = (&self.slots[next], next, steps + 1);
+        }
         Some(Picked {
-            key: s.key,
-            obs: self.frames.get(&s.obs)?.data.clone(),
-            next: self.frames.get(&s.next)?.data.clone(),
-            action: s.action,
-            reward: s.reward,
-            done: s.done,
+            key: first.key,
+            obs: self.frames.get(&first.obs)?.data.clone(),
+            next: self.frames.get(&last.next)?.data.clone(),
+            action: first.action,
+            reward,
+            done: last.done,
+            steps,
             weight,
-            weights_version: s.weights_version,
+            weights_version: first.weights_version,
         })
     }
 
-    fn pick(&mut self, batch: usize) -> Result<Vec<Picked>, ReplayError> {
+    /// The slot of the step after slot `i` in its episode, if it has arrived: the next slot of
+    /// the same environment (each environment's transitions are linked in order), when it
+    /// continues the same episode.
+    fn successor(&self, i: usize) -> Option<usize> {
+        let s = self.slots.get(i)?;
+        let end = self.slots.len().min(i + 1 + SUCCESSOR_SCAN);
+        let next = (i + 1..end).find(|&j| {
+            let o = &self.slots[j];
+            o.actor_id == s.actor_id && o.env_id == s.env_id
+        })?;
+        let o = &self.slots[next];
+        (o.episode == s.episode && o.step == s.step + 1).then_some(next)
+    }
+
+    fn pick(&mut self, batch: usize, returns: Returns) -> Result<Vec<Picked>, ReplayError> {
         let n = self.slots.len();
         let mut out = Vec::with_capacity(batch);
         match (self.config.prioritized, self.tree.as_ref()) {
@@ -1026,7 +1106,7 @@ impl Inner {
                     let i = self
                         .slot_index(key)
                         .expect("key_of_leaf returns stored keys");
-                    out.push(self.picked(i, weight).ok_or_else(|| {
+                    out.push(self.picked(i, weight, returns).ok_or_else(|| {
                         ReplayError::Corrupt(format!("transition {key} lost a frame"))
                     })?);
                 }
@@ -1034,7 +1114,7 @@ impl Inner {
             _ => {
                 for _ in 0..batch {
                     let i = self.rng.random_range(0..n);
-                    out.push(self.picked(i, 1.0).ok_or_else(|| {
+                    out.push(self.picked(i, 1.0, returns).ok_or_else(|| {
                         ReplayError::Corrupt(format!("transition at {i} lost a frame"))
                     })?);
                 }
@@ -1054,6 +1134,7 @@ fn decode(picked: Vec<Picked>, shape: FrameShape) -> Result<Batch, ReplayError> 
         actions: Vec::with_capacity(n),
         rewards: Vec::with_capacity(n),
         dones: Vec::with_capacity(n),
+        steps: Vec::with_capacity(n),
         weights: Vec::with_capacity(n),
         weights_versions: Vec::with_capacity(n),
         shape,
@@ -1065,6 +1146,7 @@ fn decode(picked: Vec<Picked>, shape: FrameShape) -> Result<Batch, ReplayError> 
         batch.actions.push(u32::from(p.action));
         batch.rewards.push(p.reward);
         batch.dones.push(p.done);
+        batch.steps.push(p.steps);
         batch.weights.push(p.weight);
         batch.weights_versions.push(p.weights_version);
     }

@@ -7,7 +7,7 @@ use std::time::Duration;
 use pedreg_proto::v1::{EpisodeReport, Frame, Transition};
 use proptest::prelude::*;
 
-use crate::{FrameShape, OnMismatch, Prioritized, ReplayConfig, ReplayError, ReplayStore};
+use crate::{FrameShape, OnMismatch, Prioritized, ReplayConfig, ReplayError, ReplayStore, Returns};
 
 const SIZE: u32 = 8;
 const FB: usize = 3 * 8 * 8;
@@ -457,6 +457,103 @@ fn batch_decodes_to_f32() {
             .zip(&b.observations)
             .all(|(x, &u)| (x * 255.0 - f32::from(u)).abs() < 1e-3)
     );
+}
+
+#[test]
+fn n_step_returns_sum_each_episode_and_stop_at_its_end_or_its_newest_step() {
+    let store = ReplayStore::with_seed(config(100), 5).unwrap();
+    // (actor, env, episode, step, done) in insertion order, which is key order. Environment
+    // (0, 0) ends its episode; (0, 1) is still running; (1, 0) starts a new episode without
+    // ending the old one. They interleave as a fleet's do.
+    let mut stored = Vec::new();
+    for s in 0..6 {
+        stored.push((0, 0, 0, s, s == 5));
+        if s < 4 {
+            stored.push((0, 1, 0, s, false));
+        }
+        if s < 2 {
+            stored.push((1, 0, 0, s, false));
+        } else if s < 5 {
+            stored.push((1, 0, 1, s - 2, false));
+        }
+    }
+    for &(a, e, ep, st, done) in &stored {
+        store.insert(tr(a, e, ep, st, done)).unwrap();
+    }
+    let returns = Returns {
+        steps: 3,
+        gamma: 0.5,
+    };
+    let batch = store.sample_returns(2000, returns).unwrap();
+    let mut seen = vec![false; stored.len()];
+    for i in 0..batch.len() {
+        let key = batch.keys[i] as usize;
+        seen[key] = true;
+        // The model: follow the same environment's next step of the same episode.
+        let (a, e, ep, t, _) = stored[key];
+        let (mut k, mut reward, mut done) = (0, 0.0f32, false);
+        while k < 3 && !done {
+            let Some(&(.., d)) = stored[key..]
+                .iter()
+                .find(|x| (x.0, x.1, x.2, x.3) == (a, e, ep, t + k))
+            else {
+                break;
+            };
+            reward += 0.5f32.powi(k as i32) * (t + k) as f32 * 0.5;
+            (k, done) = (k + 1, d);
+        }
+        assert_eq!(batch.steps[i], k, "transition {:?}", stored[key]);
+        assert_eq!(batch.rewards[i], reward, "transition {:?}", stored[key]);
+        assert_eq!(batch.dones[i], done, "transition {:?}", stored[key]);
+        assert_eq!(batch.actions[i], t % 4, "u_t is the first step's");
+        assert_eq!(
+            &batch.observations[i * FB..(i + 1) * FB],
+            &frame_of(a, e, ep, t).data[..]
+        );
+        assert_eq!(
+            &batch.next_observations[i * FB..(i + 1) * FB],
+            &frame_of(a, e, ep, t + k).data[..],
+            "x_(t+k) of {:?}",
+            stored[key]
+        );
+    }
+    assert!(seen.iter().all(|&s| s), "every transition was sampled");
+    // Spot checks of the model: 3 steps inside an episode, fewer at its end, at the newest
+    // arrived step, and where a new episode began.
+    let steps_of =
+        |key: usize| batch.steps[batch.keys.iter().position(|&k| k == key as u64).unwrap()];
+    let key_of = |x: (u32, u32, u64, u32)| {
+        stored
+            .iter()
+            .position(|s| (s.0, s.1, s.2, s.3) == x)
+            .unwrap()
+    };
+    assert_eq!(steps_of(key_of((0, 0, 0, 0))), 3);
+    assert_eq!(steps_of(key_of((0, 0, 0, 4))), 2);
+    assert_eq!(steps_of(key_of((0, 1, 0, 2))), 2);
+    assert_eq!(steps_of(key_of((1, 0, 0, 1))), 1);
+
+    for bad in [
+        Returns {
+            steps: 0,
+            gamma: 0.5,
+        },
+        Returns {
+            steps: 65,
+            gamma: 0.5,
+        },
+        Returns {
+            steps: 3,
+            gamma: f32::NAN,
+        },
+        Returns {
+            steps: 3,
+            gamma: 1.5,
+        },
+    ] {
+        let err = store.sample_returns(4, bad).unwrap_err();
+        assert!(matches!(err, ReplayError::BadRequest(_)), "{bad:?}: {err}");
+    }
 }
 
 fn filled(capacity: usize, prioritized: bool) -> ReplayStore {
