@@ -60,7 +60,8 @@ pub struct TrainConfig {
     pub reward_scale: f64,
     /// n of n-step returns: the target sums the rewards of up to n decisions (fewer where the
     /// episode ends or its later steps have not reached the replay) and bootstraps from the
-    /// state after them with γ^n. 1 is the one-step target (the paper).
+    /// state after them with γ^n. The exploring actors' later choices are not corrected for
+    /// (as in Ape-X and Rainbow). 1 is the one-step target (the paper).
     /// 1 ..= 64 (`pedreg_replay::MAX_RETURN_STEPS`).
     pub return_steps: u32,
     /// α of the advantage-learning target (Bellemare et al. 2016): each action's target is
