@@ -570,19 +570,25 @@ mod tests {
         }
     }
 
+    /// θ outputs [1, 5, 2, 0] and θ̄ [10, 20, 30, 40] for every image: argmax under θ is action
+    /// 1, which θ̄ evaluates at 20 (its own max is 40). With three transitions (rewards 1, −2,
+    /// 0.5; actions 0, 1, 3; the last one terminal).
+    fn distinct_target_and_batch(config: &TrainConfig) -> (DoubleDqn, DeviceBatch) {
+        let mut dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), config).unwrap();
+        dqn.target
+            .load_safetensors(&constant_net([10.0, 20.0, 30.0, 40.0]).to_safetensors())
+            .unwrap();
+        let batch = host_batch(&[1.0, -2.0, 0.5], &[false, false, true], &[0, 1, 3]);
+        (dqn, DeviceBatch::from_host(&batch, Device::Cpu).unwrap())
+    }
+
     #[test]
     fn double_dqn_target_and_loss_equal_hand_computed_ones() {
         let config = TrainConfig {
             gamma: 0.5,
             ..TrainConfig::default()
         };
-        let mut dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
-        // θ̄ differs from θ: argmax under θ is action 1, θ̄ evaluates it at 20 (its own max is 40).
-        dqn.target
-            .load_safetensors(&constant_net([10.0, 20.0, 30.0, 40.0]).to_safetensors())
-            .unwrap();
-        let batch = host_batch(&[1.0, -2.0, 0.5], &[false, false, true], &[0, 1, 3]);
-        let device_batch = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
+        let (mut dqn, device_batch) = distinct_target_and_batch(&config);
         let y = tensor_to_vec(&dqn.td_target(&device_batch)).unwrap();
         // y = q + γ Q(x', argmax_u Q(x', u; θ); θ̄) = q + 0.5 · 20, and just q when done.
         assert_eq!(y, vec![11.0, 8.0, 0.5]);
@@ -637,12 +643,7 @@ mod tests {
             advantage_learning: 0.5,
             ..TrainConfig::default()
         };
-        let mut dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
-        dqn.target
-            .load_safetensors(&constant_net([10.0, 20.0, 30.0, 40.0]).to_safetensors())
-            .unwrap();
-        let batch = host_batch(&[1.0, -2.0, 0.5], &[false, false, true], &[0, 1, 3]);
-        let b = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
+        let (dqn, b) = distinct_target_and_batch(&config);
         let y = tensor_to_vec(&dqn.td_target(&b)).unwrap();
         // The plain targets 11, 8 and 0.5 (the test above) less 0.5 · (40 − Q(x, u; θ̄)) for
         // u = 0, 1, 3: gaps 30, 20 and 0 (the best action keeps its target).
