@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use pedreg_proto::auth::Tokens;
 use pedreg_proto::v1::{Frame, Transition};
-use pedreg_replay::{FrameShape, ReplayConfig, ReplayStore, ShmIngest};
+use pedreg_replay::{FrameShape, ReplayConfig, ReplayStore, Returns, ShmIngest};
 use pedreg_sim::{Action, Env, RobotMode, Scenario, SimConfig};
 
 const PRODUCER: &str = env!("CARGO_BIN_EXE_replay-test-producer");
@@ -384,6 +384,26 @@ fn main() {
             batches as f64 / secs,
             64.0 * batches as f64 / secs,
             memcpy / 64.0
+        );
+    }
+    // 6. The same with 5-step returns (the sampler walks each transition's successors).
+    for returns in [
+        Returns::ONE_STEP,
+        Returns {
+            steps: 5,
+            gamma: 0.95,
+        },
+    ] {
+        let start = Instant::now();
+        let mut batches = 0usize;
+        while start.elapsed() < Duration::from_secs(3) {
+            std::hint::black_box(store.sample_returns(32, returns).unwrap());
+            batches += 1;
+        }
+        println!(
+            "sample batch 32, {}-step returns -> u8 {:>10.0} batches/s",
+            returns.steps,
+            batches as f64 / start.elapsed().as_secs_f64()
         );
     }
     println!("load average at end: {}", loadavg());
