@@ -395,15 +395,18 @@ fn main() {
         },
     ] {
         let start = Instant::now();
-        let mut batches = 0usize;
+        let (mut batches, mut steps) = (0usize, 0u64);
         while start.elapsed() < Duration::from_secs(3) {
-            std::hint::black_box(store.sample_returns(32, returns).unwrap());
+            let b = store.sample_returns(32, returns).unwrap();
+            steps += b.steps.iter().map(|&k| u64::from(k)).sum::<u64>();
+            std::hint::black_box(&b);
             batches += 1;
         }
         println!(
-            "sample batch 32, {}-step returns -> u8 {:>10.0} batches/s",
+            "sample batch 32, {}-step returns -> u8 {:>10.0} batches/s (mean k {:.2})",
             returns.steps,
-            batches as f64 / start.elapsed().as_secs_f64()
+            batches as f64 / start.elapsed().as_secs_f64(),
+            steps as f64 / (32 * batches) as f64
         );
     }
     println!("load average at end: {}", loadavg());
