@@ -600,15 +600,20 @@ mod tests {
         assert_eq!(stats.td_abs, vec![10.0, 3.0, 0.5]);
     }
 
-    #[test]
-    fn the_reward_is_centred_and_scaled_in_the_target() {
+    /// γ 0.5, rewards centred on 20 and scaled by 0.25; θ = θ̄ output [1, 5, 2, 0] everywhere.
+    fn centring_dqn() -> DoubleDqn {
         let config = TrainConfig {
             gamma: 0.5,
             reward_offset: 20.0,
             reward_scale: 0.25,
             ..TrainConfig::default()
         };
-        let dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
+        DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap()
+    }
+
+    #[test]
+    fn the_reward_is_centred_and_scaled_in_the_target() {
+        let dqn = centring_dqn();
         let batch = host_batch(&[24.0, 16.0], &[false, true], &[0, 1]);
         let b = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
         let y = tensor_to_vec(&dqn.td_target(&b));
@@ -618,13 +623,7 @@ mod tests {
 
     #[test]
     fn an_n_step_return_is_centred_per_step_and_bootstrapped_with_gamma_to_the_n() {
-        let config = TrainConfig {
-            gamma: 0.5,
-            reward_offset: 20.0,
-            reward_scale: 0.25,
-            ..TrainConfig::default()
-        };
-        let dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
+        let dqn = centring_dqn();
         // Three decisions of outflow 24: R = 24 + 0.5 · 24 + 0.25 · 24 = 42.
         let mut batch = host_batch(&[42.0, 42.0, 24.0], &[false, true, false], &[0, 1, 2]);
         batch.steps = vec![3, 3, 1];
