@@ -1123,16 +1123,23 @@ mod tests {
 
     /// A plain-text client of the replay at `addr` for a SIZE px network, batches of 8.
     fn remote_at(addr: &str) -> RemoteReplay {
-        RemoteReplay::start(
-            addr,
-            None,
-            None,
-            8,
-            Returns::ONE_STEP,
-            2,
-            NetConfig::paper(SIZE),
-        )
-        .unwrap()
+        remote_with(addr, Returns::ONE_STEP)
+    }
+
+    /// [`remote_at`] asking for `returns`.
+    fn remote_with(addr: &str, returns: Returns) -> RemoteReplay {
+        RemoteReplay::start(addr, None, None, 8, returns, 2, NetConfig::paper(SIZE)).unwrap()
+    }
+
+    /// The error that ends `remote`'s sampling, which must come before `deadline`; `accepted`
+    /// says what a batch arriving instead would mean.
+    fn first_error(remote: &RemoteReplay, deadline: Instant, accepted: &str) -> String {
+        loop {
+            match remote.sample(8) {
+                Err(e) => return e.to_string(),
+                Ok(_) => assert!(Instant::now() < deadline, "{accepted}"),
+            }
+        }
     }
 
     #[test]
@@ -1148,8 +1155,7 @@ mod tests {
             gamma: 0.5,
         };
         let addr = served.addr.to_string();
-        let remote =
-            RemoteReplay::start(&addr, None, None, 8, returns, 2, NetConfig::paper(SIZE)).unwrap();
+        let remote = remote_with(&addr, returns);
         let image = (3 * SIZE * SIZE) as usize;
         for _ in 0..4 {
             let batch = next_batch(&remote, Duration::from_secs(20));
@@ -1171,15 +1177,9 @@ mod tests {
             steps: 65,
             gamma: 0.5,
         };
-        let remote =
-            RemoteReplay::start(&addr, None, None, 8, too_long, 2, NetConfig::paper(SIZE)).unwrap();
+        let remote = remote_with(&addr, too_long);
         let deadline = Instant::now() + Duration::from_secs(20);
-        let err = loop {
-            match remote.sample(8) {
-                Err(e) => break e.to_string(),
-                Ok(_) => assert!(Instant::now() < deadline, "65-step returns were sampled"),
-            }
-        };
+        let err = first_error(&remote, deadline, "65-step returns were sampled");
         assert!(err.contains("return_steps 65"), "{err}");
     }
 
@@ -1257,12 +1257,7 @@ mod tests {
         fill(&served.store, 40, 0, 20, 10);
         let remote = remote_at(&served.addr.to_string());
         let deadline = Instant::now() + Duration::from_secs(20);
-        let err = loop {
-            match remote.sample(8) {
-                Err(e) => break e.to_string(),
-                Ok(_) => assert!(Instant::now() < deadline, "a 40 px batch was accepted"),
-            }
-        };
+        let err = first_error(&remote, deadline, "a 40 px batch was accepted");
         assert!(
             err.contains("3x40x40") && err.contains("--frame-size 36"),
             "{err}"
@@ -1283,12 +1278,7 @@ mod tests {
             NetConfig::paper(SIZE),
         )
         .unwrap();
-        let err = loop {
-            match remote.sample(8) {
-                Err(e) => break e.to_string(),
-                Ok(_) => assert!(Instant::now() < deadline, "a robot token sampled"),
-            }
-        };
+        let err = first_error(&remote, deadline, "a robot token sampled");
         assert!(err.contains("external_token"), "{err}");
     }
 }
