@@ -129,6 +129,25 @@ fn producer(
         .expect("start the producer")
 }
 
+/// Batches of 32 sampled per second over 3 s (decoded to f32 too with `as_f32`), and the mean
+/// number of steps their rewards cover.
+fn time_sampling(store: &ReplayStore, returns: Returns, as_f32: bool) -> (f64, f64) {
+    let start = Instant::now();
+    let (mut batches, mut steps) = (0usize, 0u64);
+    while start.elapsed() < Duration::from_secs(3) {
+        let b = store.sample_returns(32, returns).unwrap();
+        if as_f32 {
+            std::hint::black_box(b.observations_f32());
+            std::hint::black_box(b.next_observations_f32());
+        }
+        steps += b.steps.iter().map(|&k| u64::from(k)).sum::<u64>();
+        std::hint::black_box(&b);
+        batches += 1;
+    }
+    let rate = batches as f64 / start.elapsed().as_secs_f64();
+    (rate, steps as f64 / (32 * batches) as f64)
+}
+
 fn loadavg() -> String {
     std::fs::read_to_string("/proc/loadavg")
         .unwrap_or_default()
@@ -366,23 +385,12 @@ fn main() {
     // 5. Sampling batches of 32, decoded to u8 and to f32.
     let memcpy = memcpy_rate(&frames, 20_000);
     for as_f32 in [false, true] {
-        let start = Instant::now();
-        let mut batches = 0usize;
-        while start.elapsed() < Duration::from_secs(3) {
-            let b = store.sample(32).unwrap();
-            if as_f32 {
-                std::hint::black_box(b.observations_f32());
-                std::hint::black_box(b.next_observations_f32());
-            }
-            std::hint::black_box(&b);
-            batches += 1;
-        }
-        let secs = start.elapsed().as_secs_f64();
+        let (rate, _) = time_sampling(&store, Returns::ONE_STEP, as_f32);
         println!(
             "sample batch 32 -> {:<4} {:>10.0} batches/s ({:.0} frames/s decoded; memcpy of the same 64 frames per batch: {:.0} batches/s)",
             if as_f32 { "f32" } else { "u8" },
-            batches as f64 / secs,
-            64.0 * batches as f64 / secs,
+            rate,
+            64.0 * rate,
             memcpy / 64.0
         );
     }
@@ -394,19 +402,10 @@ fn main() {
             gamma: 0.95,
         },
     ] {
-        let start = Instant::now();
-        let (mut batches, mut steps) = (0usize, 0u64);
-        while start.elapsed() < Duration::from_secs(3) {
-            let b = store.sample_returns(32, returns).unwrap();
-            steps += b.steps.iter().map(|&k| u64::from(k)).sum::<u64>();
-            std::hint::black_box(&b);
-            batches += 1;
-        }
+        let (rate, mean_steps) = time_sampling(&store, returns, false);
         println!(
-            "sample batch 32, {}-step returns -> u8 {:>10.0} batches/s (mean k {:.2})",
-            returns.steps,
-            batches as f64 / start.elapsed().as_secs_f64(),
-            steps as f64 / (32 * batches) as f64
+            "sample batch 32, {}-step returns -> u8 {rate:>10.0} batches/s (mean k {mean_steps:.2})",
+            returns.steps
         );
     }
     println!("load average at end: {}", loadavg());
