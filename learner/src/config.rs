@@ -94,6 +94,11 @@ pub struct TrainConfig {
     pub priority_eps: f64,
     /// Seed of the network initialisation (libtorch's generator).
     pub seed: u64,
+    /// Start θ and θ̄ from these weights instead of a random initialisation: a safetensors file
+    /// as `deploy` loads (`models/pedreg-cpu-84px.safetensors`, a checkpoint's
+    /// `main.safetensors`), holding the same network as `[network]`. Adam and the counters start
+    /// fresh. Empty: random. Unused when `--resume` finds a checkpoint.
+    pub init_weights: String,
     /// "auto", "cpu" or "cuda".
     pub device: DeviceChoice,
     /// libtorch intra-op threads; 0 keeps libtorch's default (one per core).
@@ -122,6 +127,7 @@ impl Default for TrainConfig {
             max_updates: 0,
             priority_eps: 1e-6,
             seed: 0,
+            init_weights: String::new(),
             device: DeviceChoice::Auto,
             threads: 0,
         }

@@ -89,6 +89,23 @@ pub fn episode_record(e: &EpisodeReport) -> serde_json::Value {
     })
 }
 
+/// The accumulated outflows of the episodes already in a metrics file, in order, so that the
+/// training curve of a resumed run starts from the first episode, not from the restart. A line
+/// that does not parse (the last one, cut by a kill) is skipped; no file is no episodes.
+pub fn episode_outflows(path: &Path) -> Result<Vec<f64>, LearnerError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(LearnerError::io(format!("reading {}", path.display()))(e)),
+    };
+    Ok(text
+        .lines()
+        .filter_map(|line| serde_json::from_str::<serde_json::Value>(line).ok())
+        .filter(|v| v["event"] == "episode")
+        .filter_map(|v| v["accumulated_outflow"].as_f64())
+        .collect())
+}
+
 fn unix_seconds() -> f64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -314,5 +331,31 @@ mod tests {
         draw_training_curve(&png, &outflows).unwrap();
         let bytes = std::fs::read(&png).unwrap();
         assert_eq!(&bytes[1..4], b"PNG");
+    }
+
+    #[test]
+    fn episode_outflows_reads_back_episodes_and_skips_a_cut_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.jsonl");
+        assert!(episode_outflows(&path).unwrap().is_empty(), "no file yet");
+        let mut lines = JsonLines::open(&path).unwrap();
+        for outflow in [8100.5, 8900.0] {
+            let report = EpisodeReport {
+                accumulated_outflow: outflow,
+                ..Default::default()
+            };
+            lines.write(&episode_record(&report)).unwrap();
+            lines
+                .write(&update_record(&LiveMetrics::default(), None))
+                .unwrap();
+        }
+        drop(lines);
+        let mut file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap();
+        file.write_all(br#"{"event":"episode","accumulated_outf"#)
+            .unwrap();
+        assert_eq!(episode_outflows(&path).unwrap(), vec![8100.5, 8900.0]);
     }
 }

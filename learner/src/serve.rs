@@ -61,6 +61,32 @@ pub fn checkpoint_dir(config: &LearnerConfig) -> PathBuf {
     config.output.dir.join("checkpoints")
 }
 
+/// A fresh start's θ: random, or read from `train.init_weights` (which must hold `[network]`).
+fn initial_network(config: &LearnerConfig, device: tch::Device) -> Result<QNet, LearnerError> {
+    let path = &config.train.init_weights;
+    if path.is_empty() {
+        return Ok(QNet::new(config.network, device).map_err(pedreg_qnet::QNetError::from)?);
+    }
+    let bytes =
+        std::fs::read(path).map_err(LearnerError::io(format!("train.init_weights = {path:?}")))?;
+    let unreadable = |e: pedreg_qnet::QNetError| {
+        LearnerError::Config(format!(
+            "train.init_weights = {path:?} is not a pedreg weights file ({e}); give a checkpoint's main.safetensors or a model from models/"
+        ))
+    };
+    let stored = pedreg_qnet::config_from_safetensors(&bytes).map_err(unreadable)?;
+    if stored != config.network {
+        return Err(LearnerError::Config(format!(
+            "train.init_weights = {path:?} holds another network ({stored:?}) than [network] \
+             ({:?}); use weights of this network, or set network.* to theirs",
+            config.network
+        )));
+    }
+    let net = QNet::from_safetensors(&bytes, device).map_err(unreadable)?;
+    tracing::info!(path = %path, "main and target networks start from these weights");
+    Ok(net)
+}
+
 /// Runs until `shutdown` completes (or `train.max_updates` is reached), then stops the
 /// trainer, writes the final checkpoint and drains the server.
 pub async fn serve(
@@ -94,7 +120,10 @@ pub async fn serve(
     } else {
         None
     };
-    let net = QNet::new(config.network, device).map_err(pedreg_qnet::QNetError::from)?;
+    let net = match resume_from {
+        Some(_) => QNet::new(config.network, device).map_err(pedreg_qnet::QNetError::from)?,
+        None => initial_network(&config, device)?,
+    };
     let mut dqn = DoubleDqn::new(net, &config.train)?;
     let (mut main_version, mut episodes) = (0, 0);
     let mut replay_snapshot = None;

@@ -10,7 +10,9 @@ use pedreg_proto::v1::WeightsKind;
 
 use crate::board::Board;
 use crate::checkpoint::{CheckpointState, write_checkpoint};
-use crate::metrics::{JsonLines, draw_training_curve, episode_record, update_record};
+use crate::metrics::{
+    JsonLines, draw_training_curve, episode_outflows, episode_record, update_record,
+};
 use crate::{BatchSource, DoubleDqn, LearnerError, Prefetcher, UpdateStats};
 
 /// How the loop publishes, logs and checkpoints.
@@ -171,6 +173,9 @@ impl Trainer {
             .as_deref()
             .map(JsonLines::open)
             .transpose()?;
+        if let Some(path) = &o.metrics_jsonl {
+            self.outflows = episode_outflows(path)?;
+        }
         let mut losses = Vec::new();
         let (mut wait, mut first_batch) = (Duration::ZERO, None::<Instant>);
         let mut window = (Instant::now(), self.dqn.updates(), Duration::ZERO);

@@ -1,5 +1,5 @@
 //! `learner serve` in process on 127.0.0.1: auth, weights subscription, Plan, checkpoint on
-//! shutdown and a bit-identical resume.
+//! shutdown, a bit-identical resume, and a start from given weights.
 
 use std::time::Duration;
 
@@ -83,6 +83,20 @@ async fn start(
     (addr, tx, handle)
 }
 
+/// A channel to the server `start` began, once it listens.
+async fn open_channel(addr: &str) -> tonic::transport::Channel {
+    loop {
+        match tonic::transport::Endpoint::new(addr.to_owned())
+            .unwrap()
+            .connect()
+            .await
+        {
+            Ok(c) => break c,
+            Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
+        }
+    }
+}
+
 async fn fetch(
     client: &mut LearnerClient<tonic::transport::Channel>,
     token: &str,
@@ -109,16 +123,7 @@ async fn fetch(
 async fn serve_authenticates_streams_increasing_versions_and_resumes_bit_identically() {
     let dir = tempfile::tempdir().unwrap();
     let (addr, stop, handle) = start(config(dir.path(), 0), false).await;
-    let channel = loop {
-        match tonic::transport::Endpoint::new(addr.clone())
-            .unwrap()
-            .connect()
-            .await
-        {
-            Ok(c) => break c,
-            Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
-        }
-    };
+    let channel = open_channel(&addr).await;
     let mut learner = LearnerClient::new(channel.clone());
     let mut replay = ReplayClient::new(channel);
 
@@ -234,17 +239,7 @@ async fn serve_authenticates_streams_increasing_versions_and_resumes_bit_identic
     resumed_config.train.min_replay = 10_000; // no updates after resuming: compare as saved
     resumed_config.replay.capacity = 20_000;
     let (addr, stop, handle) = start(resumed_config, true).await;
-    let channel = loop {
-        match tonic::transport::Endpoint::new(addr.clone())
-            .unwrap()
-            .connect()
-            .await
-        {
-            Ok(c) => break c,
-            Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
-        }
-    };
-    let mut learner = LearnerClient::new(channel);
+    let mut learner = LearnerClient::new(open_channel(&addr).await);
     let (info, blob) = fetch(&mut learner, ACTOR).await;
     assert!(blob == saved_main, "resumed main weights are bit-identical");
     assert_eq!(info.updates, outcome.updates);
@@ -255,4 +250,75 @@ async fn serve_authenticates_streams_increasing_versions_and_resumes_bit_identic
     stop.send(()).unwrap();
     let again = handle.await.unwrap();
     assert_eq!(again.updates, outcome.updates);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn init_weights_start_main_and_target_from_the_file_and_refuse_another_network() {
+    let dir = tempfile::tempdir().unwrap();
+    tch::manual_seed(7);
+    let given = pedreg_qnet::QNet::new(pedreg_qnet::NetConfig::paper(SIZE), tch::Device::Cpu)
+        .unwrap()
+        .to_safetensors();
+    let path = dir.path().join("given.safetensors");
+    std::fs::write(&path, &given).unwrap();
+
+    let mut warm = config(&dir.path().join("run"), 0);
+    warm.train.init_weights = path.display().to_string();
+    warm.train.min_replay = 10_000; // no updates: what is served is what was loaded
+    let (addr, stop, handle) = start(warm.clone(), false).await;
+    let mut learner = LearnerClient::new(open_channel(&addr).await);
+    let (main_info, main) = fetch(&mut learner, ACTOR).await;
+    assert!(main == given, "main weights are the file's");
+    assert_eq!(main_info.updates, 0);
+    let request = with_token(
+        tonic::Request::new(GetWeightsRequest {
+            kind: WeightsKind::WeightsTarget as i32,
+            min_version: 0,
+        }),
+        Some(ACTOR),
+    )
+    .unwrap();
+    let mut stream = learner.get_weights(request).await.unwrap().into_inner();
+    let mut assembler = WeightsAssembler::default();
+    let target = loop {
+        let chunk = stream
+            .next()
+            .await
+            .expect("a complete target blob")
+            .unwrap();
+        if let Some((_, blob)) = assembler.push(chunk).unwrap() {
+            break blob;
+        }
+    };
+    assert!(target == given, "target weights are the file's");
+    stop.send(()).unwrap();
+    handle.await.unwrap();
+
+    // Weights of another input size are refused before anything starts, naming the key.
+    let mut other = warm.clone();
+    other.network = pedreg_qnet::NetConfig::paper(44);
+    other.replay.frame.size = 44;
+    other.output.dir = dir.path().join("other");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let err = serve(other, ServeOptions::default(), listener, async {})
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("train.init_weights") && err.contains("another network"),
+        "{err}"
+    );
+
+    // A missing file is an error that names the key and the path.
+    let mut missing = warm;
+    missing.train.init_weights = dir.path().join("nope.safetensors").display().to_string();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let err = serve(missing, ServeOptions::default(), listener, async {})
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("train.init_weights") && err.contains("nope.safetensors"),
+        "{err}"
+    );
 }
