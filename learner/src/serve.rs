@@ -24,7 +24,7 @@ use pedreg_proto::v1::{
     InsertRequest, InsertSummary, ReplayStats, SampleBatch, SampleRequest, StatusRequest,
     UpdatePrioritiesRequest, UpdatePrioritiesResponse,
 };
-use pedreg_qnet::QNet;
+use pedreg_qnet::{NetConfig, QNet};
 use pedreg_replay::{OnMismatch, ReplayStore};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
@@ -61,12 +61,15 @@ pub fn checkpoint_dir(config: &LearnerConfig) -> PathBuf {
     config.output.dir.join("checkpoints")
 }
 
-/// A fresh start's θ: random, or read from `train.init_weights` (which must hold `[network]`).
-fn initial_network(config: &LearnerConfig, device: tch::Device) -> Result<QNet, LearnerError> {
-    let path = &config.train.init_weights;
-    if path.is_empty() {
-        return Ok(QNet::new(config.network, device).map_err(pedreg_qnet::QNetError::from)?);
-    }
+/// θ of a fresh start: random, or the weights file `init_weights` (which must hold `network`).
+fn initial_network(
+    network: NetConfig,
+    init_weights: Option<&str>,
+    device: tch::Device,
+) -> Result<QNet, LearnerError> {
+    let Some(path) = init_weights else {
+        return Ok(QNet::new(network, device).map_err(pedreg_qnet::QNetError::from)?);
+    };
     let bytes =
         std::fs::read(path).map_err(LearnerError::io(format!("train.init_weights = {path:?}")))?;
     let unreadable = |e: pedreg_qnet::QNetError| {
@@ -75,11 +78,10 @@ fn initial_network(config: &LearnerConfig, device: tch::Device) -> Result<QNet, 
         ))
     };
     let stored = pedreg_qnet::config_from_safetensors(&bytes).map_err(unreadable)?;
-    if stored != config.network {
+    if stored != network {
         return Err(LearnerError::Config(format!(
             "train.init_weights = {path:?} holds another network ({stored:?}) than [network] \
-             ({:?}); use weights of this network, or set network.* to theirs",
-            config.network
+             ({network:?}); use weights of this network, or set network.* to theirs"
         )));
     }
     let net = QNet::from_safetensors(&bytes, device).map_err(unreadable)?;
@@ -120,10 +122,10 @@ pub async fn serve(
     } else {
         None
     };
-    let net = match resume_from {
-        Some(_) => QNet::new(config.network, device).map_err(pedreg_qnet::QNetError::from)?,
-        None => initial_network(&config, device)?,
-    };
+    // A resume overwrites θ from the checkpoint: the given weights only seed a fresh start.
+    let init_weights = Some(config.train.init_weights.as_str())
+        .filter(|path| resume_from.is_none() && !path.is_empty());
+    let net = initial_network(config.network, init_weights, device)?;
     let mut dqn = DoubleDqn::new(net, &config.train)?;
     let (mut main_version, mut episodes) = (0, 0);
     let mut replay_snapshot = None;

@@ -97,6 +97,15 @@ async fn open_channel(addr: &str) -> tonic::transport::Channel {
     }
 }
 
+/// The error `serve` stops with before it starts (the config is refused).
+async fn refusal(config: LearnerConfig) -> String {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    serve(config, ServeOptions::default(), listener, async {})
+        .await
+        .unwrap_err()
+        .to_string()
+}
+
 async fn fetch(
     client: &mut LearnerClient<tonic::transport::Channel>,
     token: &str,
@@ -299,24 +308,25 @@ async fn init_weights_start_main_and_target_from_the_file_and_refuse_another_net
     other.network = pedreg_qnet::NetConfig::paper(44);
     other.replay.frame.size = 44;
     other.output.dir = dir.path().join("other");
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let err = serve(other, ServeOptions::default(), listener, async {})
-        .await
-        .unwrap_err()
-        .to_string();
+    let err = refusal(other).await;
     assert!(
         err.contains("train.init_weights") && err.contains("another network"),
         "{err}"
     );
 
+    // A file that is not a weights file is refused too.
+    let mut garbage = warm.clone();
+    let junk = dir.path().join("junk.safetensors");
+    std::fs::write(&junk, b"not safetensors").unwrap();
+    garbage.train.init_weights = junk.display().to_string();
+    garbage.output.dir = dir.path().join("garbage");
+    let err = refusal(garbage).await;
+    assert!(err.contains("not a pedreg weights file"), "{err}");
+
     // A missing file is an error that names the key and the path.
     let mut missing = warm;
     missing.train.init_weights = dir.path().join("nope.safetensors").display().to_string();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let err = serve(missing, ServeOptions::default(), listener, async {})
-        .await
-        .unwrap_err()
-        .to_string();
+    let err = refusal(missing).await;
     assert!(
         err.contains("train.init_weights") && err.contains("nope.safetensors"),
         "{err}"
