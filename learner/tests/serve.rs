@@ -110,9 +110,17 @@ async fn fetch(
     client: &mut LearnerClient<tonic::transport::Channel>,
     token: &str,
 ) -> (WeightsInfo, Vec<u8>) {
+    fetch_kind(client, token, WeightsKind::WeightsMain).await
+}
+
+async fn fetch_kind(
+    client: &mut LearnerClient<tonic::transport::Channel>,
+    token: &str,
+    kind: WeightsKind,
+) -> (WeightsInfo, Vec<u8>) {
     let request = with_token(
         tonic::Request::new(GetWeightsRequest {
-            kind: 0,
+            kind: kind as i32,
             min_version: 0,
         }),
         Some(token),
@@ -279,26 +287,7 @@ async fn init_weights_start_main_and_target_from_the_file_and_refuse_another_net
     let (main_info, main) = fetch(&mut learner, ACTOR).await;
     assert!(main == given, "main weights are the file's");
     assert_eq!(main_info.updates, 0);
-    let request = with_token(
-        tonic::Request::new(GetWeightsRequest {
-            kind: WeightsKind::WeightsTarget as i32,
-            min_version: 0,
-        }),
-        Some(ACTOR),
-    )
-    .unwrap();
-    let mut stream = learner.get_weights(request).await.unwrap().into_inner();
-    let mut assembler = WeightsAssembler::default();
-    let target = loop {
-        let chunk = stream
-            .next()
-            .await
-            .expect("a complete target blob")
-            .unwrap();
-        if let Some((_, blob)) = assembler.push(chunk).unwrap() {
-            break blob;
-        }
-    };
+    let (_, target) = fetch_kind(&mut learner, ACTOR, WeightsKind::WeightsTarget).await;
     assert!(target == given, "target weights are the file's");
     stop.send(()).unwrap();
     handle.await.unwrap();
