@@ -72,19 +72,18 @@ fn initial_network(
     };
     let bytes =
         std::fs::read(path).map_err(LearnerError::io(format!("train.init_weights = {path:?}")))?;
-    let unreadable = |e: pedreg_qnet::QNetError| {
+    let net = QNet::from_safetensors(&bytes, device).map_err(|e| {
         LearnerError::Config(format!(
             "train.init_weights = {path:?} is not a pedreg weights file ({e}); give a checkpoint's main.safetensors or a model from models/"
         ))
-    };
-    let stored = pedreg_qnet::config_from_safetensors(&bytes).map_err(unreadable)?;
-    if stored != network {
+    })?;
+    if *net.config() != network {
         return Err(LearnerError::Config(format!(
-            "train.init_weights = {path:?} holds another network ({stored:?}) than [network] \
-             ({network:?}); use weights of this network, or set network.* to theirs"
+            "train.init_weights = {path:?} holds another network ({:?}) than [network] \
+             ({network:?}); use weights of this network, or set network.* to theirs",
+            net.config()
         )));
     }
-    let net = QNet::from_safetensors(&bytes, device).map_err(unreadable)?;
     tracing::info!(path = %path, "main and target networks start from these weights");
     Ok(net)
 }
