@@ -74,6 +74,9 @@ struct Common {
     /// Decisions (simulated seconds) per episode (1..=3600).
     #[arg(long, default_value_t = 400, env = "PEDREG_EPISODE_SECONDS")]
     seconds: u32,
+    /// The simulator's named calibration (see `sim run --help`).
+    #[arg(long, default_value_t = pedreg_sim::Calibration::default(), env = "PEDREG_CALIBRATION")]
+    calibration: pedreg_sim::Calibration,
     /// Exploration: the paper's epoch schedule or Ape-X's per-actor constant ε.
     #[arg(long, value_enum, default_value_t = Exploration::Paper, env = "PEDREG_EXPLORATION")]
     exploration: Exploration,
@@ -143,6 +146,7 @@ impl Common {
             envs: self.envs_per_actor,
             run_seed: self.run_seed,
             seconds: self.seconds,
+            calibration: self.calibration,
             schedule,
             max_episodes: self.max_episodes,
         })
@@ -156,6 +160,7 @@ impl Common {
             format!("--envs-per-actor={}", self.envs_per_actor),
             format!("--run-seed={}", self.run_seed),
             format!("--seconds={}", self.seconds),
+            format!("--calibration={}", self.calibration),
             format!("--max-episodes={}", self.max_episodes),
             format!("--first-index={}", self.first_index),
             format!(

@@ -45,6 +45,8 @@ pub struct WorkerConfig {
     pub envs: u32,
     pub run_seed: u64,
     pub seconds: u32,
+    /// The simulator's parameters, by name.
+    pub calibration: pedreg_sim::Calibration,
     pub schedule: EpsilonSchedule,
     /// Stop after this many episodes per environment (0: run until stopped).
     pub max_episodes: u64,
@@ -96,6 +98,7 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageT
         actor = config.index,
         seed,
         run_seed = config.run_seed,
+        calibration = %config.calibration,
         "actor seed"
     );
 
@@ -117,8 +120,8 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageT
     let mut envs = (0..config.envs)
         .map(|_| {
             Env::new(SimConfig {
+                params: config.calibration.params(),
                 resolution,
-                ..SimConfig::default()
             })
         })
         .collect::<Result<Vec<_>, _>>()

@@ -15,7 +15,7 @@ use pedreg_deploy::{
     table_markdown,
 };
 use pedreg_proto::v1::NetworkConfig;
-use pedreg_sim::{Env, Ratio, RobotMode, Scenario, SimConfig};
+use pedreg_sim::{Calibration, Env, Ratio, RobotMode, Scenario, SimConfig};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -82,6 +82,9 @@ struct RunArgs {
     /// Simulator: episode seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Simulator: the named calibration (see `sim run --help`).
+    #[arg(long, default_value_t = Calibration::default(), env = "PEDREG_CALIBRATION")]
+    calibration: Calibration,
     /// Simulator: episode length in seconds.
     #[arg(long, default_value_t = 400)]
     seconds: u32,
@@ -140,6 +143,10 @@ struct EvalArgs {
     /// Observation side in pixels.
     #[arg(long, default_value_t = 200, env = "PEDREG_RESOLUTION")]
     resolution: u32,
+    /// The simulator's named calibration (see `sim run --help`); every --hri-map must have been
+    /// made with it.
+    #[arg(long, default_value_t = Calibration::default(), env = "PEDREG_CALIBRATION")]
+    calibration: Calibration,
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
@@ -296,8 +303,8 @@ fn run(a: RunArgs) -> Result<()> {
                 .robot(RobotMode::Controlled { x, y })
                 .seconds(a.seconds);
             let mut env = Env::new(SimConfig {
+                params: a.calibration.params(),
                 resolution: size,
-                ..Default::default()
             })
             .map_err(|e| anyhow::anyhow!("{e}"))?;
             env.reset(a.seed, &scenario)
@@ -539,6 +546,7 @@ fn eval(a: EvalArgs) -> Result<()> {
                 Some((r, p)) => (Some(parse_ratio(r)?), p),
                 None => (None, spec.as_str()),
             };
+            check_map_calibration(Path::new(path), a.calibration)?;
             points.extend(read_hri_map(Path::new(path), ratio)?);
         }
         if points.is_empty() {
@@ -570,8 +578,8 @@ fn eval(a: EvalArgs) -> Result<()> {
         seconds: a.seconds,
         seed: a.seed,
         sim: SimConfig {
+            params: a.calibration.params(),
             resolution: a.resolution,
-            ..Default::default()
         },
         oracle,
     };
@@ -599,7 +607,11 @@ fn eval(a: EvalArgs) -> Result<()> {
     );
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let rows = summarize(&plan, &episodes);
-    let md = table_markdown(&rows);
+    let md = format!(
+        "Simulator calibration: {}\n\n{}",
+        a.calibration,
+        table_markdown(&rows)
+    );
     std::fs::write(a.out.join("results.md"), &md)?;
     std::fs::write(a.out.join("results.csv"), table_csv(&rows))?;
     let mut per = String::from("case,policy,start,run,seed,accumulated_outflow,raw_exits\n");
@@ -622,6 +634,30 @@ fn eval(a: EvalArgs) -> Result<()> {
         write_plots(&plan, &episodes, &rows, &a.out)?;
     }
     eprintln!("wrote {}", a.out.display());
+    Ok(())
+}
+
+/// Refuses an HRI map made with another calibration than the evaluation's: its oracle would be
+/// another simulator's. The map's `meta.txt` names it; maps older than the names have none and
+/// were made with `geodesic-v3`.
+fn check_map_calibration(map: &Path, calibration: Calibration) -> Result<()> {
+    let meta = map.with_file_name("meta.txt");
+    let Ok(text) = std::fs::read_to_string(&meta) else {
+        return Ok(());
+    };
+    let made_with = text
+        .lines()
+        .find_map(|l| l.strip_prefix("calibration "))
+        .map_or(Calibration::GeodesicV3.name(), |l| {
+            l.split_whitespace().next().unwrap_or("")
+        });
+    if made_with != calibration.name() {
+        bail!(
+            "--hri-map {} was made with calibration {made_with} ({}), but this evaluation runs {calibration}; pass --calibration {made_with} or a map of {calibration}",
+            map.display(),
+            meta.display()
+        );
+    }
     Ok(())
 }
 

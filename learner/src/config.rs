@@ -248,6 +248,9 @@ pub struct LearnerConfig {
     pub replay: pedreg_replay::ReplayConfig,
     /// Actors `learner serve` starts itself (`actor --count N`); 0 starts none.
     pub spawn_actors: u32,
+    /// The simulator's named calibration, passed to the actors it starts (a name of
+    /// `pedreg_sim::Calibration`; actors started by hand take `actor --calibration`).
+    pub calibration: String,
 }
 
 impl Default for LearnerConfig {
@@ -276,6 +279,7 @@ impl LearnerConfig {
                 ..pedreg_replay::ReplayConfig::default()
             },
             spawn_actors: 0,
+            calibration: pedreg_sim::Calibration::default().name().to_string(),
         }
     }
 
@@ -385,6 +389,9 @@ impl LearnerConfig {
         self.network
             .map_sizes()
             .map_err(|e| LearnerError::Config(format!("network: {e}")))?;
+        self.calibration
+            .parse::<pedreg_sim::Calibration>()
+            .map_err(|e| LearnerError::Config(format!("calibration: {e}")))?;
         let t = &self.train;
         if !(0.0..=1.0).contains(&t.gamma) {
             return bad("train.gamma", t.gamma.to_string(), "in [0, 1]");
@@ -578,6 +585,15 @@ mod tests {
         assert_eq!(round, c);
         assert!(LearnerConfig::from_toml("cpu", "[train]\ngama = 1.0").is_err());
         assert!(LearnerConfig::preset("gpu").is_err());
+        let old = LearnerConfig::from_toml("cpu", "calibration = \"geodesic-v3\"").unwrap();
+        assert_eq!(old.calibration, "geodesic-v3");
+        old.validate().unwrap();
+        let e = LearnerConfig::from_toml("cpu", "calibration = \"v9\"")
+            .unwrap()
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("v9") && e.contains("geodesic-v3"), "{e}");
     }
 
     #[test]

@@ -440,7 +440,9 @@ fn spawn_actors(
         .arg("--learner")
         .arg(format!("{scheme}://{host}:{}", addr.port()))
         .arg("--shm-service")
-        .arg(&config.replay_source.shm_service);
+        .arg(&config.replay_source.shm_service)
+        .arg("--calibration")
+        .arg(&config.calibration);
     if !config.replay_source.external.is_empty() {
         // Through the learner, which forwards inserts to the external replay (the learner's shm
         // service does not exist then).
@@ -452,7 +454,7 @@ fn spawn_actors(
     let child = command
         .spawn()
         .map_err(LearnerError::io(format!("starting {}", actor.display())))?;
-    tracing::info!(pid = child.id(), count, actor = %actor.display(), "actors started");
+    tracing::info!(pid = child.id(), count, calibration = %config.calibration, actor = %actor.display(), "actors started");
     Ok(child)
 }
 

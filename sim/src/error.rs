@@ -55,6 +55,14 @@ pub enum SimError {
         /// The largest valid value.
         max: f64,
     },
+    /// A calibration name that is not one of `Calibration::ALL`.
+    #[error("unknown calibration {value:?}: expected one of {known}")]
+    UnknownCalibration {
+        /// The name given.
+        value: String,
+        /// The known names, comma-separated.
+        known: String,
+    },
     /// A caller's buffer of the wrong length.
     #[error("buffer of {len} bytes given, {expected} expected (3 x {resolution} x {resolution})")]
     BufferSize {

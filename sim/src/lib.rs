@@ -31,7 +31,7 @@ mod world;
 pub use env::{Env, EpisodeResult, Step, StepInfo, run_episode};
 pub use error::SimError;
 pub use geometry::{EXIT_X, GUARD_DEPTH, Geometry, Layout, Wall};
-pub use params::{SimConfig, SimParams};
+pub use params::{Calibration, Injection, Navigation, SimConfig, SimParams};
 pub use render::{Frame, ROBOT_HALF_SIDE, RgbImage, VIEW, render_into, render_rgb};
 pub use scenario::{
     Action, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, grid_cell, grid_pos,

@@ -1,6 +1,59 @@
-//! Every physical and numerical parameter, in one `Copy + Default` struct.
+//! Every physical and numerical parameter, in one `Copy + Default` struct, the rules the study of
+//! `docs/sim-parameters.md` compares, and the named calibrations.
+
+use std::fmt;
+use std::str::FromStr;
 
 use crate::{Layout, SimError};
+
+/// How a pedestrian chooses its desired direction e.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Navigation {
+    /// The steepest descent of the geodesic distance to the exit (the shortest path, as in most
+    /// SFM implementations, e.g. Helbing et al. 2000's evacuation scenes): flow B cuts the inner
+    /// corner (4, 4) and slides along flow A's lower edge.
+    Geodesic,
+    /// Fixed headings per flow, the "desired direction" of a corridor in Helbing & Molnár 1995:
+    /// flow A east; flow B north up its channel until `turn_y`, then east. Flow B then crosses
+    /// flow A in the merge square (a T-junction conflict, as in Zhang et al. 2012's T-junction
+    /// experiments), instead of hugging the inner corner.
+    Headings {
+        /// The height above which flow B turns east, m (4 = the merge square's lower edge).
+        turn_y: f32,
+    },
+    /// Flow B heads for a waypoint in the merge square until it is level with it, then follows
+    /// the geodesic field; flow A follows the field. A route choice through the middle of the
+    /// junction instead of its inner corner.
+    Waypoint {
+        /// The waypoint's x, m (inside the merge square, 0..4).
+        x: f32,
+        /// The waypoint's y, m (inside the merge square, 4..8).
+        y: f32,
+    },
+    /// Every pedestrian heads for one point until it is level with it (x), then east: the
+    /// desired direction "toward the exit" of Helbing, Farkas & Vicsek 2000's escape simulations,
+    /// here the middle of the corridor's mouth. Both flows converge on it, so the corridor's
+    /// entrance becomes the bottleneck the paper describes.
+    Target {
+        /// The target's x, m (4 = the corridor's mouth).
+        x: f32,
+        /// The target's y, m (4..8; 6 = the middle of the corridor).
+        y: f32,
+    },
+}
+
+/// How pedestrians enter the system.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Injection {
+    /// At `demand_rate`, each newcomer placed only where it overlaps no one: in its flow's spawn
+    /// box, else in the entrance channel behind it, where the queue waits.
+    Queue,
+    /// A fixed population of `max_pedestrians`: every pedestrian who exits re-enters at once in
+    /// its flow's spawn box (the flow due by the ratio), at the freest of `4 · spawn_tries` points
+    /// even when that one overlaps someone (the contact force then separates them). The paper's
+    /// "300 pedestrians" read as a closed population pressing on the merge.
+    Recirculate,
+}
 
 /// Every parameter of the simulation. Defaults are the SPEC's (Helbing, Farkas & Vicsek 2000 for
 /// the social force; the paper for geometry, initial speed and the 300-pedestrian cap); every
@@ -69,11 +122,46 @@ pub struct SimParams {
     pub reward_window: u32,
     /// The corridor: the SPEC's merge, or a straight bottleneck for validation.
     pub layout: Layout,
+    /// How pedestrians choose their desired direction.
+    pub navigation: Navigation,
+    /// How pedestrians enter.
+    pub injection: Injection,
 }
 
 impl Default for SimParams {
+    /// The default calibration's parameters (`Calibration::default()`).
     fn default() -> Self {
-        Self {
+        Calibration::default().params()
+    }
+}
+
+/// A named set of parameters: the name is what maps, presets and evaluations record, so that a
+/// figure can be traced to the physics it came from (`docs/sim-parameters.md` has the study).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Calibration {
+    /// The parameters of every map and run before the fidelity study (v0 3 m/s, the geodesic
+    /// field, the queue): the published maps under `docs/hri/` reproduce bit for bit with it.
+    GeodesicV3,
+    /// The fidelity study's choice (see `docs/sim-parameters.md`).
+    #[default]
+    HeadingsV3,
+}
+
+impl Calibration {
+    /// Every calibration, oldest first.
+    pub const ALL: [Calibration; 2] = [Calibration::GeodesicV3, Calibration::HeadingsV3];
+
+    /// The name used on command lines, in configs and in `meta.txt`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Calibration::GeodesicV3 => "geodesic-v3",
+            Calibration::HeadingsV3 => "headings-v3",
+        }
+    }
+
+    /// Its parameters.
+    pub fn params(self) -> SimParams {
+        let legacy = SimParams {
             mass: 80.0,
             tau: 0.5,
             a: 2000.0,
@@ -107,7 +195,35 @@ impl Default for SimParams {
             nav_wall_penalty: 0.0,
             reward_window: 5,
             layout: Layout::Merge,
+            navigation: Navigation::Geodesic,
+            injection: Injection::Queue,
+        };
+        match self {
+            Calibration::GeodesicV3 => legacy,
+            Calibration::HeadingsV3 => SimParams {
+                navigation: Navigation::Headings { turn_y: 4.5 },
+                ..legacy
+            },
         }
+    }
+}
+
+impl fmt::Display for Calibration {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Calibration {
+    type Err = SimError;
+    fn from_str(s: &str) -> Result<Self, SimError> {
+        Calibration::ALL
+            .into_iter()
+            .find(|c| c.name() == s.trim())
+            .ok_or_else(|| SimError::UnknownCalibration {
+                value: s.to_string(),
+                known: Calibration::ALL.map(Calibration::name).join(", "),
+            })
     }
 }
 
@@ -169,6 +285,18 @@ impl SimParams {
         )?;
         if let Layout::Bottleneck { width } = self.layout {
             check("layout.width", f(width), 0.4, 4.0)?;
+        }
+        match self.navigation {
+            Navigation::Geodesic => {}
+            Navigation::Headings { turn_y } => check("nav_turn_y", f(turn_y), 4.0, 7.5)?,
+            Navigation::Waypoint { x, y } => {
+                check("nav_waypoint_x", f(x), 0.0, 4.0)?;
+                check("nav_waypoint_y", f(y), 4.0, 8.0)?;
+            }
+            Navigation::Target { x, y } => {
+                check("nav_target_x", f(x), 2.0, 8.0)?;
+                check("nav_target_y", f(y), 4.5, 7.5)?;
+            }
         }
         let steps = (1.0 / f64::from(self.dt)).round();
         check(

@@ -3,7 +3,8 @@
 use proptest::prelude::*;
 
 use crate::{
-    Action, Env, Layout, Ratio, RobotMode, Scenario, SimConfig, SimParams, grid_pos, run_episode,
+    Action, Calibration, Env, Injection, Layout, Navigation, Ratio, RobotMode, Scenario, SimConfig,
+    SimParams, grid_pos, run_episode,
 };
 
 fn small() -> SimConfig {
@@ -53,8 +54,18 @@ fn check_state(env: &Env, entered_before: u64) {
     }
 }
 
-fn run_checked(seed: u64, scenario: &Scenario, mut policy: impl FnMut(u32) -> Action) -> Env {
-    let mut env = Env::new(small()).unwrap();
+fn run_checked(seed: u64, scenario: &Scenario, policy: impl FnMut(u32) -> Action) -> Env {
+    run_checked_with(small(), seed, scenario, policy)
+}
+
+fn run_checked_with(
+    config: SimConfig,
+    seed: u64,
+    scenario: &Scenario,
+    mut policy: impl FnMut(u32) -> Action,
+) -> Env {
+    let mut env = Env::new(config).unwrap();
+    let config = *env.config();
     env.reset(seed, scenario).unwrap();
     let mut entered = 0;
     loop {
@@ -69,7 +80,13 @@ fn run_checked(seed: u64, scenario: &Scenario, mut policy: impl FnMut(u32) -> Ac
     }
     let c = env.counters();
     assert_eq!(c.nonfinite, 0);
-    assert_eq!(c.speed_clamps, 0);
+    // A recirculating population re-enters into full boxes, overlapping: the contact force then
+    // kicks a newcomer out, now and then past the speed cap (counted, at most 1 in 10⁵ steps).
+    if config.params.injection == Injection::Recirculate {
+        assert!(c.speed_clamps * 100_000 <= c.agent_steps, "{c:?}");
+    } else {
+        assert_eq!(c.speed_clamps, 0);
+    }
     env
 }
 
@@ -185,6 +202,122 @@ fn same_seed_is_bit_identical() {
     assert_eq!(a, c);
     let d = run_episode(&mut e1, 12, &s, |_, _| Action::Up).unwrap();
     assert_ne!(a.outflow_per_second, d.outflow_per_second);
+}
+
+/// Every navigation rule and injection rule the calibrations are built from.
+fn rule_configs() -> Vec<SimConfig> {
+    let mut out = Vec::new();
+    for navigation in [
+        Navigation::Geodesic,
+        Navigation::Headings { turn_y: 4.5 },
+        Navigation::Waypoint { x: 2.0, y: 6.0 },
+        Navigation::Target { x: 4.0, y: 6.0 },
+    ] {
+        for injection in [Injection::Queue, Injection::Recirculate] {
+            out.push(SimConfig {
+                params: SimParams {
+                    navigation,
+                    injection,
+                    ..SimParams::default()
+                },
+                ..small()
+            });
+        }
+    }
+    out
+}
+
+#[test]
+fn every_rule_keeps_the_invariants_with_a_robot_in_the_crowd() {
+    for config in rule_configs() {
+        let p = config.params;
+        for robot in [(3.2, 2.4), (2.0, 5.0)] {
+            let s = Scenario::case2().seconds(45).robot(RobotMode::Fixed {
+                x: robot.0,
+                y: robot.1,
+            });
+            let env = run_checked_with(config, 6, &s, |_| Action::Up);
+            let info = env.info();
+            assert!(
+                info.raw_exits_total > 200,
+                "{:?} {:?}: pedestrians leave ({})",
+                p.navigation,
+                p.injection,
+                info.raw_exits_total
+            );
+            if p.injection == Injection::Recirculate {
+                // Closed population: once 300 have entered, every exit re-enters in the same step.
+                assert!(info.entered_total > u64::from(p.max_pedestrians));
+                assert_eq!(info.present, p.max_pedestrians, "{:?}", p.navigation);
+            }
+        }
+    }
+}
+
+#[test]
+fn every_rule_is_deterministic() {
+    let s = Scenario::case1()
+        .seconds(25)
+        .robot(RobotMode::Fixed { x: 3.0, y: 3.0 });
+    for config in rule_configs() {
+        let mut e1 = Env::new(config).unwrap();
+        let mut e2 = Env::new(config).unwrap();
+        let a = run_episode(&mut e1, 21, &s, |_, _| Action::Up).unwrap();
+        let b = run_episode(&mut e2, 21, &s, |_, _| Action::Up).unwrap();
+        assert_eq!(a, b, "{:?}", config.params);
+        let bits = |e: &Env| e.frame().y.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&e1), bits(&e2));
+    }
+}
+
+#[test]
+fn bad_rule_values_are_refused_with_the_range() {
+    let p = SimParams {
+        navigation: Navigation::Headings { turn_y: 3.0 },
+        ..SimParams::default()
+    };
+    let e = p.validate().unwrap_err().to_string();
+    assert!(e.contains("nav_turn_y") && e.contains("[4, 7.5]"), "{e}");
+    let p = SimParams {
+        navigation: Navigation::Waypoint { x: 5.0, y: 6.0 },
+        ..SimParams::default()
+    };
+    let e = p.validate().unwrap_err().to_string();
+    assert!(e.contains("nav_waypoint_x") && e.contains("[0, 4]"), "{e}");
+    let e = "v9".parse::<Calibration>().unwrap_err().to_string();
+    assert!(e.contains("v9") && e.contains("geodesic-v3"), "{e}");
+    for c in Calibration::ALL {
+        assert_eq!(c.name().parse::<Calibration>(), Ok(c));
+        c.params().validate().unwrap();
+    }
+}
+
+/// The calibration of every map before the fidelity study reproduces the published 2:1 map
+/// (`docs/hri/2-1/map.csv`, seed 1000, 400 s) to the digits it records.
+#[test]
+fn geodesic_v3_reproduces_the_published_map() {
+    let map = include_str!("../../docs/hri/2-1/map.csv");
+    let first_value = |x: &str, y: &str| -> String {
+        let line = map
+            .lines()
+            .find(|l| l.starts_with(&format!("{x},{y},")))
+            .unwrap();
+        let values = line.rsplit(',').next().unwrap();
+        values.split(';').next().unwrap().to_string()
+    };
+    let mut env = Env::new(SimConfig {
+        params: Calibration::GeodesicV3.params(),
+        ..small()
+    })
+    .unwrap();
+    for (robot, x, y) in [
+        (RobotMode::Absent, "none", "none"),
+        (RobotMode::Fixed { x: 0.0, y: 0.0 }, "0", "0"),
+    ] {
+        let s = Scenario::case2().seconds(400).robot(robot);
+        let r = run_episode(&mut env, 1000, &s, |_, _| Action::Up).unwrap();
+        assert_eq!(format!("{:.2}", r.accumulated_outflow), first_value(x, y));
+    }
 }
 
 #[test]

@@ -18,7 +18,48 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::geometry::{EXIT_X, Geometry};
-use crate::{Ratio, SimParams};
+use crate::{Injection, Navigation, Ratio, SimParams};
+
+/// The desired direction of a pedestrian of `flow` at (x, y) under the navigation rule.
+#[inline(always)]
+fn heading(nav: Navigation, geom: &Geometry, x: f32, y: f32, flow: Flow) -> (f32, f32) {
+    // The corridor starts at x = 4; below y = 4 is the branch channel.
+    match (nav, flow) {
+        (Navigation::Geodesic, _) | (Navigation::Waypoint { .. }, Flow::A) => geom.direction(x, y),
+        (Navigation::Headings { .. }, Flow::A) => {
+            if y < 4.0 {
+                (0.0, 1.0)
+            } else {
+                (1.0, 0.0)
+            }
+        }
+        (Navigation::Headings { turn_y }, Flow::B) => {
+            if y < turn_y && x < 4.0 {
+                (0.0, 1.0)
+            } else {
+                (1.0, 0.0)
+            }
+        }
+        (Navigation::Target { x: tx, y: ty }, _) => {
+            let (dx, dy) = (tx - x, ty - y);
+            let d = (dx * dx + dy * dy).sqrt();
+            if x < tx && d > 1e-3 {
+                (dx / d, dy / d)
+            } else {
+                (1.0, 0.0)
+            }
+        }
+        (Navigation::Waypoint { x: wx, y: wy }, Flow::B) => {
+            let (dx, dy) = (wx - x, wy - y);
+            let d = (dx * dx + dy * dy).sqrt();
+            if y < wy && x < 4.0 && d > 1e-3 {
+                (dx / d, dy / d)
+            } else {
+                geom.direction(x, y)
+            }
+        }
+    }
+}
 
 /// e^x to about 3·10⁻⁶ relative error for x ∈ [−80, 80], deterministic and branch-free
 /// (2^k by exponent bits, 2^f for f ∈ [−0.5, 0.5] by its degree-6 Taylor polynomial). The
@@ -341,9 +382,11 @@ mod tests {
         fn pair_passes_match_the_single_loop(
             seed in 0u64..10_000,
             ratio in 0..Ratio::TRAINING.len(),
-            steps in 50usize..8000,
+            // From 3 s on: before that too few have entered to pair up.
+            steps in 300usize..8000,
         ) {
-            let mut w = World::new(SimParams::default());
+            // The legacy calibration: the rule for the walking direction is not what is tested.
+            let mut w = World::new(crate::Calibration::GeodesicV3.params());
             w.reset(seed, Ratio::TRAINING[ratio], Some((2.0, 3.0)));
             for _ in 0..steps {
                 w.substep();
@@ -358,6 +401,33 @@ mod tests {
                 prop_assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits), "agent {}", i);
             }
         }
+    }
+
+    #[test]
+    fn headings_send_flow_b_up_its_channel_and_the_field_cuts_the_corner() {
+        let g = Geometry::new(&SimParams::default());
+        let b_at = |nav, x, y| heading(nav, &g, x, y, Flow::B);
+        let headings = Navigation::Headings { turn_y: 4.5 };
+        // Below the turn, flow B walks straight up; above it, east; flow A always east.
+        assert_eq!(b_at(headings, 1.0, 3.0), (0.0, 1.0));
+        assert_eq!(b_at(headings, 1.0, 4.6), (1.0, 0.0));
+        assert_eq!(heading(headings, &g, -2.0, 5.0, Flow::A), (1.0, 0.0));
+        // The geodesic field turns flow B toward the inner corner (4, 4) before it gets there.
+        let (ex, ey) = b_at(Navigation::Geodesic, 1.0, 3.0);
+        assert!(ex > 0.5 && ey > 0.0, "({ex}, {ey})");
+        // The waypoint rule aims at the waypoint until level with it, then follows the field.
+        let wp = Navigation::Waypoint { x: 2.0, y: 6.0 };
+        let (ex, ey) = b_at(wp, 1.0, 3.0);
+        assert!((ex - 1.0 / 10f32.sqrt()).abs() < 1e-5 && (ey - 3.0 / 10f32.sqrt()).abs() < 1e-5);
+        assert_eq!(b_at(wp, 1.0, 6.5), g.direction(1.0, 6.5));
+        // The target rule: both flows aim at the point, then walk east past it.
+        let target = Navigation::Target { x: 4.0, y: 6.0 };
+        let (ex, ey) = heading(target, &g, 1.0, 2.0, Flow::B);
+        assert!(
+            (ex - 0.6).abs() < 1e-5 && (ey - 0.8).abs() < 1e-5,
+            "({ex}, {ey})"
+        );
+        assert_eq!(heading(target, &g, 5.0, 7.0, Flow::A), (1.0, 0.0));
     }
 
     #[test]
@@ -592,8 +662,9 @@ impl World {
         let m_dt = p.mass / dt;
         let m_tau = p.mass / p.tau;
         let diag = m_dt + m_tau;
+        let nav = p.navigation;
         for i in 0..n {
-            let (ex, ey) = self.geom.direction(self.x[i], self.y[i]);
+            let (ex, ey) = heading(nav, &self.geom, self.x[i], self.y[i], self.flow[i]);
             self.acc[i] = [
                 diag,
                 0.0,
@@ -928,6 +999,16 @@ impl World {
     #[inline(never)]
     fn spawn(&mut self) {
         let p = self.p;
+        // The first `max_pedestrians` enter as a queue does; from then on the population is closed.
+        if p.injection == Injection::Recirculate && self.entered >= u64::from(p.max_pedestrians) {
+            while self.len() < p.max_pedestrians as usize {
+                let flow = self.next_flow();
+                self.place_anyway(flow);
+                self.spawned[flow as usize] += 1;
+                self.entered += 1;
+            }
+            return;
+        }
         self.credit = (self.credit + f64::from(p.demand_rate * p.dt)).min(4.0);
         while self.credit >= 1.0 && self.len() < p.max_pedestrians as usize {
             let flow = self.next_flow();
@@ -968,20 +1049,60 @@ impl World {
                 let px = self.rng.random_range(x0..=x1);
                 let py = self.rng.random_range(y0..=y1);
                 if self.free(px, py, r) {
-                    let v0 = self.desired_speed();
-                    let (ex, ey) = self.geom.direction(px, py);
-                    self.x.push(px);
-                    self.y.push(py);
-                    self.vx.push(p.initial_speed * ex);
-                    self.vy.push(p.initial_speed * ey);
-                    self.r.push(r);
-                    self.v0.push(v0);
-                    self.flow.push(flow);
+                    self.push(px, py, r, flow);
                     return true;
                 }
             }
         }
         false
+    }
+
+    /// Places one pedestrian of `flow` in its spawn box at the freest of `4 · spawn_tries` points,
+    /// overlapping or not (a re-entry of `Injection::Recirculate`).
+    fn place_anyway(&mut self, flow: Flow) {
+        let p = self.p;
+        let r = self.rng.random_range(p.radius_min..=p.radius_max);
+        let (x0, y0, x1, y1) = match flow {
+            Flow::A => SPAWN_A,
+            Flow::B => SPAWN_B,
+        };
+        let mut best = (f32::NEG_INFINITY, x0, y0);
+        // More candidates than a queued spawn tries: the box is usually full, and the deeper the
+        // overlap the harder the contact force kicks the newcomer out.
+        for _ in 0..4 * p.spawn_tries {
+            let px = self.rng.random_range(x0..=x1);
+            let py = self.rng.random_range(y0..=y1);
+            let gap = self.clearance(px, py, r);
+            if gap > best.0 {
+                best = (gap, px, py);
+            }
+        }
+        self.push(best.1, best.2, r, flow);
+    }
+
+    /// Appends a pedestrian at (px, py) moving at the initial speed along its heading.
+    fn push(&mut self, px: f32, py: f32, r: f32, flow: Flow) {
+        let p = self.p;
+        let v0 = self.desired_speed();
+        let (ex, ey) = heading(p.navigation, &self.geom, px, py, flow);
+        self.x.push(px);
+        self.y.push(py);
+        self.vx.push(p.initial_speed * ex);
+        self.vy.push(p.initial_speed * ey);
+        self.r.push(r);
+        self.v0.push(v0);
+        self.flow.push(flow);
+    }
+
+    /// The smallest gap between a disc of radius r at (px, py) and anyone present, m (negative:
+    /// overlap; +∞ when nobody is present).
+    fn clearance(&self, px: f32, py: f32, r: f32) -> f32 {
+        (0..self.len())
+            .map(|j| {
+                let (dx, dy) = (self.x[j] - px, self.y[j] - py);
+                (dx * dx + dy * dy).sqrt() - self.r[j] - r
+            })
+            .fold(f32::INFINITY, f32::min)
     }
 
     fn free(&self, px: f32, py: f32, r: f32) -> bool {

@@ -146,7 +146,13 @@ pub fn hri_map(a: HriArgs) -> Result<()> {
     let csv = a.out.join("map.csv");
     let meta_path = a.out.join("meta.txt");
     let meta = format!(
-        "ratio {}\nseconds {}\nruns {}\nseed_base {}\nstride {}\nresolution {}\nparams {:?}\n",
+        "calibration {}{}\nratio {}\nseconds {}\nruns {}\nseed_base {}\nstride {}\nresolution {}\nparams {:?}\n",
+        a.physics.calibration,
+        if a.physics.set.is_empty() {
+            String::new()
+        } else {
+            format!(" with --set {}", a.physics.set.join(" --set "))
+        },
         scenario.ratio_label(),
         seconds,
         runs,

@@ -1,7 +1,7 @@
 //! Flag parsing shared by the subcommands: raw strings turned into validated values.
 
 use anyhow::{Result, bail};
-use pedreg_sim::{Ratio, Scenario, SimConfig, SimParams};
+use pedreg_sim::{Calibration, Injection, Navigation, Ratio, Scenario, SimConfig, SimParams};
 
 /// Physics overrides common to every subcommand.
 #[derive(clap::Args, Debug, Clone, Default)]
@@ -14,6 +14,10 @@ pub struct PhysicsArgs {
         allow_hyphen_values = true
     )]
     pub resolution: i64,
+    /// The named parameter set to start from (geodesic-v3: every map and run before the fidelity
+    /// study; headings-v3: the default). `--set` overrides apply on top.
+    #[arg(long, default_value_t = Calibration::default(), env = "PEDREG_CALIBRATION")]
+    pub calibration: Calibration,
     /// Override a physical parameter: NAME=VALUE (a field of SimParams, e.g. dt=0.005,
     /// desired_speed_mean=2.5). Repeatable.
     #[arg(long = "set", value_name = "NAME=VALUE")]
@@ -29,7 +33,7 @@ impl PhysicsArgs {
                 self.resolution
             );
         }
-        let mut params = SimParams::default();
+        let mut params = self.calibration.params();
         for s in &self.set {
             let Some((k, v)) = s.split_once('=') else {
                 bail!("invalid --set {s:?}: expected NAME=VALUE");
@@ -92,6 +96,49 @@ pub fn set_param(p: &mut SimParams, k: &str, v: &str) -> Result<()> {
         "nav_wall_penalty" => p.nav_wall_penalty = f()?,
         "reward_window" => p.reward_window = u()?,
         "bottleneck_width" => p.layout = pedreg_sim::Layout::Bottleneck { width: f()? },
+        "navigation" => {
+            p.navigation = match v {
+                "geodesic" => Navigation::Geodesic,
+                "headings" => Navigation::Headings { turn_y: 4.5 },
+                "waypoint" => Navigation::Waypoint { x: 2.0, y: 6.0 },
+                "target" => Navigation::Target { x: 4.0, y: 6.0 },
+                _ => bail!(
+                    "invalid value {v:?} for navigation: expected geodesic, headings, waypoint or target"
+                ),
+            }
+        }
+        "nav_turn_y" => p.navigation = Navigation::Headings { turn_y: f()? },
+        "nav_waypoint_x" | "nav_waypoint_y" => {
+            let (mut x, mut y) = match p.navigation {
+                Navigation::Waypoint { x, y } => (x, y),
+                _ => (2.0, 6.0),
+            };
+            if k == "nav_waypoint_x" {
+                x = f()?;
+            } else {
+                y = f()?;
+            }
+            p.navigation = Navigation::Waypoint { x, y };
+        }
+        "nav_target_x" | "nav_target_y" => {
+            let (mut x, mut y) = match p.navigation {
+                Navigation::Target { x, y } => (x, y),
+                _ => (4.0, 6.0),
+            };
+            if k == "nav_target_x" {
+                x = f()?;
+            } else {
+                y = f()?;
+            }
+            p.navigation = Navigation::Target { x, y };
+        }
+        "injection" => {
+            p.injection = match v {
+                "queue" => Injection::Queue,
+                "recirculate" => Injection::Recirculate,
+                _ => bail!("invalid value {v:?} for injection: expected queue or recirculate"),
+            }
+        }
         _ => bail!("unknown parameter {k:?}: expected a field of SimParams (see `sim run --help`)"),
     }
     Ok(())
@@ -142,6 +189,7 @@ mod tests {
         assert!(e.contains("-3") && e.contains("1..=100000"), "{e}");
         let e = PhysicsArgs {
             resolution: 0,
+            calibration: Calibration::default(),
             set: vec![],
         }
         .config()
@@ -150,6 +198,7 @@ mod tests {
         assert!(e.contains("resolution 0") && e.contains("8..=1024"), "{e}");
         let e = PhysicsArgs {
             resolution: 200,
+            calibration: Calibration::default(),
             set: vec!["dt=-1".into()],
         }
         .config()
