@@ -142,20 +142,23 @@ pub enum Calibration {
     /// The parameters of every map and run before the fidelity study (v0 3 m/s, the geodesic
     /// field, the queue): the published maps under `docs/hri/` reproduce bit for bit with it.
     GeodesicV3,
-    /// The fidelity study's choice (see `docs/sim-parameters.md`).
+    /// The fidelity study's choice (`docs/sim-parameters.md`): the paper's 300 pedestrians as a
+    /// closed population that re-enters its spawn box as soon as it exits, in the SPEC's shortest
+    /// entrance channels (6 m), flow B on fixed headings (north, then east from y = 4.5), and the
+    /// SPEC's desired speed of 2 m/s.
     #[default]
-    HeadingsV3,
+    ClosedV2,
 }
 
 impl Calibration {
     /// Every calibration, oldest first.
-    pub const ALL: [Calibration; 2] = [Calibration::GeodesicV3, Calibration::HeadingsV3];
+    pub const ALL: [Calibration; 2] = [Calibration::GeodesicV3, Calibration::ClosedV2];
 
     /// The name used on command lines, in configs and in `meta.txt`.
     pub fn name(self) -> &'static str {
         match self {
             Calibration::GeodesicV3 => "geodesic-v3",
-            Calibration::HeadingsV3 => "headings-v3",
+            Calibration::ClosedV2 => "closed-v2",
         }
     }
 
@@ -200,8 +203,11 @@ impl Calibration {
         };
         match self {
             Calibration::GeodesicV3 => legacy,
-            Calibration::HeadingsV3 => SimParams {
+            Calibration::ClosedV2 => SimParams {
+                desired_speed_mean: 2.0,
+                channel_length: 6.0,
                 navigation: Navigation::Headings { turn_y: 4.5 },
+                injection: Injection::Recirculate,
                 ..legacy
             },
         }

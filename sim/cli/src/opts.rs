@@ -15,7 +15,7 @@ pub struct PhysicsArgs {
     )]
     pub resolution: i64,
     /// The named parameter set to start from (geodesic-v3: every map and run before the fidelity
-    /// study; headings-v3: the default). `--set` overrides apply on top.
+    /// study; closed-v2: the default). `--set` overrides apply on top.
     #[arg(long, default_value_t = Calibration::default(), env = "PEDREG_CALIBRATION")]
     pub calibration: Calibration,
     /// Override a physical parameter: NAME=VALUE (a field of SimParams, e.g. dt=0.005,
