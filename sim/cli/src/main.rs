@@ -1,8 +1,10 @@
-//! `sim`: one episode (`run`), the HRI characteristics map (`hri-map`), benchmarks (`bench`).
+//! `sim`: one episode (`run`), the HRI characteristics map (`hri-map`), benchmarks (`bench`), the
+//! no-robot outflow over time (`outflow`).
 
 mod heatmap;
 mod hri;
 mod opts;
+mod outflow;
 
 use std::fs;
 use std::io::Write;
@@ -30,6 +32,8 @@ enum Cmd {
     HriMap(hri::HriArgs),
     /// Benchmarks: agent-steps per second, seconds per episode, optionally a map's wall time.
     Bench(BenchArgs),
+    /// The per-second outflow q_t without a robot, several ratios on one plot (PNG + CSV).
+    Outflow(outflow::OutflowArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -88,6 +92,7 @@ fn main() -> Result<()> {
         Cmd::Run(a) => run(a),
         Cmd::HriMap(a) => hri::hri_map(a),
         Cmd::Bench(a) => bench(a),
+        Cmd::Outflow(a) => outflow::outflow(a),
     }
 }
 
