@@ -1028,10 +1028,7 @@ impl World {
         let p = self.p;
         let r = self.rng.random_range(p.radius_min..=p.radius_max);
         let l = self.geom.length;
-        let flow = match self.p.layout {
-            crate::Layout::Merge => flow,
-            crate::Layout::Bottleneck { .. } => Flow::A,
-        };
+        let flow = self.entering(flow);
         let (bx0, by0, bx1, by1) = match flow {
             Flow::A => SPAWN_A,
             Flow::B => SPAWN_B,
@@ -1057,11 +1054,20 @@ impl World {
         false
     }
 
+    /// The flow a newcomer due for `flow` joins: the validation bottleneck has flow A only.
+    fn entering(&self, flow: Flow) -> Flow {
+        match self.p.layout {
+            crate::Layout::Merge => flow,
+            crate::Layout::Bottleneck { .. } => Flow::A,
+        }
+    }
+
     /// Places one pedestrian of `flow` in its spawn box at the freest of `4 · spawn_tries` points,
     /// overlapping or not (a re-entry of `Injection::Recirculate`).
     fn place_anyway(&mut self, flow: Flow) {
         let p = self.p;
         let r = self.rng.random_range(p.radius_min..=p.radius_max);
+        let flow = self.entering(flow);
         let (x0, y0, x1, y1) = match flow {
             Flow::A => SPAWN_A,
             Flow::B => SPAWN_B,
