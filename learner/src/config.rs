@@ -585,10 +585,13 @@ mod tests {
         assert_eq!(round, c);
         assert!(LearnerConfig::from_toml("cpu", "[train]\ngama = 1.0").is_err());
         assert!(LearnerConfig::preset("gpu").is_err());
-        let old = LearnerConfig::from_toml("cpu", "calibration = \"geodesic-v3\"").unwrap();
+        let open = "[server]\ninsecure_no_auth = true\n";
+        let old =
+            LearnerConfig::from_toml("cpu", &format!("calibration = \"geodesic-v3\"\n{open}"))
+                .unwrap();
         assert_eq!(old.calibration, "geodesic-v3");
         old.validate().unwrap();
-        let e = LearnerConfig::from_toml("cpu", "calibration = \"v9\"")
+        let e = LearnerConfig::from_toml("cpu", &format!("calibration = \"v9\"\n{open}"))
             .unwrap()
             .validate()
             .unwrap_err()

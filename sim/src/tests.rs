@@ -459,7 +459,7 @@ fn bad_config_and_scenario_are_refused() {
 /// of that paper); Kretz, Grünebohm & Schreckenberg, J. Stat. Mech. (2006) P10014 (about 1.6–2.0
 /// for 0.4–1.6 m); the compilation in Daamen & Hoogendoorn, Transp. Res. Rec. 2316 (2012)
 /// (1.2–2.2). Measured over 40–100 s, after the queue has formed. Measured with `sim run --ratio
-/// 1:0 --set bottleneck_width=W --set v0=1.34 --set desired_speed_sd=0.26 --set
+/// 1:0 --calibration geodesic-v3 --set bottleneck_width=W --set v0=1.34 --set desired_speed_sd=0.26 --set
 /// initial_speed=1.34 --set channel_length=12`, seeds 1 and 2:
 /// W = 0.8: 0.67, 0.27; 1.0: 1.02, 1.25; 1.2: 1.58, 1.60; 1.4: 1.56, 1.80; 1.6: 2.06, 2.46
 /// persons/(m·s). Doors narrower than 1.2 m clog more than real crowds do, the known behaviour of
@@ -475,7 +475,8 @@ fn bottleneck_specific_flow_is_in_the_empirical_range() {
             desired_speed_mean: 1.34,
             desired_speed_sd: 0.26,
             initial_speed: 1.34,
-            ..SimParams::default()
+            // An open crowd walking to the door: the first calibration's queue and field.
+            ..Calibration::GeodesicV3.params()
         };
         let mut env = Env::new(SimConfig {
             params,
