@@ -109,27 +109,19 @@ pub fn set_param(p: &mut SimParams, k: &str, v: &str) -> Result<()> {
         }
         "nav_turn_y" => p.navigation = Navigation::Headings { turn_y: f()? },
         "nav_waypoint_x" | "nav_waypoint_y" => {
-            let (mut x, mut y) = match p.navigation {
+            let point = match p.navigation {
                 Navigation::Waypoint { x, y } => (x, y),
                 _ => (2.0, 6.0),
             };
-            if k == "nav_waypoint_x" {
-                x = f()?;
-            } else {
-                y = f()?;
-            }
+            let (x, y) = with_coordinate(point, k, f()?);
             p.navigation = Navigation::Waypoint { x, y };
         }
         "nav_target_x" | "nav_target_y" => {
-            let (mut x, mut y) = match p.navigation {
+            let point = match p.navigation {
                 Navigation::Target { x, y } => (x, y),
                 _ => (4.0, 6.0),
             };
-            if k == "nav_target_x" {
-                x = f()?;
-            } else {
-                y = f()?;
-            }
+            let (x, y) = with_coordinate(point, k, f()?);
             p.navigation = Navigation::Target { x, y };
         }
         "injection" => {
@@ -142,6 +134,11 @@ pub fn set_param(p: &mut SimParams, k: &str, v: &str) -> Result<()> {
         _ => bail!("unknown parameter {k:?}: expected a field of SimParams (see `sim run --help`)"),
     }
     Ok(())
+}
+
+/// `point` with the coordinate that the key names (`..._x` or `..._y`) set to `v`.
+fn with_coordinate((x, y): (f32, f32), key: &str, v: f32) -> (f32, f32) {
+    if key.ends_with("_x") { (v, y) } else { (x, v) }
 }
 
 /// A ratio "A:B" or a named case (case1, case2, case3).
@@ -206,5 +203,41 @@ mod tests {
         .to_string();
         assert!(e.contains("dt") && e.contains("-1"), "{e}");
         assert!(parse_robot("3.8,7.8").is_ok());
+    }
+
+    #[test]
+    fn rules_are_set_by_name_and_bad_ones_refused() {
+        let config = |calibration, set: &[&str]| {
+            PhysicsArgs {
+                resolution: 84,
+                calibration,
+                set: set.iter().map(|s| s.to_string()).collect(),
+            }
+            .config()
+        };
+        let c = config(
+            Calibration::GeodesicV3,
+            &[
+                "navigation=target",
+                "nav_target_y=5.5",
+                "injection=recirculate",
+            ],
+        )
+        .unwrap();
+        assert_eq!(c.params.navigation, Navigation::Target { x: 4.0, y: 5.5 });
+        assert_eq!(c.params.injection, Injection::Recirculate);
+        let c = config(Calibration::ClosedV2, &["nav_waypoint_x=1"]).unwrap();
+        assert_eq!(c.params.navigation, Navigation::Waypoint { x: 1.0, y: 6.0 });
+        assert_eq!(
+            c.params.desired_speed_mean, 2.0,
+            "the calibration is the base"
+        );
+        let e = config(Calibration::ClosedV2, &["navigation=north"]).unwrap_err();
+        assert!(e.to_string().contains("geodesic, headings"), "{e}");
+        let e = config(Calibration::ClosedV2, &["nav_turn_y=3"]).unwrap_err();
+        assert!(
+            e.to_string().contains("nav_turn_y") && e.to_string().contains("[4, 7.5]"),
+            "{e}"
+        );
     }
 }
