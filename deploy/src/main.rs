@@ -639,7 +639,7 @@ fn eval(a: EvalArgs) -> Result<()> {
 
 /// Refuses an HRI map made with another calibration than the evaluation's: its oracle would be
 /// another simulator's. The map's `meta.txt` names it; maps older than the names have none and
-/// were made with `geodesic-v3`.
+/// were made with `geodesic-v3`. A map made with `--set` overrides is another simulator too.
 fn check_map_calibration(map: &Path, calibration: Calibration) -> Result<()> {
     let meta = map.with_file_name("meta.txt");
     let Ok(text) = std::fs::read_to_string(&meta) else {
@@ -648,9 +648,7 @@ fn check_map_calibration(map: &Path, calibration: Calibration) -> Result<()> {
     let made_with = text
         .lines()
         .find_map(|l| l.strip_prefix("calibration "))
-        .map_or(Calibration::GeodesicV3.name(), |l| {
-            l.split_whitespace().next().unwrap_or("")
-        });
+        .map_or(Calibration::GeodesicV3.name(), str::trim);
     if made_with != calibration.name() {
         bail!(
             "--hri-map {} was made with calibration {made_with} ({}), but this evaluation runs {calibration}; pass --calibration {made_with} or a map of {calibration}",
@@ -869,4 +867,45 @@ fn frames(a: FramesArgs) -> Result<()> {
     }
     eprintln!("wrote {} frames to {}", a.count, a.out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_map_of_another_calibration_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let map = dir.path().join("map.csv");
+        // No meta.txt: nothing to check against.
+        check_map_calibration(&map, Calibration::ClosedV2).unwrap();
+        // A map from before the names: geodesic-v3.
+        std::fs::write(dir.path().join("meta.txt"), "ratio 2:1\nseconds 400\n").unwrap();
+        check_map_calibration(&map, Calibration::GeodesicV3).unwrap();
+        let e = check_map_calibration(&map, Calibration::ClosedV2)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("geodesic-v3") && e.contains("--calibration geodesic-v3"),
+            "{e}"
+        );
+        std::fs::write(
+            dir.path().join("meta.txt"),
+            "calibration closed-v2 with --set v0=3\nratio 2:1\n",
+        )
+        .unwrap();
+        let e = check_map_calibration(&map, Calibration::ClosedV2)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("closed-v2 with --set v0=3"), "{e}");
+        std::fs::write(
+            dir.path().join("meta.txt"),
+            "calibration closed-v2
+ratio 2:1
+",
+        )
+        .unwrap();
+        check_map_calibration(&map, Calibration::ClosedV2).unwrap();
+        assert!(check_map_calibration(&map, Calibration::GeodesicV3).is_err());
+    }
 }

@@ -15,8 +15,9 @@ pub enum Navigation {
     Geodesic,
     /// Fixed headings per flow, the "desired direction" of a corridor in Helbing & Molnár 1995:
     /// flow A east; flow B north up its channel until `turn_y`, then east. Flow B then crosses
-    /// flow A in the merge square (a T-junction conflict, as in Zhang et al. 2012's T-junction
-    /// experiments), instead of hugging the inner corner.
+    /// flow A in the merge square (a T-junction conflict, as in the T-junction experiments of Zhang,
+    /// Klingsch, Schadschneider & Seyfried, J. Stat. Mech. 2011, P06004), instead of hugging the
+    /// inner corner.
     Headings {
         /// The height above which flow B turns east, m (4 = the merge square's lower edge).
         turn_y: f32,
