@@ -212,11 +212,13 @@ fn bench(a: BenchArgs) -> Result<()> {
             c.agent_steps as f64 / e / 1e6
         );
     }
-    let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
-    println!(
-        "mean seconds per {} s episode (one core, one rendered frame per decision): {:.3}",
-        scenario.seconds, mean
-    );
+    if !times.is_empty() {
+        let mean = times.iter().sum::<f64>() / times.len() as f64;
+        println!(
+            "mean seconds per {} s episode (one core, one rendered frame per decision): {:.3}",
+            scenario.seconds, mean
+        );
+    }
     if a.convergence_seeds > 0 {
         convergence(
             &config,
