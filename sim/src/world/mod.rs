@@ -14,6 +14,8 @@
 //! `(m/dt − p)/(m/dt + p)`, of magnitude below one for every overlap, which is what keeps the
 //! stiff friction stable at dt = 0.01 s where the explicit form needs overlaps below m/(κ·dt).
 
+use std::f32::consts::FRAC_1_SQRT_2;
+
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -126,6 +128,28 @@ pub(crate) struct World {
 /// than one step's travel (`max_speed · dt` ≤ 0.12 m) plus the largest robot-guard push (the
 /// same travel plus the robot's own 0.2 m/s · dt).
 const GUARD_REACH: f32 = 0.3;
+
+/// The unit vector along (dx, dy) of length d, or `coincident` when the points coincide (a fixed
+/// direction keeps that case deterministic).
+#[inline(always)]
+fn unit_normal(dx: f32, dy: f32, d: f32, coincident: (f32, f32)) -> (f32, f32) {
+    if d > 1e-6 {
+        (dx / d, dy / d)
+    } else {
+        coincident
+    }
+}
+
+/// The velocity without its component into a surface of normal n, where `vn` is the velocity
+/// relative to the surface along n: what the position guard does after pushing someone out.
+#[inline(always)]
+fn cancel_inward(vx: f32, vy: f32, nx: f32, ny: f32, vn: f32) -> (f32, f32) {
+    if vn < 0.0 {
+        (vx - vn * nx, vy - vn * ny)
+    } else {
+        (vx, vy)
+    }
+}
 
 #[derive(Debug, Clone, Copy)]
 struct Grid {
@@ -473,7 +497,7 @@ impl World {
                     continue;
                 }
                 let d = d2.sqrt();
-                let (nx, ny) = if d > 1e-6 { (dx / d, dy / d) } else { w.normal };
+                let (nx, ny) = unit_normal(dx, dy, d, w.normal);
                 let gap = d - ri;
                 let e = fast_exp(-gap * inv_b);
                 let mut f = p.a * (e - e_cut);
@@ -499,11 +523,7 @@ impl World {
                 let d2 = dx * dx + dy * dy;
                 if d2 < reach * reach {
                     let d = d2.sqrt();
-                    let (nx, ny) = if d > 1e-6 {
-                        (dx / d, dy / d)
-                    } else {
-                        (1.0, 0.0)
-                    };
+                    let (nx, ny) = unit_normal(dx, dy, d, (1.0, 0.0));
                     let gap = d - rij;
                     let inv_rb = 1.0 / p.robot_b;
                     let e = fast_exp(-gap * inv_rb);
@@ -565,18 +585,11 @@ impl World {
                 let d2 = dx * dx + dy * dy;
                 if d2 < min * min {
                     let d = d2.sqrt();
-                    let (nx, ny) = if d > 1e-6 {
-                        (dx / d, dy / d)
-                    } else {
-                        (1.0, 0.0)
-                    };
+                    let (nx, ny) = unit_normal(dx, dy, d, (1.0, 0.0));
                     px = rb.x + nx * min;
                     py = rb.y + ny * min;
                     let vn = (vx - rb.vx) * nx + (vy - rb.vy) * ny;
-                    if vn < 0.0 {
-                        vx -= vn * nx;
-                        vy -= vn * ny;
-                    }
+                    (vx, vy) = cancel_inward(vx, vy, nx, ny, vn);
                     self.counters.robot_guards += 1;
                 }
             }
@@ -599,10 +612,7 @@ impl World {
                     px += (min - s) * nx;
                     py += (min - s) * ny;
                     let vn = vx * nx + vy * ny;
-                    if vn < 0.0 {
-                        vx -= vn * nx;
-                        vy -= vn * ny;
-                    }
+                    (vx, vy) = cancel_inward(vx, vy, nx, ny, vn);
                     self.counters.wall_guards += 1;
                 }
             }
@@ -616,21 +626,11 @@ impl World {
                 let d2 = dx * dx + dy * dy;
                 if d2 < min * min && self.geom.walkable(px, py) {
                     let d = d2.sqrt();
-                    let (nx, ny) = if d > 1e-6 {
-                        (dx / d, dy / d)
-                    } else {
-                        (
-                            std::f32::consts::FRAC_1_SQRT_2,
-                            std::f32::consts::FRAC_1_SQRT_2,
-                        )
-                    };
+                    let (nx, ny) = unit_normal(dx, dy, d, (FRAC_1_SQRT_2, FRAC_1_SQRT_2));
                     px = cx + nx * min;
                     py = cy + ny * min;
                     let vn = vx * nx + vy * ny;
-                    if vn < 0.0 {
-                        vx -= vn * nx;
-                        vy -= vn * ny;
-                    }
+                    (vx, vy) = cancel_inward(vx, vy, nx, ny, vn);
                     self.counters.wall_guards += 1;
                 }
             }

@@ -173,7 +173,7 @@ impl PairBuf {
 mod tests {
     use super::*;
     use crate::Ratio;
-    use crate::world::World;
+    use crate::world::{World, unit_normal};
     use proptest::prelude::*;
 
     /// The single loop over the pairs that `PairBuf`'s three passes replaced: the reference they
@@ -190,11 +190,7 @@ mod tests {
                 return;
             }
             let d = d2.sqrt();
-            let (nx, ny) = if d > 1e-6 {
-                (dx / d, dy / d)
-            } else {
-                (1.0, 0.0)
-            };
+            let (nx, ny) = unit_normal(dx, dy, d, (1.0, 0.0));
             let gap = d - rij;
             let e = fast_exp(-gap * law.inv_b);
             let mut f = law.a * (e - law.e_cut);
