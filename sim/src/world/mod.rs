@@ -140,6 +140,17 @@ fn unit_normal(dx: f32, dy: f32, d: f32, coincident: (f32, f32)) -> (f32, f32) {
     }
 }
 
+/// A repulsion term (force f, stiffness kn) with body contact added when the bodies overlap (gap
+/// < 0): the normal spring −k·gap, its stiffness, and the sliding friction coefficient c = −κ·gap.
+#[inline(always)]
+fn with_contact(f: f32, kn: f32, gap: f32, k: f32, kappa: f32, kn_body: f32) -> (f32, f32, f32) {
+    if gap < 0.0 {
+        (f - k * gap, kn + kn_body, -kappa * gap)
+    } else {
+        (f, kn, 0.0)
+    }
+}
+
 /// The velocity without its component into a surface of normal n, where `vn` is the velocity
 /// relative to the surface along n: what the position guard does after pushing someone out.
 #[inline(always)]
@@ -500,14 +511,9 @@ impl World {
                 let (nx, ny) = unit_normal(dx, dy, d, w.normal);
                 let gap = d - ri;
                 let e = fast_exp(-gap * inv_b);
-                let mut f = p.a * (e - e_cut);
-                let mut kn = kn_exp * e;
-                let mut c = 0.0;
-                if gap < 0.0 {
-                    f -= p.k * gap;
-                    kn += kn_body;
-                    c = -p.kappa * gap;
-                }
+                let f = p.a * (e - e_cut);
+                let kn = kn_exp * e;
+                let (f, kn, c) = with_contact(f, kn, gap, p.k, p.kappa, kn_body);
                 let q = kn - c;
                 self.acc[i][0] += c + q * nx * nx;
                 self.acc[i][1] += q * nx * ny;
@@ -527,18 +533,13 @@ impl World {
                     let gap = d - rij;
                     let inv_rb = 1.0 / p.robot_b;
                     let e = fast_exp(-gap * inv_rb);
-                    let mut f = p.robot_a * (e - (-p.robot_cutoff_gap * inv_rb).exp());
-                    let mut kn = if p.implicit_contact {
+                    let f = p.robot_a * (e - (-p.robot_cutoff_gap * inv_rb).exp());
+                    let kn = if p.implicit_contact {
                         dt * p.robot_a * inv_rb * e
                     } else {
                         0.0
                     };
-                    let mut c = 0.0;
-                    if gap < 0.0 {
-                        f -= p.k * gap;
-                        kn += kn_body;
-                        c = -p.kappa * gap;
-                    }
+                    let (f, kn, c) = with_contact(f, kn, gap, p.k, p.kappa, kn_body);
                     let q = kn - c;
                     let (p11, p12, p22) = (c + q * nx * nx, q * nx * ny, c + q * ny * ny);
                     self.acc[i][0] += p11;

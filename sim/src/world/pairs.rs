@@ -173,7 +173,7 @@ impl PairBuf {
 mod tests {
     use super::*;
     use crate::Ratio;
-    use crate::world::{World, unit_normal};
+    use crate::world::{World, unit_normal, with_contact};
     use proptest::prelude::*;
 
     /// The single loop over the pairs that `PairBuf`'s three passes replaced: the reference they
@@ -193,14 +193,9 @@ mod tests {
             let (nx, ny) = unit_normal(dx, dy, d, (1.0, 0.0));
             let gap = d - rij;
             let e = fast_exp(-gap * law.inv_b);
-            let mut f = law.a * (e - law.e_cut);
-            let mut kn = law.kn_exp * e;
-            let mut c = 0.0;
-            if gap < 0.0 {
-                f -= law.k * gap;
-                kn += law.kn_body;
-                c = -law.kappa * gap;
-            }
+            let f = law.a * (e - law.e_cut);
+            let kn = law.kn_exp * e;
+            let (f, kn, c) = with_contact(f, kn, gap, law.k, law.kappa, law.kn_body);
             let q = kn - c;
             let (p11, p12, p22) = (c + q * nx * nx, q * nx * ny, c + q * ny * ny);
             for k in [i, j] {
