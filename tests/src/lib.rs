@@ -87,6 +87,14 @@ impl Process {
         None
     }
 
+    /// Panics, with `context()` (e.g. log tails), if the process has exited: for polls that
+    /// would otherwise wait their whole timeout on a dead server.
+    pub fn assert_running(&mut self, context: impl Fn() -> String) {
+        if let Some(status) = self.try_wait() {
+            panic!("{} exited ({status}):\n{}", self.name, context());
+        }
+    }
+
     pub fn try_wait(&mut self) -> Option<std::process::ExitStatus> {
         self.child.try_wait().ok().flatten()
     }
@@ -164,18 +172,8 @@ pub fn free_port() -> u16 {
 }
 
 /// Polls `check` every 100 ms until it returns `Some` or `timeout` passes.
-pub fn wait_for<T>(timeout: Duration, what: &str, mut check: impl FnMut() -> Option<T>) -> T {
-    let deadline = Instant::now() + timeout;
-    loop {
-        if let Some(value) = check() {
-            return value;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "timed out after {timeout:?} waiting for {what}"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
+pub fn wait_for<T>(timeout: Duration, what: &str, check: impl FnMut() -> Option<T>) -> T {
+    wait_for_with(timeout, what, String::new, check)
 }
 
 /// The tail of a process log, for assertion messages.
@@ -185,7 +183,8 @@ pub fn log_tail(log_dir: &Path, name: &str, lines: usize) -> String {
     all[all.len().saturating_sub(lines)..].join("\n")
 }
 
-/// Like [`wait_for`], but a timeout's panic message ends with `context()` (e.g. log tails).
+/// Polls `check` every 100 ms until it returns `Some` or `timeout` passes; a timeout's panic
+/// message ends with `context()` (e.g. log tails).
 pub fn wait_for_with<T>(
     timeout: Duration,
     what: &str,
@@ -202,7 +201,7 @@ pub fn wait_for_with<T>(
             "timed out after {timeout:?} waiting for {what}\n{}",
             context()
         );
-        std::thread::sleep(Duration::from_millis(200));
+        std::thread::sleep(Duration::from_millis(100));
     }
 }
 
@@ -252,4 +251,27 @@ pub fn learner_status_at(
         .ok()?;
         client.status(request).await.ok().map(|r| r.into_inner())
     })
+}
+
+/// `deploy run` arguments for a robot that plans 3 one-second decisions on the simulator with the
+/// weights of the learner at `learner`, waiting up to `wait_weights_s` for them.
+pub fn robot_run_args(learner: &str, tls_ca: Option<&str>, wait_weights_s: u32) -> Vec<String> {
+    let mut args = vec!["run".to_string(), "--learner".into(), learner.into()];
+    if let Some(ca) = tls_ca {
+        args.extend(["--tls-ca".to_string(), ca.into()]);
+    }
+    for a in [
+        "--source",
+        "sim",
+        "--seconds",
+        "5",
+        "--steps",
+        "3",
+        "--period-ms",
+        "0",
+    ] {
+        args.push(a.into());
+    }
+    args.extend(["--wait-weights".to_string(), wait_weights_s.to_string()]);
+    args
 }

@@ -220,11 +220,7 @@ fn the_learner_waits_for_a_restarted_external_replay_and_trains_on() {
             .then_some(())
     });
     std::thread::sleep(Duration::from_secs(2));
-    assert!(
-        learner.try_wait().is_none(),
-        "learner exited:\n{}",
-        context()
-    );
+    learner.assert_running(context);
     let during =
         learner_status(learner_port).expect("the learner answers while the replay is away");
     let forwarded = replay_status(learner_port).unwrap_err();

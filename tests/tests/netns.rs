@@ -21,7 +21,9 @@
 use pedreg_proto::auth::with_token;
 use pedreg_proto::v1::replay_client::ReplayClient;
 use pedreg_proto::v1::{InsertRequest, LearnerStatus, StatusRequest};
-use pedreg_tests::{Process, binary, learner_args_at_size, log_tail, strip_ansi, wait_for_with};
+use pedreg_tests::{
+    Process, binary, learner_args_at_size, log_tail, robot_run_args, strip_ansi, wait_for_with,
+};
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::os::fd::AsRawFd;
@@ -453,21 +455,8 @@ fn actor_hosts_feed_a_learner_across_network_namespaces_and_survive_a_cut_link()
     let mut actors2 = start_actors(act2, "actors-2", &addr, 2, 2, d);
 
     // A robot in the fourth namespace plans with the learner's weights, read-only token.
-    let robot_args = [
-        "run",
-        "--learner",
-        &addr,
-        "--source",
-        "sim",
-        "--seconds",
-        "5",
-        "--steps",
-        "3",
-        "--period-ms",
-        "0",
-        "--wait-weights",
-        "90",
-    ];
+    let robot_args = robot_run_args(&addr, None, 90);
+    let robot_args: Vec<&str> = robot_args.iter().map(String::as_str).collect();
     let mut planner = start_in(
         robot,
         "deploy",
@@ -486,9 +475,9 @@ fn actor_hosts_feed_a_learner_across_network_namespaces_and_survive_a_cut_link()
 
     // Without the token, or with a wrong one, the learner refuses: UNAUTHENTICATED.
     let deploy_path = deploy.to_str().unwrap();
+    let short_wait = robot_run_args(&addr, None, 5);
     let mut refused_args = vec!["-u", "PEDREG_TOKEN", deploy_path];
-    refused_args.extend_from_slice(&robot_args[..robot_args.len() - 1]);
-    refused_args.push("5");
+    refused_args.extend(short_wait.iter().map(String::as_str));
     let mut refused = start_in(
         robot,
         "deploy-no-token",

@@ -10,8 +10,8 @@ use std::time::Duration;
 use pedreg_proto::client::{connect, connect_with_ca, fetch_weights, learner_client};
 use pedreg_proto::v1::WeightsKind;
 use pedreg_tests::{
-    Process, binary, free_port, learner_status, learner_status_at, log_tail, tiny_learner_args,
-    wait_for_with,
+    Process, binary, free_port, learner_status, learner_status_at, log_tail, robot_run_args,
+    tiny_learner_args, wait_for_with,
 };
 use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair, KeyUsagePurpose};
 
@@ -110,11 +110,7 @@ fn learner_serves_weights_over_tls_to_clients_that_trust_its_ca_only() {
         "weights over https",
         context,
         || {
-            assert!(
-                learner.try_wait().is_none(),
-                "learner exited:\n{}",
-                context()
-            );
+            learner.assert_running(context);
             runtime.block_on(fetch(&by_ip, Some(&ca_pem))).ok()
         },
     );
@@ -221,23 +217,8 @@ fn learner_serves_weights_over_tls_to_clients_that_trust_its_ca_only() {
 
     // A robot trusting the CA plans 3 decisions with the learner's weights.
     let deploy = binary("pedreg-deploy", "deploy");
-    let robot_args = [
-        "run",
-        "--learner",
-        &by_name,
-        "--tls-ca",
-        ca_arg,
-        "--source",
-        "sim",
-        "--seconds",
-        "5",
-        "--steps",
-        "3",
-        "--period-ms",
-        "0",
-        "--wait-weights",
-        "60",
-    ];
+    let robot_args = robot_run_args(&by_name, Some(ca_arg), 60);
+    let robot_args: Vec<&str> = robot_args.iter().map(String::as_str).collect();
     let mut robot = Process::start(
         "deploy",
         &deploy,
@@ -353,11 +334,7 @@ fn the_learner_samples_from_a_replay_over_tls() {
         "the learner to serve",
         context,
         || {
-            assert!(
-                learner.try_wait().is_none(),
-                "learner exited:\n{}",
-                context()
-            );
+            learner.assert_running(context);
             learner_status(learner_port)
         },
     );
