@@ -252,11 +252,66 @@ jps.set_warning_callback(MESSAGES.warning)
 jps.set_error_callback(MESSAGES.error)
 
 
+class SecondProbes:
+    """Once a second, for both episode loops: the reward (mean exits over the window), the
+    accumulated outflow, the per-second CSV row, the snapshots, and the stability probes (agents
+    with a non-finite position or outside the walkable area, the longest run without an exit after
+    the warm-up, and those stuck at the end)."""
+
+    def __init__(self, a, ep: Episode, area, per_second_writer, snapshot_dir):
+        self.a, self.ep, self.area = a, ep, area
+        self.area_tol = area.buffer(1e-6)
+        self.per_second_writer, self.snapshot_dir = per_second_writer, snapshot_dir
+        self.window: deque[int] = deque(maxlen=a.window)
+        self.accumulated = 0.0
+        self.raw = 0
+        self.nan_agent_seconds = 0
+        self.outside_agent_seconds = 0
+        self.zero_run = 0
+        self.zero_run_max = 0
+        self.snapshots: deque[dict[int, tuple[float, float]]] = deque(maxlen=a.stuck_window + 1)
+        self.snap_times = sorted(a.snapshot_at)
+
+    def second(self, sim, t, exits, spawned, radius, pending):
+        self.window.append(exits)
+        reward = sum(self.window) / len(self.window)
+        self.accumulated += reward
+        self.raw += exits
+        pos = {ag.id: ag.position for ag in sim.agents()}
+        if pos:
+            xy = np.array(list(pos.values()), dtype=float)
+            finite = np.isfinite(xy).all(axis=1)
+            self.nan_agent_seconds += int((~finite).sum())
+            inside = shapely.contains_xy(self.area_tol, xy[finite, 0], xy[finite, 1])
+            self.outside_agent_seconds += int((~inside).sum())
+        self.snapshots.append(pos)
+        if t > WARMUP_S:
+            self.zero_run = self.zero_run + 1 if exits == 0 else 0
+            self.zero_run_max = max(self.zero_run_max, self.zero_run)
+        a, ep = self.a, self.ep
+        self.per_second_writer.writerow([
+            a.model, a.b_route, ratio_name(ep.ratio), robot_name(ep.robot), ep.seed, t, exits,
+            len(pos), spawned[0], spawned[1], f"{reward:.3f}", f"{self.accumulated:.3f}", pending])
+        while self.snap_times and self.snap_times[0] <= t:
+            write_snapshot(self.snapshot_dir, a, ep, self.snap_times.pop(0), self.area, pos, radius)
+
+    def stuck(self) -> int:
+        """Present at the end and moved < 0.1 m over the last `stuck_window` seconds."""
+        if len(self.snapshots) < self.snapshots.maxlen:
+            return 0
+        old, new = self.snapshots[0], self.snapshots[-1]
+        return sum(1 for aid, (x, y) in new.items()
+                   if aid in old and math.hypot(x - old[aid][0], y - old[aid][1]) < 0.1)
+
+    def agents_end(self) -> int:
+        return len(self.snapshots[-1]) if self.snapshots else 0
+
+
 def run_episode(a, ep: Episode, per_second_writer, snapshot_dir):
     rng = np.random.default_rng(ep.seed)
     length = a.length
     area = walkable_area(length, ep.robot)
-    area_tol = area.buffer(1e-6)
+    probes = SecondProbes(a, ep, area, per_second_writer, snapshot_dir)
     sim = jps.Simulation(model=build_model(a), geometry=area, dt=a.dt)
     exit_stage = sim.add_exit_stage(box(EXIT_X, 4.0, CORRIDOR_END_X, 8.0))
     journey_a = sim.add_journey(jps.JourneyDescription([exit_stage]))
@@ -285,17 +340,8 @@ def run_episode(a, ep: Episode, per_second_writer, snapshot_dir):
     spawn_waits = 0
     add_rejects = 0
     steps_per_s = round(1.0 / a.dt)
-    window: deque[int] = deque(maxlen=a.window)
-    accumulated = 0.0
-    raw = 0
     agents_max = 0
-    nan_agent_seconds = 0
-    outside_agent_seconds = 0
-    zero_run = 0
-    zero_run_max = 0
     exception = ""
-    snapshots: deque[dict[int, tuple[float, float]]] = deque(maxlen=a.stuck_window + 1)
-    snap_times = sorted(a.snapshot_at)
     a_num, b_num = ep.ratio
     t0 = time.perf_counter()
 
@@ -377,40 +423,10 @@ def run_episode(a, ep: Episode, per_second_writer, snapshot_dir):
                 agents_max = max(agents_max, sim.agent_count())
         except Exception as e:  # noqa: BLE001 - any failure of the engine ends the episode
             exception = f"{type(e).__name__}: {e}".replace("\n", " ")[:200]
-        # Once a second: the reward, and the stability probes.
-        window.append(exits)
-        reward = sum(window) / len(window)
-        accumulated += reward
-        raw += exits
-        pos = {ag.id: ag.position for ag in sim.agents()}
-        if pos:
-            xy = np.array(list(pos.values()), dtype=float)
-            finite = np.isfinite(xy).all(axis=1)
-            nan_agent_seconds += int((~finite).sum())
-            inside = shapely.contains_xy(area_tol, xy[finite, 0], xy[finite, 1])
-            outside_agent_seconds += int((~inside).sum())
-        snapshots.append(pos)
-        if t > WARMUP_S:
-            zero_run = zero_run + 1 if exits == 0 else 0
-            zero_run_max = max(zero_run_max, zero_run)
-        per_second_writer.writerow([
-            a.model, a.b_route, ratio_name(ep.ratio), robot_name(ep.robot), ep.seed, t, exits,
-            len(pos), spawned[0], spawned[1], f"{reward:.3f}", f"{accumulated:.3f}", 0])
-        while snap_times and snap_times[0] <= t:
-            write_snapshot(snapshot_dir, a, ep, snap_times.pop(0), area, pos, radius)
+        probes.second(sim, t, exits, spawned, radius, 0)
         if exception:
             break
     wall = time.perf_counter() - t0
-
-    # Stuck: present at the end and moved < 0.1 m over the last `stuck_window` seconds.
-    stuck = 0
-    if len(snapshots) == snapshots.maxlen:
-        old, new = snapshots[0], snapshots[-1]
-        for aid, (x, y) in new.items():
-            if aid in old:
-                ox, oy = old[aid]
-                if math.hypot(x - ox, y - oy) < 0.1:
-                    stuck += 1
     return {
         "model": a.model,
         "b_route": a.b_route,
@@ -418,20 +434,20 @@ def run_episode(a, ep: Episode, per_second_writer, snapshot_dir):
         "robot": robot_name(ep.robot),
         "seed": ep.seed,
         "seconds": t,
-        "accumulated_outflow": round(accumulated, 3),
-        "raw_exits": raw,
+        "accumulated_outflow": round(probes.accumulated, 3),
+        "raw_exits": probes.raw,
         "wall_seconds": round(wall, 1),
         "agents_max": agents_max,
-        "agents_end": len(snapshots[-1]) if snapshots else 0,
+        "agents_end": probes.agents_end(),
         "spawned_a": spawned[0],
         "spawned_b": spawned[1],
         "spawn_waits": spawn_waits,
         "add_rejects": add_rejects,
         "b_turned_by_rule": b_turned,
-        "stuck_end": stuck,
-        "zero_exit_run_max_s": zero_run_max,
-        "nan_agent_seconds": nan_agent_seconds,
-        "outside_agent_seconds": outside_agent_seconds,
+        "stuck_end": probes.stuck(),
+        "zero_exit_run_max_s": probes.zero_run_max,
+        "nan_agent_seconds": probes.nan_agent_seconds,
+        "outside_agent_seconds": probes.outside_agent_seconds,
         "jps_warnings": MESSAGES.warnings - warn0,
         "jps_errors": MESSAGES.errors - err0,
         "exception": exception,
@@ -451,7 +467,7 @@ def run_episode_v2(a, ep: Episode, per_second_writer, snapshot_dir):
     rng = np.random.default_rng(ep.seed)
     length = a.length
     area = walkable_area(length, ep.robot)
-    area_tol = area.buffer(1e-6)
+    probes = SecondProbes(a, ep, area, per_second_writer, snapshot_dir)
     sim = jps.Simulation(model=build_model(a), geometry=area, dt=a.dt)
     closed = a.population == "closed"
     direct = a.b_route == "direct"
@@ -545,17 +561,8 @@ def run_episode_v2(a, ep: Episode, per_second_writer, snapshot_dir):
     cur_y = np.zeros(0)
     cur_r = np.zeros(0)
     steps_per_s = round(1.0 / a.dt)
-    window: deque[int] = deque(maxlen=a.window)
-    accumulated = 0.0
-    raw = 0
     agents_max = 0
-    nan_agent_seconds = 0
-    outside_agent_seconds = 0
-    zero_run = 0
-    zero_run_max = 0
     exception = ""
-    snapshots: deque[dict[int, tuple[float, float]]] = deque(maxlen=a.stuck_window + 1)
-    snap_times = sorted(a.snapshot_at)
     a_num, b_num = ep.ratio
     model_min_dist = a.model == "sfm"  # SFM's add check: centre distance > own radius
     t0 = time.perf_counter()
@@ -720,38 +727,10 @@ def run_episode_v2(a, ep: Episode, per_second_writer, snapshot_dir):
                 cur_r = np.array(rs)
         except Exception as e:  # noqa: BLE001 - any failure of the engine ends the episode
             exception = f"{type(e).__name__}: {e}".replace("\n", " ")[:200]
-        window.append(exits)
-        reward = sum(window) / len(window)
-        accumulated += reward
-        raw += exits
-        pos = {ag.id: ag.position for ag in sim.agents()}
-        if pos:
-            xy = np.array(list(pos.values()), dtype=float)
-            finite = np.isfinite(xy).all(axis=1)
-            nan_agent_seconds += int((~finite).sum())
-            inside = shapely.contains_xy(area_tol, xy[finite, 0], xy[finite, 1])
-            outside_agent_seconds += int((~inside).sum())
-        snapshots.append(pos)
-        if t > WARMUP_S:
-            zero_run = zero_run + 1 if exits == 0 else 0
-            zero_run_max = max(zero_run_max, zero_run)
-        per_second_writer.writerow([
-            a.model, a.b_route, ratio_name(ep.ratio), robot_name(ep.robot), ep.seed, t, exits,
-            len(pos), spawned[0], spawned[1], f"{reward:.3f}", f"{accumulated:.3f}", pending])
-        while snap_times and snap_times[0] <= t:
-            write_snapshot(snapshot_dir, a, ep, snap_times.pop(0), area, pos, radius)
+        probes.second(sim, t, exits, spawned, radius, pending)
         if exception:
             break
     wall = time.perf_counter() - t0
-
-    stuck = 0
-    if len(snapshots) == snapshots.maxlen:
-        old, new = snapshots[0], snapshots[-1]
-        for aid, (x, y) in new.items():
-            if aid in old:
-                ox, oy = old[aid]
-                if math.hypot(x - ox, y - oy) < 0.1:
-                    stuck += 1
     return {
         "model": a.model,
         "b_route": a.b_route,
@@ -760,11 +739,11 @@ def run_episode_v2(a, ep: Episode, per_second_writer, snapshot_dir):
         "robot": robot_name(ep.robot),
         "seed": ep.seed,
         "seconds": t,
-        "accumulated_outflow": round(accumulated, 3),
-        "raw_exits": raw,
+        "accumulated_outflow": round(probes.accumulated, 3),
+        "raw_exits": probes.raw,
         "wall_seconds": round(wall, 1),
         "agents_max": agents_max,
-        "agents_end": len(snapshots[-1]) if snapshots else 0,
+        "agents_end": probes.agents_end(),
         "spawned_a": spawned[0],
         "spawned_b": spawned[1],
         "spawn_waits": spawn_waits,
@@ -778,10 +757,10 @@ def run_episode_v2(a, ep: Episode, per_second_writer, snapshot_dir):
         "stage_exits": stage_exits,
         "escaped": escaped,
         "b_turned_by_rule": b_turned,
-        "stuck_end": stuck,
-        "zero_exit_run_max_s": zero_run_max,
-        "nan_agent_seconds": nan_agent_seconds,
-        "outside_agent_seconds": outside_agent_seconds,
+        "stuck_end": probes.stuck(),
+        "zero_exit_run_max_s": probes.zero_run_max,
+        "nan_agent_seconds": probes.nan_agent_seconds,
+        "outside_agent_seconds": probes.outside_agent_seconds,
         "jps_warnings": MESSAGES.warnings - warn0,
         "jps_errors": MESSAGES.errors - err0,
         "exception": exception,
