@@ -14,7 +14,9 @@ use pedreg_qnet::{QNet, TENSOR_NAMES, tensor_to_vec};
 use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::config::{Loss, TrainConfig};
-use crate::{LearnerError, TrainBatch};
+use pedreg_replay::{Batch, FrameShape};
+
+use crate::LearnerError;
 
 /// A batch on the training device: images already scaled to [0, 1].
 pub struct DeviceBatch {
@@ -36,15 +38,11 @@ pub struct DeviceBatch {
 
 impl DeviceBatch {
     /// Moves a host batch to `device` (the prefetch thread does this, off the update path).
-    pub fn from_host(batch: &TrainBatch, device: Device) -> Result<Self, LearnerError> {
-        batch.check()?;
+    pub fn from_host(batch: &Batch, device: Device) -> Result<Self, LearnerError> {
+        check_batch(batch)?;
         let n = batch.len();
-        let shape = [
-            n as i64,
-            batch.channels as i64,
-            batch.size as i64,
-            batch.size as i64,
-        ];
+        let (channels, size) = (batch.shape.channels as i64, batch.shape.size as i64);
+        let shape = [n as i64, channels, size, size];
         let images = |bytes: &[u8]| pedreg_qnet::u8_bytes_to_input(bytes, shape, device);
         let actions: Vec<i64> = batch.actions.iter().map(|&a| a as i64).collect();
         let steps: Vec<i64> = batch.steps.iter().map(|&k| i64::from(k)).collect();
@@ -66,6 +64,38 @@ impl DeviceBatch {
             len: n,
         })
     }
+}
+
+/// Every column of `batch` has one entry per transition, the images their full size, and each
+/// reward covers 1 ..= [`pedreg_replay::MAX_RETURN_STEPS`] steps: a batch from any source is
+/// checked here before it becomes tensors.
+pub(crate) fn check_batch(batch: &Batch) -> Result<(), LearnerError> {
+    let n = batch.len();
+    let image = batch.shape.bytes();
+    let ok = batch.actions.len() == n
+        && batch.rewards.len() == n
+        && batch.dones.len() == n
+        && batch.steps.len() == n
+        && batch.weights.len() == n
+        && batch.weights_versions.len() == n
+        && batch.observations.len() == n * image
+        && batch.next_observations.len() == n * image;
+    if !ok {
+        let FrameShape { channels, size } = batch.shape;
+        return Err(LearnerError::Batch(format!(
+            "batch columns disagree: {} actions, {n} keys, {} rewards, {} observation bytes for {channels}x{size}x{size} images",
+            batch.actions.len(),
+            batch.rewards.len(),
+            batch.observations.len(),
+        )));
+    }
+    let most = pedreg_replay::MAX_RETURN_STEPS;
+    if let Some(k) = batch.steps.iter().find(|k| !(1..=most).contains(*k)) {
+        return Err(LearnerError::Batch(format!(
+            "a transition's reward covers {k} steps; 1 ..= {most} are possible"
+        )));
+    }
+    Ok(())
 }
 
 /// What one update measured.
@@ -552,10 +582,10 @@ mod tests {
         net
     }
 
-    fn host_batch(rewards: &[f32], dones: &[bool], actions: &[u32]) -> TrainBatch {
+    fn host_batch(rewards: &[f32], dones: &[bool], actions: &[u32]) -> Batch {
         let n = rewards.len();
         let image = 3 * 36 * 36;
-        TrainBatch {
+        Batch {
             keys: (0..n as u64).collect(),
             observations: (0..n * image).map(|i| (i % 251) as u8).collect(),
             next_observations: (0..n * image).map(|i| (i % 13) as u8).collect(),
@@ -565,8 +595,10 @@ mod tests {
             steps: vec![1; n],
             weights: vec![1.0; n],
             weights_versions: vec![0; n],
-            channels: 3,
-            size: 36,
+            shape: FrameShape {
+                channels: 3,
+                size: 36,
+            },
         }
     }
 

@@ -4,9 +4,9 @@ use std::path::Path;
 use std::sync::Arc;
 
 use pedreg_proto::v1::{EpisodeReport, ReplayStats};
-use pedreg_replay::{ReplayError, ReplayStore, Returns};
+use pedreg_replay::{Batch, ReplayError, ReplayStore, Returns};
 
-use crate::{BatchSource, LearnerError, TrainBatch};
+use crate::{BatchSource, LearnerError};
 
 /// Samples from a [`ReplayStore`] in this process, with the returns the learner trains on.
 pub struct EmbeddedReplay {
@@ -25,21 +25,9 @@ fn replay_error(e: ReplayError) -> LearnerError {
 }
 
 impl BatchSource for EmbeddedReplay {
-    fn sample(&self, batch_size: usize) -> Result<Option<TrainBatch>, LearnerError> {
+    fn sample(&self, batch_size: usize) -> Result<Option<Batch>, LearnerError> {
         match self.store.sample_returns(batch_size, self.returns) {
-            Ok(b) => Ok(Some(TrainBatch {
-                keys: b.keys,
-                observations: b.observations,
-                next_observations: b.next_observations,
-                actions: b.actions,
-                rewards: b.rewards,
-                dones: b.dones,
-                steps: b.steps,
-                weights: b.weights,
-                weights_versions: b.weights_versions,
-                channels: b.shape.channels,
-                size: b.shape.size,
-            })),
+            Ok(batch) => Ok(Some(batch)),
             // The rate limiter or a still-filling store: try again, nothing is wrong.
             Err(ReplayError::Timeout { .. }) => Ok(None),
             Err(e) => Err(replay_error(e)),

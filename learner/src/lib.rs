@@ -44,6 +44,6 @@ pub use metrics::{JsonLines, draw_training_curve, prometheus_text};
 pub use serve::{ServeOptions, ServeOutcome, checkpoint_dir, has_checkpoint, serve};
 pub use service::LearnerService;
 pub use source::{
-    BatchSource, MemorySource, MemoryTransition, Prefetcher, RemoteReplay, TrainBatch, replay_uri,
+    BatchSource, MemorySource, MemoryTransition, Prefetcher, RemoteReplay, replay_uri,
 };
 pub use trainer::{LoopOptions, LoopOutcome, Trainer};

@@ -17,7 +17,7 @@ use pedreg_proto::v1::{
     EpisodeReport, ReplayStats, SampleBatch, SampleRequest, StatusRequest, UpdatePrioritiesRequest,
 };
 use pedreg_qnet::NetConfig;
-use pedreg_replay::Returns;
+use pedreg_replay::{Batch, FrameShape, Returns};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::Device;
@@ -29,91 +29,27 @@ use tonic::{Code, Request, Status};
 use crate::LearnerError;
 use crate::dqn::DeviceBatch;
 
-/// A sampled batch on the host: `batch × channels × size × size` u8 images, CHW.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TrainBatch {
-    pub keys: Vec<u64>,
-    pub observations: Vec<u8>,
-    pub next_observations: Vec<u8>,
-    pub actions: Vec<u32>,
-    /// q_t, or the discounted return over `steps` decisions (n-step returns).
-    pub rewards: Vec<f32>,
-    /// Whether the episode ended at `next_observations`.
-    pub dones: Vec<bool>,
-    /// The decisions each reward covers, 1 ..= [`pedreg_replay::MAX_RETURN_STEPS`].
-    pub steps: Vec<u32>,
-    /// Importance-sampling weights (1 for uniform sampling).
-    pub weights: Vec<f32>,
-    /// Main-weights version that chose each action (for policy lag).
-    pub weights_versions: Vec<u64>,
-    pub channels: u32,
-    pub size: u32,
-}
-
-impl TrainBatch {
-    /// An empty batch with room for `n` transitions of `channels × size × size` images.
-    pub fn with_capacity(n: usize, channels: u32, size: u32) -> Self {
-        let image = channels as usize * size as usize * size as usize;
-        TrainBatch {
-            keys: Vec::with_capacity(n),
-            observations: Vec::with_capacity(n * image),
-            next_observations: Vec::with_capacity(n * image),
-            actions: Vec::with_capacity(n),
-            rewards: Vec::with_capacity(n),
-            dones: Vec::with_capacity(n),
-            steps: Vec::with_capacity(n),
-            weights: Vec::with_capacity(n),
-            weights_versions: Vec::with_capacity(n),
-            channels,
-            size,
-        }
-    }
-
-    pub fn len(&self) -> usize {
-        self.actions.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.actions.is_empty()
-    }
-
-    /// Every column has one entry per transition and the images their full size.
-    pub fn check(&self) -> Result<(), LearnerError> {
-        let n = self.len();
-        let image = self.channels as usize * self.size as usize * self.size as usize;
-        let ok = self.keys.len() == n
-            && self.rewards.len() == n
-            && self.dones.len() == n
-            && self.steps.len() == n
-            && self.weights.len() == n
-            && self.weights_versions.len() == n
-            && self.observations.len() == n * image
-            && self.next_observations.len() == n * image;
-        if !ok {
-            return Err(LearnerError::Batch(format!(
-                "batch columns disagree: {n} actions, {} keys, {} rewards, {} observation bytes for {}x{}x{} images",
-                self.keys.len(),
-                self.rewards.len(),
-                self.observations.len(),
-                self.channels,
-                self.size,
-                self.size
-            )));
-        }
-        let most = pedreg_replay::MAX_RETURN_STEPS;
-        if let Some(k) = self.steps.iter().find(|k| !(1..=most).contains(*k)) {
-            return Err(LearnerError::Batch(format!(
-                "a transition's reward covers {k} steps; 1 ..= {most} are possible"
-            )));
-        }
-        Ok(())
+/// An empty batch with room for `n` transitions of `shape` images.
+pub(crate) fn empty_batch(n: usize, shape: FrameShape) -> Batch {
+    let image = shape.bytes();
+    Batch {
+        keys: Vec::with_capacity(n),
+        observations: Vec::with_capacity(n * image),
+        next_observations: Vec::with_capacity(n * image),
+        actions: Vec::with_capacity(n),
+        rewards: Vec::with_capacity(n),
+        dones: Vec::with_capacity(n),
+        steps: Vec::with_capacity(n),
+        weights: Vec::with_capacity(n),
+        weights_versions: Vec::with_capacity(n),
+        shape,
     }
 }
 
 /// What the update loop samples from.
 pub trait BatchSource: Send + Sync {
     /// A batch, or `None` when none could be had in a short wait (not enough data yet).
-    fn sample(&self, batch_size: usize) -> Result<Option<TrainBatch>, LearnerError>;
+    fn sample(&self, batch_size: usize) -> Result<Option<Batch>, LearnerError>;
     /// New priorities for sampled keys (prioritized replay only).
     fn update_priorities(&self, keys: &[u64], priorities: &[f32]) -> Result<(), LearnerError>;
     /// Whether the source samples by priority (and wants [`BatchSource::update_priorities`]).
@@ -150,8 +86,7 @@ pub struct MemoryTransition {
 /// A fixed set of transitions sampled uniformly with replacement (tests, benchmarks).
 pub struct MemorySource {
     transitions: Vec<MemoryTransition>,
-    channels: u32,
-    size: u32,
+    shape: FrameShape,
     rng: Mutex<ChaCha8Rng>,
 }
 
@@ -159,8 +94,7 @@ impl MemorySource {
     pub fn new(transitions: Vec<MemoryTransition>, channels: u32, size: u32, seed: u64) -> Self {
         Self {
             transitions,
-            channels,
-            size,
+            shape: FrameShape { channels, size },
             rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed)),
         }
     }
@@ -185,7 +119,7 @@ impl MemorySource {
 }
 
 impl BatchSource for MemorySource {
-    fn sample(&self, batch_size: usize) -> Result<Option<TrainBatch>, LearnerError> {
+    fn sample(&self, batch_size: usize) -> Result<Option<Batch>, LearnerError> {
         if self.transitions.is_empty() {
             return Ok(None);
         }
@@ -195,7 +129,7 @@ impl BatchSource for MemorySource {
                 .map(|_| rng.random_range(0..self.transitions.len()))
                 .collect()
         };
-        let mut batch = TrainBatch::with_capacity(batch_size, self.channels, self.size);
+        let mut batch = empty_batch(batch_size, self.shape);
         batch.weights.resize(batch_size, 1.0);
         batch.weights_versions.resize(batch_size, 0);
         batch.steps.resize(batch_size, 1);
@@ -608,7 +542,7 @@ impl Drop for RemoteReplay {
 
 impl BatchSource for RemoteReplay {
     /// Blocks at most a short while; must not be called on an async runtime's thread.
-    fn sample(&self, batch_size: usize) -> Result<Option<TrainBatch>, LearnerError> {
+    fn sample(&self, batch_size: usize) -> Result<Option<Batch>, LearnerError> {
         if let Some(e) = self.fatal() {
             return Err(e);
         }
@@ -685,13 +619,13 @@ impl BatchSource for RemoteReplay {
     }
 }
 
-/// A wire batch as a [`TrainBatch`], refusing anything the network cannot take.
+/// A wire batch as a [`Batch`], refusing anything the network cannot take.
 fn decode_batch(
     batch: SampleBatch,
     network: &NetConfig,
     batch_size: usize,
     uri: &str,
-) -> Result<TrainBatch, LearnerError> {
+) -> Result<Batch, LearnerError> {
     let n = batch.transitions.len();
     if n != batch_size {
         return Err(LearnerError::Batch(format!(
@@ -699,7 +633,13 @@ fn decode_batch(
         )));
     }
     let (c, s) = (network.input_channels, network.input_size);
-    let mut out = TrainBatch::with_capacity(n, c, s);
+    let mut out = empty_batch(
+        n,
+        FrameShape {
+            channels: c,
+            size: s,
+        },
+    );
     let bad = |i: usize, what: String| {
         LearnerError::Batch(format!(
             "the external replay at {uri} sent a transition (#{i} of a batch) the learner cannot use: {what}"
@@ -976,12 +916,13 @@ async fn stats_loop(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dqn::check_batch;
 
     #[test]
     fn memory_source_samples_consistent_batches_and_the_prefetcher_delivers_them() {
         let source = Arc::new(MemorySource::random(10, 3, 36, 1));
         let batch = source.sample(8).unwrap().unwrap();
-        batch.check().unwrap();
+        check_batch(&batch).unwrap();
         assert_eq!(batch.len(), 8);
         let prefetch = Prefetcher::start(source, 4, 2, 1, Device::Cpu);
         for _ in 0..5 {
@@ -1096,7 +1037,7 @@ mod tests {
         }
     }
 
-    fn next_batch(remote: &RemoteReplay, within: Duration) -> TrainBatch {
+    fn next_batch(remote: &RemoteReplay, within: Duration) -> Batch {
         let deadline = Instant::now() + within;
         loop {
             if let Some(b) = remote.sample(8).unwrap() {
@@ -1106,8 +1047,8 @@ mod tests {
         }
     }
 
-    fn check_columns(batch: &TrainBatch, base: u8) {
-        batch.check().unwrap();
+    fn check_columns(batch: &Batch, base: u8) {
+        check_batch(&batch).unwrap();
         let image = (3 * SIZE * SIZE) as usize;
         for i in 0..batch.len() {
             let obs = &batch.observations[i * image..(i + 1) * image];
@@ -1159,7 +1100,7 @@ mod tests {
         let image = (3 * SIZE * SIZE) as usize;
         for _ in 0..4 {
             let batch = next_batch(&remote, Duration::from_secs(20));
-            batch.check().unwrap();
+            check_batch(&batch).unwrap();
             for i in 0..batch.len() {
                 // Step t of 20 (rewards t) sums k = min(3, 20 − t) steps and ends at x_{t+k}.
                 let t = u32::from(batch.observations[i * image] - 10);
