@@ -497,7 +497,7 @@ impl LearnerConfig {
         }
         let r = &self.replay_source;
         if !r.external.is_empty() {
-            crate::source::replay_uri(&r.external, !r.external_ca.is_empty())?;
+            crate::remote::replay_uri(&r.external, !r.external_ca.is_empty())?;
         } else if !r.external_ca.is_empty() {
             return Err(LearnerError::Config(
                 "replay_source.external_ca is set but replay_source.external is empty; set the external replay's address too, or drop the CA".into(),
@@ -655,14 +655,14 @@ mod tests {
         c.replay_source.external = "10.0.0.2:50052".into();
         c.validate().unwrap();
         assert_eq!(
-            crate::source::replay_uri(&c.replay_source.external, false).unwrap(),
+            crate::remote::replay_uri(&c.replay_source.external, false).unwrap(),
             "http://10.0.0.2:50052"
         );
         // With the replay's CA, a bare address means TLS and https is accepted.
         c.replay_source.external_ca = "ca.pem".into();
         c.validate().unwrap();
         assert_eq!(
-            crate::source::replay_uri(&c.replay_source.external, true).unwrap(),
+            crate::remote::replay_uri(&c.replay_source.external, true).unwrap(),
             "https://10.0.0.2:50052"
         );
         c.replay_source.external = String::new();

@@ -14,9 +14,10 @@ use pedreg_qnet::{QNet, TENSOR_NAMES, tensor_to_vec};
 use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::config::{Loss, TrainConfig};
-use pedreg_replay::{Batch, FrameShape};
+use pedreg_replay::Batch;
 
 use crate::LearnerError;
+use crate::source::check_batch;
 
 /// A batch on the training device: images already scaled to [0, 1].
 pub struct DeviceBatch {
@@ -64,38 +65,6 @@ impl DeviceBatch {
             len: n,
         })
     }
-}
-
-/// Every column of `batch` has one entry per transition, the images their full size, and each
-/// reward covers 1 ..= [`pedreg_replay::MAX_RETURN_STEPS`] steps: a batch from any source is
-/// checked here before it becomes tensors.
-pub(crate) fn check_batch(batch: &Batch) -> Result<(), LearnerError> {
-    let n = batch.len();
-    let image = batch.shape.bytes();
-    let ok = batch.actions.len() == n
-        && batch.rewards.len() == n
-        && batch.dones.len() == n
-        && batch.steps.len() == n
-        && batch.weights.len() == n
-        && batch.weights_versions.len() == n
-        && batch.observations.len() == n * image
-        && batch.next_observations.len() == n * image;
-    if !ok {
-        let FrameShape { channels, size } = batch.shape;
-        return Err(LearnerError::Batch(format!(
-            "batch columns disagree: {} actions, {n} keys, {} rewards, {} observation bytes for {channels}x{size}x{size} images",
-            batch.actions.len(),
-            batch.rewards.len(),
-            batch.observations.len(),
-        )));
-    }
-    let most = pedreg_replay::MAX_RETURN_STEPS;
-    if let Some(k) = batch.steps.iter().find(|k| !(1..=most).contains(*k)) {
-        return Err(LearnerError::Batch(format!(
-            "a transition's reward covers {k} steps; 1 ..= {most} are possible"
-        )));
-    }
-    Ok(())
 }
 
 /// What one update measured.
@@ -568,6 +537,7 @@ impl DoubleDqn {
 mod tests {
     use super::*;
     use pedreg_qnet::NetConfig;
+    use pedreg_replay::FrameShape;
 
     /// A network whose output ignores the image: all weights 0, fc2.bias = `q`.
     fn constant_net(q: [f32; 4]) -> QNet {

@@ -26,6 +26,8 @@ mod dqn;
 mod embedded;
 mod error;
 mod metrics;
+mod prefetch;
+mod remote;
 mod serve;
 mod service;
 mod source;
@@ -41,9 +43,9 @@ pub use dqn::{DeviceBatch, DoubleDqn, DqnCounters, UpdateStats};
 pub use embedded::EmbeddedReplay;
 pub use error::LearnerError;
 pub use metrics::{JsonLines, draw_training_curve, prometheus_text};
+pub use prefetch::Prefetcher;
+pub use remote::{RECONNECT_MAX, RemoteReplay, replay_uri};
 pub use serve::{ServeOptions, ServeOutcome, checkpoint_dir, has_checkpoint, serve};
 pub use service::LearnerService;
-pub use source::{
-    BatchSource, MemorySource, MemoryTransition, Prefetcher, RemoteReplay, replay_uri,
-};
+pub use source::{BatchSource, MemorySource, MemoryTransition};
 pub use trainer::{LoopOptions, LoopOutcome, Trainer};

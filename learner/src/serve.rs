@@ -35,8 +35,8 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::board::Board;
 use crate::embedded::EmbeddedReplay;
+use crate::remote::{describe_status, replay_client};
 use crate::service::{LearnerService, ReplayStatsFn};
-use crate::source::{describe_status, replay_client};
 use crate::{
     BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, RemoteReplay, Trainer,
     latest_checkpoint, load_checkpoint, prometheus_text,

@@ -1,270 +1,26 @@
-//! Where batches come from: a small trait the update loop samples through (the embedded replay
-//! store, an external `replay serve` over gRPC ([`RemoteReplay`]), or an in-memory source for
-//! tests and benchmarks), and a prefetch thread that samples and moves batches to the device
-//! while the update runs.
+//! An external `replay serve` as a [`BatchSource`]: a background runtime keeps the `Sample`
+//! stream open, sends priorities back and polls the replay's counts, reconnecting with backoff.
 
 use std::collections::VecDeque;
 use std::sync::Mutex;
 use std::sync::atomic::AtomicU64;
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, atomic::AtomicBool, atomic::Ordering};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use pedreg_proto::auth::with_token;
 use pedreg_proto::v1::replay_client::ReplayClient;
 use pedreg_proto::v1::{
-    EpisodeReport, ReplayStats, SampleBatch, SampleRequest, StatusRequest, UpdatePrioritiesRequest,
+    EpisodeReport, Frame, ReplayStats, SampleBatch, SampleRequest, SampledTransition,
+    StatusRequest, UpdatePrioritiesRequest,
 };
 use pedreg_qnet::NetConfig;
 use pedreg_replay::{Batch, FrameShape, Returns};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use tch::Device;
 use tokio::sync::mpsc as async_mpsc;
 use tokio_util::sync::CancellationToken;
 use tonic::transport::{Channel, Endpoint};
 use tonic::{Code, Request, Status};
 
-use crate::LearnerError;
-use crate::dqn::DeviceBatch;
-
-/// An empty batch with room for `n` transitions of `shape` images.
-pub(crate) fn empty_batch(n: usize, shape: FrameShape) -> Batch {
-    let image = shape.bytes();
-    Batch {
-        keys: Vec::with_capacity(n),
-        observations: Vec::with_capacity(n * image),
-        next_observations: Vec::with_capacity(n * image),
-        actions: Vec::with_capacity(n),
-        rewards: Vec::with_capacity(n),
-        dones: Vec::with_capacity(n),
-        steps: Vec::with_capacity(n),
-        weights: Vec::with_capacity(n),
-        weights_versions: Vec::with_capacity(n),
-        shape,
-    }
-}
-
-/// What the update loop samples from.
-pub trait BatchSource: Send + Sync {
-    /// A batch, or `None` when none could be had in a short wait (not enough data yet).
-    fn sample(&self, batch_size: usize) -> Result<Option<Batch>, LearnerError>;
-    /// New priorities for sampled keys (prioritized replay only).
-    fn update_priorities(&self, keys: &[u64], priorities: &[f32]) -> Result<(), LearnerError>;
-    /// Whether the source samples by priority (and wants [`BatchSource::update_priorities`]).
-    fn prioritized(&self) -> bool;
-    /// Transitions held now.
-    fn len(&self) -> u64;
-    fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    /// Episode reports that arrived since the last call (actors send them with transitions).
-    fn drain_episode_reports(&self) -> Vec<pedreg_proto::v1::EpisodeReport> {
-        Vec::new()
-    }
-    /// Counts and rates of the replay, when the source is one.
-    fn stats(&self) -> Option<pedreg_proto::v1::ReplayStats> {
-        None
-    }
-    /// Writes a snapshot of the stored data into `dir` (for checkpoints); nothing by default.
-    fn write_snapshot(&self, _dir: &std::path::Path) -> Result<(), LearnerError> {
-        Ok(())
-    }
-}
-
-/// One stored transition of a [`MemorySource`].
-#[derive(Debug, Clone, PartialEq)]
-pub struct MemoryTransition {
-    pub observation: Vec<u8>,
-    pub action: u32,
-    pub reward: f32,
-    pub next_observation: Vec<u8>,
-    pub done: bool,
-}
-
-/// A fixed set of transitions sampled uniformly with replacement (tests, benchmarks).
-pub struct MemorySource {
-    transitions: Vec<MemoryTransition>,
-    shape: FrameShape,
-    rng: Mutex<ChaCha8Rng>,
-}
-
-impl MemorySource {
-    pub fn new(transitions: Vec<MemoryTransition>, channels: u32, size: u32, seed: u64) -> Self {
-        Self {
-            transitions,
-            shape: FrameShape { channels, size },
-            rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed)),
-        }
-    }
-
-    /// `count` transitions of random images and rewards (for benchmarks).
-    pub fn random(count: usize, channels: u32, size: u32, seed: u64) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let image = channels as usize * size as usize * size as usize;
-        let mut frame = || (0..image).map(|_| rng.random::<u8>()).collect::<Vec<u8>>();
-        let mut transitions = Vec::with_capacity(count);
-        for i in 0..count {
-            transitions.push(MemoryTransition {
-                observation: frame(),
-                action: (i % 4) as u32,
-                reward: (i % 7) as f32 * 0.5,
-                next_observation: frame(),
-                done: i % 50 == 49,
-            });
-        }
-        Self::new(transitions, channels, size, seed)
-    }
-}
-
-impl BatchSource for MemorySource {
-    fn sample(&self, batch_size: usize) -> Result<Option<Batch>, LearnerError> {
-        if self.transitions.is_empty() {
-            return Ok(None);
-        }
-        let picks: Vec<usize> = {
-            let mut rng = self.rng.lock().expect("rng lock");
-            (0..batch_size)
-                .map(|_| rng.random_range(0..self.transitions.len()))
-                .collect()
-        };
-        let mut batch = empty_batch(batch_size, self.shape);
-        batch.weights.resize(batch_size, 1.0);
-        batch.weights_versions.resize(batch_size, 0);
-        batch.steps.resize(batch_size, 1);
-        for i in picks {
-            let t = &self.transitions[i];
-            batch.keys.push(i as u64);
-            batch.observations.extend_from_slice(&t.observation);
-            batch
-                .next_observations
-                .extend_from_slice(&t.next_observation);
-            batch.actions.push(t.action);
-            batch.rewards.push(t.reward);
-            batch.dones.push(t.done);
-        }
-        Ok(Some(batch))
-    }
-
-    fn update_priorities(&self, _: &[u64], _: &[f32]) -> Result<(), LearnerError> {
-        Ok(())
-    }
-
-    fn prioritized(&self) -> bool {
-        false
-    }
-
-    fn len(&self) -> u64 {
-        self.transitions.len() as u64
-    }
-}
-
-/// Samples on its own thread and keeps up to `depth` device batches ready, so the update
-/// never waits on data it could have fetched while the previous update ran.
-pub struct Prefetcher {
-    receiver: Receiver<Result<DeviceBatch, LearnerError>>,
-    stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
-}
-
-impl Prefetcher {
-    /// Starts sampling once the source holds at least `min_len` transitions.
-    pub fn start(
-        source: Arc<dyn BatchSource>,
-        batch_size: usize,
-        depth: usize,
-        min_len: u64,
-        device: Device,
-    ) -> Self {
-        let (sender, receiver) = std::sync::mpsc::sync_channel(depth);
-        let stop = Arc::new(AtomicBool::new(false));
-        let thread_stop = stop.clone();
-        let thread = std::thread::Builder::new()
-            .name("learner-prefetch".into())
-            .spawn(move || {
-                prefetch_loop(&*source, batch_size, min_len, device, &sender, &thread_stop)
-            })
-            .expect("spawning the prefetch thread");
-        Self {
-            receiver,
-            stop,
-            thread: Some(thread),
-        }
-    }
-
-    /// The next batch, waiting at most `timeout`.
-    pub fn next(&self, timeout: Duration) -> Result<Option<DeviceBatch>, LearnerError> {
-        match self.receiver.recv_timeout(timeout) {
-            Ok(batch) => batch.map(Some),
-            Err(RecvTimeoutError::Timeout) => Ok(None),
-            Err(RecvTimeoutError::Disconnected) => {
-                Err(LearnerError::Batch("the prefetch thread stopped".into()))
-            }
-        }
-    }
-}
-
-impl Drop for Prefetcher {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        // Drain so a sender blocked on a full queue wakes up and sees the flag.
-        while self.receiver.try_recv().is_ok() {}
-        if let Some(thread) = self.thread.take() {
-            let _ = thread.join();
-        }
-    }
-}
-
-fn prefetch_loop(
-    source: &dyn BatchSource,
-    batch_size: usize,
-    min_len: u64,
-    device: Device,
-    sender: &SyncSender<Result<DeviceBatch, LearnerError>>,
-    stop: &AtomicBool,
-) {
-    let idle = Duration::from_millis(20);
-    while !stop.load(Ordering::Relaxed) {
-        if source.len() < min_len {
-            std::thread::sleep(idle);
-            continue;
-        }
-        let item = match source.sample(batch_size) {
-            Ok(None) => continue,
-            Ok(Some(batch)) => DeviceBatch::from_host(&batch, device),
-            Err(e) => Err(e),
-        };
-        let failed = item.is_err();
-        let mut item = Some(item);
-        // Bounded queue; poll so that a stop request is seen even when the queue stays full.
-        let deadline = Instant::now();
-        while let Some(pending) = item.take() {
-            match sender.try_send(pending) {
-                Ok(()) => {}
-                Err(TrySendError::Full(back)) => {
-                    if stop.load(Ordering::Relaxed) {
-                        return;
-                    }
-                    item = Some(back);
-                    let waited = deadline.elapsed();
-                    std::thread::sleep(Duration::from_micros(if waited.as_millis() < 5 {
-                        100
-                    } else {
-                        1000
-                    }));
-                }
-                Err(TrySendError::Disconnected(_)) => return,
-            }
-        }
-        if failed {
-            std::thread::sleep(idle);
-        }
-    }
-}
-
-// ---------------------------------------------------------------------------------------------
-// An external `replay serve`.
+use crate::{BatchSource, LearnerError};
 
 /// First wait before reconnecting to a lost external replay; it doubles up to [`RECONNECT_MAX`]
 /// and starts again from here once batches flow.
@@ -633,19 +389,12 @@ fn decode_batch(
         )));
     }
     let (c, s) = (network.input_channels, network.input_size);
-    let mut out = empty_batch(
-        n,
-        FrameShape {
-            channels: c,
-            size: s,
-        },
-    );
     let bad = |i: usize, what: String| {
         LearnerError::Batch(format!(
             "the external replay at {uri} sent a transition (#{i} of a batch) the learner cannot use: {what}"
         ))
     };
-    for (i, t) in batch.transitions.into_iter().enumerate() {
+    for (i, t) in batch.transitions.iter().enumerate() {
         for (name, frame) in [
             ("observation", &t.observation),
             ("next_observation", &t.next_observation),
@@ -678,20 +427,30 @@ fn decode_batch(
         if !(t.weight.is_finite() && t.weight >= 0.0) {
             return Err(bad(i, format!("importance weight {}", t.weight)));
         }
-        out.keys.push(t.key);
-        out.observations
-            .extend_from_slice(&t.observation.expect("checked").data);
-        out.next_observations
-            .extend_from_slice(&t.next_observation.expect("checked").data);
-        out.actions.push(t.action);
-        out.rewards.push(t.reward);
-        out.dones.push(t.done);
-        // 0: a replay older than n-step sampling, whose rewards are one step.
-        out.steps.push(t.steps.max(1));
-        out.weights.push(t.weight);
-        out.weights_versions.push(t.weights_version);
     }
-    Ok(out)
+    let ts = batch.transitions;
+    let images = |image: fn(&SampledTransition) -> &Option<Frame>| {
+        ts.iter()
+            .map(|t| image(t).as_ref().expect("checked").data.as_slice())
+            .collect::<Vec<_>>()
+            .concat()
+    };
+    Ok(Batch {
+        keys: ts.iter().map(|t| t.key).collect(),
+        observations: images(|t| &t.observation),
+        next_observations: images(|t| &t.next_observation),
+        actions: ts.iter().map(|t| t.action).collect(),
+        rewards: ts.iter().map(|t| t.reward).collect(),
+        dones: ts.iter().map(|t| t.done).collect(),
+        // 0: a replay older than n-step sampling, whose rewards are one step.
+        steps: ts.iter().map(|t| t.steps.max(1)).collect(),
+        weights: ts.iter().map(|t| t.weight).collect(),
+        weights_versions: ts.iter().map(|t| t.weights_version).collect(),
+        shape: FrameShape {
+            channels: c,
+            size: s,
+        },
+    })
 }
 
 /// How one sampling session ended.
@@ -910,316 +669,5 @@ async fn stats_loop(
             tracing::warn!(replay = %shared.uri, priorities_dropped = dropped, "priority updates dropped: the external replay takes them slower than the learner makes them");
             (dropped_logged, last_log) = (dropped, Some(Instant::now()));
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::dqn::check_batch;
-
-    #[test]
-    fn memory_source_samples_consistent_batches_and_the_prefetcher_delivers_them() {
-        let source = Arc::new(MemorySource::random(10, 3, 36, 1));
-        let batch = source.sample(8).unwrap().unwrap();
-        check_batch(&batch).unwrap();
-        assert_eq!(batch.len(), 8);
-        let prefetch = Prefetcher::start(source, 4, 2, 1, Device::Cpu);
-        for _ in 0..5 {
-            let b = prefetch.next(Duration::from_secs(5)).unwrap().unwrap();
-            assert_eq!(b.observations.size(), [4, 3, 36, 36]);
-            assert_eq!(b.len, 4);
-        }
-    }
-
-    #[test]
-    fn the_prefetcher_waits_for_min_len_and_stops_when_dropped() {
-        let source = Arc::new(MemorySource::random(3, 3, 36, 1));
-        let prefetch = Prefetcher::start(source, 2, 2, 100, Device::Cpu);
-        assert!(prefetch.next(Duration::from_millis(100)).unwrap().is_none());
-        drop(prefetch);
-    }
-
-    // An external replay: a real `ReplayStore` behind the real gRPC service on 127.0.0.1, on a
-    // runtime of its own that a test can drop at once (as if the process were killed).
-
-    use pedreg_proto::auth::Tokens;
-    use pedreg_proto::v1::{Frame, Transition};
-    use pedreg_replay::{ReplayConfig, ReplayStore, Returns};
-
-    const SIZE: u32 = 36;
-
-    struct Served {
-        store: Arc<ReplayStore>,
-        addr: std::net::SocketAddr,
-        stop: Option<tokio::sync::oneshot::Sender<()>>,
-        thread: Option<JoinHandle<()>>,
-    }
-
-    impl Drop for Served {
-        fn drop(&mut self) {
-            drop(self.stop.take());
-            if let Some(t) = self.thread.take() {
-                let _ = t.join();
-            }
-        }
-    }
-
-    fn replay_config(frame: u32, prioritized: bool) -> ReplayConfig {
-        let mut c = ReplayConfig::default();
-        c.frame.size = frame;
-        c.capacity = 200;
-        c.min_size_to_sample = 8;
-        c.prioritized = prioritized.then(pedreg_replay::Prioritized::default);
-        c
-    }
-
-    fn serve_replay(config: ReplayConfig, addr: &str, tokens: Tokens) -> Served {
-        let store = Arc::new(ReplayStore::new(config).unwrap());
-        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let (served, addr) = (store.clone(), addr.to_owned());
-        let thread = std::thread::spawn(move || {
-            let runtime = tokio::runtime::Builder::new_multi_thread()
-                .worker_threads(1)
-                .enable_all()
-                .build()
-                .unwrap();
-            runtime.block_on(async move {
-                let listener = tokio::net::TcpListener::bind(addr).await.unwrap();
-                addr_tx.send(listener.local_addr().unwrap()).unwrap();
-                tokio::spawn(pedreg_replay::grpc::serve(
-                    listener,
-                    served,
-                    tokens,
-                    None,
-                    std::future::pending(),
-                ));
-                let _ = stopped.await;
-            });
-            // Connections drop without a goodbye.
-            runtime.shutdown_timeout(Duration::ZERO);
-        });
-        Served {
-            store,
-            addr: addr_rx.recv_timeout(Duration::from_secs(10)).unwrap(),
-            stop: Some(stop),
-            thread: Some(thread),
-        }
-    }
-
-    fn frame(size: u32, value: u8) -> Frame {
-        Frame {
-            channels: 3,
-            height: size,
-            width: size,
-            data: vec![value; (3 * size * size) as usize],
-        }
-    }
-
-    /// One episode whose frames are constant images `base + t`, action t % 4 and reward t, so a
-    /// sampled transition shows whether its columns stayed together.
-    fn fill(store: &ReplayStore, size: u32, episode: u64, steps: u32, base: u8) {
-        for step in 0..steps {
-            store
-                .insert(Transition {
-                    episode,
-                    step,
-                    observation: (step == 0).then(|| frame(size, base)),
-                    next_observation: Some(frame(size, base + step as u8 + 1)),
-                    action: step % 4,
-                    reward: step as f32,
-                    done: step + 1 == steps,
-                    epsilon: 1.0,
-                    ..Default::default()
-                })
-                .unwrap();
-        }
-    }
-
-    fn next_batch(remote: &RemoteReplay, within: Duration) -> Batch {
-        let deadline = Instant::now() + within;
-        loop {
-            if let Some(b) = remote.sample(8).unwrap() {
-                return b;
-            }
-            assert!(Instant::now() < deadline, "no batch within {within:?}");
-        }
-    }
-
-    fn check_columns(batch: &Batch, base: u8) {
-        check_batch(&batch).unwrap();
-        let image = (3 * SIZE * SIZE) as usize;
-        for i in 0..batch.len() {
-            let obs = &batch.observations[i * image..(i + 1) * image];
-            let next = &batch.next_observations[i * image..(i + 1) * image];
-            let t = obs[0] - base;
-            assert!(obs.iter().all(|&v| v == obs[0]) && next.iter().all(|&v| v == obs[0] + 1));
-            assert_eq!(
-                (batch.actions[i], batch.rewards[i]),
-                (u32::from(t) % 4, f32::from(t))
-            );
-        }
-    }
-
-    /// A plain-text client of the replay at `addr` for a SIZE px network, batches of 8.
-    fn remote_at(addr: &str) -> RemoteReplay {
-        remote_with(addr, Returns::ONE_STEP)
-    }
-
-    /// [`remote_at`] asking for `returns`.
-    fn remote_with(addr: &str, returns: Returns) -> RemoteReplay {
-        RemoteReplay::start(addr, None, None, 8, returns, 2, NetConfig::paper(SIZE)).unwrap()
-    }
-
-    /// The error that ends `remote`'s sampling, which must come before `deadline`; `accepted`
-    /// says what a batch arriving instead would mean.
-    fn first_error(remote: &RemoteReplay, deadline: Instant, accepted: &str) -> String {
-        loop {
-            match remote.sample(8) {
-                Err(e) => return e.to_string(),
-                Ok(_) => assert!(Instant::now() < deadline, "{accepted}"),
-            }
-        }
-    }
-
-    #[test]
-    fn a_remote_replay_samples_the_n_step_returns_the_learner_asks_for() {
-        let served = serve_replay(
-            replay_config(SIZE, false),
-            "127.0.0.1:0",
-            Tokens::disabled(),
-        );
-        fill(&served.store, SIZE, 0, 20, 10);
-        let returns = Returns {
-            steps: 3,
-            gamma: 0.5,
-        };
-        let addr = served.addr.to_string();
-        let remote = remote_with(&addr, returns);
-        let image = (3 * SIZE * SIZE) as usize;
-        for _ in 0..4 {
-            let batch = next_batch(&remote, Duration::from_secs(20));
-            check_batch(&batch).unwrap();
-            for i in 0..batch.len() {
-                // Step t of 20 (rewards t) sums k = min(3, 20 − t) steps and ends at x_{t+k}.
-                let t = u32::from(batch.observations[i * image] - 10);
-                let k = 3.min(20 - t);
-                let reward: f32 = (0..k).map(|j| 0.5f32.powi(j as i32) * (t + j) as f32).sum();
-                assert_eq!(batch.steps[i], k, "step {t}");
-                assert_eq!(batch.rewards[i], reward, "step {t}");
-                assert_eq!(batch.dones[i], t + k == 20, "step {t}");
-                assert_eq!(u32::from(batch.next_observations[i * image] - 10), t + k);
-            }
-        }
-
-        // The replay refuses a return the learner should never ask for, and says why.
-        let too_long = Returns {
-            steps: 65,
-            gamma: 0.5,
-        };
-        let remote = remote_with(&addr, too_long);
-        let deadline = Instant::now() + Duration::from_secs(20);
-        let err = first_error(&remote, deadline, "65-step returns were sampled");
-        assert!(err.contains("return_steps 65"), "{err}");
-    }
-
-    #[test]
-    fn a_remote_replay_samples_whole_batches_and_sends_priorities_back() {
-        let served = serve_replay(replay_config(SIZE, true), "127.0.0.1:0", Tokens::disabled());
-        fill(&served.store, SIZE, 0, 20, 10);
-        let remote = remote_at(&served.addr.to_string());
-        let batch = next_batch(&remote, Duration::from_secs(20));
-        assert_eq!(batch.len(), 8);
-        check_columns(&batch, 10);
-        assert!(remote.prioritized(), "the replay is prioritized");
-        remote.update_priorities(&batch.keys, &[2.0; 8]).unwrap();
-        let deadline = Instant::now() + Duration::from_secs(10);
-        // Distinct keys of the batch are what the store reports as updated.
-        while remote.priority_counts().0 < 8 {
-            assert!(Instant::now() < deadline, "{:?}", remote.priority_counts());
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        while remote.stats().is_none_or(|s| s.inserted_total != 20) {
-            assert!(Instant::now() < deadline, "no replay counts");
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        assert_eq!(remote.len(), 20);
-        assert!(
-            remote.sample(4).is_err(),
-            "the stream's batch size is fixed"
-        );
-        assert!(remote.update_priorities(&[1], &[]).is_err());
-    }
-
-    #[test]
-    fn a_remote_replay_waits_through_a_restart_and_samples_the_new_one() {
-        let first = serve_replay(
-            replay_config(SIZE, false),
-            "127.0.0.1:0",
-            Tokens::disabled(),
-        );
-        let addr = first.addr;
-        fill(&first.store, SIZE, 0, 20, 10);
-        let remote = remote_at(&addr.to_string());
-        check_columns(&next_batch(&remote, Duration::from_secs(20)), 10);
-        assert!(!remote.prioritized());
-        drop(first);
-        // While it is away: no batch (after the few already queued), and no error.
-        let away = Instant::now();
-        let mut empty = 0;
-        while away.elapsed() < Duration::from_secs(1) {
-            if remote.sample(8).unwrap().is_none() {
-                empty += 1;
-            }
-        }
-        assert!(empty > 0, "batches kept coming from a stopped replay");
-        let second = serve_replay(
-            replay_config(SIZE, false),
-            &addr.to_string(),
-            Tokens::disabled(),
-        );
-        fill(&second.store, SIZE, 0, 20, 100);
-        // The new store's frames (base 100) prove the stream was reopened, within the backoff.
-        let deadline = Instant::now() + RECONNECT_MAX * 3;
-        loop {
-            let batch = next_batch(&remote, Duration::from_secs(20));
-            if batch.observations[0] >= 100 {
-                check_columns(&batch, 100);
-                break;
-            }
-            assert!(Instant::now() < deadline, "still sampling the old replay");
-        }
-    }
-
-    #[test]
-    fn a_remote_replay_refuses_frames_the_network_cannot_take_and_wrong_tokens() {
-        let served = serve_replay(replay_config(40, false), "127.0.0.1:0", Tokens::disabled());
-        fill(&served.store, 40, 0, 20, 10);
-        let remote = remote_at(&served.addr.to_string());
-        let deadline = Instant::now() + Duration::from_secs(20);
-        let err = first_error(&remote, deadline, "a 40 px batch was accepted");
-        assert!(
-            err.contains("3x40x40") && err.contains("--frame-size 36"),
-            "{err}"
-        );
-
-        let guarded = serve_replay(
-            replay_config(SIZE, false),
-            "127.0.0.1:0",
-            Tokens::new("actor-tok", "robot-tok").unwrap(),
-        );
-        let remote = RemoteReplay::start(
-            &guarded.addr.to_string(),
-            None,
-            Some("robot-tok".into()),
-            8,
-            Returns::ONE_STEP,
-            2,
-            NetConfig::paper(SIZE),
-        )
-        .unwrap();
-        let err = first_error(&remote, deadline, "a robot token sampled");
-        assert!(err.contains("external_token"), "{err}");
     }
 }
