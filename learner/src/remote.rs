@@ -8,6 +8,7 @@ use std::sync::{Arc, atomic::AtomicBool, atomic::Ordering};
 use std::time::{Duration, Instant};
 
 use pedreg_proto::auth::with_token;
+use pedreg_proto::client::{describe_status, replay_client};
 use pedreg_proto::v1::replay_client::ReplayClient;
 use pedreg_proto::v1::{
     EpisodeReport, Frame, ReplayStats, SampleBatch, SampleRequest, SampledTransition,
@@ -82,30 +83,6 @@ pub fn replay_uri(endpoint: &str, tls: bool) -> Result<String, LearnerError> {
 fn replay_endpoint(uri: &str, ca_pem: Option<&[u8]>) -> Result<Endpoint, LearnerError> {
     pedreg_proto::client::endpoint(uri, ca_pem, Duration::from_secs(3))
         .map_err(|e| LearnerError::Config(format!("replay_source.external {uri}: {e}")))
-}
-
-/// A replay client with pedreg's message limits on a lazily connected channel (it reconnects by
-/// itself after the peer went away).
-pub(crate) fn replay_client(channel: Channel) -> ReplayClient<Channel> {
-    ReplayClient::new(channel)
-        .max_decoding_message_size(pedreg_proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(pedreg_proto::MAX_MESSAGE_BYTES)
-}
-
-/// A status in one line: code, message and the transport error under it (e.g. "connection
-/// refused"), which tonic keeps as the source.
-pub(crate) fn describe_status(status: &Status) -> String {
-    let mut out = format!("{:?}: {}", status.code(), status.message());
-    let mut source = std::error::Error::source(status);
-    while let Some(e) = source {
-        // hyper and tonic often repeat the text of the error they wrap.
-        let text = e.to_string();
-        if !out.ends_with(&text) {
-            out.push_str(&format!(": {text}"));
-        }
-        source = e.source();
-    }
-    out
 }
 
 fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {

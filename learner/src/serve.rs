@@ -17,6 +17,7 @@ use std::time::Duration;
 use std::pin::Pin;
 
 use pedreg_proto::auth::{Access, Tokens, with_token};
+use pedreg_proto::client::{describe_status, replay_client};
 use pedreg_proto::v1::insert_request::Item;
 use pedreg_proto::v1::replay_client::ReplayClient;
 use pedreg_proto::v1::replay_server::{Replay, ReplayServer};
@@ -35,7 +36,6 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::board::Board;
 use crate::embedded::EmbeddedReplay;
-use crate::remote::{describe_status, replay_client};
 use crate::service::{LearnerService, ReplayStatsFn};
 use crate::{
     BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, RemoteReplay, Trainer,

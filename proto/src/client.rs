@@ -3,6 +3,7 @@
 
 use crate::auth::with_token;
 use crate::v1::learner_client::LearnerClient;
+use crate::v1::replay_client::ReplayClient;
 use crate::v1::{GetWeightsRequest, SubscribeWeightsRequest, WeightsInfo, WeightsKind};
 use crate::{MAX_MESSAGE_BYTES, WeightsAssembler};
 use std::pin::Pin;
@@ -94,6 +95,30 @@ pub fn learner_client(channel: Channel) -> LearnerClient<Channel> {
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
+/// A replay client with pedreg's message limits (on a lazily connected channel it reconnects by
+/// itself after the peer went away).
+pub fn replay_client(channel: Channel) -> ReplayClient<Channel> {
+    ReplayClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+/// A status in one line: code, message and the transport errors under it (e.g. "connection
+/// refused"), which tonic keeps as the source and its `Display` leaves out.
+pub fn describe_status(status: &Status) -> String {
+    let mut out = format!("{:?}: {}", status.code(), status.message());
+    let mut source = std::error::Error::source(status);
+    while let Some(e) = source {
+        // hyper and tonic often repeat the text of the error they wrap.
+        let text = e.to_string();
+        if !out.ends_with(&text) {
+            out.push_str(&format!(": {text}"));
+        }
+        source = e.source();
+    }
+    out
+}
+
 /// The newest weights of `kind` (or NOT_FOUND if none reach `min_version` yet).
 pub async fn fetch_weights(
     client: &mut LearnerClient<Channel>,
@@ -178,3 +203,4 @@ where
     tokio::spawn(body(tx));
     tokio_stream::wrappers::ReceiverStream::new(rx)
 }
+
