@@ -6,13 +6,14 @@
 //!
 //! ```
 //! use std::sync::Arc;
-//! use pedreg_learner::{DoubleDqn, MemorySource, Prefetcher, TrainConfig};
+//! use pedreg_learner::{DoubleDqn, MemorySource, PrefetchConfig, Prefetcher, TrainConfig};
 //! use pedreg_qnet::{NetConfig, QNet};
 //! let config = TrainConfig { batch_size: 4, ..TrainConfig::default() };
 //! let net = QNet::new(NetConfig::paper(36), tch::Device::Cpu).unwrap();
 //! let mut dqn = DoubleDqn::new(net, &config).unwrap();
 //! let source = Arc::new(MemorySource::random(16, 3, 36, 0));
-//! let prefetch = Prefetcher::start(source, 4, 2, 4, tch::Device::Cpu);
+//! let config = PrefetchConfig { batch_size: 4, depth: 2, min_len: 4, device: tch::Device::Cpu };
+//! let prefetch = Prefetcher::start(source, config);
 //! let batch = prefetch.next(std::time::Duration::from_secs(10)).unwrap().unwrap();
 //! let stats = dqn.update(&batch).unwrap();
 //! assert_eq!(stats.updates, 1);
@@ -43,8 +44,8 @@ pub use dqn::{DeviceBatch, DoubleDqn, DqnCounters, UpdateStats};
 pub use embedded::EmbeddedReplay;
 pub use error::LearnerError;
 pub use metrics::{JsonLines, draw_training_curve, prometheus_text};
-pub use prefetch::Prefetcher;
-pub use remote::{RECONNECT_MAX, RemoteReplay, replay_uri};
+pub use prefetch::{PrefetchConfig, Prefetcher};
+pub use remote::{RECONNECT_MAX, RemoteReplay, RemoteReplayConfig, replay_uri};
 pub use serve::{ServeOptions, ServeOutcome, checkpoint_dir, has_checkpoint, serve};
 pub use service::LearnerService;
 pub use source::{BatchSource, MemorySource, MemoryTransition};

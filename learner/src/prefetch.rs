@@ -10,6 +10,19 @@ use tch::Device;
 use crate::dqn::DeviceBatch;
 use crate::{BatchSource, LearnerError};
 
+/// What a [`Prefetcher`] samples and where it puts the batches.
+#[derive(Debug, Clone, Copy)]
+pub struct PrefetchConfig {
+    /// Transitions per batch.
+    pub batch_size: usize,
+    /// Device batches kept ready.
+    pub depth: usize,
+    /// Sampling starts once the source holds this many transitions.
+    pub min_len: u64,
+    /// Where the batches' tensors live.
+    pub device: Device,
+}
+
 /// Samples on its own thread and keeps up to `depth` device batches ready, so the update
 /// never waits on data it could have fetched while the previous update ran.
 pub struct Prefetcher {
@@ -19,22 +32,14 @@ pub struct Prefetcher {
 }
 
 impl Prefetcher {
-    /// Starts sampling once the source holds at least `min_len` transitions.
-    pub fn start(
-        source: Arc<dyn BatchSource>,
-        batch_size: usize,
-        depth: usize,
-        min_len: u64,
-        device: Device,
-    ) -> Self {
-        let (sender, receiver) = std::sync::mpsc::sync_channel(depth);
+    /// Starts sampling once the source holds at least `config.min_len` transitions.
+    pub fn start(source: Arc<dyn BatchSource>, config: PrefetchConfig) -> Self {
+        let (sender, receiver) = std::sync::mpsc::sync_channel(config.depth);
         let stop = Arc::new(AtomicBool::new(false));
         let thread_stop = stop.clone();
         let thread = std::thread::Builder::new()
             .name("learner-prefetch".into())
-            .spawn(move || {
-                prefetch_loop(&*source, batch_size, min_len, device, &sender, &thread_stop)
-            })
+            .spawn(move || prefetch_loop(&*source, config, &sender, &thread_stop))
             .expect("spawning the prefetch thread");
         Self {
             receiver,
@@ -68,9 +73,12 @@ impl Drop for Prefetcher {
 
 fn prefetch_loop(
     source: &dyn BatchSource,
-    batch_size: usize,
-    min_len: u64,
-    device: Device,
+    PrefetchConfig {
+        batch_size,
+        min_len,
+        device,
+        ..
+    }: PrefetchConfig,
     sender: &SyncSender<Result<DeviceBatch, LearnerError>>,
     stop: &AtomicBool,
 ) {
@@ -118,10 +126,19 @@ mod tests {
     use super::*;
     use crate::MemorySource;
 
+    fn config(batch_size: usize, min_len: u64) -> PrefetchConfig {
+        PrefetchConfig {
+            batch_size,
+            depth: 2,
+            min_len,
+            device: Device::Cpu,
+        }
+    }
+
     #[test]
     fn the_prefetcher_delivers_device_batches() {
         let source = Arc::new(MemorySource::random(10, 3, 36, 1));
-        let prefetch = Prefetcher::start(source, 4, 2, 1, Device::Cpu);
+        let prefetch = Prefetcher::start(source, config(4, 1));
         for _ in 0..5 {
             let b = prefetch.next(Duration::from_secs(5)).unwrap().unwrap();
             assert_eq!(b.observations.size(), [4, 3, 36, 36]);
@@ -132,7 +149,7 @@ mod tests {
     #[test]
     fn the_prefetcher_waits_for_min_len_and_stops_when_dropped() {
         let source = Arc::new(MemorySource::random(3, 3, 36, 1));
-        let prefetch = Prefetcher::start(source, 2, 2, 100, Device::Cpu);
+        let prefetch = Prefetcher::start(source, config(2, 100));
         assert!(prefetch.next(Duration::from_millis(100)).unwrap().is_none());
         drop(prefetch);
     }

@@ -142,22 +142,38 @@ impl std::fmt::Debug for RemoteReplay {
     }
 }
 
+/// Where a [`RemoteReplay`] samples from and what it asks for.
+#[derive(Clone)]
+pub struct RemoteReplayConfig {
+    /// `host:port`, `http://host:port`, or with `ca_pem` also `https://host:port`.
+    pub endpoint: String,
+    /// The CA certificate (PEM) that signed the replay's; TLS when given.
+    pub ca_pem: Option<Vec<u8>>,
+    /// The replay's write token (its actor token).
+    pub token: Option<String>,
+    /// Transitions per batch; the replay's stream samples only this size.
+    pub batch_size: usize,
+    pub returns: Returns,
+    /// Batches kept ready.
+    pub queue: usize,
+    /// The network the batches must fit.
+    pub network: NetConfig,
+}
+
 impl RemoteReplay {
-    /// Starts sampling batches of `batch_size` with `returns` from `endpoint` (`host:port`,
-    /// `http://host:port`, or over TLS verified against `ca_pem`) for a network of shape
-    /// `network`, keeping up to `queue` batches. Does not wait for the replay: it may come up
-    /// later.
-    pub fn start(
-        endpoint: &str,
-        ca_pem: Option<&[u8]>,
-        token: Option<String>,
-        batch_size: usize,
-        returns: Returns,
-        queue: usize,
-        network: NetConfig,
-    ) -> Result<Self, LearnerError> {
-        let uri = replay_uri(endpoint, ca_pem.is_some())?;
-        let endpoint = replay_endpoint(&uri, ca_pem)?;
+    /// Starts sampling as `config` says. Does not wait for the replay: it may come up later.
+    pub fn start(config: RemoteReplayConfig) -> Result<Self, LearnerError> {
+        let RemoteReplayConfig {
+            endpoint,
+            ca_pem,
+            token,
+            batch_size,
+            returns,
+            queue,
+            network,
+        } = config;
+        let uri = replay_uri(&endpoint, ca_pem.is_some())?;
+        let endpoint = replay_endpoint(&uri, ca_pem.as_deref())?;
         if !(1..=pedreg_replay::MAX_BATCH).contains(&batch_size) {
             return Err(LearnerError::Config(format!(
                 "batch size {batch_size} is outside 1 ..= {} (what a replay samples)",

@@ -38,8 +38,8 @@ use crate::board::Board;
 use crate::embedded::EmbeddedReplay;
 use crate::service::{LearnerService, ReplayStatsFn};
 use crate::{
-    BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, RemoteReplay, Trainer,
-    latest_checkpoint, load_checkpoint, prometheus_text,
+    BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, RemoteReplay,
+    RemoteReplayConfig, Trainer, latest_checkpoint, load_checkpoint, prometheus_text,
 };
 
 /// Choices of one run that are not hyper-parameters.
@@ -159,15 +159,15 @@ pub async fn serve(
         .find(|t| !t.is_empty())
         .cloned();
         ReplayBackend::External {
-            remote: Arc::new(RemoteReplay::start(
-                &config.replay_source.external,
-                external_ca.as_deref(),
-                token.clone(),
-                config.train.batch_size,
-                config.returns(),
-                config.train.prefetch,
-                config.network,
-            )?),
+            remote: Arc::new(RemoteReplay::start(RemoteReplayConfig {
+                endpoint: config.replay_source.external.clone(),
+                ca_pem: external_ca,
+                token: token.clone(),
+                batch_size: config.train.batch_size,
+                returns: config.returns(),
+                queue: config.train.prefetch,
+                network: config.network,
+            })?),
             token,
         }
     } else {

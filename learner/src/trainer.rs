@@ -13,7 +13,7 @@ use crate::checkpoint::{CheckpointState, write_checkpoint};
 use crate::metrics::{
     JsonLines, draw_training_curve, episode_outflows, episode_record, update_record,
 };
-use crate::{BatchSource, DoubleDqn, LearnerError, Prefetcher, UpdateStats};
+use crate::{BatchSource, DoubleDqn, LearnerError, PrefetchConfig, Prefetcher, UpdateStats};
 
 /// How the loop publishes, logs and checkpoints.
 #[derive(Debug, Clone)]
@@ -163,10 +163,12 @@ impl Trainer {
         let o = self.options.clone();
         let prefetch = Prefetcher::start(
             self.source.clone(),
-            o.batch_size,
-            o.prefetch,
-            o.min_replay,
-            self.dqn.device(),
+            PrefetchConfig {
+                batch_size: o.batch_size,
+                depth: o.prefetch,
+                min_len: o.min_replay,
+                device: self.dqn.device(),
+            },
         );
         let mut lines = o
             .metrics_jsonl

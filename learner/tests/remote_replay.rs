@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use pedreg_learner::{BatchSource, DeviceBatch, RECONNECT_MAX, RemoteReplay};
+use pedreg_learner::{BatchSource, DeviceBatch, RECONNECT_MAX, RemoteReplay, RemoteReplayConfig};
 use pedreg_proto::auth::Tokens;
 use pedreg_proto::v1::{Frame, Transition};
 use pedreg_qnet::NetConfig;
@@ -132,6 +132,19 @@ fn check_columns(batch: &Batch, base: u8) {
     }
 }
 
+/// Plain text to the replay at `addr` with `token`, batches of 8 for a SIZE px network.
+fn config_at(addr: &str, token: Option<String>, returns: Returns) -> RemoteReplayConfig {
+    RemoteReplayConfig {
+        endpoint: addr.to_owned(),
+        ca_pem: None,
+        token,
+        batch_size: 8,
+        returns,
+        queue: 2,
+        network: NetConfig::paper(SIZE),
+    }
+}
+
 /// A plain-text client of the replay at `addr` for a SIZE px network, batches of 8.
 fn remote_at(addr: &str) -> RemoteReplay {
     remote_with(addr, Returns::ONE_STEP)
@@ -139,7 +152,7 @@ fn remote_at(addr: &str) -> RemoteReplay {
 
 /// [`remote_at`] asking for `returns`.
 fn remote_with(addr: &str, returns: Returns) -> RemoteReplay {
-    RemoteReplay::start(addr, None, None, 8, returns, 2, NetConfig::paper(SIZE)).unwrap()
+    RemoteReplay::start(config_at(addr, None, returns)).unwrap()
 }
 
 /// The error that ends `remote`'s sampling, which must come before `deadline`; `accepted`
@@ -279,16 +292,12 @@ fn a_remote_replay_refuses_frames_the_network_cannot_take_and_wrong_tokens() {
         "127.0.0.1:0",
         Tokens::new("actor-tok", "robot-tok").unwrap(),
     );
-    let remote = RemoteReplay::start(
+    let robot = config_at(
         &guarded.addr.to_string(),
-        None,
         Some("robot-tok".into()),
-        8,
         Returns::ONE_STEP,
-        2,
-        NetConfig::paper(SIZE),
-    )
-    .unwrap();
+    );
+    let remote = RemoteReplay::start(robot).unwrap();
     let err = first_error(&remote, deadline, "a robot token sampled");
     assert!(err.contains("external_token"), "{err}");
 }
