@@ -8,7 +8,7 @@ use std::sync::{Arc, atomic::AtomicBool, atomic::Ordering};
 use std::time::{Duration, Instant};
 
 use pedreg_proto::auth::with_token;
-use pedreg_proto::client::{describe_status, replay_client};
+use pedreg_proto::client::{Backoff, describe_status, replay_client};
 use pedreg_proto::v1::replay_client::ReplayClient;
 use pedreg_proto::v1::{
     EpisodeReport, Frame, ReplayStats, SampleBatch, SampleRequest, SampledTransition,
@@ -473,47 +473,67 @@ fn classify(uri: &str, rpc: &str, status: &Status, delivered: bool) -> Ended {
     }
 }
 
-/// When the replay was lost and how often reconnecting failed since, for logs once per interval.
+/// Says something at most once per interval (outage logs: once when it starts, then now and
+/// then).
 #[derive(Default)]
-struct Outage {
-    since: Option<Instant>,
-    last_log: Option<Instant>,
-    attempts: u64,
+struct Throttle {
+    last: Option<Instant>,
+}
+
+impl Throttle {
+    /// Whether [`OUTAGE_LOG_EVERY`] has passed since the last time this answered yes.
+    fn ready(&mut self) -> bool {
+        let ready = self.last.is_none_or(|t| t.elapsed() >= OUTAGE_LOG_EVERY);
+        if ready {
+            self.last = Some(Instant::now());
+        }
+        ready
+    }
+}
+
+/// The sample stream's reconnects: the backoff, and the logs of an outage (when it starts, then
+/// at most once per [`OUTAGE_LOG_EVERY`], and when it ends).
+struct Reconnect {
+    backoff: Backoff,
+    logs: Throttle,
     connected_before: bool,
 }
 
-impl Outage {
-    fn failed(&mut self, uri: &str, error: &str, retry_in: Duration) {
-        self.attempts += 1;
-        let now = Instant::now();
-        let retry_in_s = retry_in.as_secs_f64();
-        match self.since {
-            None => {
-                self.since = Some(now);
-                self.last_log = Some(now);
-                tracing::warn!(replay = %uri, error, retry_in_s, "external replay unreachable; the learner waits for batches and reconnects with backoff");
-            }
-            Some(since)
-                if self
-                    .last_log
-                    .is_none_or(|t| t.elapsed() >= OUTAGE_LOG_EVERY) =>
-            {
-                self.last_log = Some(now);
-                tracing::warn!(replay = %uri, error, down_s = since.elapsed().as_secs_f64(), attempts = self.attempts, retry_in_s, "external replay still unreachable");
-            }
-            Some(_) => {}
+impl Reconnect {
+    fn new() -> Self {
+        Self {
+            backoff: Backoff::new(RECONNECT_MIN, RECONNECT_MAX),
+            logs: Throttle::default(),
+            connected_before: false,
         }
     }
 
+    /// Logs a lost or refused connection and returns the wait before the next attempt; a
+    /// session that `delivered` batches starts the backoff over.
+    fn failed(&mut self, uri: &str, error: &str, delivered: bool) -> Duration {
+        if delivered {
+            self.backoff.succeeded();
+        }
+        let retry_in = self.backoff.failed();
+        let retry_in_s = retry_in.as_secs_f64();
+        let outage = self.backoff.outage().expect("a failure was counted");
+        if outage.failures == 1 {
+            self.logs.last = Some(Instant::now());
+            tracing::warn!(replay = %uri, error, retry_in_s, "external replay unreachable; the learner waits for batches and reconnects with backoff");
+        } else if self.logs.ready() {
+            tracing::warn!(replay = %uri, error, down_s = outage.since.elapsed().as_secs_f64(), attempts = outage.failures, retry_in_s, "external replay still unreachable");
+        }
+        retry_in
+    }
+
     fn connected(&mut self, uri: &str, prioritized: bool) {
-        match self.since.take() {
-            Some(since) if self.connected_before => {
-                tracing::info!(replay = %uri, down_s = since.elapsed().as_secs_f64(), attempts = self.attempts, prioritized, "external replay reachable again; sampling resumes");
+        match self.backoff.reconnected() {
+            Some(outage) if self.connected_before => {
+                tracing::info!(replay = %uri, down_s = outage.since.elapsed().as_secs_f64(), attempts = outage.failures, prioritized, "external replay reachable again; sampling resumes");
             }
             _ => tracing::info!(replay = %uri, prioritized, "connected to the external replay"),
         }
         self.connected_before = true;
-        self.attempts = 0;
     }
 }
 
@@ -524,11 +544,10 @@ async fn sample_loop(
     batches: async_mpsc::Sender<SampleBatch>,
     cancel: CancellationToken,
 ) {
-    let mut outage = Outage::default();
-    let mut backoff = RECONNECT_MIN;
+    let mut reconnect = Reconnect::new();
     loop {
         let ended = tokio::select! {
-            ended = sample_session(&shared, &mut client, request, &batches, &mut outage) => ended,
+            ended = sample_session(&shared, &mut client, request, &batches, &mut reconnect) => ended,
             () = cancel.cancelled() => return,
         };
         match ended {
@@ -539,17 +558,13 @@ async fn sample_loop(
                 return;
             }
             Ended::Lost { error, delivered } => {
-                if delivered {
-                    backoff = RECONNECT_MIN;
+                let retry_in = reconnect.failed(&shared.uri, &error, delivered);
+                tokio::select! {
+                    () = tokio::time::sleep(retry_in) => {}
+                    () = cancel.cancelled() => return,
                 }
-                outage.failed(&shared.uri, &error, backoff);
             }
         }
-        tokio::select! {
-            () = tokio::time::sleep(backoff) => {}
-            () = cancel.cancelled() => return,
-        }
-        backoff = (backoff * 2).min(RECONNECT_MAX);
     }
 }
 
@@ -558,7 +573,7 @@ async fn sample_session(
     client: &mut ReplayClient<Channel>,
     request: SampleRequest,
     batches: &async_mpsc::Sender<SampleBatch>,
-    outage: &mut Outage,
+    reconnect: &mut Reconnect,
 ) -> Ended {
     let uri = &shared.uri;
     // Whether the replay samples by priority (it may have been restarted with another config):
@@ -582,7 +597,7 @@ async fn sample_session(
         Ok(response) => response.into_inner(),
         Err(s) => return classify(uri, "Sample", &s, false),
     };
-    outage.connected(uri, prioritized);
+    reconnect.connected(uri, prioritized);
     let mut delivered = false;
     loop {
         match stream.message().await {
@@ -609,7 +624,7 @@ async fn priority_loop(
     mut updates: async_mpsc::Receiver<UpdatePrioritiesRequest>,
     cancel: CancellationToken,
 ) {
-    let mut last_log: Option<Instant> = None;
+    let mut logs = Throttle::default();
     loop {
         let update = tokio::select! {
             u = updates.recv() => match u { Some(u) => u, None => return },
@@ -629,8 +644,7 @@ async fn priority_loop(
             Err(s) => {
                 let lost = shared.priorities_failed.fetch_add(keys, Ordering::Relaxed) + keys;
                 // The sampler logs outages; this says only what they cost, once per interval.
-                if last_log.is_none_or(|t| t.elapsed() >= OUTAGE_LOG_EVERY) {
-                    last_log = Some(Instant::now());
+                if logs.ready() {
                     tracing::warn!(replay = %shared.uri, error = %describe_status(&s), priorities_lost = lost, "priority updates not delivered; those transitions keep their old priorities");
                 }
             }
@@ -645,7 +659,7 @@ async fn stats_loop(
 ) {
     let mut tick = tokio::time::interval(STATS_EVERY);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let (mut dropped_logged, mut last_log) = (0, None::<Instant>);
+    let (mut dropped_logged, mut logs) = (0, Throttle::default());
     loop {
         tokio::select! {
             _ = tick.tick() => {}
@@ -658,9 +672,9 @@ async fn stats_loop(
             *lock(&shared.stats) = Some(response.into_inner());
         }
         let dropped = shared.priorities_dropped.load(Ordering::Relaxed);
-        if dropped > dropped_logged && last_log.is_none_or(|t| t.elapsed() >= OUTAGE_LOG_EVERY) {
+        if dropped > dropped_logged && logs.ready() {
             tracing::warn!(replay = %shared.uri, priorities_dropped = dropped, "priority updates dropped: the external replay takes them slower than the learner makes them");
-            (dropped_logged, last_log) = (dropped, Some(Instant::now()));
+            dropped_logged = dropped;
         }
     }
 }

@@ -7,7 +7,7 @@ use crate::v1::replay_client::ReplayClient;
 use crate::v1::{GetWeightsRequest, SubscribeWeightsRequest, WeightsInfo, WeightsKind};
 use crate::{MAX_MESSAGE_BYTES, WeightsAssembler};
 use std::pin::Pin;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use tokio_stream::{Stream, StreamExt};
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 use tonic::{Request, Status};
@@ -119,6 +119,72 @@ pub fn describe_status(status: &Status) -> String {
     out
 }
 
+/// Exponential backoff for a reconnect loop, and the outage it waits out: the first failure
+/// waits `min`, each further one twice as long up to `max`, and [`Backoff::succeeded`] starts
+/// over from `min`. Sleeping is the caller's (so it can race the wait against a shutdown).
+#[derive(Debug, Clone)]
+pub struct Backoff {
+    min: Duration,
+    max: Duration,
+    delay: Duration,
+    outage: Option<Outage>,
+}
+
+/// A run of failed attempts since the last success: when the first failed, and how many have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Outage {
+    pub since: Instant,
+    pub failures: u64,
+}
+
+impl Backoff {
+    /// Waits from `min` doubling to `max` (a `max` below `min` means `min`).
+    pub fn new(min: Duration, max: Duration) -> Self {
+        Self {
+            min,
+            max: max.max(min),
+            delay: min,
+            outage: None,
+        }
+    }
+
+    /// Counts a failed attempt and returns how long to wait before the next one.
+    pub fn failed(&mut self) -> Duration {
+        let outage = self.outage.get_or_insert(Outage {
+            since: Instant::now(),
+            failures: 0,
+        });
+        outage.failures += 1;
+        let wait = self.delay;
+        self.delay = (self.delay * 2).min(self.max);
+        wait
+    }
+
+    /// The wait the next failure will get.
+    pub fn next_wait(&self) -> Duration {
+        self.delay
+    }
+
+    /// The outage under way: `None` unless the last attempt failed.
+    pub fn outage(&self) -> Option<Outage> {
+        self.outage
+    }
+
+    /// An attempt got through: ends the outage and hands it back (`None` if there was none),
+    /// but keeps the grown delay, so a peer that accepts and fails again at once is not
+    /// hammered. Call [`Backoff::succeeded`] once the connection has proved itself.
+    pub fn reconnected(&mut self) -> Option<Outage> {
+        self.outage.take()
+    }
+
+    /// The connection has proved itself: ends any outage (handed back) and the next failure
+    /// waits `min` again.
+    pub fn succeeded(&mut self) -> Option<Outage> {
+        self.delay = self.min;
+        self.outage.take()
+    }
+}
+
 /// The newest weights of `kind` (or NOT_FOUND if none reach `min_version` yet).
 pub async fn fetch_weights(
     client: &mut LearnerClient<Channel>,
@@ -204,3 +270,30 @@ where
     tokio_stream::wrappers::ReceiverStream::new(rx)
 }
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_to_its_cap_and_starts_over_after_a_success() {
+        let ms = Duration::from_millis;
+        let mut backoff = Backoff::new(ms(200), ms(1000));
+        assert_eq!(backoff.outage(), None);
+        let waits: Vec<Duration> = (0..5).map(|_| backoff.failed()).collect();
+        assert_eq!(waits, [ms(200), ms(400), ms(800), ms(1000), ms(1000)]);
+        let outage = backoff.outage().expect("five failures");
+        assert_eq!(outage.failures, 5);
+        // Through again: the outage ends, the delay stays until the connection proves itself.
+        assert_eq!(backoff.reconnected(), Some(outage));
+        assert_eq!(backoff.reconnected(), None);
+        assert_eq!(backoff.failed(), ms(1000));
+        assert_eq!(backoff.outage().map(|o| o.failures), Some(1));
+        assert_eq!(backoff.succeeded().map(|o| o.failures), Some(1));
+        assert_eq!(backoff.next_wait(), ms(200));
+        assert_eq!(backoff.failed(), ms(200));
+        assert_eq!(Backoff::new(ms(50), ms(10)).failed(), ms(50));
+        let mut capped = Backoff::new(ms(50), ms(10));
+        capped.failed();
+        assert_eq!(capped.next_wait(), ms(50), "a cap below min is min");
+    }
+}
