@@ -97,8 +97,12 @@ pub fn load_checkpoint(path: &Path, dqn: &mut DoubleDqn) -> Result<CheckpointSta
         let p = path.join(file);
         std::fs::read(&p).map_err(LearnerError::io(format!("reading {}", p.display())))
     };
-    let state: CheckpointState = serde_json::from_slice(&read("state.json")?)
-        .map_err(|e| LearnerError::Checkpoint(format!("{}/state.json: {e}", path.display())))?;
+    let state: CheckpointState = serde_json::from_slice(&read("state.json")?).map_err(|error| {
+        LearnerError::CheckpointState {
+            dir: path.to_owned(),
+            error,
+        }
+    })?;
     if state.network != *dqn.main().config() {
         return Err(LearnerError::Checkpoint(format!(
             "checkpoint {} holds a network of shape {:?} but the configuration asks for {:?}",

@@ -322,15 +322,19 @@ impl LearnerConfig {
 
     /// A preset overlaid with a TOML document (keys absent from it keep the preset's value).
     pub fn from_toml(preset: &str, text: &str) -> Result<Self, LearnerError> {
-        let base = toml::Table::try_from(Self::preset(preset)?)
-            .map_err(|e| LearnerError::Config(e.to_string()))?;
-        let overlay: toml::Table = text
-            .parse()
-            .map_err(|e| LearnerError::Config(format!("config file: {e}")))?;
+        let base =
+            toml::Table::try_from(Self::preset(preset)?).map_err(LearnerError::ConfigSerialize)?;
+        let overlay: toml::Table = text.parse().map_err(|error| LearnerError::ConfigToml {
+            context: "config file",
+            error,
+        })?;
         let merged = merge(base, overlay);
         toml::Value::Table(merged)
             .try_into()
-            .map_err(|e: toml::de::Error| LearnerError::Config(format!("config: {e}")))
+            .map_err(|error| LearnerError::ConfigToml {
+                context: "config",
+                error,
+            })
     }
 
     /// Applies `section.key=value` overrides (value in TOML syntax, bare strings allowed).
@@ -338,8 +342,7 @@ impl LearnerConfig {
         if overrides.is_empty() {
             return Ok(self);
         }
-        let mut table =
-            toml::Table::try_from(&self).map_err(|e| LearnerError::Config(e.to_string()))?;
+        let mut table = toml::Table::try_from(&self).map_err(LearnerError::ConfigSerialize)?;
         for item in overrides {
             let (path, raw) = item.split_once('=').ok_or_else(|| {
                 LearnerError::Config(format!(
@@ -371,7 +374,10 @@ impl LearnerConfig {
         }
         toml::Value::Table(table)
             .try_into()
-            .map_err(|e: toml::de::Error| LearnerError::Config(format!("override: {e}")))
+            .map_err(|error| LearnerError::ConfigToml {
+                context: "override",
+                error,
+            })
     }
 
     /// The whole configuration as TOML (what `--help` and `--print-config` show).
@@ -386,12 +392,10 @@ impl LearnerConfig {
                 "{key} = {value} is invalid; it must be {range}"
             )))
         };
-        self.network
-            .map_sizes()
-            .map_err(|e| LearnerError::Config(format!("network: {e}")))?;
+        self.network.map_sizes().map_err(LearnerError::Network)?;
         self.calibration
             .parse::<pedreg_sim::Calibration>()
-            .map_err(|e| LearnerError::Config(format!("calibration: {e}")))?;
+            .map_err(LearnerError::Calibration)?;
         let t = &self.train;
         if !(0.0..=1.0).contains(&t.gamma) {
             return bad("train.gamma", t.gamma.to_string(), "in [0, 1]");
@@ -520,9 +524,7 @@ impl LearnerConfig {
                 self.network.input_size
             )));
         }
-        self.replay
-            .validate()
-            .map_err(|e| LearnerError::Config(e.to_string()))?;
+        self.replay.validate().map_err(LearnerError::ReplayConfig)?;
         let o = &self.output;
         if o.checkpoints_kept == 0 {
             return bad("output.checkpoints_kept", "0".into(), ">= 1");

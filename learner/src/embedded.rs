@@ -20,17 +20,13 @@ impl EmbeddedReplay {
     }
 }
 
-fn replay_error(e: ReplayError) -> LearnerError {
-    LearnerError::Replay(e.to_string())
-}
-
 impl BatchSource for EmbeddedReplay {
     fn sample(&self, batch_size: usize) -> Result<Option<Batch>, LearnerError> {
         match self.store.sample_returns(batch_size, self.returns) {
             Ok(batch) => Ok(Some(batch)),
             // The rate limiter or a still-filling store: try again, nothing is wrong.
             Err(ReplayError::Timeout { .. }) => Ok(None),
-            Err(e) => Err(replay_error(e)),
+            Err(e) => Err(e.into()),
         }
     }
 
@@ -38,7 +34,7 @@ impl BatchSource for EmbeddedReplay {
         self.store
             .update_priorities(keys, priorities)
             .map(|_| ())
-            .map_err(replay_error)
+            .map_err(LearnerError::from)
     }
 
     fn prioritized(&self) -> bool {
@@ -61,6 +57,6 @@ impl BatchSource for EmbeddedReplay {
         self.store
             .write_snapshot(dir)
             .map(|_| ())
-            .map_err(replay_error)
+            .map_err(LearnerError::from)
     }
 }

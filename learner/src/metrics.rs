@@ -242,7 +242,7 @@ pub fn prometheus_text(m: &LiveMetrics, replay: Option<&ReplayStats>) -> String 
 
 /// Draws accumulated outflow per epoch (episode, in arrival order) with a moving average.
 pub fn draw_training_curve(path: &Path, outflows: &[f64]) -> Result<(), LearnerError> {
-    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+    let draw = || -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
         let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
         root.fill(&WHITE)?;
         let n = outflows.len().max(1);
@@ -289,7 +289,7 @@ pub fn draw_training_curve(path: &Path, outflows: &[f64]) -> Result<(), LearnerE
     };
     draw().map_err(|e| LearnerError::Io {
         context: format!("drawing {}", path.display()),
-        source: std::io::Error::other(e.to_string()),
+        source: std::io::Error::other(e),
     })
 }
 

@@ -81,8 +81,12 @@ pub fn replay_uri(endpoint: &str, tls: bool) -> Result<String, LearnerError> {
 /// within seconds, `TCP_NODELAY`, HTTP/2 keep-alives that notice a peer that vanished), with TLS
 /// when `ca_pem` is given.
 fn replay_endpoint(uri: &str, ca_pem: Option<&[u8]>) -> Result<Endpoint, LearnerError> {
-    pedreg_proto::client::endpoint(uri, ca_pem, Duration::from_secs(3))
-        .map_err(|e| LearnerError::Config(format!("replay_source.external {uri}: {e}")))
+    pedreg_proto::client::endpoint(uri, ca_pem, Duration::from_secs(3)).map_err(|error| {
+        LearnerError::ReplayEndpoint {
+            uri: uri.to_owned(),
+            error,
+        }
+    })
 }
 
 fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -98,7 +102,7 @@ struct Shared {
     prioritized: AtomicBool,
     /// Set when the replay refuses the learner for good (wrong token, bad request): sampling
     /// stops with this message instead of retrying forever.
-    fatal: Mutex<Option<String>>,
+    fatal: Mutex<Option<Refusal>>,
     episodes: Mutex<VecDeque<EpisodeReport>>,
     priorities_applied: AtomicU64,
     priorities_dropped: AtomicU64,
@@ -181,9 +185,7 @@ impl RemoteReplay {
             )));
         }
         // Checked once here so a token that cannot travel in a header fails at start.
-        with_token(Request::new(()), token.as_deref()).map_err(|s| {
-            LearnerError::Config(format!("replay_source.external_token: {}", s.message()))
-        })?;
+        with_token(Request::new(()), token.as_deref()).map_err(LearnerError::ReplayToken)?;
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .thread_name("learner-replay-client")
@@ -275,7 +277,9 @@ impl RemoteReplay {
     }
 
     fn fatal(&self) -> Option<LearnerError> {
-        lock(&self.shared.fatal).clone().map(LearnerError::Replay)
+        lock(&self.shared.fatal)
+            .clone()
+            .map(|refusal| refusal.error(&self.shared.uri))
     }
 }
 
@@ -312,11 +316,8 @@ impl BatchSource for RemoteReplay {
                 decode_batch(batch, &self.network, self.batch_size, &self.shared.uri).map(Some)
             }
             // The sampling task ended: it says why in `fatal`, or the source is being dropped.
-            Ok(None) => Err(self.fatal().unwrap_or_else(|| {
-                LearnerError::Replay(format!(
-                    "sampling from the external replay at {} stopped",
-                    self.shared.uri
-                ))
+            Ok(None) => Err(self.fatal().unwrap_or_else(|| LearnerError::ReplayStopped {
+                uri: self.shared.uri.clone(),
             })),
         }
     }
@@ -451,26 +452,44 @@ enum Ended {
     /// The receiving side was dropped: the learner is stopping.
     ConsumerGone,
     /// A refusal retrying cannot fix.
-    Fatal(String),
+    Fatal(Refusal),
     /// The replay went away (or was not there yet); `delivered` if batches came first.
     Lost { error: String, delivered: bool },
 }
 
-fn classify(uri: &str, rpc: &str, status: &Status, delivered: bool) -> Ended {
-    match status.code() {
-        Code::Unauthenticated | Code::PermissionDenied => Ended::Fatal(format!(
-            "the external replay at {uri} refused {rpc}: {} (give the learner that replay's actor token: replay_source.external_token or PEDREG_REPLAY_TOKEN)",
-            status.message()
-        )),
-        Code::InvalidArgument | Code::FailedPrecondition => Ended::Fatal(format!(
-            "the external replay at {uri} refused {rpc}: {}",
-            status.message()
-        )),
-        _ => Ended::Lost {
-            error: format!("{rpc}: {}", describe_status(status)),
-            delivered,
-        },
+/// The external replay's refusal of a call, for good: kept for every later `sample`.
+#[derive(Clone)]
+struct Refusal {
+    rpc: &'static str,
+    status: Status,
+    hint: &'static str,
+}
+
+impl Refusal {
+    fn error(self, uri: &str) -> LearnerError {
+        LearnerError::ReplayRefused {
+            uri: uri.to_owned(),
+            rpc: self.rpc,
+            status: self.status,
+            hint: self.hint,
+        }
     }
+}
+
+fn classify(rpc: &'static str, status: Status, delivered: bool) -> Ended {
+    let hint = match status.code() {
+        Code::Unauthenticated | Code::PermissionDenied => {
+            " (give the learner that replay's actor token: replay_source.external_token or PEDREG_REPLAY_TOKEN)"
+        }
+        Code::InvalidArgument | Code::FailedPrecondition => "",
+        _ => {
+            return Ended::Lost {
+                error: format!("{rpc}: {}", describe_status(&status)),
+                delivered,
+            };
+        }
+    };
+    Ended::Fatal(Refusal { rpc, status, hint })
 }
 
 /// Says something at most once per interval (outage logs: once when it starts, then now and
@@ -552,9 +571,10 @@ async fn sample_loop(
         };
         match ended {
             Ended::ConsumerGone => return,
-            Ended::Fatal(message) => {
-                tracing::error!(replay = %shared.uri, error = %message, "the external replay refused the learner; sampling stops");
-                *lock(&shared.fatal) = Some(message);
+            Ended::Fatal(refusal) => {
+                let error = refusal.clone().error(&shared.uri);
+                tracing::error!(replay = %shared.uri, %error, "the external replay refused the learner; sampling stops");
+                *lock(&shared.fatal) = Some(refusal);
                 return;
             }
             Ended::Lost { error, delivered } => {
@@ -581,21 +601,21 @@ async fn sample_session(
     // INVALID_ARGUMENT.
     let probe = match shared.request(UpdatePrioritiesRequest::default()) {
         Ok(r) => r,
-        Err(s) => return Ended::Fatal(s.message().to_owned()),
+        Err(status) => return classify("UpdatePriorities", status, false),
     };
     let prioritized = match client.update_priorities(probe).await {
         Ok(_) => true,
         Err(s) if s.code() == Code::InvalidArgument => false,
-        Err(s) => return classify(uri, "UpdatePriorities", &s, false),
+        Err(s) => return classify("UpdatePriorities", s, false),
     };
     shared.prioritized.store(prioritized, Ordering::Relaxed);
     let request = match shared.request(request) {
         Ok(r) => r,
-        Err(s) => return Ended::Fatal(s.message().to_owned()),
+        Err(status) => return classify("Sample", status, false),
     };
     let mut stream = match client.sample(request).await {
         Ok(response) => response.into_inner(),
-        Err(s) => return classify(uri, "Sample", &s, false),
+        Err(s) => return classify("Sample", s, false),
     };
     reconnect.connected(uri, prioritized);
     let mut delivered = false;
@@ -613,7 +633,7 @@ async fn sample_session(
                     delivered,
                 };
             }
-            Err(s) => return classify(uri, "Sample", &s, delivered),
+            Err(s) => return classify("Sample", s, delivered),
         }
     }
 }

@@ -72,11 +72,11 @@ fn initial_network(
     };
     let bytes =
         std::fs::read(path).map_err(LearnerError::io(format!("train.init_weights = {path:?}")))?;
-    let net = QNet::from_safetensors(&bytes, device).map_err(|e| {
-        LearnerError::Config(format!(
-            "train.init_weights = {path:?} is not a pedreg weights file ({e}); give a checkpoint's main.safetensors or a model from models/"
-        ))
-    })?;
+    let net =
+        QNet::from_safetensors(&bytes, device).map_err(|error| LearnerError::InitWeights {
+            path: path.to_owned(),
+            error,
+        })?;
     if *net.config() != network {
         return Err(LearnerError::Config(format!(
             "train.init_weights = {path:?} holds another network ({:?}) than [network] \
@@ -174,8 +174,7 @@ pub async fn serve(
         let store = match &replay_snapshot {
             Some(dir) => ReplayStore::load_snapshot(dir, config.replay.clone(), OnMismatch::Adapt),
             None => ReplayStore::new(config.replay.clone()),
-        }
-        .map_err(|e| LearnerError::Replay(e.to_string()))?;
+        }?;
         ReplayBackend::Embedded(Arc::new(store))
     };
     let source: Arc<dyn BatchSource> = match &replay {
@@ -286,7 +285,7 @@ pub async fn serve(
         .map_err(LearnerError::io("server.tls_cert/tls_key"))?;
         builder = builder
             .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
-            .map_err(|e| LearnerError::Config(format!("TLS: {e}")))?;
+            .map_err(LearnerError::Tls)?;
     }
     let server = builder
         .add_service(health_service)
@@ -337,9 +336,8 @@ pub async fn serve(
     }
     stop.store(true, Ordering::Relaxed);
     let outcome = tokio::task::spawn_blocking(move || trainer_thread.join())
-        .await
-        .map_err(|e| LearnerError::Checkpoint(format!("joining the trainer: {e}")))?
-        .map_err(|_| LearnerError::Checkpoint("the training thread panicked".into()))?;
+        .await?
+        .map_err(|_| LearnerError::TrainerPanicked)?;
     cancel.cancel();
     // The final weights are published; now end subscriptions and drain the server.
     server_stop.cancel();
