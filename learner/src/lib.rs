@@ -26,6 +26,7 @@ mod config;
 mod dqn;
 mod embedded;
 mod error;
+mod forward;
 mod metrics;
 mod prefetch;
 mod remote;

@@ -3,12 +3,19 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
 
 use pedreg_proto::v1::{EpisodeReport, ReplayStats};
 use plotters::prelude::*;
 
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+
 use crate::LearnerError;
-use crate::board::LiveMetrics;
+use crate::board::{Board, LiveMetrics};
+use crate::service::ReplayStatsFn;
 
 /// Appends JSON objects, one a line.
 pub struct JsonLines {
@@ -291,6 +298,70 @@ pub fn draw_training_curve(path: &Path, outflows: &[f64]) -> Result<(), LearnerE
         context: format!("drawing {}", path.display()),
         source: std::io::Error::other(e),
     })
+}
+
+/// Serves the Prometheus text at `listen` until `cancel` (nothing when `listen` is empty).
+pub(crate) async fn start_prometheus(
+    listen: &str,
+    board: Arc<Board>,
+    replay_stats: ReplayStatsFn,
+    cancel: CancellationToken,
+) -> Result<Option<tokio::task::JoinHandle<()>>, LearnerError> {
+    if listen.is_empty() {
+        return Ok(None);
+    }
+    let listen: std::net::SocketAddr = listen.parse().expect("validated");
+    let listener = TcpListener::bind(listen)
+        .await
+        .map_err(LearnerError::io(format!(
+            "binding the Prometheus endpoint {listen}"
+        )))?;
+    tracing::info!(addr = %listener.local_addr().map_err(LearnerError::io("prometheus address"))?, "Prometheus text at /metrics");
+    Ok(Some(tokio::spawn(serve_prometheus(
+        listener,
+        board,
+        replay_stats,
+        cancel,
+    ))))
+}
+
+/// A minimal HTTP/1.1 responder: `GET /metrics` gets the Prometheus text, anything else 404.
+async fn serve_prometheus(
+    listener: TcpListener,
+    board: Arc<Board>,
+    replay_stats: ReplayStatsFn,
+    cancel: CancellationToken,
+) {
+    loop {
+        let accepted = tokio::select! {
+            a = listener.accept() => a,
+            () = cancel.cancelled() => return,
+        };
+        let Ok((mut stream, _)) = accepted else {
+            continue;
+        };
+        let (board, replay_stats) = (board.clone(), replay_stats.clone());
+        tokio::spawn(async move {
+            let mut buf = [0u8; 2048];
+            let Ok(Ok(n)) =
+                tokio::time::timeout(Duration::from_secs(5), stream.read(&mut buf)).await
+            else {
+                return;
+            };
+            let request = String::from_utf8_lossy(&buf[..n]);
+            let (status, body) = if request.starts_with("GET /metrics") {
+                let stats = replay_stats();
+                ("200 OK", prometheus_text(&board.metrics(), stats.as_ref()))
+            } else {
+                ("404 Not Found", "try GET /metrics\n".to_owned())
+            };
+            let response = format!(
+                "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+                body.len()
+            );
+            let _ = stream.write_all(response.as_bytes()).await;
+        });
+    }
 }
 
 #[cfg(test)]

@@ -14,32 +14,22 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use std::pin::Pin;
-
-use pedreg_proto::auth::{Access, Tokens, with_token};
-use pedreg_proto::client::{describe_status, replay_client};
-use pedreg_proto::v1::insert_request::Item;
-use pedreg_proto::v1::replay_client::ReplayClient;
-use pedreg_proto::v1::replay_server::{Replay, ReplayServer};
-use pedreg_proto::v1::{
-    InsertRequest, InsertSummary, ReplayStats, SampleBatch, SampleRequest, StatusRequest,
-    UpdatePrioritiesRequest, UpdatePrioritiesResponse,
-};
+use pedreg_proto::auth::Tokens;
 use pedreg_qnet::{NetConfig, QNet};
 use pedreg_replay::{OnMismatch, ReplayStore};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
-use tokio_stream::{Stream, StreamExt};
 use tokio_util::sync::CancellationToken;
-use tonic::transport::Channel;
-use tonic::{Request, Response, Status, Streaming};
+use tonic::transport::Server;
 
 use crate::board::Board;
+use crate::config::{ReplaySourceConfig, ServerConfig};
 use crate::embedded::EmbeddedReplay;
+use crate::forward::ForwardReplay;
+use crate::metrics::start_prometheus;
 use crate::service::{LearnerService, ReplayStatsFn};
 use crate::{
     BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, RemoteReplay,
-    RemoteReplayConfig, Trainer, latest_checkpoint, load_checkpoint, prometheus_text,
+    RemoteReplayConfig, Trainer, latest_checkpoint, load_checkpoint,
 };
 
 /// Choices of one run that are not hyper-parameters.
@@ -97,7 +87,6 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<ServeOutcome, LearnerError> {
     config.validate()?;
-    let external = !config.replay_source.external.is_empty();
     let device = config.train.device.device()?;
     if config.train.threads > 0 {
         tch::set_num_threads(config.train.threads as i32);
@@ -141,87 +130,13 @@ pub async fn serve(
         }
         None => {}
     }
-    let replay = if external {
-        if let Some(dir) = &replay_snapshot {
-            tracing::info!(dir = %dir.display(), "the checkpoint's replay snapshot is not loaded: the replay is external");
-        }
-        let external_ca = Some(&config.replay_source.external_ca)
-            .filter(|path| !path.is_empty())
-            .map(|path| pedreg_proto::client::read_ca_pem(Path::new(path)))
-            .transpose()
-            .map_err(LearnerError::io("replay_source.external_ca"))?;
-        // The replay's write token: its own when given, else the learner's actor token.
-        let token = [
-            &config.replay_source.external_token,
-            &config.server.actor_token,
-        ]
-        .into_iter()
-        .find(|t| !t.is_empty())
-        .cloned();
-        ReplayBackend::External {
-            remote: Arc::new(RemoteReplay::start(RemoteReplayConfig {
-                endpoint: config.replay_source.external.clone(),
-                ca_pem: external_ca,
-                token: token.clone(),
-                batch_size: config.train.batch_size,
-                returns: config.returns(),
-                queue: config.train.prefetch,
-                network: config.network,
-            })?),
-            token,
-        }
-    } else {
-        let store = match &replay_snapshot {
-            Some(dir) => ReplayStore::load_snapshot(dir, config.replay.clone(), OnMismatch::Adapt),
-            None => ReplayStore::new(config.replay.clone()),
-        }?;
-        ReplayBackend::Embedded(Arc::new(store))
-    };
-    let source: Arc<dyn BatchSource> = match &replay {
-        ReplayBackend::Embedded(store) => {
-            Arc::new(EmbeddedReplay::new(store.clone(), config.returns()))
-        }
-        ReplayBackend::External { remote, .. } => remote.clone(),
-    };
+    let replay = ReplayBackend::start(&config, replay_snapshot.as_deref())?;
+    let source = replay.source(config.returns());
 
-    let shm = if let ReplayBackend::Embedded(store) = &replay
-        && config.replay_source.shm
-    {
-        match pedreg_replay::ShmIngest::start(store.clone(), &config.replay_source.shm_service) {
-            Ok(ingest) => Some(ingest),
-            Err(e) => {
-                tracing::warn!(error = %e, "shared-memory ingest not started; actors must use gRPC");
-                None
-            }
-        }
-    } else {
-        if external && config.replay_source.shm {
-            tracing::info!(
-                "no shared-memory ingest here: same-host actors use the external replay's"
-            );
-        }
-        None
-    };
+    let shm = replay.start_shm_ingest(&config.replay_source);
 
     let board = Board::new(config.network);
-    let loop_options = LoopOptions {
-        batch_size: config.train.batch_size,
-        prefetch: config.train.prefetch,
-        min_replay: config.train.min_replay,
-        publish_every: config.server.publish_every,
-        log_every: config.output.log_every,
-        max_updates: config.train.max_updates,
-        priority_eps: config.train.priority_eps,
-        checkpoint_dir: Some(ckpt_dir.clone()),
-        checkpoint_every: (config.output.checkpoint_every_s > 0)
-            .then(|| Duration::from_secs(config.output.checkpoint_every_s)),
-        checkpoints_kept: config.output.checkpoints_kept,
-        // An external replay snapshots itself.
-        snapshot_source: !external,
-        metrics_jsonl: Some(config.output.dir.join("metrics.jsonl")),
-        curve_png: Some(config.output.dir.join("training-curve.png")),
-        curve_every: Duration::from_secs(config.output.curve_every_s),
-    };
+    let loop_options = loop_options(&config, ckpt_dir.clone());
     let trainer = Trainer::new(
         dqn,
         source.clone(),
@@ -261,33 +176,11 @@ pub async fn serve(
         replay_stats.clone(),
         server_stop.clone(),
     );
-    let (embedded_service, forward_service) = match &replay {
-        ReplayBackend::Embedded(store) => (
-            Some(pedreg_replay::grpc_service(store.clone(), tokens.clone())),
-            None,
-        ),
-        ReplayBackend::External { remote, token } => (
-            None,
-            Some(
-                ForwardReplay::start(remote.clone(), tokens.clone(), token.clone())?.into_server(),
-            ),
-        ),
-    };
+    let (embedded_service, forward_service) = replay.grpc_service(&tokens)?;
     health
         .set_serving::<pedreg_proto::v1::learner_server::LearnerServer<LearnerService>>()
         .await;
-    let mut builder = tonic::transport::Server::builder();
-    if !config.server.tls_cert.is_empty() {
-        let identity = pedreg_proto::read_tls_identity(
-            Path::new(&config.server.tls_cert),
-            Path::new(&config.server.tls_key),
-        )
-        .map_err(LearnerError::io("server.tls_cert/tls_key"))?;
-        builder = builder
-            .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
-            .map_err(LearnerError::Tls)?;
-    }
-    let server = builder
+    let server = server_builder(&config.server)?
         .add_service(health_service)
         .add_service(learner_service.into_server())
         .add_optional_service(embedded_service)
@@ -297,29 +190,15 @@ pub async fn serve(
             async move { server_stop.cancelled().await }
         });
     let server = tokio::spawn(server);
-    let replay_at = match &replay {
-        ReplayBackend::Embedded(_) => "embedded".to_owned(),
-        ReplayBackend::External { remote, .. } => remote.uri().to_owned(),
-    };
-    tracing::info!(%addr, tls = !config.server.tls_cert.is_empty(), replay = %replay_at, network = ?config.network, "learner serving");
+    tracing::info!(%addr, tls = !config.server.tls_cert.is_empty(), replay = %replay.location(), network = ?config.network, "learner serving");
 
-    let prometheus = if config.output.prometheus_listen.is_empty() {
-        None
-    } else {
-        let listen: SocketAddr = config.output.prometheus_listen.parse().expect("validated");
-        let listener = TcpListener::bind(listen)
-            .await
-            .map_err(LearnerError::io(format!(
-                "binding the Prometheus endpoint {listen}"
-            )))?;
-        tracing::info!(addr = %listener.local_addr().map_err(LearnerError::io("prometheus address"))?, "Prometheus text at /metrics");
-        Some(tokio::spawn(serve_prometheus(
-            listener,
-            board.clone(),
-            replay_stats,
-            cancel.clone(),
-        )))
-    };
+    let prometheus = start_prometheus(
+        &config.output.prometheus_listen,
+        board.clone(),
+        replay_stats,
+        cancel.clone(),
+    )
+    .await?;
 
     let mut actors = if config.spawn_actors > 0 {
         Some(spawn_actors(config.spawn_actors, addr, &config)?)
@@ -364,42 +243,25 @@ pub async fn serve(
     })
 }
 
-/// A minimal HTTP/1.1 responder: `GET /metrics` gets the Prometheus text, anything else 404.
-async fn serve_prometheus(
-    listener: TcpListener,
-    board: Arc<Board>,
-    replay_stats: ReplayStatsFn,
-    cancel: CancellationToken,
-) {
-    loop {
-        let accepted = tokio::select! {
-            a = listener.accept() => a,
-            () = cancel.cancelled() => return,
-        };
-        let Ok((mut stream, _)) = accepted else {
-            continue;
-        };
-        let (board, replay_stats) = (board.clone(), replay_stats.clone());
-        tokio::spawn(async move {
-            let mut buf = [0u8; 2048];
-            let Ok(Ok(n)) =
-                tokio::time::timeout(Duration::from_secs(5), stream.read(&mut buf)).await
-            else {
-                return;
-            };
-            let request = String::from_utf8_lossy(&buf[..n]);
-            let (status, body) = if request.starts_with("GET /metrics") {
-                let stats = replay_stats();
-                ("200 OK", prometheus_text(&board.metrics(), stats.as_ref()))
-            } else {
-                ("404 Not Found", "try GET /metrics\n".to_owned())
-            };
-            let response = format!(
-                "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-                body.len()
-            );
-            let _ = stream.write_all(response.as_bytes()).await;
-        });
+/// How the trainer runs under `serve`: checkpoints, metrics and the curve in `output.dir`.
+fn loop_options(config: &LearnerConfig, checkpoint_dir: PathBuf) -> LoopOptions {
+    LoopOptions {
+        batch_size: config.train.batch_size,
+        prefetch: config.train.prefetch,
+        min_replay: config.train.min_replay,
+        publish_every: config.server.publish_every,
+        log_every: config.output.log_every,
+        max_updates: config.train.max_updates,
+        priority_eps: config.train.priority_eps,
+        checkpoint_dir: Some(checkpoint_dir),
+        checkpoint_every: (config.output.checkpoint_every_s > 0)
+            .then(|| Duration::from_secs(config.output.checkpoint_every_s)),
+        checkpoints_kept: config.output.checkpoints_kept,
+        // An external replay snapshots itself.
+        snapshot_source: config.replay_source.external.is_empty(),
+        metrics_jsonl: Some(config.output.dir.join("metrics.jsonl")),
+        curve_png: Some(config.output.dir.join("training-curve.png")),
+        curve_every: Duration::from_secs(config.output.curve_every_s),
     }
 }
 
@@ -485,132 +347,121 @@ enum ReplayBackend {
     },
 }
 
-/// The learner's Replay service when the replay is external: each call, once the learner's own
-/// tokens allow it, goes on to that replay with the learner's token for it, and its answer (or
-/// error, prefixed with the replay's address) comes back. Episode reports in forwarded inserts
-/// are also kept for the trainer's metrics and training curve.
-struct ForwardReplay {
-    client: ReplayClient<Channel>,
-    remote: Arc<RemoteReplay>,
-    tokens: Tokens,
-    token: Option<String>,
-}
+/// The embedded Replay service or the one that forwards to an external replay (one is `None`).
+type ReplayServices = (
+    Option<pedreg_proto::v1::replay_server::ReplayServer<pedreg_replay::ReplayService>>,
+    Option<pedreg_proto::v1::replay_server::ReplayServer<ForwardReplay>>,
+);
 
-impl ForwardReplay {
-    /// Its own connection (lazily made, remade after an outage), so inserts do not queue behind
-    /// sample batches.
-    fn start(
-        remote: Arc<RemoteReplay>,
-        tokens: Tokens,
-        token: Option<String>,
-    ) -> Result<Self, LearnerError> {
-        let client = replay_client(remote.endpoint().connect_lazy());
-        Ok(Self {
-            client,
-            remote,
-            tokens,
+impl ReplayBackend {
+    /// A client of `replay_source.external` when set, else the embedded store, loaded from the
+    /// checkpoint's replay `snapshot` when there is one.
+    fn start(config: &LearnerConfig, snapshot: Option<&Path>) -> Result<Self, LearnerError> {
+        if config.replay_source.external.is_empty() {
+            let store = match snapshot {
+                Some(dir) => {
+                    ReplayStore::load_snapshot(dir, config.replay.clone(), OnMismatch::Adapt)
+                }
+                None => ReplayStore::new(config.replay.clone()),
+            }?;
+            return Ok(Self::Embedded(Arc::new(store)));
+        }
+        if let Some(dir) = snapshot {
+            tracing::info!(dir = %dir.display(), "the checkpoint's replay snapshot is not loaded: the replay is external");
+        }
+        let external_ca = Some(&config.replay_source.external_ca)
+            .filter(|path| !path.is_empty())
+            .map(|path| pedreg_proto::client::read_ca_pem(Path::new(path)))
+            .transpose()
+            .map_err(LearnerError::io("replay_source.external_ca"))?;
+        // The replay's write token: its own when given, else the learner's actor token.
+        let token = [
+            &config.replay_source.external_token,
+            &config.server.actor_token,
+        ]
+        .into_iter()
+        .find(|t| !t.is_empty())
+        .cloned();
+        let remote = RemoteReplay::start(RemoteReplayConfig {
+            endpoint: config.replay_source.external.clone(),
+            ca_pem: external_ca,
+            token: token.clone(),
+            batch_size: config.train.batch_size,
+            returns: config.returns(),
+            queue: config.train.prefetch,
+            network: config.network,
+        })?;
+        Ok(Self::External {
+            remote: Arc::new(remote),
             token,
         })
     }
 
-    fn into_server(self) -> ReplayServer<Self> {
-        ReplayServer::new(self)
-            .max_decoding_message_size(pedreg_proto::MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(pedreg_proto::MAX_MESSAGE_BYTES)
+    /// What the trainer samples from, with `returns`.
+    fn source(&self, returns: pedreg_replay::Returns) -> Arc<dyn BatchSource> {
+        match self {
+            Self::Embedded(store) => Arc::new(EmbeddedReplay::new(store.clone(), returns)),
+            Self::External { remote, .. } => remote.clone(),
+        }
     }
 
-    fn onward<T>(&self, message: T) -> Result<Request<T>, Status> {
-        with_token(Request::new(message), self.token.as_deref())
-    }
-
-    /// The replay's status, saying where it came from.
-    fn relay(&self, status: Status) -> Status {
-        let uri = self.remote.uri();
-        match status.code() {
-            tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled => {
-                Status::unavailable(format!(
-                    "this learner's replay is the external `replay serve` at {uri}, which is unreachable now ({}); retry later, or send transitions to it directly",
-                    describe_status(&status)
-                ))
-            }
-            code => Status::new(
-                code,
-                format!("external replay at {uri}: {}", status.message()),
+    /// The Replay service this learner's port offers, with its own `tokens`.
+    fn grpc_service(&self, tokens: &Tokens) -> Result<ReplayServices, LearnerError> {
+        Ok(match self {
+            Self::Embedded(store) => (
+                Some(pedreg_replay::grpc_service(store.clone(), tokens.clone())),
+                None,
             ),
+            Self::External { remote, token } => (
+                None,
+                Some(
+                    ForwardReplay::start(remote.clone(), tokens.clone(), token.clone())?
+                        .into_server(),
+                ),
+            ),
+        })
+    }
+
+    /// The shared-memory ingest into the embedded store when `replay_source.shm` asks for it
+    /// (`None`, with a warning, where iceoryx2 cannot start: actors then use gRPC).
+    fn start_shm_ingest(&self, source: &ReplaySourceConfig) -> Option<pedreg_replay::ShmIngest> {
+        if !source.shm {
+            return None;
+        }
+        let Self::Embedded(store) = self else {
+            tracing::info!(
+                "no shared-memory ingest here: same-host actors use the external replay's"
+            );
+            return None;
+        };
+        match pedreg_replay::ShmIngest::start(store.clone(), &source.shm_service) {
+            Ok(ingest) => Some(ingest),
+            Err(e) => {
+                tracing::warn!(error = %e, "shared-memory ingest not started; actors must use gRPC");
+                None
+            }
+        }
+    }
+
+    /// Where the replay is, for the logs.
+    fn location(&self) -> &str {
+        match self {
+            Self::Embedded(_) => "embedded",
+            Self::External { remote, .. } => remote.uri(),
         }
     }
 }
 
-type SampleStream = Pin<Box<dyn Stream<Item = Result<SampleBatch, Status>> + Send>>;
-
-#[tonic::async_trait]
-impl Replay for ForwardReplay {
-    async fn insert(
-        &self,
-        request: Request<Streaming<InsertRequest>>,
-    ) -> Result<Response<InsertSummary>, Status> {
-        self.tokens.authorize(&request, Access::Write)?;
-        let remote = self.remote.clone();
-        // Items flow as the replay takes them, so its backpressure reaches the actor. An actor
-        // that goes away mid-stream ends the onward stream too.
-        let items = request.into_inner().map_while(move |item| {
-            let item = item.ok()?;
-            if let Some(Item::Episode(report)) = &item.item
-                && report.accumulated_outflow.is_finite()
-            {
-                remote.record_episode(*report);
-            }
-            Some(item)
-        });
-        let onward = self.onward(items)?;
-        self.client
-            .clone()
-            .insert(onward)
-            .await
-            .map_err(|s| self.relay(s))
+/// A gRPC server builder with TLS when `server.tls_cert` is set.
+fn server_builder(server: &ServerConfig) -> Result<Server, LearnerError> {
+    let builder = Server::builder();
+    if server.tls_cert.is_empty() {
+        return Ok(builder);
     }
-
-    type SampleStream = SampleStream;
-
-    async fn sample(
-        &self,
-        request: Request<SampleRequest>,
-    ) -> Result<Response<SampleStream>, Status> {
-        self.tokens.authorize(&request, Access::Write)?;
-        let onward = self.onward(request.into_inner())?;
-        let stream = self
-            .client
-            .clone()
-            .sample(onward)
-            .await
-            .map_err(|s| self.relay(s))?
-            .into_inner();
-        Ok(Response::new(Box::pin(stream)))
-    }
-
-    async fn update_priorities(
-        &self,
-        request: Request<UpdatePrioritiesRequest>,
-    ) -> Result<Response<UpdatePrioritiesResponse>, Status> {
-        self.tokens.authorize(&request, Access::Write)?;
-        let onward = self.onward(request.into_inner())?;
-        self.client
-            .clone()
-            .update_priorities(onward)
-            .await
-            .map_err(|s| self.relay(s))
-    }
-
-    async fn replay_status(
-        &self,
-        request: Request<StatusRequest>,
-    ) -> Result<Response<ReplayStats>, Status> {
-        self.tokens.authorize(&request, Access::Read)?;
-        let onward = self.onward(StatusRequest {})?;
-        self.client
-            .clone()
-            .replay_status(onward)
-            .await
-            .map_err(|s| self.relay(s))
-    }
+    let identity =
+        pedreg_proto::read_tls_identity(Path::new(&server.tls_cert), Path::new(&server.tls_key))
+            .map_err(LearnerError::io("server.tls_cert/tls_key"))?;
+    builder
+        .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
+        .map_err(LearnerError::Tls)
 }
