@@ -385,133 +385,16 @@ impl LearnerConfig {
         toml::to_string_pretty(self).expect("the config serialises")
     }
 
-    /// Refuses values outside their range, naming the key, the value and the range.
-    pub fn validate(&self) -> Result<(), LearnerError> {
-        let bad = |key: &str, value: String, range: &str| {
-            Err(LearnerError::Config(format!(
-                "{key} = {value} is invalid; it must be {range}"
-            )))
-        };
+    /// Refuses values outside their range, naming the key, the value and the range; what passes
+    /// is a [`ValidConfig`], the only kind [`crate::serve`] takes.
+    pub fn validate(self) -> Result<ValidConfig, LearnerError> {
         self.network.map_sizes().map_err(LearnerError::Network)?;
         self.calibration
             .parse::<pedreg_sim::Calibration>()
             .map_err(LearnerError::Calibration)?;
-        let t = &self.train;
-        if !(0.0..=1.0).contains(&t.gamma) {
-            return bad("train.gamma", t.gamma.to_string(), "in [0, 1]");
-        }
-        if !t.reward_offset.is_finite() {
-            return bad("train.reward_offset", t.reward_offset.to_string(), "finite");
-        }
-        if !(t.reward_scale > 0.0 && t.reward_scale.is_finite()) {
-            return bad(
-                "train.reward_scale",
-                t.reward_scale.to_string(),
-                "> 0 and finite",
-            );
-        }
-        if !(1..=pedreg_replay::MAX_RETURN_STEPS).contains(&t.return_steps) {
-            return bad(
-                "train.return_steps",
-                t.return_steps.to_string(),
-                &format!("in 1 ..= {}", pedreg_replay::MAX_RETURN_STEPS),
-            );
-        }
-        if !(0.0..1.0).contains(&t.advantage_learning) {
-            return bad(
-                "train.advantage_learning",
-                t.advantage_learning.to_string(),
-                "in [0, 1) (0 turns it off)",
-            );
-        }
-        if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
-            return bad("train.learning_rate", t.learning_rate.to_string(), "> 0");
-        }
-        for (key, v) in [
-            ("train.adam_beta1", t.adam_beta1),
-            ("train.adam_beta2", t.adam_beta2),
-        ] {
-            if !(0.0..1.0).contains(&v) {
-                return bad(key, v.to_string(), "in [0, 1)");
-            }
-        }
-        if !(t.adam_eps > 0.0) {
-            return bad("train.adam_eps", t.adam_eps.to_string(), "> 0");
-        }
-        if !(1..=4096).contains(&t.batch_size) {
-            return bad(
-                "train.batch_size",
-                t.batch_size.to_string(),
-                "in 1 ..= 4096",
-            );
-        }
-        if t.target_sync_every == 0 {
-            return bad("train.target_sync_every", "0".into(), ">= 1");
-        }
-        if !(t.huber_delta > 0.0) {
-            return bad("train.huber_delta", t.huber_delta.to_string(), "> 0");
-        }
-        if !(t.grad_clip_norm >= 0.0 && t.grad_clip_norm.is_finite()) {
-            return bad(
-                "train.grad_clip_norm",
-                t.grad_clip_norm.to_string(),
-                ">= 0 (0 turns clipping off)",
-            );
-        }
-        if t.min_replay < t.batch_size as u64 {
-            return bad(
-                "train.min_replay",
-                t.min_replay.to_string(),
-                &format!(">= train.batch_size ({})", t.batch_size),
-            );
-        }
-        if !(1..=64).contains(&t.prefetch) {
-            return bad("train.prefetch", t.prefetch.to_string(), "in 1 ..= 64");
-        }
-        if !(t.priority_eps > 0.0) {
-            return bad("train.priority_eps", t.priority_eps.to_string(), "> 0");
-        }
-        let s = &self.server;
-        let listen: SocketAddr = s.listen.parse().map_err(|_| {
-            LearnerError::Config(format!(
-                "server.listen = {:?} is not an address like 127.0.0.1:50051",
-                s.listen
-            ))
-        })?;
-        if s.insecure_no_auth && !listen.ip().is_loopback() {
-            return Err(LearnerError::Config(format!(
-                "server.insecure_no_auth is only allowed on a loopback address, not {listen}; set tokens instead"
-            )));
-        }
-        if !s.insecure_no_auth {
-            pedreg_proto::auth::Tokens::new(s.actor_token.clone(), s.robot_token.clone())
-                .map_err(|e| {
-                    LearnerError::Config(format!(
-                        "{e} (set PEDREG_ACTOR_TOKEN and PEDREG_ROBOT_TOKEN, or --insecure-no-auth on loopback)"
-                    ))
-                })?;
-        }
-        if s.tls_cert.is_empty() != s.tls_key.is_empty() {
-            return Err(LearnerError::Config(
-                "server.tls_cert and server.tls_key must be given together".into(),
-            ));
-        }
-        if s.publish_every == 0 {
-            return bad("server.publish_every", "0".into(), ">= 1");
-        }
-        let r = &self.replay_source;
-        if !r.external.is_empty() {
-            crate::remote::replay_uri(&r.external, !r.external_ca.is_empty())?;
-        } else if !r.external_ca.is_empty() {
-            return Err(LearnerError::Config(
-                "replay_source.external_ca is set but replay_source.external is empty; set the external replay's address too, or drop the CA".into(),
-            ));
-        }
-        if !r.external_token.is_empty() && !r.external_token.bytes().all(|b| b.is_ascii_graphic()) {
-            return Err(LearnerError::Config(
-                "replay_source.external_token must be printable ASCII without spaces (it travels in a header)".into(),
-            ));
-        }
+        self.train.validate()?;
+        self.server.validate()?;
+        self.replay_source.validate()?;
         let frame = self.replay.frame;
         if frame.channels != self.network.input_channels || frame.size != self.network.input_size {
             return Err(LearnerError::Config(format!(
@@ -525,20 +408,179 @@ impl LearnerConfig {
             )));
         }
         self.replay.validate().map_err(LearnerError::ReplayConfig)?;
-        let o = &self.output;
-        if o.checkpoints_kept == 0 {
-            return bad("output.checkpoints_kept", "0".into(), ">= 1");
+        self.output.validate()?;
+        Ok(ValidConfig(self))
+    }
+}
+
+/// A [`LearnerConfig`] that passed [`LearnerConfig::validate`] (read it through `Deref`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValidConfig(LearnerConfig);
+
+impl std::ops::Deref for ValidConfig {
+    type Target = LearnerConfig;
+
+    fn deref(&self) -> &LearnerConfig {
+        &self.0
+    }
+}
+
+impl ValidConfig {
+    pub fn into_inner(self) -> LearnerConfig {
+        self.0
+    }
+}
+
+/// The error for `key = value` outside `range`.
+fn bad(key: &str, value: impl std::fmt::Display, range: &str) -> Result<(), LearnerError> {
+    Err(LearnerError::Config(format!(
+        "{key} = {value} is invalid; it must be {range}"
+    )))
+}
+
+impl TrainConfig {
+    fn validate(&self) -> Result<(), LearnerError> {
+        let t = self;
+        if !(0.0..=1.0).contains(&t.gamma) {
+            return bad("train.gamma", t.gamma, "in [0, 1]");
         }
-        if o.log_every == 0 {
-            return bad("output.log_every", "0".into(), ">= 1");
+        if !t.reward_offset.is_finite() {
+            return bad("train.reward_offset", t.reward_offset, "finite");
         }
-        if o.curve_every_s == 0 {
-            return bad("output.curve_every_s", "0".into(), ">= 1");
+        if !(t.reward_scale > 0.0 && t.reward_scale.is_finite()) {
+            return bad("train.reward_scale", t.reward_scale, "> 0 and finite");
         }
-        if !o.prometheus_listen.is_empty() && o.prometheus_listen.parse::<SocketAddr>().is_err() {
+        if !(1..=pedreg_replay::MAX_RETURN_STEPS).contains(&t.return_steps) {
+            return bad(
+                "train.return_steps",
+                t.return_steps,
+                &format!("in 1 ..= {}", pedreg_replay::MAX_RETURN_STEPS),
+            );
+        }
+        if !(0.0..1.0).contains(&t.advantage_learning) {
+            return bad(
+                "train.advantage_learning",
+                t.advantage_learning,
+                "in [0, 1) (0 turns it off)",
+            );
+        }
+        if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
+            return bad("train.learning_rate", t.learning_rate, "> 0");
+        }
+        for (key, v) in [
+            ("train.adam_beta1", t.adam_beta1),
+            ("train.adam_beta2", t.adam_beta2),
+        ] {
+            if !(0.0..1.0).contains(&v) {
+                return bad(key, v, "in [0, 1)");
+            }
+        }
+        if !(t.adam_eps > 0.0) {
+            return bad("train.adam_eps", t.adam_eps, "> 0");
+        }
+        if !(1..=4096).contains(&t.batch_size) {
+            return bad("train.batch_size", t.batch_size, "in 1 ..= 4096");
+        }
+        if t.target_sync_every == 0 {
+            return bad("train.target_sync_every", 0, ">= 1");
+        }
+        if !(t.huber_delta > 0.0) {
+            return bad("train.huber_delta", t.huber_delta, "> 0");
+        }
+        if !(t.grad_clip_norm >= 0.0 && t.grad_clip_norm.is_finite()) {
+            return bad(
+                "train.grad_clip_norm",
+                t.grad_clip_norm,
+                ">= 0 (0 turns clipping off)",
+            );
+        }
+        if t.min_replay < t.batch_size as u64 {
+            return bad(
+                "train.min_replay",
+                t.min_replay,
+                &format!(">= train.batch_size ({})", t.batch_size),
+            );
+        }
+        if !(1..=64).contains(&t.prefetch) {
+            return bad("train.prefetch", t.prefetch, "in 1 ..= 64");
+        }
+        if !(t.priority_eps > 0.0) {
+            return bad("train.priority_eps", t.priority_eps, "> 0");
+        }
+        Ok(())
+    }
+}
+
+impl ServerConfig {
+    fn validate(&self) -> Result<(), LearnerError> {
+        let listen: SocketAddr = self.listen.parse().map_err(|_| {
+            LearnerError::Config(format!(
+                "server.listen = {:?} is not an address like 127.0.0.1:50051",
+                self.listen
+            ))
+        })?;
+        if self.insecure_no_auth && !listen.ip().is_loopback() {
+            return Err(LearnerError::Config(format!(
+                "server.insecure_no_auth is only allowed on a loopback address, not {listen}; set tokens instead"
+            )));
+        }
+        if !self.insecure_no_auth {
+            pedreg_proto::auth::Tokens::new(self.actor_token.clone(), self.robot_token.clone())
+                .map_err(|e| {
+                    LearnerError::Config(format!(
+                        "{e} (set PEDREG_ACTOR_TOKEN and PEDREG_ROBOT_TOKEN, or --insecure-no-auth on loopback)"
+                    ))
+                })?;
+        }
+        if self.tls_cert.is_empty() != self.tls_key.is_empty() {
+            return Err(LearnerError::Config(
+                "server.tls_cert and server.tls_key must be given together".into(),
+            ));
+        }
+        if self.publish_every == 0 {
+            return bad("server.publish_every", 0, ">= 1");
+        }
+        Ok(())
+    }
+}
+
+impl ReplaySourceConfig {
+    fn validate(&self) -> Result<(), LearnerError> {
+        if !self.external.is_empty() {
+            crate::remote::replay_uri(&self.external, !self.external_ca.is_empty())?;
+        } else if !self.external_ca.is_empty() {
+            return Err(LearnerError::Config(
+                "replay_source.external_ca is set but replay_source.external is empty; set the external replay's address too, or drop the CA".into(),
+            ));
+        }
+        if !self.external_token.is_empty()
+            && !self.external_token.bytes().all(|b| b.is_ascii_graphic())
+        {
+            return Err(LearnerError::Config(
+                "replay_source.external_token must be printable ASCII without spaces (it travels in a header)".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl OutputConfig {
+    fn validate(&self) -> Result<(), LearnerError> {
+        if self.checkpoints_kept == 0 {
+            return bad("output.checkpoints_kept", 0, ">= 1");
+        }
+        if self.log_every == 0 {
+            return bad("output.log_every", 0, ">= 1");
+        }
+        if self.curve_every_s == 0 {
+            return bad("output.curve_every_s", 0, ">= 1");
+        }
+        if !self.prometheus_listen.is_empty()
+            && self.prometheus_listen.parse::<SocketAddr>().is_err()
+        {
             return bad(
                 "output.prometheus_listen",
-                format!("{:?}", o.prometheus_listen),
+                format!("{:?}", self.prometheus_listen),
                 "an address like 127.0.0.1:9464, or empty to turn it off",
             );
         }
@@ -582,7 +624,7 @@ mod tests {
         assert_eq!(c.train.gamma, 1.0);
         assert_eq!(c.train.loss, Loss::Huber);
         assert_eq!(c.train.batch_size, 32);
-        c.validate().unwrap();
+        c.clone().validate().unwrap();
         let round = LearnerConfig::from_toml("paper", &c.to_toml()).unwrap();
         assert_eq!(round, c);
         assert!(LearnerConfig::from_toml("cpu", "[train]\ngama = 1.0").is_err());
@@ -592,7 +634,7 @@ mod tests {
             LearnerConfig::from_toml("cpu", &format!("calibration = \"geodesic-v3\"\n{open}"))
                 .unwrap();
         assert_eq!(old.calibration, "geodesic-v3");
-        old.validate().unwrap();
+        old.clone().validate().unwrap();
         let e = LearnerConfig::from_toml("cpu", &format!("calibration = \"v9\"\n{open}"))
             .unwrap()
             .validate()
@@ -637,7 +679,8 @@ mod tests {
         let mut open = dev();
         open.server.listen = "0.0.0.0:50051".into();
         assert!(
-            open.validate()
+            open.clone()
+                .validate()
                 .unwrap_err()
                 .to_string()
                 .contains("loopback")
@@ -650,35 +693,35 @@ mod tests {
         ] {
             let mut c = dev();
             c.replay_source.external = external.into();
-            let err = c.validate().unwrap_err().to_string();
+            let err = c.clone().validate().unwrap_err().to_string();
             assert!(err.contains(message), "{external}: {err}");
         }
         let mut c = dev();
         c.replay_source.external = "10.0.0.2:50052".into();
-        c.validate().unwrap();
+        c.clone().validate().unwrap();
         assert_eq!(
             crate::remote::replay_uri(&c.replay_source.external, false).unwrap(),
             "http://10.0.0.2:50052"
         );
         // With the replay's CA, a bare address means TLS and https is accepted.
         c.replay_source.external_ca = "ca.pem".into();
-        c.validate().unwrap();
+        c.clone().validate().unwrap();
         assert_eq!(
             crate::remote::replay_uri(&c.replay_source.external, true).unwrap(),
             "https://10.0.0.2:50052"
         );
         c.replay_source.external = String::new();
-        let err = c.validate().unwrap_err().to_string();
+        let err = c.clone().validate().unwrap_err().to_string();
         assert!(err.contains("replay_source.external is empty"), "{err}");
         c.replay_source.external = "10.0.0.2:50052".into();
         c.replay_source.external_ca = String::new();
         c.replay_source.external_token = "a b".into();
-        assert!(c.validate().is_err());
+        assert!(c.clone().validate().is_err());
         let mut no_tokens = LearnerConfig::cpu();
         no_tokens.server.insecure_no_auth = false;
-        assert!(no_tokens.validate().is_err());
+        assert!(no_tokens.clone().validate().is_err());
         no_tokens.server.actor_token = "a-token".into();
         no_tokens.server.robot_token = "r-token".into();
-        no_tokens.validate().unwrap();
+        no_tokens.clone().validate().unwrap();
     }
 }

@@ -39,7 +39,7 @@ pub use board::{Board, LiveMetrics, Published};
 pub use checkpoint::{CheckpointState, latest_checkpoint, load_checkpoint, write_checkpoint};
 pub use config::{
     DeviceChoice, LearnerConfig, Loss, OutputConfig, PRESETS, ReplaySourceConfig, ServerConfig,
-    TrainConfig,
+    TrainConfig, ValidConfig,
 };
 pub use dqn::{DeviceBatch, DoubleDqn, DqnCounters, UpdateStats};
 pub use embedded::EmbeddedReplay;

@@ -266,8 +266,7 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Bench(args) => bench(&args),
         Command::Serve(args) => {
-            let config = resolve(&args.config)?;
-            config.validate()?;
+            let config = resolve(&args.config)?.validate()?;
             let runtime = tokio::runtime::Runtime::new()?;
             runtime.block_on(async move {
                 // Before anything is served: a SIGTERM from then on stops with a checkpoint.

@@ -29,7 +29,7 @@ use crate::metrics::start_prometheus;
 use crate::service::{LearnerService, ReplayStatsFn};
 use crate::{
     BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, RemoteReplay,
-    RemoteReplayConfig, Trainer, latest_checkpoint, load_checkpoint,
+    RemoteReplayConfig, Trainer, ValidConfig, latest_checkpoint, load_checkpoint,
 };
 
 /// Choices of one run that are not hyper-parameters.
@@ -81,12 +81,11 @@ fn initial_network(
 /// Runs until `shutdown` completes (or `train.max_updates` is reached), then stops the
 /// trainer, writes the final checkpoint and drains the server.
 pub async fn serve(
-    config: LearnerConfig,
+    config: ValidConfig,
     options: ServeOptions,
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<ServeOutcome, LearnerError> {
-    config.validate()?;
     let device = config.train.device.device()?;
     if config.train.threads > 0 {
         tch::set_num_threads(config.train.threads as i32);

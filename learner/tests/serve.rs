@@ -74,9 +74,14 @@ async fn start(
     let addr = format!("http://{}", listener.local_addr().unwrap());
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let handle = tokio::spawn(async move {
-        serve(config, ServeOptions { resume }, listener, async {
-            let _ = rx.await;
-        })
+        serve(
+            config.validate().unwrap(),
+            ServeOptions { resume },
+            listener,
+            async {
+                let _ = rx.await;
+            },
+        )
         .await
         .unwrap()
     });
@@ -100,6 +105,10 @@ async fn open_channel(addr: &str) -> tonic::transport::Channel {
 /// The error `serve` stops with before it starts (the config is refused).
 async fn refusal(config: LearnerConfig) -> String {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let config = match config.validate() {
+        Ok(config) => config,
+        Err(e) => return e.to_string(),
+    };
     serve(config, ServeOptions::default(), listener, async {})
         .await
         .unwrap_err()
