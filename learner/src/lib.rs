@@ -50,4 +50,4 @@ pub use remote::{RECONNECT_MAX, RemoteReplay, RemoteReplayConfig, replay_uri};
 pub use serve::{ServeOptions, ServeOutcome, checkpoint_dir, has_checkpoint, serve};
 pub use service::LearnerService;
 pub use source::{BatchSource, MemorySource, MemoryTransition};
-pub use trainer::{LoopOptions, LoopOutcome, Trainer};
+pub use trainer::{LoopOptions, LoopOutcome, Progress, Trainer};

@@ -2,12 +2,12 @@
 
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
 use pedreg_learner::{
-    Board, DoubleDqn, LearnerConfig, LoopOptions, MemorySource, PRESETS, ServeOptions, Trainer,
+    Board, DoubleDqn, LearnerConfig, LoopOptions, MemorySource, PRESETS, Progress, ServeOptions,
+    Trainer,
 };
 use pedreg_qnet::QNet;
 
@@ -218,22 +218,26 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             curve_every: std::time::Duration::from_secs(3600),
         };
         let stop = std::sync::atomic::AtomicBool::new(false);
-        let warm =
-            Trainer::new(dqn, source.clone(), board.clone(), options.clone(), 0, 0).run(&stop)?;
+        let warm = Trainer::new(
+            dqn,
+            source.clone(),
+            board.clone(),
+            options.clone(),
+            Progress::default(),
+        )
+        .run(&stop)?;
         let timed = LoopOptions {
             max_updates: warm_up + args.updates,
             ..options
         };
-        let started = Instant::now();
-        let outcome = Trainer::new(warm.dqn, source, board, timed, 0, 0).run(&stop)?;
-        let seconds = started.elapsed().as_secs_f64();
+        let outcome =
+            Trainer::new(warm.dqn, source, board, timed, Progress::default()).run(&stop)?;
         println!(
             "  {size} px: {:.2} updates/s ({:.1} ms/update), data wait {:.2}% of loop time",
             args.updates as f64 / outcome.loop_seconds,
             1000.0 * outcome.loop_seconds / args.updates as f64,
             100.0 * outcome.wait_seconds / outcome.loop_seconds.max(1e-9),
         );
-        let _ = seconds;
     }
     Ok(())
 }

@@ -28,7 +28,7 @@ use crate::forward::ForwardReplay;
 use crate::metrics::start_prometheus;
 use crate::service::{LearnerService, ReplayStatsFn};
 use crate::{
-    BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, RemoteReplay,
+    BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, Progress, RemoteReplay,
     RemoteReplayConfig, Trainer, ValidConfig, latest_checkpoint, load_checkpoint,
 };
 
@@ -114,13 +114,15 @@ pub async fn serve(
         .filter(|path| resume_from.is_none() && !path.is_empty());
     let net = initial_network(config.network, init_weights, device)?;
     let mut dqn = DoubleDqn::new(net, &config.train)?;
-    let (mut main_version, mut episodes) = (0, 0);
+    let mut progress = Progress::default();
     let mut replay_snapshot = None;
     match &resume_from {
         Some(path) => {
             let state = load_checkpoint(path, &mut dqn)?;
-            main_version = state.main_version;
-            episodes = state.episodes;
+            progress = Progress {
+                main_version: state.main_version,
+                episodes: state.episodes,
+            };
             tracing::info!(path = %path.display(), updates = state.counters.updates, "resumed from checkpoint");
             replay_snapshot = Some(path.join("replay")).filter(|dir| dir.is_dir());
         }
@@ -136,14 +138,7 @@ pub async fn serve(
 
     let board = Board::new(config.network);
     let loop_options = loop_options(&config, ckpt_dir.clone());
-    let trainer = Trainer::new(
-        dqn,
-        source.clone(),
-        board.clone(),
-        loop_options,
-        main_version,
-        episodes,
-    );
+    let trainer = Trainer::new(dqn, source.clone(), board.clone(), loop_options, progress);
     let stop = Arc::new(AtomicBool::new(false));
     let cancel = CancellationToken::new();
     let trainer_thread = {

@@ -47,34 +47,59 @@ pub struct LoopOutcome {
     pub loop_seconds: f64,
 }
 
+/// Where a run's counters stand: the version of the main weights last published and the
+/// episodes reported so far. Zero (the default) for a fresh start; a checkpoint's on resume.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Progress {
+    pub main_version: u64,
+    pub episodes: u64,
+}
+
 /// Owns the networks while it runs.
 pub struct Trainer {
     dqn: DoubleDqn,
     source: Arc<dyn BatchSource>,
     board: Arc<Board>,
     options: LoopOptions,
-    main_version: u64,
-    episodes: u64,
+    progress: Progress,
+    /// Every reported episode's accumulated outflow, for the curve and the recent mean.
     outflows: Vec<f64>,
 }
 
+/// The progress log's window: since when, from which update count, and the time spent waiting
+/// for batches in it.
+struct LogWindow {
+    opened: Instant,
+    updates: u64,
+    waited: Duration,
+}
+
+impl LogWindow {
+    fn open(updates: u64) -> Self {
+        Self {
+            opened: Instant::now(),
+            updates,
+            waited: Duration::ZERO,
+        }
+    }
+}
+
 impl Trainer {
-    /// `main_version` and `episodes` come from a resumed checkpoint (0 for a fresh start).
+    /// Publishes `dqn`'s weights at once (as `progress.main_version`), so they are served
+    /// before the first update.
     pub fn new(
         dqn: DoubleDqn,
         source: Arc<dyn BatchSource>,
         board: Arc<Board>,
         options: LoopOptions,
-        main_version: u64,
-        episodes: u64,
+        progress: Progress,
     ) -> Self {
         let trainer = Self {
             dqn,
             source,
             board,
             options,
-            main_version,
-            episodes,
+            progress,
             outflows: Vec::new(),
         };
         trainer.publish_main();
@@ -85,12 +110,12 @@ impl Trainer {
     fn publish_main(&self) {
         self.board.publish(
             WeightsKind::WeightsMain,
-            self.main_version,
+            self.progress.main_version,
             self.dqn.updates(),
             self.dqn.main().to_safetensors(),
         );
         self.board
-            .update_metrics(|m| m.main_version = self.main_version);
+            .update_metrics(|m| m.main_version = self.progress.main_version);
     }
 
     fn publish_target(&self) {
@@ -110,8 +135,8 @@ impl Trainer {
         };
         let state = CheckpointState {
             counters: self.dqn.counters(),
-            main_version: self.main_version,
-            episodes: self.episodes,
+            main_version: self.progress.main_version,
+            episodes: self.progress.episodes,
             network: *self.dqn.main().config(),
         };
         let source = self.options.snapshot_source.then_some(&*self.source);
@@ -147,10 +172,10 @@ impl Trainer {
             }
             self.outflows.push(report.accumulated_outflow);
         }
-        self.episodes += reports.len() as u64;
+        self.progress.episodes += reports.len() as u64;
         let recent = &self.outflows[self.outflows.len().saturating_sub(20)..];
         let mean = recent.iter().sum::<f64>() / recent.len() as f64;
-        let episodes = self.episodes;
+        let episodes = self.progress.episodes;
         self.board.update_metrics(|m| {
             m.episodes = episodes;
             m.recent_accumulated_outflow = mean;
@@ -180,7 +205,7 @@ impl Trainer {
         }
         let mut losses = Vec::new();
         let (mut wait, mut first_batch) = (Duration::ZERO, None::<Instant>);
-        let mut window = (Instant::now(), self.dqn.updates(), Duration::ZERO);
+        let mut window = LogWindow::open(self.dqn.updates());
         let mut last_checkpoint = Instant::now();
         let mut last_curve = Instant::now();
         let mut last_episodes = Instant::now();
@@ -193,7 +218,7 @@ impl Trainer {
             let waited = asked.elapsed();
             if first_batch.is_some() {
                 wait += waited;
-                window.2 += waited;
+                window.waited += waited;
             }
             if last_episodes.elapsed() >= Duration::from_millis(500) {
                 self.take_episodes(&mut lines)?;
@@ -217,7 +242,7 @@ impl Trainer {
             let Some(batch) = batch else { continue };
             if first_batch.is_none() {
                 first_batch = Some(Instant::now());
-                window = (Instant::now(), self.dqn.updates(), Duration::ZERO);
+                window = LogWindow::open(self.dqn.updates());
                 tracing::info!(replay = self.source.len(), "first batch: training starts");
             }
             let stats = self.dqn.update(&batch)?;
@@ -243,7 +268,7 @@ impl Trainer {
             tracing::warn!(error = %e, "training curve not drawn");
         }
         // The final weights reach subscribers before the loop ends.
-        self.main_version = self.main_version.max(self.dqn.updates());
+        self.progress.main_version = self.progress.main_version.max(self.dqn.updates());
         self.publish_main();
         self.publish_target();
         let checkpoint = self.checkpoint()?;
@@ -261,11 +286,11 @@ impl Trainer {
         stats: &UpdateStats,
         acted: &[u64],
         o: &LoopOptions,
-        window: &mut (Instant, u64, Duration),
+        window: &mut LogWindow,
         lines: &mut Option<JsonLines>,
     ) -> Result<(), LearnerError> {
         if stats.updates.is_multiple_of(o.publish_every) {
-            self.main_version = stats.updates;
+            self.progress.main_version = stats.updates;
             self.publish_main();
         }
         if stats.target_synced {
@@ -276,17 +301,17 @@ impl Trainer {
         } else {
             acted
                 .iter()
-                .map(|&v| self.main_version.saturating_sub(v) as f64)
+                .map(|&v| self.progress.main_version.saturating_sub(v) as f64)
                 .sum::<f64>()
                 / acted.len() as f64
         };
         if stats.updates.is_multiple_of(o.log_every) {
-            let elapsed = window.0.elapsed();
-            let done = stats.updates - window.1;
+            let elapsed = window.opened.elapsed();
+            let done = stats.updates - window.updates;
             let rate = done as f64 / elapsed.as_secs_f64().max(1e-9);
-            let wait_fraction = window.2.as_secs_f64() / elapsed.as_secs_f64().max(1e-9);
-            let total_wait = window.2.as_secs_f64();
-            *window = (Instant::now(), stats.updates, Duration::ZERO);
+            let wait_fraction = window.waited.as_secs_f64() / elapsed.as_secs_f64().max(1e-9);
+            let total_wait = window.waited.as_secs_f64();
+            *window = LogWindow::open(stats.updates);
             self.board.update_metrics(|m| {
                 m.updates = stats.updates;
                 m.last_loss = stats.loss;

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use pedreg_learner::{
-    Board, DoubleDqn, LoopOptions, MemorySource, MemoryTransition, TrainConfig, Trainer,
+    Board, DoubleDqn, LoopOptions, MemorySource, MemoryTransition, Progress, TrainConfig, Trainer,
 };
 use pedreg_qnet::{NetConfig, QNet};
 use tch::Device;
@@ -89,7 +89,7 @@ fn loss_falls_and_the_greedy_policy_reaches_the_optimum() {
         curve_png: None,
         curve_every: std::time::Duration::from_secs(60),
     };
-    let trainer = Trainer::new(dqn, source, board.clone(), options, 0, 0);
+    let trainer = Trainer::new(dqn, source, board.clone(), options, Progress::default());
     let outcome = trainer.run(&AtomicBool::new(false)).unwrap();
     assert_eq!(outcome.dqn.updates(), 1500);
     let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
