@@ -208,14 +208,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             publish_every: u64::MAX,
             log_every: u64::MAX,
             max_updates: warm_up,
-            priority_eps: 1e-6,
-            checkpoint_dir: None,
-            checkpoint_every: None,
-            checkpoints_kept: 1,
-            snapshot_source: false,
-            metrics_jsonl: None,
-            curve_png: None,
-            curve_every: std::time::Duration::from_secs(3600),
+            ..LoopOptions::default()
         };
         let stop = std::sync::atomic::AtomicBool::new(false);
         let warm = Trainer::new(

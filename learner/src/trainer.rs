@@ -36,6 +36,30 @@ pub struct LoopOptions {
     pub curve_every: Duration,
 }
 
+impl Default for LoopOptions {
+    /// A loop that writes no files (no checkpoints, metrics or curve) and runs until stopped,
+    /// with the batch, prefetch depth and priority ε of [`crate::TrainConfig`]'s defaults.
+    fn default() -> Self {
+        let train = crate::TrainConfig::default();
+        Self {
+            batch_size: train.batch_size,
+            prefetch: train.prefetch,
+            min_replay: train.batch_size as u64,
+            publish_every: 100,
+            log_every: 100,
+            max_updates: 0,
+            priority_eps: train.priority_eps,
+            checkpoint_dir: None,
+            checkpoint_every: None,
+            checkpoints_kept: 1,
+            snapshot_source: false,
+            metrics_jsonl: None,
+            curve_png: None,
+            curve_every: Duration::from_secs(60),
+        }
+    }
+}
+
 /// What a finished loop hands back.
 pub struct LoopOutcome {
     pub dqn: DoubleDqn,

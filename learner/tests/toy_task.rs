@@ -77,17 +77,8 @@ fn loss_falls_and_the_greedy_policy_reaches_the_optimum() {
         batch_size: 32,
         prefetch: 4,
         min_replay: 32,
-        publish_every: 100,
-        log_every: 100,
         max_updates: 1500,
-        priority_eps: 1e-6,
-        checkpoint_dir: None,
-        checkpoint_every: None,
-        checkpoints_kept: 1,
-        snapshot_source: false,
-        metrics_jsonl: None,
-        curve_png: None,
-        curve_every: std::time::Duration::from_secs(60),
+        ..LoopOptions::default()
     };
     let trainer = Trainer::new(dqn, source, board.clone(), options, Progress::default());
     let outcome = trainer.run(&AtomicBool::new(false)).unwrap();
