@@ -8,12 +8,12 @@
 //! use std::sync::Arc;
 //! use pedreg_learner::{DoubleDqn, MemorySource, PrefetchConfig, Prefetcher, TrainConfig};
 //! use pedreg_qnet::{NetConfig, QNet};
-//! let config = TrainConfig { batch_size: 4, ..TrainConfig::default() };
+//! let train = TrainConfig { batch_size: 4, ..TrainConfig::default() };
 //! let net = QNet::new(NetConfig::paper(36), tch::Device::Cpu).unwrap();
-//! let mut dqn = DoubleDqn::new(net, &config).unwrap();
+//! let mut dqn = DoubleDqn::new(net, &train).unwrap();
 //! let source = Arc::new(MemorySource::random(16, 3, 36, 0));
-//! let config = PrefetchConfig { batch_size: 4, depth: 2, min_len: 4, device: tch::Device::Cpu };
-//! let prefetch = Prefetcher::start(source, config);
+//! let prefetch = PrefetchConfig { batch_size: 4, depth: 2, min_len: 4, device: tch::Device::Cpu };
+//! let prefetch = Prefetcher::start(source, prefetch);
 //! let batch = prefetch.next(std::time::Duration::from_secs(10)).unwrap().unwrap();
 //! let stats = dqn.update(&batch).unwrap();
 //! assert_eq!(stats.updates, 1);

@@ -118,7 +118,7 @@ fn next_batch(remote: &RemoteReplay, within: Duration) -> Batch {
 }
 
 fn check_columns(batch: &Batch, base: u8) {
-    check(&batch);
+    check(batch);
     let image = (3 * SIZE * SIZE) as usize;
     for i in 0..batch.len() {
         let obs = &batch.observations[i * image..(i + 1) * image];
