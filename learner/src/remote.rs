@@ -500,11 +500,16 @@ struct Throttle {
 }
 
 impl Throttle {
+    /// Counts now as said (an outage's first log, which is always said).
+    fn said(&mut self) {
+        self.last = Some(Instant::now());
+    }
+
     /// Whether [`OUTAGE_LOG_EVERY`] has passed since the last time this answered yes.
     fn ready(&mut self) -> bool {
         let ready = self.last.is_none_or(|t| t.elapsed() >= OUTAGE_LOG_EVERY);
         if ready {
-            self.last = Some(Instant::now());
+            self.said();
         }
         ready
     }
@@ -537,7 +542,7 @@ impl Reconnect {
         let retry_in_s = retry_in.as_secs_f64();
         let outage = self.backoff.outage().expect("a failure was counted");
         if outage.failures == 1 {
-            self.logs.last = Some(Instant::now());
+            self.logs.said();
             tracing::warn!(replay = %uri, error, retry_in_s, "external replay unreachable; the learner waits for batches and reconnects with backoff");
         } else if self.logs.ready() {
             tracing::warn!(replay = %uri, error, down_s = outage.since.elapsed().as_secs_f64(), attempts = outage.failures, retry_in_s, "external replay still unreachable");
