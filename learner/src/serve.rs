@@ -28,8 +28,8 @@ use crate::forward::ForwardReplay;
 use crate::metrics::start_prometheus;
 use crate::service::{LearnerService, ReplayStatsFn};
 use crate::{
-    BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, Progress, RemoteReplay,
-    RemoteReplayConfig, Trainer, ValidConfig, latest_checkpoint, load_checkpoint,
+    BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, LoopOutcome, Progress,
+    RemoteReplay, RemoteReplayConfig, Trainer, ValidConfig, latest_checkpoint, load_checkpoint,
 };
 
 /// Choices of one run that are not hyper-parameters.
@@ -91,68 +91,26 @@ pub async fn serve(
         tch::set_num_threads(config.train.threads as i32);
     }
     tch::manual_seed(config.train.seed as i64);
-    let tokens = if config.server.insecure_no_auth {
-        tracing::warn!("token checks are OFF (server.insecure_no_auth, loopback only)");
-        Tokens::disabled()
-    } else {
-        Tokens::new(
-            config.server.actor_token.clone(),
-            config.server.robot_token.clone(),
-        )
-        .map_err(LearnerError::Config)?
-    };
-
-    // Networks, optimiser and counters: fresh or from the newest checkpoint.
+    let tokens = server_tokens(&config.server)?;
     let ckpt_dir = checkpoint_dir(&config);
-    let resume_from = if options.resume {
-        latest_checkpoint(&ckpt_dir)?
-    } else {
-        None
-    };
-    // A resume overwrites θ from the checkpoint: the given weights only seed a fresh start.
-    let init_weights = Some(config.train.init_weights.as_str())
-        .filter(|path| resume_from.is_none() && !path.is_empty());
-    let net = initial_network(config.network, init_weights, device)?;
-    let mut dqn = DoubleDqn::new(net, &config.train)?;
-    let mut progress = Progress::default();
-    let mut replay_snapshot = None;
-    match &resume_from {
-        Some(path) => {
-            let state = load_checkpoint(path, &mut dqn)?;
-            progress = Progress {
-                main_version: state.main_version,
-                episodes: state.episodes,
-            };
-            tracing::info!(path = %path.display(), updates = state.counters.updates, "resumed from checkpoint");
-            replay_snapshot = Some(path.join("replay")).filter(|dir| dir.is_dir());
-        }
-        None if options.resume => {
-            tracing::info!(dir = %ckpt_dir.display(), "no checkpoint to resume from: fresh start");
-        }
-        None => {}
-    }
-    let replay = ReplayBackend::start(&config, replay_snapshot.as_deref())?;
+    let start = TrainingStart::new(&config, &ckpt_dir, options.resume, device)?;
+    let replay = ReplayBackend::start(&config, start.replay_snapshot.as_deref())?;
     let source = replay.source(config.returns());
 
     let shm = replay.start_shm_ingest(&config.replay_source);
 
     let board = Board::new(config.network);
     let loop_options = loop_options(&config, ckpt_dir.clone());
-    let trainer = Trainer::new(dqn, source.clone(), board.clone(), loop_options, progress);
+    let trainer = Trainer::new(
+        start.dqn,
+        source.clone(),
+        board.clone(),
+        loop_options,
+        start.progress,
+    );
     let stop = Arc::new(AtomicBool::new(false));
     let cancel = CancellationToken::new();
-    let trainer_thread = {
-        let (stop, cancel) = (stop.clone(), cancel.clone());
-        std::thread::Builder::new()
-            .name("learner-train".into())
-            .spawn(move || {
-                let outcome = trainer.run(&stop);
-                // Reaching max_updates (or failing) ends the whole serve.
-                cancel.cancel();
-                outcome
-            })
-            .map_err(LearnerError::io("spawning the training thread"))?
-    };
+    let trainer_thread = spawn_trainer(trainer, stop.clone(), cancel.clone())?;
 
     // One port: Learner + Replay + health.
     let addr = listener
@@ -214,16 +172,7 @@ pub async fn serve(
     cancel.cancel();
     // The final weights are published; now end subscriptions and drain the server.
     server_stop.cancel();
-    // Actors' insert streams never end by themselves: give in-flight RPCs a moment, then drop
-    // the connections (the checkpoint is already written, nothing accepted is lost).
-    let abort = server.abort_handle();
-    if tokio::time::timeout(Duration::from_secs(3), server)
-        .await
-        .is_err()
-    {
-        tracing::info!("closing client streams still open after 3 s");
-        abort.abort();
-    }
+    drain(server).await;
     if let Some(p) = prometheus {
         let _ = p.await;
     }
@@ -235,6 +184,95 @@ pub async fn serve(
         updates: outcome.dqn.updates(),
         checkpoint: outcome.checkpoint,
     })
+}
+
+/// Token checks as `server` asks for them (none only with `insecure_no_auth`, on loopback).
+fn server_tokens(server: &ServerConfig) -> Result<Tokens, LearnerError> {
+    if server.insecure_no_auth {
+        tracing::warn!("token checks are OFF (server.insecure_no_auth, loopback only)");
+        return Ok(Tokens::disabled());
+    }
+    Tokens::new(server.actor_token.clone(), server.robot_token.clone())
+        .map_err(LearnerError::Config)
+}
+
+/// Networks, optimiser and counters, fresh or from the newest checkpoint in `checkpoints`
+/// (with `resume`), and that checkpoint's replay snapshot if it has one.
+struct TrainingStart {
+    dqn: DoubleDqn,
+    progress: Progress,
+    replay_snapshot: Option<PathBuf>,
+}
+
+impl TrainingStart {
+    fn new(
+        config: &LearnerConfig,
+        checkpoints: &Path,
+        resume: bool,
+        device: tch::Device,
+    ) -> Result<Self, LearnerError> {
+        let resume_from = if resume {
+            latest_checkpoint(checkpoints)?
+        } else {
+            None
+        };
+        // A resume overwrites θ from the checkpoint: the given weights only seed a fresh start.
+        let init_weights = Some(config.train.init_weights.as_str())
+            .filter(|path| resume_from.is_none() && !path.is_empty());
+        let net = initial_network(config.network, init_weights, device)?;
+        let mut dqn = DoubleDqn::new(net, &config.train)?;
+        let Some(path) = resume_from else {
+            if resume {
+                tracing::info!(dir = %checkpoints.display(), "no checkpoint to resume from: fresh start");
+            }
+            return Ok(Self {
+                dqn,
+                progress: Progress::default(),
+                replay_snapshot: None,
+            });
+        };
+        let state = load_checkpoint(&path, &mut dqn)?;
+        tracing::info!(path = %path.display(), updates = state.counters.updates, "resumed from checkpoint");
+        Ok(Self {
+            dqn,
+            progress: Progress {
+                main_version: state.main_version,
+                episodes: state.episodes,
+            },
+            replay_snapshot: Some(path.join("replay")).filter(|dir| dir.is_dir()),
+        })
+    }
+}
+
+/// Runs `trainer` on its own thread (libtorch blocks) until `stop`; its end, by reaching
+/// `max_updates` or by failing, cancels `cancel` and so ends the whole serve.
+fn spawn_trainer(
+    trainer: Trainer,
+    stop: Arc<AtomicBool>,
+    cancel: CancellationToken,
+) -> Result<std::thread::JoinHandle<Result<LoopOutcome, LearnerError>>, LearnerError> {
+    std::thread::Builder::new()
+        .name("learner-train".into())
+        .spawn(move || {
+            let outcome = trainer.run(&stop);
+            cancel.cancel();
+            outcome
+        })
+        .map_err(LearnerError::io("spawning the training thread"))
+}
+
+/// Waits for the stopped gRPC server to finish. Actors' insert streams never end by
+/// themselves: in-flight RPCs get a moment, then the connections are dropped (the checkpoint
+/// is already written, nothing accepted is lost).
+async fn drain<T>(server: tokio::task::JoinHandle<T>) {
+    let abort = server.abort_handle();
+    if tokio::time::timeout(Duration::from_secs(3), server)
+        .await
+        .is_err()
+    {
+        tracing::info!("closing client streams still open after 3 s");
+        abort.abort();
+    }
 }
 
 /// How the trainer runs under `serve`: checkpoints, metrics and the curve in `output.dir`.
