@@ -16,6 +16,8 @@ use pedreg_qnet::QNet;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    #[command(flatten)]
+    log: pedreg_cli::LogArgs,
 }
 
 #[derive(Subcommand)]
@@ -27,6 +29,21 @@ enum Command {
     Bench(BenchArgs),
     /// Print the configuration a preset (and file and overrides) resolves to.
     PrintConfig(ConfigArgs),
+    /// Ask a running learner for its Status: updates, weights, replay and every actor's count.
+    Status(StatusArgs),
+}
+
+#[derive(Args)]
+struct StatusArgs {
+    /// The learner's address (host:port, http:// or https://).
+    #[arg(long, env = "PEDREG_LEARNER", default_value = "127.0.0.1:50051")]
+    learner: String,
+    /// The actor or robot token (none when the learner runs with --insecure-no-auth).
+    #[arg(long, env = "PEDREG_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// The CA certificate (PEM) that signed a TLS learner's certificate.
+    #[arg(long, env = "PEDREG_TLS_CA")]
+    tls_ca: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -46,12 +63,9 @@ struct ConfigArgs {
     /// output.dir (checkpoints, metrics.jsonl, training-curve.png)
     #[arg(long, env = "PEDREG_RUN_DIR")]
     run_dir: Option<PathBuf>,
-    /// server.actor_token (read and write)
-    #[arg(long, env = "PEDREG_ACTOR_TOKEN", hide_env_values = true)]
-    actor_token: Option<String>,
-    /// server.robot_token (read only)
-    #[arg(long, env = "PEDREG_ROBOT_TOKEN", hide_env_values = true)]
-    robot_token: Option<String>,
+    /// server.actor_token and server.robot_token
+    #[command(flatten)]
+    tokens: pedreg_cli::TokenArgs,
     /// server.insecure_no_auth: no token checks (loopback addresses only)
     #[arg(long)]
     insecure_no_auth: bool,
@@ -163,10 +177,10 @@ fn resolve(args: &ConfigArgs) -> anyhow::Result<LearnerConfig> {
     sets.extend(args.overrides.iter().cloned());
     config = config.with_overrides(&sets)?;
     // Secrets never go through the printable override path.
-    if let Some(v) = &args.actor_token {
+    if let Some(v) = &args.tokens.actor_token {
         config.server.actor_token = v.clone();
     }
-    if let Some(v) = &args.robot_token {
+    if let Some(v) = &args.tokens.robot_token {
         config.server.robot_token = v.clone();
     }
     if let Some(v) = &args.replay_token {
@@ -235,16 +249,58 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn main() -> anyhow::Result<()> {
-    let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+/// `learner status`: one Status call, printed for a person (and for scripts that grep it).
+fn status(args: &StatusArgs) -> anyhow::Result<()> {
+    use pedreg_proto::client::{connect_with_ca, describe_status, learner_client, read_ca_pem};
+    let runtime = tokio::runtime::Runtime::new()?;
+    let status = runtime.block_on(async {
+        let ca = args.tls_ca.as_deref().map(read_ca_pem).transpose()?;
+        let channel = connect_with_ca(&args.learner, ca.as_deref())
+            .await
+            .with_context(|| format!("connecting to the learner at {}", args.learner))?;
+        let request = pedreg_proto::auth::with_token(
+            tonic::Request::new(pedreg_proto::v1::StatusRequest {}),
+            args.token.as_deref(),
         )
-        .with_writer(std::io::stderr)
-        .init();
-    match cli.command {
+        .map_err(|s| anyhow::anyhow!(describe_status(&s)))?;
+        let reply = learner_client(channel).status(request).await.map_err(|s| {
+            anyhow::anyhow!("the learner at {}: {}", args.learner, describe_status(&s))
+        })?;
+        anyhow::Ok(reply.into_inner())
+    })?;
+    println!(
+        "learner at {}: {} updates ({:.1}/s), main weights v{}, loss {:.4}, mean Q {:.3}, {} episodes",
+        args.learner,
+        status.updates,
+        status.updates_per_second,
+        status.main_version,
+        status.last_loss,
+        status.mean_q,
+        status.episodes
+    );
+    if let Some(r) = &status.replay {
+        println!(
+            "replay: {} of {} transitions stored, {} inserted, {} sampled, {} refused",
+            r.size, r.capacity, r.inserted_total, r.sampled_total, r.rejected_total
+        );
+        for a in &r.actors {
+            println!(
+                "actor {}: {} transitions, {} episodes, acting with v{}",
+                a.actor_id, a.transitions, a.episodes, a.last_weights_version
+            );
+        }
+    }
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    cli.log.init();
+    pedreg_cli::run("learner", || run(cli.command))
+}
+
+fn run(command: Command) -> anyhow::Result<()> {
+    match command {
         Command::PrintConfig(args) => {
             let mut config = resolve(&args)?;
             // Everything but the tokens, which are secrets and usually come from the
@@ -262,6 +318,7 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench(args) => bench(&args),
+        Command::Status(args) => status(&args),
         Command::Serve(args) => {
             let config = resolve(&args.config)?.validate()?;
             let runtime = tokio::runtime::Runtime::new()?;
@@ -271,7 +328,12 @@ fn main() -> anyhow::Result<()> {
                     .context("installing the SIGINT/SIGTERM handlers")?;
                 let listener = tokio::net::TcpListener::bind(&config.server.listen)
                     .await
-                    .with_context(|| format!("binding {}", config.server.listen))?;
+                    .with_context(|| {
+                        format!(
+                            "binding server.listen {} (pass --listen ADDR to use another address)",
+                            config.server.listen
+                        )
+                    })?;
                 let outcome = pedreg_learner::serve(
                     config,
                     ServeOptions { resume: args.resume },

@@ -314,7 +314,7 @@ pub(crate) async fn start_prometheus(
     let listener = TcpListener::bind(listen)
         .await
         .map_err(LearnerError::io(format!(
-            "binding the Prometheus endpoint {listen}"
+            "binding the Prometheus endpoint {listen} (output.prometheus_listen: pass --prometheus ADDR to move it, --prometheus \"\" to turn it off)"
         )))?;
     tracing::info!(addr = %listener.local_addr().map_err(LearnerError::io("prometheus address"))?, "Prometheus text at /metrics");
     Ok(Some(tokio::spawn(serve_prometheus(
