@@ -56,6 +56,18 @@ impl LogArgs {
     /// Logs to stderr, in colour only when stderr is a terminal. Other crates' events stay at
     /// warn unless `-vv` or `RUST_LOG` asks for them.
     pub fn init(&self) {
+        self.init_with(None);
+    }
+
+    /// A live view for a long-running command: `Some` lines redrawn in place when stderr is a
+    /// terminal (and not `--quiet`), `None` elsewhere. Pass it to [`LogArgs::init_with`] so
+    /// that log lines print above it instead of through it.
+    pub fn terminal(&self) -> Option<indicatif::MultiProgress> {
+        (!self.quiet && std::io::stderr().is_terminal()).then(indicatif::MultiProgress::new)
+    }
+
+    /// [`LogArgs::init`], with every log line written above the live view's lines when given.
+    pub fn init_with(&self, live: Option<&indicatif::MultiProgress>) {
         let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
             let own = self.default_level();
             let others = if self.verbose >= 2 { own } else { "warn" };
@@ -65,11 +77,26 @@ impl LogArgs {
             }
             tracing_subscriber::EnvFilter::new(directives)
         });
-        tracing_subscriber::fmt()
+        let builder = tracing_subscriber::fmt()
             .with_env_filter(filter)
-            .with_writer(std::io::stderr)
-            .with_ansi(std::io::stderr().is_terminal())
-            .init();
+            .with_ansi(std::io::stderr().is_terminal());
+        match live.cloned() {
+            Some(live) => builder.with_writer(move || AboveLive(live.clone())).init(),
+            None => builder.with_writer(std::io::stderr).init(),
+        }
+    }
+}
+
+/// Writes to stderr with the live view's lines cleared and redrawn around it.
+struct AboveLive(indicatif::MultiProgress);
+
+impl std::io::Write for AboveLive {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.suspend(|| std::io::stderr().write(buf))
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::stderr().flush()
     }
 }
 

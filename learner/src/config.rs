@@ -183,6 +183,9 @@ pub struct OutputConfig {
     pub prometheus_listen: String,
     /// Seconds between redraws of the training curve PNG. >= 1.
     pub curve_every_s: u64,
+    /// Seconds between two summary lines when stderr is not a terminal (a terminal gets the live
+    /// view instead); none is written when nothing happened. >= 1.
+    pub summary_every_s: u64,
 }
 
 impl Default for OutputConfig {
@@ -194,6 +197,7 @@ impl Default for OutputConfig {
             log_every: 100,
             prometheus_listen: "127.0.0.1:9464".into(),
             curve_every_s: 60,
+            summary_every_s: 30,
         }
     }
 }
@@ -574,6 +578,9 @@ impl OutputConfig {
         }
         if self.curve_every_s == 0 {
             return bad("output.curve_every_s", 0, ">= 1");
+        }
+        if self.summary_every_s == 0 {
+            return bad("output.summary_every_s", 0, ">= 1");
         }
         if !self.prometheus_listen.is_empty()
             && self.prometheus_listen.parse::<SocketAddr>().is_err()

@@ -34,6 +34,7 @@ mod serve;
 mod service;
 mod source;
 mod trainer;
+mod watch;
 
 pub use board::{Board, LiveMetrics, Published};
 pub use checkpoint::{CheckpointState, latest_checkpoint, load_checkpoint, write_checkpoint};
@@ -51,3 +52,4 @@ pub use serve::{ServeOptions, ServeOutcome, checkpoint_dir, has_checkpoint, serv
 pub use service::LearnerService;
 pub use source::{BatchSource, MemorySource, MemoryTransition};
 pub use trainer::{LoopOptions, LoopOutcome, Progress, Trainer};
+pub use watch::{Baselines, Figures, Watch};

@@ -295,11 +295,15 @@ fn status(args: &StatusArgs) -> anyhow::Result<()> {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    cli.log.init();
-    pedreg_cli::run("learner", || run(cli.command))
+    // Only `serve` runs long enough for a live view.
+    let terminal = matches!(cli.command, Command::Serve(_))
+        .then(|| cli.log.terminal())
+        .flatten();
+    cli.log.init_with(terminal.as_ref());
+    pedreg_cli::run("learner", || run(cli.command, terminal))
 }
 
-fn run(command: Command) -> anyhow::Result<()> {
+fn run(command: Command, terminal: Option<indicatif::MultiProgress>) -> anyhow::Result<()> {
     match command {
         Command::PrintConfig(args) => {
             let mut config = resolve(&args)?;
@@ -336,7 +340,10 @@ fn run(command: Command) -> anyhow::Result<()> {
                     })?;
                 let outcome = pedreg_learner::serve(
                     config,
-                    ServeOptions { resume: args.resume },
+                    ServeOptions {
+                        resume: args.resume,
+                        terminal,
+                    },
                     listener,
                     signals.recv(),
                 )

@@ -28,8 +28,9 @@ use crate::forward::ForwardReplay;
 use crate::metrics::start_prometheus;
 use crate::service::{LearnerService, ReplayStatsFn};
 use crate::{
-    BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, LoopOutcome, Progress,
-    RemoteReplay, RemoteReplayConfig, Trainer, ValidConfig, latest_checkpoint, load_checkpoint,
+    Baselines, BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, LoopOutcome,
+    Progress, RemoteReplay, RemoteReplayConfig, Trainer, ValidConfig, Watch, latest_checkpoint,
+    load_checkpoint,
 };
 
 /// Choices of one run that are not hyper-parameters.
@@ -37,6 +38,9 @@ use crate::{
 pub struct ServeOptions {
     /// Continue from the newest checkpoint in `<output.dir>/checkpoints` (a fresh start if none).
     pub resume: bool,
+    /// The terminal's live lines: the trainer's progress is redrawn there; without one it goes to
+    /// the log as a summary line every `output.summary_every_s`.
+    pub terminal: Option<indicatif::MultiProgress>,
 }
 
 /// What a finished `serve` reports.
@@ -101,13 +105,24 @@ pub async fn serve(
 
     let board = Board::new(config.network);
     let loop_options = loop_options(&config, ckpt_dir.clone());
+    let calibration: pedreg_sim::Calibration = config
+        .calibration
+        .parse()
+        .map_err(LearnerError::Calibration)?;
+    let baselines = Baselines::new(calibration, Some(config.output.dir.join("baselines.json")));
+    let watch = Watch::new(
+        options.terminal.as_ref(),
+        Duration::from_secs(config.output.summary_every_s),
+        baselines,
+    );
     let trainer = Trainer::new(
         start.dqn,
         source.clone(),
         board.clone(),
         loop_options,
         start.progress,
-    );
+    )
+    .with_watch(watch);
     let stop = Arc::new(AtomicBool::new(false));
     let cancel = CancellationToken::new();
     let trainer_thread = spawn_trainer(trainer, stop.clone(), cancel.clone())?;

@@ -13,6 +13,7 @@ use crate::checkpoint::{CheckpointState, write_checkpoint};
 use crate::metrics::{
     JsonLines, draw_training_curve, episode_outflows, episode_record, update_record,
 };
+use crate::watch::{Figures, Watch};
 use crate::{BatchSource, DoubleDqn, LearnerError, PrefetchConfig, Prefetcher, UpdateStats};
 
 /// How the loop publishes, logs and checkpoints.
@@ -88,6 +89,8 @@ pub struct Trainer {
     progress: Progress,
     /// Every reported episode's accumulated outflow, for the curve and the recent mean.
     outflows: Vec<f64>,
+    /// What a person watching sees (none in tests and benchmarks).
+    watch: Option<Watch>,
 }
 
 /// The progress log's window: since when, from which update count, and the time spent waiting
@@ -125,10 +128,34 @@ impl Trainer {
             options,
             progress,
             outflows: Vec::new(),
+            watch: None,
         };
         trainer.publish_main();
         trainer.publish_target();
         trainer
+    }
+
+    /// Shows progress on `watch` as the loop runs.
+    pub fn with_watch(mut self, watch: Watch) -> Self {
+        self.watch = Some(watch);
+        self
+    }
+
+    /// Feeds the watch the loop's figures (about once a second: the replay's counts take a lock).
+    fn show(&mut self, next_checkpoint: Option<Duration>) {
+        let Some(watch) = self.watch.as_mut() else {
+            return;
+        };
+        let replay = self.source.stats();
+        let metrics = self.board.metrics();
+        watch.tick(&Figures {
+            updates: self.dqn.updates(),
+            updates_per_second: metrics.updates_per_second,
+            replay_size: replay.as_ref().map_or(self.source.len(), |r| r.size),
+            replay_capacity: replay.as_ref().map_or(0, |r| r.capacity),
+            episodes: self.progress.episodes,
+            next_checkpoint,
+        });
     }
 
     fn publish_main(&self) {
@@ -182,15 +209,19 @@ impl Trainer {
             return Ok(());
         }
         for report in &reports {
-            tracing::info!(
+            tracing::debug!(
                 actor = report.actor_id,
                 env = report.env_id,
-                accumulated_outflow = report.accumulated_outflow,
+                ratio = %format!("{}:{}", report.ratio_a, report.ratio_b),
+                accumulated_outflow = format!("{:.1}", report.accumulated_outflow),
                 raw_exits = report.raw_exits,
                 weights_version = report.weights_version,
-                epsilon = report.epsilon,
+                epsilon = format!("{:.2e}", report.epsilon),
                 "episode reported"
             );
+            if let Some(watch) = self.watch.as_mut() {
+                watch.episode(report);
+            }
             if let Some(lines) = lines {
                 lines.write(&episode_record(report))?;
             }
@@ -233,6 +264,7 @@ impl Trainer {
         let mut last_checkpoint = Instant::now();
         let mut last_curve = Instant::now();
         let mut last_episodes = Instant::now();
+        let mut last_shown = Instant::now();
         let poll = Duration::from_millis(50);
         while !stop.load(Ordering::Relaxed)
             && (o.max_updates == 0 || self.dqn.updates() < o.max_updates)
@@ -247,6 +279,14 @@ impl Trainer {
             if last_episodes.elapsed() >= Duration::from_millis(500) {
                 self.take_episodes(&mut lines)?;
                 last_episodes = Instant::now();
+            }
+            if last_shown.elapsed() >= Duration::from_secs(1) {
+                let next = o
+                    .checkpoint_every
+                    .filter(|_| o.checkpoint_dir.is_some())
+                    .map(|every| every.saturating_sub(last_checkpoint.elapsed()));
+                self.show(next);
+                last_shown = Instant::now();
             }
             if let (Some(every), Some(_)) = (o.checkpoint_every, &o.checkpoint_dir)
                 && last_checkpoint.elapsed() >= every
@@ -347,13 +387,13 @@ impl Trainer {
             });
             let metrics = self.board.metrics();
             let replay = self.source.stats();
-            tracing::info!(
+            tracing::debug!(
                 updates = stats.updates,
-                loss = stats.loss,
-                mean_q = stats.mean_q,
-                updates_per_second = rate,
-                data_wait_fraction = wait_fraction,
-                policy_lag = lag,
+                loss = format!("{:.4}", stats.loss),
+                mean_q = format!("{:.3}", stats.mean_q),
+                updates_per_second = format!("{rate:.1}"),
+                data_wait_fraction = format!("{wait_fraction:.2}"),
+                policy_lag = format!("{lag:.1}"),
                 main_version = metrics.main_version,
                 replay_size = replay.as_ref().map_or(0, |r| r.size),
                 "learner progress"

@@ -76,7 +76,10 @@ async fn start(
     let handle = tokio::spawn(async move {
         serve(
             config.validate().unwrap(),
-            ServeOptions { resume },
+            ServeOptions {
+                resume,
+                ..ServeOptions::default()
+            },
             listener,
             async {
                 let _ = rx.await;
