@@ -10,19 +10,17 @@
 //! Writing copies the store's index under the lock (reference-counted frames are not copied) and
 //! serialises after releasing it: inserts and samples continue meanwhile.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use pedreg_proto::v1::{ActorStats, EpisodeReport};
 use prost::Message;
 use rand_chacha::ChaCha8Rng;
 
-use crate::store::{Counters, Cursor, Inner, Slot, StoredFrame};
-use crate::sumtree::SumTree;
+use crate::store::{Counters, Cursor, Image, Slot, StoredFrame};
 use crate::{ReplayConfig, ReplayError, ReplayStore};
 
 const MAGIC: &[u8; 8] = b"PEDREGRS";
@@ -53,25 +51,6 @@ pub struct SnapshotInfo {
     pub bytes: u64,
     pub crc32: u32,
     pub took: Duration,
-}
-
-/// The part of the store a snapshot holds, copied under the lock.
-struct Image {
-    config: ReplayConfig,
-    counters: Counters,
-    rejected: u64,
-    limiter_diff: f64,
-    max_priority: f64,
-    next_key: u64,
-    next_frame_id: u64,
-    rng: ChaCha8Rng,
-    frames: Vec<(u64, StoredFrame)>,
-    slots: VecDeque<Slot>,
-    cursors: Vec<((u32, u32), Cursor)>,
-    /// Priority leaf of each slot, in slot order (empty for uniform sampling).
-    priorities: Vec<f64>,
-    actors: Vec<ActorStats>,
-    reports: Vec<EpisodeReport>,
 }
 
 fn generations(dir: &Path) -> Result<Vec<u64>, ReplayError> {
@@ -428,43 +407,7 @@ impl ReplayStore {
     pub fn write_snapshot(&self, dir: &Path) -> Result<SnapshotInfo, ReplayError> {
         let start = std::time::Instant::now();
         std::fs::create_dir_all(dir).map_err(|e| ReplayError::io(dir, e))?;
-        let image = {
-            let g = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-            let mut frames: Vec<_> = g.frames.iter().map(|(k, v)| (*k, v.clone())).collect();
-            let mut cursors: Vec<_> = g.cursors.iter().map(|(k, v)| (*k, *v)).collect();
-            let cap = g.config.capacity as u64;
-            let priorities = g.tree.as_ref().map_or_else(Vec::new, |t| {
-                g.slots
-                    .iter()
-                    .map(|s| t.get((s.key % cap) as usize))
-                    .collect()
-            });
-            let image = Image {
-                config: g.config.clone(),
-                counters: g.counters.clone(),
-                rejected: self.rejected.load(Ordering::Relaxed),
-                limiter_diff: g.limiter_diff,
-                max_priority: g.max_priority,
-                next_key: g.next_key,
-                next_frame_id: g.next_frame_id,
-                rng: g.rng.clone(),
-                frames: Vec::new(),
-                slots: g.slots.clone(),
-                cursors: Vec::new(),
-                priorities,
-                actors: g.actors.values().cloned().collect(),
-                reports: g.reports.iter().cloned().collect(),
-            };
-            drop(g);
-            // Sorting after the lock is released: the file is canonical (bit-exact round trip).
-            frames.sort_unstable_by_key(|f| f.0);
-            cursors.sort_unstable_by_key(|c| c.0);
-            Image {
-                frames,
-                cursors,
-                ..image
-            }
-        };
+        let image = self.image();
         let bytes = image.encode()?;
         let crc32 = crc32fast::hash(&bytes);
         let generation = generations(dir)?.last().map_or(1, |g| g + 1);
@@ -586,91 +529,5 @@ fn restore(
         }
         tracing::warn!(differences = %diffs.join("; "), "adapting a replay snapshot to a new config");
     }
-    let saved = image.config.clone();
-    let mut inner = Inner::new(config.clone(), 0);
-    inner.frames = image.frames.into_iter().collect::<HashMap<_, _>>();
-    inner.frame_bytes = inner.frames.values().map(|f| f.data.len() as u64).sum();
-    inner.next_frame_id = image.next_frame_id;
-    inner.next_key = image.next_key;
-    inner.cursors = image.cursors.into_iter().collect();
-    inner.counters = image.counters;
-    inner.max_priority = image.max_priority;
-    inner.limiter_diff = image.limiter_diff;
-    inner.actors = image.actors.into_iter().map(|a| (a.actor_id, a)).collect();
-    inner.reports = image.reports.into_iter().collect();
-    inner.rng = image.rng;
-    if inner.slots.is_empty() && !image.slots.is_empty() {
-        let first = image.slots[0].key;
-        if first + image.slots.len() as u64 != image.next_key {
-            return Err(ReplayError::Corrupt(
-                "transition keys are not contiguous".into(),
-            ));
-        }
-    }
-    inner.slots = image.slots;
-    for s in &inner.slots {
-        if !inner.frames.contains_key(&s.obs) || !inner.frames.contains_key(&s.next) {
-            return Err(ReplayError::Corrupt(format!(
-                "transition {} references a missing frame",
-                s.key
-            )));
-        }
-    }
-
-    // Priorities: the saved leaves are p^alpha_saved in slot order. Under the same alpha they
-    // are kept bit for bit; a new alpha converts them through the raw priority p.
-    let new_alpha = config.prioritized.map(|p| f64::from(p.alpha));
-    let leaves: Vec<f64> = (0..inner.slots.len())
-        .map(
-            |i| match (saved.prioritized, image.priorities.get(i), new_alpha) {
-                (Some(old), Some(&leaf), Some(a)) if f64::from(old.alpha) == a => leaf,
-                (Some(old), Some(&leaf), Some(a)) if old.alpha > 0.0 && leaf > 0.0 => {
-                    leaf.powf(1.0 / f64::from(old.alpha)).powf(a)
-                }
-                (_, _, a) => inner.max_priority.powf(a.unwrap_or(1.0)),
-            },
-        )
-        .collect();
-    // A smaller capacity or byte cap: evict the oldest, then build the priority tree over the
-    // survivors (leaves are `key % capacity`, which changes with the capacity).
-    inner.tree = None;
-    while inner.slots.len() > config.capacity
-        || (inner.bytes() > config.max_bytes && inner.slots.len() > 1)
-    {
-        inner.evict_one();
-    }
-    if config.prioritized.is_some() {
-        let mut tree = SumTree::new(config.capacity);
-        let cap = config.capacity as u64;
-        let skip = leaves.len() - inner.slots.len();
-        for (s, leaf) in inner.slots.iter().zip(&leaves[skip..]) {
-            tree.set((s.key % cap) as usize, Some(*leaf));
-        }
-        inner.tree = Some(tree);
-    }
-    // The rate limiter: kept exactly under the same config; re-centred into the new window
-    // otherwise, so it can never come back blocked both ways.
-    if saved.samples_per_insert != config.samples_per_insert
-        || saved.spi_tolerance != config.spi_tolerance
-        || saved.min_size_to_sample != config.min_size_to_sample
-    {
-        inner.limiter_diff = match config.samples_per_insert {
-            None => 0.0,
-            Some(spi) => {
-                let center = spi * config.min_size_to_sample as f64;
-                let lo = center - config.spi_tolerance;
-                let hi = center + config.spi_tolerance;
-                if saved.samples_per_insert.is_none() {
-                    center
-                } else {
-                    inner.limiter_diff.clamp(lo, hi)
-                }
-            }
-        };
-    }
-    let store = ReplayStore::from_inner(inner, image.rejected);
-    store
-        .check_consistency()
-        .map_err(|e| ReplayError::Corrupt(format!("restored store is inconsistent: {e}")))?;
-    Ok(store)
+    ReplayStore::from_image(image, config)
 }
