@@ -1,0 +1,173 @@
+//! The shared-memory path for actors on the same host (iceoryx2 0.10): a publish-subscribe
+//! service of `[u8]` slices with a fixed-layout `#[repr(C)]` [`ShmHeader`] as the user header (a
+//! transition's scalars in the header, its frames back to back in the payload; an episode report
+//! as its protobuf encoding), and an event service `<name>/wake` that wakes the ingest.
+//!
+//! Delivery is lossless and bounded: safe overflow is off, publishers retry a full queue until
+//! [`SHM_SEND_TIMEOUT`], and a sync handshake ([`ShmSink::connect`], [`ShmSink::flush`]) makes
+//! sure items are received before a producer may exit (ARCHITECTURE.md tells why). The ingest
+//! validates exactly like gRPC, through the same [`ReplayStore`](crate::ReplayStore). Every node
+//! cleans up the resources of dead processes. The replay's side is `ingest`, the actor's `sink`.
+
+mod ingest;
+mod sink;
+
+use std::time::Duration;
+
+use iceoryx2::node::NodeBuilder;
+use iceoryx2::prelude::*;
+use iceoryx2::signal_handling_mode::SignalHandlingMode;
+
+pub use ingest::{ShmCounters, ShmIngest};
+pub use sink::ShmSink;
+
+use crate::ReplayError;
+
+/// The service actors publish into and the replay subscribes to.
+pub const DEFAULT_SHM_SERVICE: &str = "pedreg/transitions";
+/// How long a publisher retries a full subscriber queue before its send fails.
+pub const SHM_SEND_TIMEOUT: Duration = Duration::from_secs(30);
+/// Samples a subscriber queues per publisher.
+const QUEUE: usize = 64;
+/// Samples the ingest borrows at once (per publisher) and prepares in parallel.
+pub const INGEST_BATCH: usize = 16;
+/// How often a sink waiting for an acknowledgement sends its sync message again (in case the
+/// replay's subscriber was replaced meanwhile).
+const RESYNC: Duration = Duration::from_secs(1);
+/// Retries of a full queue before a blocked publisher naps between retries, and the nap.
+const BACKPRESSURE_SPINS: u64 = 16;
+const BACKPRESSURE_NAP: Duration = Duration::from_micros(100);
+/// Longest a dropped sink waits for the replay to confirm its last items.
+const DROP_FLUSH: Duration = Duration::from_secs(5);
+/// Publishers (actor processes) one service admits.
+const MAX_PUBLISHERS: usize = 64;
+/// Initial slice capacity: two 3 x 200 x 200 frames; larger frames grow the segment.
+const INITIAL_SLICE: usize = 2 * 3 * 200 * 200;
+
+type Svc = ipc_threadsafe::Service;
+
+const KIND_TRANSITION: u32 = 1;
+const KIND_EPISODE: u32 = 2;
+/// A sync request: `episode` carries the token the ingest acknowledges (an event id 1..=255 on
+/// the sender's ack service).
+const KIND_SYNC: u32 = 3;
+
+/// The fixed-layout header of every shared-memory message.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("pedreg_ShmHeader_v1")]
+pub struct ShmHeader {
+    pub kind: u32,
+    pub actor_id: u32,
+    pub env_id: u32,
+    pub step: u32,
+    pub episode: u64,
+    pub weights_version: u64,
+    pub action: u32,
+    pub reward: f32,
+    pub epsilon: f32,
+    pub done: u32,
+    /// Shape and length of x_t in the payload (length 0: absent).
+    pub obs_channels: u32,
+    pub obs_height: u32,
+    pub obs_width: u32,
+    pub obs_len: u32,
+    /// Shape and length of x_{t+1} after it (length 0: absent).
+    pub next_channels: u32,
+    pub next_height: u32,
+    pub next_width: u32,
+    pub next_len: u32,
+}
+
+fn transport(what: &str, e: impl std::fmt::Debug) -> ReplayError {
+    ReplayError::Transport(format!("iceoryx2 {what}: {e:?}"))
+}
+
+fn node(name: &str) -> Result<iceoryx2::node::Node<Svc>, ReplayError> {
+    let node_name = NodeName::new(name).map_err(|e| transport("node name", e))?;
+    let node = NodeBuilder::new()
+        .name(&node_name)
+        // The replay service and actors handle SIGINT/SIGTERM themselves.
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| transport("node", e))?;
+    cleanup(&node);
+    Ok(node)
+}
+
+fn cleanup(node: &iceoryx2::node::Node<Svc>) {
+    let state = node.try_cleanup_dead_nodes();
+    if state.cleanups > 0 || state.failed_cleanups > 0 {
+        tracing::info!(
+            cleaned = state.cleanups,
+            failed = state.failed_cleanups,
+            "removed stale iceoryx2 resources of dead processes"
+        );
+    }
+}
+
+type PubSub = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ShmHeader>;
+type Events = iceoryx2::service::port_factory::event::PortFactory<Svc>;
+
+fn services(
+    node: &iceoryx2::node::Node<Svc>,
+    service_name: &str,
+) -> Result<(PubSub, Events), ReplayError> {
+    let name = ServiceName::new(service_name).map_err(|e| transport("service name", e))?;
+    let pubsub = node
+        .service_builder(&name)
+        .publish_subscribe::<[u8]>()
+        .user_header::<ShmHeader>()
+        .enable_safe_overflow(false)
+        .subscriber_max_buffer_size(QUEUE)
+        .subscriber_max_borrowed_samples(INGEST_BATCH)
+        .history_size(0)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(4)
+        .max_nodes(MAX_PUBLISHERS + 8)
+        .open_or_create()
+        .map_err(|e| transport(&format!("service {service_name}"), e))?;
+    let wake = ServiceName::new(&format!("{service_name}/wake"))
+        .map_err(|e| transport("service name", e))?;
+    let events = node
+        .service_builder(&wake)
+        .event()
+        .max_notifiers(MAX_PUBLISHERS)
+        .max_listeners(4)
+        .max_nodes(MAX_PUBLISHERS + 8)
+        .open_or_create()
+        .map_err(|e| transport(&format!("event service {service_name}/wake"), e))?;
+    Ok((pubsub, events))
+}
+
+fn ack_service_name(service_name: &str, publisher: u128) -> String {
+    format!("{service_name}/ack/{publisher}")
+}
+
+/// Tells the sink that published `publisher`'s sync message `token` that it was handled. A sink
+/// that is gone (its service no longer exists) is not an error.
+fn acknowledge(node: &iceoryx2::node::Node<Svc>, service_name: &str, publisher: u128, token: u64) {
+    let result = (|| {
+        let name = ServiceName::new(&ack_service_name(service_name, publisher))
+            .map_err(|e| transport("service name", e))?;
+        let service = node
+            .service_builder(&name)
+            .event()
+            .open()
+            .map_err(|e| transport("ack service", e))?;
+        let notifier = service
+            .notifier_builder()
+            .create()
+            .map_err(|e| transport("ack notifier", e))?;
+        notifier
+            .notify_with_custom_event_id(EventId::new(token as usize))
+            .map_err(|e| transport("ack", e))?;
+        Ok::<_, ReplayError>(())
+    })();
+    if let Err(e) = result {
+        tracing::debug!(error = %e, publisher, "sync not acknowledged (is the sink gone?)");
+    }
+}
+
+#[cfg(test)]
+mod tests;

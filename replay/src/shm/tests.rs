@@ -1,0 +1,181 @@
+//! The shared-memory path end to end within one process.
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use pedreg_proto::v1::insert_request::Item;
+use pedreg_proto::v1::{Frame, InsertRequest, Transition};
+
+use super::*;
+use crate::{FrameShape, ReplayConfig, ReplayStore};
+
+fn frame(v: u8) -> Frame {
+    Frame {
+        channels: 3,
+        height: 16,
+        width: 16,
+        data: vec![v; 3 * 16 * 16],
+    }
+}
+
+#[test]
+fn in_process_round_trip_is_lossless_and_validates() {
+    let store = Arc::new(
+        ReplayStore::new(ReplayConfig {
+            capacity: 1000,
+            min_size_to_sample: 1,
+            frame: FrameShape {
+                channels: 3,
+                size: 16,
+            },
+            ..ReplayConfig::default()
+        })
+        .unwrap(),
+    );
+    let name = format!("pedreg-test/{}/unit", std::process::id());
+    let ingest = ShmIngest::start(store.clone(), &name).unwrap();
+    let mut sink = ShmSink::connect(&name, 0).unwrap();
+    for step in 0..300u32 {
+        let t = Transition {
+            step,
+            observation: (step == 0).then(|| frame(0)),
+            next_observation: Some(frame(step as u8)),
+            ..Default::default()
+        };
+        sink.send(InsertRequest {
+            item: Some(Item::Transition(t)),
+        })
+        .unwrap();
+    }
+    let bad = Transition {
+        action: 9,
+        observation: Some(frame(0)),
+        next_observation: Some(frame(1)),
+        env_id: 1,
+        ..Default::default()
+    };
+    sink.send(InsertRequest {
+        item: Some(Item::Transition(bad)),
+    })
+    .unwrap();
+    let start = Instant::now();
+    while store.stats().inserted_total < 300 || store.stats().rejected_total < 1 {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "{:?}",
+            store.stats()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert_eq!(store.stats().inserted_total, 300);
+    assert_eq!(ingest.counters().rejected.load(Ordering::Relaxed), 1);
+    store.check_consistency().unwrap();
+    ingest.stop();
+}
+
+fn transition(actor: u32, step: u32) -> InsertRequest {
+    InsertRequest {
+        item: Some(Item::Transition(Transition {
+            actor_id: actor,
+            step,
+            observation: (step == 0).then(|| frame(0)),
+            next_observation: Some(frame((step % 200) as u8 + 1)),
+            ..Default::default()
+        })),
+    }
+}
+
+/// Producers that send fewer items than the queue holds and go away at once: without the
+/// handshake and flush, iceoryx2 dropped the items of those the ingest had not attached to
+/// yet (e.g. 140 of 150 arrived here).
+#[test]
+fn short_lived_publishers_lose_nothing() {
+    let store = Arc::new(
+        ReplayStore::new(ReplayConfig {
+            capacity: 10_000,
+            min_size_to_sample: 1,
+            frame: FrameShape {
+                channels: 3,
+                size: 16,
+            },
+            max_actors: 64,
+            ..ReplayConfig::default()
+        })
+        .unwrap(),
+    );
+    let name = format!("pedreg-test/{}/short", std::process::id());
+    let ingest = ShmIngest::start(store.clone(), &name).unwrap();
+    let mut sent = 0u64;
+    for actor in 0..30u32 {
+        let mut sink = ShmSink::connect(&name, actor).unwrap();
+        for step in 0..5u32 {
+            sink.send(transition(actor, step)).unwrap();
+            sent += 1;
+        }
+        if actor % 2 == 0 {
+            sink.flush().unwrap();
+            assert_eq!(sink.unconfirmed(), 0);
+            // Confirmed means stored: no waiting needed.
+            assert_eq!(store.stats().inserted_total, sent);
+        }
+        // Odd actors rely on the flush when the sink is dropped.
+    }
+    assert_eq!(store.stats().inserted_total, sent);
+    assert_eq!(ingest.counters().transitions.load(Ordering::Relaxed), sent);
+    store.check_consistency().unwrap();
+    ingest.stop();
+}
+
+/// Many items through the parallel preparation: order per publisher (the store refuses a
+/// step whose predecessor it has not linked) and exact counts, with one and with four threads.
+#[test]
+fn parallel_preparation_keeps_order_and_counts() {
+    for threads in [1, 4] {
+        let store = Arc::new(
+            ReplayStore::new(ReplayConfig {
+                capacity: 10_000,
+                min_size_to_sample: 1,
+                frame: FrameShape {
+                    channels: 3,
+                    size: 16,
+                },
+                ..ReplayConfig::default()
+            })
+            .unwrap(),
+        );
+        let name = format!("pedreg-test/{}/par{threads}", std::process::id());
+        let ingest = ShmIngest::start_with_threads(store.clone(), &name, threads).unwrap();
+        let senders: Vec<_> = (0..2u32)
+            .map(|actor| {
+                let name = name.clone();
+                std::thread::spawn(move || {
+                    let mut sink = ShmSink::connect(&name, actor).unwrap();
+                    for step in 0..1000u32 {
+                        sink.send(transition(actor, step)).unwrap();
+                    }
+                    sink.flush().unwrap();
+                })
+            })
+            .collect();
+        for s in senders {
+            s.join().unwrap();
+        }
+        let st = store.stats();
+        assert_eq!(
+            (st.inserted_total, st.rejected_total),
+            (2000, 0),
+            "{threads} threads"
+        );
+        store.check_consistency().unwrap();
+        ingest.stop();
+    }
+    assert!(
+        ShmIngest::start_with_threads(
+            Arc::new(ReplayStore::new(ReplayConfig::default()).unwrap()),
+            "pedreg-test/zero",
+            0
+        )
+        .is_err()
+    );
+}
