@@ -9,10 +9,13 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use pedreg_proto::auth::Tokens;
 use pedreg_proto::v1::{Frame, Transition};
-use pedreg_replay::{FrameShape, ReplayConfig, ReplayStore, Returns, ShmIngest};
+use pedreg_replay::{ReplayConfig, ReplayStore, Returns, ShmIngest};
 use pedreg_sim::{Action, Env, RobotMode, Scenario, SimConfig};
+
+#[path = "../tests/support/mod.rs"]
+mod support;
+use support::{GrpcServer, small_config};
 
 const PRODUCER: &str = env!("CARGO_BIN_EXE_replay-test-producer");
 const SIZE: u32 = 200;
@@ -59,16 +62,7 @@ fn memcpy_rate(frames: &[Vec<u8>], n: usize) -> f64 {
 }
 
 fn config(capacity: usize) -> ReplayConfig {
-    ReplayConfig {
-        capacity,
-        min_size_to_sample: 1,
-        frame: FrameShape {
-            channels: 3,
-            size: SIZE,
-        },
-        max_actors: 16,
-        ..ReplayConfig::default()
-    }
+    small_config(capacity, SIZE, 16)
 }
 
 fn report(name: &str, n: usize, secs: f64, memcpy: f64) {
@@ -350,25 +344,8 @@ fn main() {
     // 4. Over gRPC on loopback from one producer process.
     let memcpy = memcpy_rate(&frames, grpc_n);
     let store = Arc::new(ReplayStore::new(config(100_000)).unwrap());
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
-        .unwrap();
-    let addr = listener.local_addr().unwrap().to_string();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = rt.spawn(pedreg_replay::grpc::serve(
-        listener,
-        store.clone(),
-        Tokens::disabled(),
-        None,
-        async {
-            let _ = stop_rx.await;
-        },
-    ));
+    let server = GrpcServer::start(store.clone());
+    let addr = server.addr.clone();
     let child = producer("grpc", &addr, 0, &frames_file, grpc_n);
     let expected = (grpc_n.div_ceil(400) * 400) as u64;
     let secs = time_ingest(&store, expected, Duration::from_secs(300));
@@ -379,8 +356,7 @@ fn main() {
         secs,
         memcpy,
     );
-    let _ = stop_tx.send(());
-    let _ = rt.block_on(server);
+    let _ = server.stop();
 
     // 5. Sampling batches of 32, decoded to u8 and to f32.
     let memcpy = memcpy_rate(&frames, 20_000);

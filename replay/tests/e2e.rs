@@ -8,9 +8,11 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use pedreg_proto::auth::Tokens;
 use pedreg_proto::v1::StatusRequest;
-use pedreg_replay::{FrameShape, ReplayConfig, ReplayStore, ShmIngest};
+use pedreg_replay::{ReplayConfig, ReplayStore, ShmIngest};
+
+mod support;
+use support::{GrpcServer, small_config};
 
 const PRODUCER: &str = env!("CARGO_BIN_EXE_replay-test-producer");
 const REPLAY: &str = env!("CARGO_BIN_EXE_replay");
@@ -54,39 +56,15 @@ fn actor_transitions(store: &ReplayStore, actor: u32) -> u64 {
 fn shm_and_grpc_producers_add_up_and_a_killed_producer_is_survived() {
     let _ = tracing_subscriber::fmt().with_test_writer().try_init();
     let config = ReplayConfig {
-        capacity: 10_000,
-        min_size_to_sample: 1,
-        frame: FrameShape {
-            channels: 3,
-            size: SIZE,
-        },
-        max_actors: 8,
         max_envs_per_actor: 4,
-        ..ReplayConfig::default()
+        ..small_config(10_000, SIZE, 8)
     };
     let store = Arc::new(ReplayStore::new(config).unwrap());
     let service = format!("pedreg-test/{}/e2e", std::process::id());
     let ingest = ShmIngest::start(store.clone(), &service).unwrap();
 
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
-        .unwrap();
-    let addr = listener.local_addr().unwrap().to_string();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = rt.spawn(pedreg_replay::grpc::serve(
-        listener,
-        store.clone(),
-        Tokens::disabled(),
-        None,
-        async {
-            let _ = stop_rx.await;
-        },
-    ));
+    let server = GrpcServer::start(store.clone());
+    let addr = server.addr.clone();
 
     // Two shared-memory actors and one gRPC actor, each 2 envs x 3 episodes x 10 steps = 60
     // transitions and 6 episode reports, plus 4 malformed items.
@@ -257,7 +235,7 @@ fn shm_and_grpc_producers_add_up_and_a_killed_producer_is_survived() {
     );
     store.check_consistency().unwrap();
     // The gRPC side still answers.
-    let status = rt.block_on(async {
+    let status = server.block_on(async {
         let mut client = pedreg_replay::grpc::connect_client(&addr, None)
             .await
             .unwrap();
@@ -270,8 +248,7 @@ fn shm_and_grpc_producers_add_up_and_a_killed_producer_is_survived() {
     assert_eq!(status.inserted_total, before + 40);
 
     ingest.stop();
-    let _ = stop_tx.send(());
-    rt.block_on(server).unwrap().unwrap();
+    server.stop().unwrap();
 }
 
 /// A running `replay serve` and the address it printed.
