@@ -53,7 +53,8 @@ pub struct SnapshotInfo {
     pub took: Duration,
 }
 
-fn generations(dir: &Path) -> Result<Vec<u64>, ReplayError> {
+/// The generations in `dir` that have a completion marker, oldest first.
+pub(crate) fn generations(dir: &Path) -> Result<Vec<u64>, ReplayError> {
     let mut gens = Vec::new();
     let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,

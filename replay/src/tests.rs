@@ -640,17 +640,8 @@ fn half_written_or_corrupt_snapshots_are_never_loaded() {
     assert!(matches!(err, ReplayError::NoSnapshot(_)), "{err}");
     // Old generations are pruned.
     store.write_snapshot(dir.path()).unwrap();
-    let markers = std::fs::read_dir(dir.path())
-        .unwrap()
-        .filter(|e| {
-            e.as_ref()
-                .unwrap()
-                .file_name()
-                .to_string_lossy()
-                .ends_with(".complete")
-        })
-        .count();
-    assert_eq!(markers, crate::snapshot::SNAPSHOTS_KEPT);
+    let complete = crate::snapshot::generations(dir.path()).unwrap();
+    assert_eq!(complete.len(), crate::snapshot::SNAPSHOTS_KEPT);
 }
 
 #[test]
