@@ -10,6 +10,36 @@ use pedreg_proto::v1::{Frame, InsertRequest, Transition};
 use super::*;
 use crate::{FrameShape, ReplayConfig, ReplayStore};
 
+/// A store of 16-pixel frames and an ingest on a service of this process and test of its own.
+struct Fixture {
+    store: Arc<ReplayStore>,
+    ingest: ShmIngest,
+    name: String,
+}
+
+fn fixture(test: &str, capacity: usize, threads: usize) -> Fixture {
+    let store = Arc::new(
+        ReplayStore::new(ReplayConfig {
+            capacity,
+            min_size_to_sample: 1,
+            frame: FrameShape {
+                channels: 3,
+                size: 16,
+            },
+            max_actors: 64,
+            ..ReplayConfig::default()
+        })
+        .unwrap(),
+    );
+    let name = format!("pedreg-test/{}/{test}", std::process::id());
+    let ingest = ShmIngest::start_with_threads(store.clone(), &name, threads).unwrap();
+    Fixture {
+        store,
+        ingest,
+        name,
+    }
+}
+
 fn frame(v: u8) -> Frame {
     Frame {
         channels: 3,
@@ -21,20 +51,11 @@ fn frame(v: u8) -> Frame {
 
 #[test]
 fn in_process_round_trip_is_lossless_and_validates() {
-    let store = Arc::new(
-        ReplayStore::new(ReplayConfig {
-            capacity: 1000,
-            min_size_to_sample: 1,
-            frame: FrameShape {
-                channels: 3,
-                size: 16,
-            },
-            ..ReplayConfig::default()
-        })
-        .unwrap(),
-    );
-    let name = format!("pedreg-test/{}/unit", std::process::id());
-    let ingest = ShmIngest::start(store.clone(), &name).unwrap();
+    let Fixture {
+        store,
+        ingest,
+        name,
+    } = fixture("unit", 1000, ShmIngest::default_threads());
     let mut sink = ShmSink::connect(&name, 0).unwrap();
     for step in 0..300u32 {
         let t = Transition {
@@ -91,21 +112,11 @@ fn transition(actor: u32, step: u32) -> InsertRequest {
 /// yet (e.g. 140 of 150 arrived here).
 #[test]
 fn short_lived_publishers_lose_nothing() {
-    let store = Arc::new(
-        ReplayStore::new(ReplayConfig {
-            capacity: 10_000,
-            min_size_to_sample: 1,
-            frame: FrameShape {
-                channels: 3,
-                size: 16,
-            },
-            max_actors: 64,
-            ..ReplayConfig::default()
-        })
-        .unwrap(),
-    );
-    let name = format!("pedreg-test/{}/short", std::process::id());
-    let ingest = ShmIngest::start(store.clone(), &name).unwrap();
+    let Fixture {
+        store,
+        ingest,
+        name,
+    } = fixture("short", 10_000, ShmIngest::default_threads());
     let mut sent = 0u64;
     for actor in 0..30u32 {
         let mut sink = ShmSink::connect(&name, actor).unwrap();
@@ -132,20 +143,11 @@ fn short_lived_publishers_lose_nothing() {
 #[test]
 fn parallel_preparation_keeps_order_and_counts() {
     for threads in [1, 4] {
-        let store = Arc::new(
-            ReplayStore::new(ReplayConfig {
-                capacity: 10_000,
-                min_size_to_sample: 1,
-                frame: FrameShape {
-                    channels: 3,
-                    size: 16,
-                },
-                ..ReplayConfig::default()
-            })
-            .unwrap(),
-        );
-        let name = format!("pedreg-test/{}/par{threads}", std::process::id());
-        let ingest = ShmIngest::start_with_threads(store.clone(), &name, threads).unwrap();
+        let Fixture {
+            store,
+            ingest,
+            name,
+        } = fixture(&format!("par{threads}"), 10_000, threads);
         let senders: Vec<_> = (0..2u32)
             .map(|actor| {
                 let name = name.clone();
