@@ -75,24 +75,36 @@ impl v1::Frame {
 
     /// Checks the frame against the shape a receiver expects; the error names what was wrong.
     pub fn check_shape(&self, channels: u32, size: u32) -> Result<(), String> {
-        if self.channels != channels || self.height != size || self.width != size {
-            return Err(format!(
-                "frame is {}x{}x{} (CxHxW) but {}x{}x{} was expected",
-                self.channels, self.height, self.width, channels, size, size
-            ));
-        }
-        if self.data.len() != self.expected_len() {
-            return Err(format!(
-                "frame data holds {} bytes but {}x{}x{} needs {}",
-                self.data.len(),
-                self.channels,
-                self.height,
-                self.width,
-                self.expected_len()
-            ));
-        }
-        Ok(())
+        check_frame_shape(
+            [self.channels, self.height, self.width],
+            self.data.len(),
+            channels,
+            size,
+        )
     }
+}
+
+/// Checks a frame of `shape` (C, H, W) holding `data_len` bytes against the square frames of
+/// `channels` x `size` x `size` a receiver expects; the error names what was wrong. The one
+/// check for [`v1::Frame`] and for borrowed frames (the replay's shared-memory ingest).
+pub fn check_frame_shape(
+    [c, h, w]: [u32; 3],
+    data_len: usize,
+    channels: u32,
+    size: u32,
+) -> Result<(), String> {
+    if c != channels || h != size || w != size {
+        return Err(format!(
+            "frame is {c}x{h}x{w} (CxHxW) but {channels}x{size}x{size} was expected"
+        ));
+    }
+    let expected = c as usize * h as usize * w as usize;
+    if data_len != expected {
+        return Err(format!(
+            "frame data holds {data_len} bytes but {c}x{h}x{w} needs {expected}"
+        ));
+    }
+    Ok(())
 }
 
 impl v1::NetworkConfig {

@@ -127,22 +127,11 @@ impl<'a> From<&'a Frame> for FrameRef<'a> {
 
 impl FrameRef<'_> {
     fn check_shape(&self, channels: u32, size: u32) -> Result<(), String> {
-        if self.channels != channels || self.height != size || self.width != size {
-            return Err(format!(
-                "frame is {}x{}x{} (CxHxW) but {}x{}x{} was expected",
-                self.channels, self.height, self.width, channels, size, size
-            ));
-        }
-        let expected = channels as usize * size as usize * size as usize;
-        if self.data.len() != expected {
-            return Err(format!(
-                "frame data holds {} bytes but {}x{}x{} needs {expected}",
-                self.data.len(),
-                channels,
-                size,
-                size
-            ));
-        }
-        Ok(())
+        pedreg_proto::check_frame_shape(
+            [self.channels, self.height, self.width],
+            self.data.len(),
+            channels,
+            size,
+        )
     }
 }
