@@ -6,88 +6,110 @@ use serde::Deserialize;
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(tag = "kind", rename_all = "kebab-case")]
 pub enum EpsilonSchedule {
-    /// The paper's: ε = 1 for the first `random_epochs`, then linearly down to `final_epsilon`
-    /// at `decay_end_epoch`, then constant. Epochs are counted over the whole fleet.
-    Paper {
-        random_epochs: u64,
-        decay_end_epoch: u64,
-        final_epsilon: f64,
-    },
-    /// Ape-X: a constant ε_i = base^(1 + alpha·i/(N−1)) per actor i of N.
-    ApeX { base: f64, alpha: f64 },
+    /// The paper's decay over the fleet's epochs.
+    Paper(PaperDecay),
+    /// Ape-X's constant ε per actor.
+    ApeX(ApeXSpread),
+}
+
+/// The paper's: ε = 1 for the first `random_epochs`, then linearly down to `final_epsilon` at
+/// `decay_end_epoch`, then constant. Epochs are counted over the whole fleet.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+pub struct PaperDecay {
+    pub random_epochs: u64,
+    pub decay_end_epoch: u64,
+    pub final_epsilon: f64,
+}
+
+/// Ape-X: a constant ε_i = base^(1 + alpha·i/(N−1)) per actor i of N.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+pub struct ApeXSpread {
+    pub base: f64,
+    pub alpha: f64,
 }
 
 impl EpsilonSchedule {
     /// The paper's schedule: 250 random epochs, linear to 0.1 by epoch 500.
-    pub const PAPER: Self = Self::Paper {
+    pub const PAPER: Self = Self::Paper(PaperDecay {
         random_epochs: 250,
         decay_end_epoch: 500,
         final_epsilon: 0.1,
-    };
+    });
     /// Ape-X's: ε = 0.4, α = 7.
-    pub const APE_X: Self = Self::ApeX {
+    pub const APE_X: Self = Self::ApeX(ApeXSpread {
         base: 0.4,
         alpha: 7.0,
-    };
+    });
 
     /// ε for actor `index` of `count` at fleet-wide epoch `epoch`.
     pub fn epsilon(&self, index: u32, count: u32, epoch: u64) -> f64 {
-        match *self {
-            Self::Paper {
-                random_epochs,
-                decay_end_epoch,
-                final_epsilon,
-            } => {
-                if epoch < random_epochs {
-                    1.0
-                } else if epoch >= decay_end_epoch {
-                    final_epsilon
-                } else {
-                    let span = (decay_end_epoch - random_epochs) as f64;
-                    let done = (epoch - random_epochs) as f64 / span;
-                    1.0 + (final_epsilon - 1.0) * done
-                }
-            }
-            Self::ApeX { base, alpha } => {
-                let share = if count <= 1 {
-                    0.0
-                } else {
-                    index as f64 / (count - 1) as f64
-                };
-                base.powf(1.0 + alpha * share)
-            }
+        match self {
+            Self::Paper(p) => p.epsilon(epoch),
+            Self::ApeX(a) => a.epsilon(index, count),
         }
     }
 
     /// Refuses values that make no sense, naming the field and the valid range.
     pub fn validate(&self) -> Result<(), String> {
-        match *self {
-            Self::Paper {
-                random_epochs,
-                decay_end_epoch,
-                final_epsilon,
-            } => {
-                if decay_end_epoch < random_epochs {
-                    return Err(format!(
-                        "epsilon schedule: decay_end_epoch ({decay_end_epoch}) must be >= random_epochs ({random_epochs})"
-                    ));
-                }
-                if !(0.0..=1.0).contains(&final_epsilon) {
-                    return Err(format!(
-                        "epsilon schedule: final_epsilon {final_epsilon} must be in [0, 1]"
-                    ));
-                }
-            }
-            Self::ApeX { base, alpha } => {
-                if !(base > 0.0 && base <= 1.0) {
-                    return Err(format!("epsilon schedule: base {base} must be in (0, 1]"));
-                }
-                if !(alpha >= 0.0 && alpha.is_finite()) {
-                    return Err(format!(
-                        "epsilon schedule: alpha {alpha} must be finite and >= 0"
-                    ));
-                }
-            }
+        match self {
+            Self::Paper(p) => p.validate(),
+            Self::ApeX(a) => a.validate(),
+        }
+    }
+}
+
+impl PaperDecay {
+    fn epsilon(&self, epoch: u64) -> f64 {
+        if epoch < self.random_epochs {
+            1.0
+        } else if epoch >= self.decay_end_epoch {
+            self.final_epsilon
+        } else {
+            let span = (self.decay_end_epoch - self.random_epochs) as f64;
+            let done = (epoch - self.random_epochs) as f64 / span;
+            1.0 + (self.final_epsilon - 1.0) * done
+        }
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        let Self {
+            random_epochs,
+            decay_end_epoch,
+            final_epsilon,
+        } = *self;
+        if decay_end_epoch < random_epochs {
+            return Err(format!(
+                "epsilon schedule: decay_end_epoch ({decay_end_epoch}) must be >= random_epochs ({random_epochs})"
+            ));
+        }
+        if !(0.0..=1.0).contains(&final_epsilon) {
+            return Err(format!(
+                "epsilon schedule: final_epsilon {final_epsilon} must be in [0, 1]"
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl ApeXSpread {
+    fn epsilon(&self, index: u32, count: u32) -> f64 {
+        let share = if count <= 1 {
+            0.0
+        } else {
+            index as f64 / (count - 1) as f64
+        };
+        self.base.powf(1.0 + self.alpha * share)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        let Self { base, alpha } = *self;
+        if !(base > 0.0 && base <= 1.0) {
+            return Err(format!("epsilon schedule: base {base} must be in (0, 1]"));
+        }
+        if !(alpha >= 0.0 && alpha.is_finite()) {
+            return Err(format!(
+                "epsilon schedule: alpha {alpha} must be finite and >= 0"
+            ));
         }
         Ok(())
     }
@@ -141,26 +163,38 @@ mod tests {
     }
 
     #[test]
+    fn schedules_deserialise_flat_with_a_kind_tag() {
+        let paper: EpsilonSchedule = serde_json::from_str(
+            r#"{"kind": "paper", "random_epochs": 250, "decay_end_epoch": 500, "final_epsilon": 0.1}"#,
+        )
+        .unwrap();
+        assert_eq!(paper, EpsilonSchedule::PAPER);
+        let ape_x: EpsilonSchedule =
+            serde_json::from_str(r#"{"kind": "ape-x", "base": 0.4, "alpha": 7.0}"#).unwrap();
+        assert_eq!(ape_x, EpsilonSchedule::APE_X);
+    }
+
+    #[test]
     fn invalid_schedules_are_refused() {
-        let bad = EpsilonSchedule::Paper {
+        let bad = EpsilonSchedule::Paper(PaperDecay {
             random_epochs: 10,
             decay_end_epoch: 5,
             final_epsilon: 0.1,
-        };
+        });
         assert!(bad.validate().unwrap_err().contains("decay_end_epoch"));
         assert!(
-            EpsilonSchedule::ApeX {
+            EpsilonSchedule::ApeX(ApeXSpread {
                 base: 0.0,
                 alpha: 7.0
-            }
+            })
             .validate()
             .is_err()
         );
         assert!(
-            EpsilonSchedule::ApeX {
+            EpsilonSchedule::ApeX(ApeXSpread {
                 base: 0.4,
                 alpha: f64::NAN
-            }
+            })
             .validate()
             .is_err()
         );
