@@ -6,6 +6,9 @@
 //! - [`worker`]: one actor process's loop.
 //! - [`schedule`]: exploration schedules (the paper's, Ape-X's) and seed derivation.
 
+mod error;
 pub mod schedule;
 pub mod supervisor;
 pub mod worker;
+
+pub use error::ActorError;

@@ -2,15 +2,17 @@
 //! every transition streamed to the replay, every finished episode reported.
 //!
 //! The simulation loop never waits for weights: a background task follows the learner's weights
-//! subscription and hands each new network over through a slot the loop checks once per decision.
+//! subscription and hands each new network over through a handoff the loop checks once per
+//! decision.
 
+use crate::ActorError;
 use crate::schedule::{EpsilonSchedule, episode_seed};
 use crate::supervisor::{HEARTBEAT, Heartbeat};
-use anyhow::{Context, bail};
 use pedreg_proto::v1::{
     EpisodeReport, Frame, InsertRequest, Transition, WeightsKind, insert_request::Item,
 };
 use pedreg_qnet::QNet;
+use pedreg_replay::ReplayError;
 use pedreg_sim::{Action, Env, Ratio, RobotMode, Scenario, SimConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -79,18 +81,17 @@ impl StageTimes {
     }
 }
 
-/// The newest network from the subscription, waiting to be picked up by the loop.
 /// A newer network waiting for the loop: its version, when the learner published it (Unix ms,
-/// 0 if unknown), and the network.
-type Slot = Arc<Mutex<Option<(u64, u64, QNet)>>>;
+/// 0 if unknown), and the network. The subscription task fills it; the loop empties it.
+type WeightsHandoff = Arc<Mutex<Option<(u64, u64, QNet)>>>;
 
 /// Runs until `stop` is set (after finishing the in-flight transition) or `max_episodes` ran.
-pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageTimes> {
+pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<StageTimes, ActorError> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
         .build()
-        .context("cannot start the actor's I/O runtime")?;
+        .map_err(ActorError::Runtime)?;
     // Many actor processes share the cores: one intra-op thread each avoids oversubscription.
     tch::set_num_threads(1);
     let seed = crate::schedule::actor_seed(config.run_seed, config.index);
@@ -102,192 +103,346 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> anyhow::Result<StageT
         "actor seed"
     );
 
-    let (version, net) = runtime.block_on(first_weights(&config, &stop))?;
-    let Some(mut net) = net else {
+    let (version, net) = runtime.block_on(first_weights(&config, &stop));
+    let Some(net) = net else {
         return Ok(StageTimes::default());
     };
-    let mut version = version;
-    let resolution = net.config().input_size;
-    let slot: Slot = Arc::new(Mutex::new(None));
+    let handoff: WeightsHandoff = Arc::new(Mutex::new(None));
     runtime.spawn(follow_weights(
         config.clone(),
         version,
-        slot.clone(),
+        handoff.clone(),
         stop.clone(),
     ));
+    let sink = runtime.block_on(Sink::connect(&config, &stop))?;
+    let mut worker = Worker::new(config, runtime, stop, seed, (version, net), handoff, sink)?;
 
-    let mut sink = runtime.block_on(Sink::connect(&config, &stop))?;
-    let mut envs = (0..config.envs)
-        .map(|_| {
-            Env::new(SimConfig {
-                params: config.calibration.params(),
-                resolution,
-            })
-        })
-        .collect::<Result<Vec<_>, _>>()
-        .context("cannot build the simulator")?;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut times = StageTimes::default();
-    let mut sent = 0u64;
-    let mut last_beat = Instant::now() - Duration::from_secs(1);
-    let frame_bytes = (3 * resolution * resolution) as usize;
-    let mut batch = vec![0u8; frame_bytes * envs.len()];
-    let mut render_scratch = vec![0u8; frame_bytes];
-
-    'episodes: for episode in 0.. {
-        if config.max_episodes > 0 && episode >= config.max_episodes {
+    for episode in 0.. {
+        if worker.config.max_episodes > 0 && episode >= worker.config.max_episodes {
             break;
         }
-        // ε by the process's place on this host (0 .. count), ids and seeds by the actor id.
-        let local = config.index - config.first_index;
-        let epoch = episode * u64::from(config.count) + u64::from(local);
-        let epsilon = config.schedule.epsilon(local, config.count, epoch) as f32;
-        let mut starts = Vec::with_capacity(envs.len());
-        for (env_id, env) in envs.iter_mut().enumerate() {
-            let env_seed = episode_seed(seed, env_id as u32, episode);
+        match worker.run_episode(episode)? {
+            EpisodeEnd::Finished => log_times(worker.config.index, &worker.times),
+            EpisodeEnd::Stopped => break,
+            EpisodeEnd::ReplayLost => worker.reconnect()?,
+        }
+    }
+    Ok(worker.finish())
+}
+
+/// How [`Worker::run_episode`] ended.
+enum EpisodeEnd {
+    /// Every environment ran its episode.
+    Finished,
+    /// `stop` was set.
+    Stopped,
+    /// A send failed: the replay (a learner restart) lost its episode state, so the worker
+    /// reconnects and starts fresh episodes rather than send orphaned steps.
+    ReplayLost,
+}
+
+/// The current frame of every environment, end to end: the batched-inference input.
+struct Frames {
+    bytes: Vec<u8>,
+    frame_bytes: usize,
+}
+
+impl Frames {
+    fn new(envs: usize, resolution: u32) -> Self {
+        let frame_bytes = (3 * resolution * resolution) as usize;
+        Self {
+            bytes: vec![0; frame_bytes * envs],
+            frame_bytes,
+        }
+    }
+
+    fn of(&self, env_id: usize) -> &[u8] {
+        &self.bytes[env_id * self.frame_bytes..(env_id + 1) * self.frame_bytes]
+    }
+
+    fn of_mut(&mut self, env_id: usize) -> &mut [u8] {
+        &mut self.bytes[env_id * self.frame_bytes..(env_id + 1) * self.frame_bytes]
+    }
+}
+
+/// One actor process's state between steps.
+struct Worker {
+    config: WorkerConfig,
+    runtime: tokio::runtime::Runtime,
+    stop: Arc<AtomicBool>,
+    seed: u64,
+    /// The weights acting now and their version.
+    version: u64,
+    net: QNet,
+    handoff: WeightsHandoff,
+    sink: Sink,
+    resolution: u32,
+    envs: Vec<Env>,
+    frames: Frames,
+    render_scratch: Vec<u8>,
+    /// The action draws: one stream per actor, from its seed.
+    rng: ChaCha8Rng,
+    times: StageTimes,
+    sent: u64,
+    last_beat: Instant,
+}
+
+/// The episode every environment is in.
+struct Episode {
+    number: u64,
+    epsilon: f32,
+    /// Where each environment's episode started, for its report.
+    starts: Vec<EpisodeStart>,
+    /// The newest weights version that acted in each environment's episode.
+    acted: Vec<u64>,
+}
+
+/// Where an environment's episode started, for its report.
+#[derive(Clone, Copy)]
+struct EpisodeStart {
+    ratio: Ratio,
+    seed: u64,
+}
+
+impl Worker {
+    fn new(
+        config: WorkerConfig,
+        runtime: tokio::runtime::Runtime,
+        stop: Arc<AtomicBool>,
+        seed: u64,
+        (version, net): (u64, QNet),
+        handoff: WeightsHandoff,
+        sink: Sink,
+    ) -> Result<Self, ActorError> {
+        let resolution = net.config().input_size;
+        let envs = (0..config.envs)
+            .map(|_| {
+                Env::new(SimConfig {
+                    params: config.calibration.params(),
+                    resolution,
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(ActorError::sim("cannot build the simulator"))?;
+        let frames = Frames::new(envs.len(), resolution);
+        let render_scratch = vec![0u8; frames.frame_bytes];
+        Ok(Self {
+            config,
+            runtime,
+            stop,
+            seed,
+            version,
+            net,
+            handoff,
+            sink,
+            resolution,
+            envs,
+            frames,
+            render_scratch,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            times: StageTimes::default(),
+            sent: 0,
+            last_beat: Instant::now() - Duration::from_secs(1),
+        })
+    }
+
+    /// One episode of every environment, a decision of all of them per simulated second.
+    fn run_episode(&mut self, number: u64) -> Result<EpisodeEnd, ActorError> {
+        let mut episode = Episode {
+            number,
+            epsilon: self.epsilon(number),
+            starts: self.reset_envs(number)?,
+            acted: vec![self.version; self.envs.len()],
+        };
+        for step in 0..self.config.seconds {
+            if self.stop.load(Ordering::Relaxed) {
+                return Ok(EpisodeEnd::Stopped);
+            }
+            self.adopt_newer_weights();
+            let started = Instant::now();
+            let q = self.net.q_values(&self.frames.bytes, self.envs.len());
+            self.times.infer += started.elapsed();
+            for env_id in 0..self.envs.len() {
+                episode.acted[env_id] = episode.acted[env_id].max(self.version);
+                let q = &q[env_id * 4..env_id * 4 + 4];
+                if !self.step_env(&episode, env_id, step, q)? {
+                    return Ok(EpisodeEnd::ReplayLost);
+                }
+            }
+            if self.last_beat.elapsed() >= Duration::from_millis(200) {
+                heartbeat(self.sent, &self.times);
+                self.last_beat = Instant::now();
+            }
+        }
+        Ok(EpisodeEnd::Finished)
+    }
+
+    /// ε by the process's place on this host (0 .. count); ids and seeds go by the actor id.
+    fn epsilon(&self, episode: u64) -> f32 {
+        let c = &self.config;
+        let local = c.index - c.first_index;
+        let epoch = episode * u64::from(c.count) + u64::from(local);
+        c.schedule.epsilon(local, c.count, epoch) as f32
+    }
+
+    /// Starts every environment's episode `episode` on a scenario drawn from its seed.
+    fn reset_envs(&mut self, episode: u64) -> Result<Vec<EpisodeStart>, ActorError> {
+        let mut starts = Vec::with_capacity(self.envs.len());
+        for (env_id, env) in self.envs.iter_mut().enumerate() {
+            let env_seed = episode_seed(self.seed, env_id as u32, episode);
             let mut scenario_rng = ChaCha8Rng::seed_from_u64(env_seed);
             let ratio = Ratio::TRAINING[scenario_rng.random_range(0..Ratio::TRAINING.len())];
             let x = scenario_rng.random_range(0..=20u32) as f32 * 0.2;
             let y = scenario_rng.random_range(0..=40u32) as f32 * 0.2;
             let scenario = Scenario::with_ratio(ratio)
                 .robot(RobotMode::Controlled { x, y })
-                .seconds(config.seconds);
-            let first = env.reset(env_seed, &scenario).context("simulator reset")?;
-            batch[env_id * frame_bytes..(env_id + 1) * frame_bytes].copy_from_slice(first);
-            starts.push((ratio, env_seed));
+                .seconds(self.config.seconds);
+            let first = env
+                .reset(env_seed, &scenario)
+                .map_err(ActorError::sim("simulator reset"))?;
+            self.frames.of_mut(env_id).copy_from_slice(first);
+            starts.push(EpisodeStart {
+                ratio,
+                seed: env_seed,
+            });
         }
-        let mut acted = vec![version; envs.len()];
-        for step in 0..config.seconds {
-            if stop.load(Ordering::Relaxed) {
-                break 'episodes;
-            }
-            if let Some((new_version, published_ms, new_net)) =
-                slot.lock().expect("slot lock").take()
-            {
-                tracing::debug!(
-                    actor = config.index,
-                    version = new_version,
-                    "switched to new weights"
-                );
-                version = new_version;
-                net = new_net;
-                if published_ms > 0 {
-                    heartbeat_adopted(version, unix_ms().saturating_sub(published_ms));
-                }
-            }
-            let started = Instant::now();
-            let q = net.q_values(&batch, envs.len());
-            times.infer += started.elapsed();
-            for (env_id, env) in envs.iter_mut().enumerate() {
-                let action = if rng.random::<f32>() < epsilon {
-                    Action::ALL[rng.random_range(0..4)]
-                } else {
-                    greedy(&q[env_id * 4..env_id * 4 + 4])
-                };
-                let observation = (step == 0).then(|| {
-                    frame(
-                        &batch[env_id * frame_bytes..(env_id + 1) * frame_bytes],
-                        resolution,
-                    )
-                });
-                let started = Instant::now();
-                let outcome = env.step(action);
-                times.step += started.elapsed();
-                batch[env_id * frame_bytes..(env_id + 1) * frame_bytes]
-                    .copy_from_slice(outcome.observation);
-                let (reward, outcome_done, info) = (outcome.reward, outcome.done, outcome.info);
-                if times.steps % RENDER_SAMPLE_EVERY == 0 {
-                    let started = Instant::now();
-                    pedreg_sim::render_into(&env.frame(), resolution, &mut render_scratch)
-                        .context("re-render for timing")?;
-                    times.render += started.elapsed() * RENDER_SAMPLE_EVERY as u32;
-                }
-                acted[env_id] = acted[env_id].max(version);
-                let transition = Transition {
-                    actor_id: config.index,
-                    env_id: env_id as u32,
-                    episode,
-                    step,
-                    observation,
-                    action: action.index(),
-                    reward,
-                    next_observation: Some(frame(
-                        &batch[env_id * frame_bytes..(env_id + 1) * frame_bytes],
-                        resolution,
-                    )),
-                    done: outcome_done || step + 1 == config.seconds,
-                    weights_version: version,
-                    epsilon,
-                };
-                let done = transition.done;
-                let started = Instant::now();
-                let delivered = runtime.block_on(sink.send(InsertRequest {
-                    item: Some(Item::Transition(transition)),
-                }));
-                times.send += started.elapsed();
-                if let Err(error) = delivered {
-                    // The replay went away (a learner restart): its episode state is gone, so
-                    // reconnect and start fresh episodes rather than send orphaned steps.
-                    tracing::warn!(actor = config.index, %error, "lost the replay; reconnecting");
-                    sink = runtime.block_on(Sink::connect(&config, &stop))?;
-                    continue 'episodes;
-                }
-                times.steps += 1;
-                sent += 1;
-                if done {
-                    let (ratio, env_seed) = starts[env_id];
-                    let report = EpisodeReport {
-                        actor_id: config.index,
-                        env_id: env_id as u32,
-                        episode,
-                        ratio_a: ratio.a,
-                        ratio_b: ratio.b,
-                        accumulated_outflow: info.accumulated_outflow,
-                        raw_exits: info.raw_exits_total,
-                        steps: step + 1,
-                        epsilon,
-                        weights_version: acted[env_id],
-                        seed: env_seed,
-                    };
-                    tracing::info!(
-                        actor = config.index,
-                        env = env_id,
-                        episode,
-                        ratio = %ratio,
-                        accumulated_outflow = info.accumulated_outflow,
-                        raw_exits = info.raw_exits_total,
-                        epsilon,
-                        "episode done"
-                    );
-                    if let Err(error) = runtime.block_on(sink.send(InsertRequest {
-                        item: Some(Item::Episode(report)),
-                    })) {
-                        tracing::warn!(actor = config.index, %error, "lost the replay; reconnecting");
-                        sink = runtime.block_on(Sink::connect(&config, &stop))?;
-                        continue 'episodes;
-                    }
-                }
-            }
-            if last_beat.elapsed() >= Duration::from_millis(200) {
-                heartbeat(sent, &times);
-                last_beat = Instant::now();
-            }
-        }
-        log_times(config.index, &times);
+        Ok(starts)
     }
-    heartbeat(sent, &times);
-    runtime.block_on(sink.finish());
-    Ok(times)
+
+    /// Switches to the newest network the subscription handed over, if any.
+    fn adopt_newer_weights(&mut self) {
+        let newer = self.handoff.lock().expect("weights handoff lock").take();
+        if let Some((version, published_ms, net)) = newer {
+            tracing::debug!(
+                actor = self.config.index,
+                version,
+                "switched to new weights"
+            );
+            self.version = version;
+            self.net = net;
+            if published_ms > 0 {
+                heartbeat_adopted(version, unix_ms().saturating_sub(published_ms));
+            }
+        }
+    }
+
+    /// One decision of environment `env_id`: acts, steps, sends the transition (and the episode
+    /// report if it ended). False when the replay was lost.
+    fn step_env(
+        &mut self,
+        episode: &Episode,
+        env_id: usize,
+        step: u32,
+        q: &[f32],
+    ) -> Result<bool, ActorError> {
+        let Episode {
+            number: episode_number,
+            epsilon,
+            ..
+        } = *episode;
+        let (start, acted) = (episode.starts[env_id], episode.acted[env_id]);
+        let action = select_action(q, epsilon, &mut self.rng);
+        let observation = (step == 0).then(|| frame(self.frames.of(env_id), self.resolution));
+        let env = &mut self.envs[env_id];
+        let started = Instant::now();
+        let outcome = env.step(action);
+        self.times.step += started.elapsed();
+        self.frames
+            .of_mut(env_id)
+            .copy_from_slice(outcome.observation);
+        let (reward, outcome_done, info) = (outcome.reward, outcome.done, outcome.info);
+        if self.times.steps.is_multiple_of(RENDER_SAMPLE_EVERY) {
+            let started = Instant::now();
+            pedreg_sim::render_into(&env.frame(), self.resolution, &mut self.render_scratch)
+                .map_err(ActorError::sim("re-render for timing"))?;
+            self.times.render += started.elapsed() * RENDER_SAMPLE_EVERY as u32;
+        }
+        let transition = Transition {
+            actor_id: self.config.index,
+            env_id: env_id as u32,
+            episode: episode_number,
+            step,
+            observation,
+            action: action.index(),
+            reward,
+            next_observation: Some(frame(self.frames.of(env_id), self.resolution)),
+            done: outcome_done || step + 1 == self.config.seconds,
+            weights_version: self.version,
+            epsilon,
+        };
+        let done = transition.done;
+        let started = Instant::now();
+        let delivered = self.send(Item::Transition(transition));
+        self.times.send += started.elapsed();
+        if !delivered {
+            return Ok(false);
+        }
+        self.times.steps += 1;
+        self.sent += 1;
+        if done {
+            let report = EpisodeReport {
+                actor_id: self.config.index,
+                env_id: env_id as u32,
+                episode: episode_number,
+                ratio_a: start.ratio.a,
+                ratio_b: start.ratio.b,
+                accumulated_outflow: info.accumulated_outflow,
+                raw_exits: info.raw_exits_total,
+                steps: step + 1,
+                epsilon,
+                weights_version: acted,
+                seed: start.seed,
+            };
+            tracing::info!(
+                actor = self.config.index,
+                env = env_id,
+                episode = episode_number,
+                ratio = %start.ratio,
+                accumulated_outflow = info.accumulated_outflow,
+                raw_exits = info.raw_exits_total,
+                epsilon,
+                "episode done"
+            );
+            return Ok(self.send(Item::Episode(report)));
+        }
+        Ok(true)
+    }
+
+    /// Sends one item; false (and a warning) when the replay is gone.
+    fn send(&mut self, item: Item) -> bool {
+        let request = InsertRequest { item: Some(item) };
+        match self.runtime.block_on(self.sink.send(request)) {
+            Ok(()) => true,
+            Err(error) => {
+                tracing::warn!(actor = self.config.index, %error, "lost the replay; reconnecting");
+                false
+            }
+        }
+    }
+
+    fn reconnect(&mut self) -> Result<(), ActorError> {
+        self.sink = self
+            .runtime
+            .block_on(Sink::connect(&self.config, &self.stop))?;
+        Ok(())
+    }
+
+    /// The last heartbeat, the insert stream closed; where the time went.
+    fn finish(self) -> StageTimes {
+        heartbeat(self.sent, &self.times);
+        self.runtime.block_on(self.sink.finish());
+        self.times
+    }
 }
 
-fn greedy(q: &[f32]) -> Action {
-    let best = q
-        .iter()
-        .enumerate()
-        .fold((0, f32::NEG_INFINITY), |best, (i, &v)| {
-            if v > best.1 { (i, v) } else { best }
-        });
-    Action::ALL[best.0]
+/// ε-greedy on one environment's Q-values. The actor draws an f32 and then the action, not
+/// `pedreg_qnet::epsilon_greedy_row`'s f64, so that a seed keeps giving the same actions.
+fn select_action(q: &[f32], epsilon: f32, rng: &mut ChaCha8Rng) -> Action {
+    if rng.random::<f32>() < epsilon {
+        Action::ALL[rng.random_range(0..4)]
+    } else {
+        Action::ALL[pedreg_qnet::argmax(q) as usize]
+    }
 }
 
 fn frame(data: &[u8], resolution: u32) -> Frame {
@@ -378,7 +533,7 @@ fn heartbeat_waiting() {
     let _ = out.flush();
 }
 
-async fn fetch(config: &WorkerConfig, min_version: u64) -> anyhow::Result<(u64, QNet)> {
+async fn fetch(config: &WorkerConfig, min_version: u64) -> Result<(u64, QNet), ActorError> {
     let channel =
         pedreg_proto::client::connect_with_ca(&config.learner, config.tls_ca.as_deref()).await?;
     let mut client = pedreg_proto::client::learner_client(channel);
@@ -394,19 +549,16 @@ async fn fetch(config: &WorkerConfig, min_version: u64) -> anyhow::Result<(u64, 
 }
 
 /// The first weights, retried until the learner answers; `None` if stopped before.
-async fn first_weights(
-    config: &WorkerConfig,
-    stop: &AtomicBool,
-) -> anyhow::Result<(u64, Option<QNet>)> {
+async fn first_weights(config: &WorkerConfig, stop: &AtomicBool) -> (u64, Option<QNet>) {
     let mut retry = Retry::new();
     loop {
         if stop.load(Ordering::Relaxed) {
-            return Ok((0, None));
+            return (0, None);
         }
         match fetch(config, 0).await {
             Ok((version, net)) => {
                 tracing::info!(actor = config.index, version, learner = %config.learner, "got weights");
-                return Ok((version, Some(net)));
+                return (version, Some(net));
             }
             Err(error) => {
                 retry
@@ -418,7 +570,12 @@ async fn first_weights(
 }
 
 /// Follows the weights subscription forever, reconnecting after errors.
-async fn follow_weights(config: WorkerConfig, mut version: u64, slot: Slot, stop: Arc<AtomicBool>) {
+async fn follow_weights(
+    config: WorkerConfig,
+    mut version: u64,
+    handoff: WeightsHandoff,
+    stop: Arc<AtomicBool>,
+) {
     use tokio_stream::StreamExt;
     let mut retry = Retry::new();
     while !stop.load(Ordering::Relaxed) {
@@ -427,7 +584,7 @@ async fn follow_weights(config: WorkerConfig, mut version: u64, slot: Slot, stop
                 pedreg_proto::client::connect_with_ca(&config.learner, config.tls_ca.as_deref())
                     .await?;
             let client = pedreg_proto::client::learner_client(channel);
-            anyhow::Ok(pedreg_proto::client::subscribe_weights(
+            Ok::<_, ActorError>(pedreg_proto::client::subscribe_weights(
                 client,
                 WeightsKind::WeightsMain,
                 version,
@@ -445,7 +602,7 @@ async fn follow_weights(config: WorkerConfig, mut version: u64, slot: Slot, stop
             }
         };
         while let Some(item) = stream.next().await {
-            match item.map_err(anyhow::Error::from).and_then(|(info, blob)| {
+            match item.map_err(ActorError::from).and_then(|(info, blob)| {
                 Ok((
                     info.version,
                     info.published_unix_ms,
@@ -454,7 +611,8 @@ async fn follow_weights(config: WorkerConfig, mut version: u64, slot: Slot, stop
             }) {
                 Ok((new_version, published_ms, net)) if new_version > version => {
                     version = new_version;
-                    *slot.lock().expect("slot lock") = Some((new_version, published_ms, net));
+                    *handoff.lock().expect("weights handoff lock") =
+                        Some((new_version, published_ms, net));
                     retry = Retry::new();
                 }
                 Ok(_) => {}
@@ -476,11 +634,11 @@ enum Sink {
 }
 
 impl Sink {
-    async fn connect(config: &WorkerConfig, stop: &AtomicBool) -> anyhow::Result<Self> {
+    async fn connect(config: &WorkerConfig, stop: &AtomicBool) -> Result<Self, ActorError> {
         let mut retry = Retry::new();
         loop {
             if stop.load(Ordering::Relaxed) {
-                bail!("stopped before the replay was reachable");
+                return Err(ActorError::Stopped);
             }
             let sink = match config.transport {
                 Transport::Shm => {
@@ -502,12 +660,11 @@ impl Sink {
         }
     }
 
-    async fn send(&mut self, item: InsertRequest) -> anyhow::Result<()> {
-        let result = match self {
+    async fn send(&mut self, item: InsertRequest) -> Result<(), ReplayError> {
+        match self {
             Sink::Shm(sink) => sink.send(item),
             Sink::Grpc(sink) => sink.send(item).await,
-        };
-        result.map_err(anyhow::Error::from)
+        }
     }
 
     async fn finish(self) {
