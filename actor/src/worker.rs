@@ -8,11 +8,9 @@
 use crate::ActorError;
 use crate::schedule::{EpsilonSchedule, episode_seed};
 use crate::supervisor::{HEARTBEAT, Heartbeat};
-use pedreg_proto::v1::{
-    EpisodeReport, Frame, InsertRequest, Transition, WeightsKind, insert_request::Item,
-};
+use pedreg_proto::v1::{EpisodeReport, Frame, InsertRequest, WeightsKind, insert_request::Item};
 use pedreg_qnet::QNet;
-use pedreg_replay::ReplayError;
+use pedreg_replay::{FrameRef, ReplayError, TransitionMeta};
 use pedreg_sim::{Action, Env, Ratio, RobotMode, Scenario, SimConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -342,7 +340,8 @@ impl Worker {
         } = *episode;
         let (start, acted) = (episode.starts[env_id], episode.acted[env_id]);
         let action = select_action(q, epsilon, &mut self.rng);
-        let observation = (step == 0).then(|| frame(self.frames.of(env_id), self.resolution));
+        // x_0 is kept aside at step 0: from here on the buffer holds x_{t+1}.
+        let first = (step == 0).then(|| self.frames.of(env_id).to_vec());
         let env = &mut self.envs[env_id];
         let started = Instant::now();
         let outcome = env.step(action);
@@ -357,29 +356,31 @@ impl Worker {
                 .map_err(ActorError::sim("re-render for timing"))?;
             self.times.render += started.elapsed() * RENDER_SAMPLE_EVERY as u32;
         }
-        let transition = Transition {
+        let transition = TransitionMeta {
             actor_id: self.config.index,
             env_id: env_id as u32,
             episode: episode_number,
             step,
-            observation,
             action: action.index(),
             reward,
-            next_observation: Some(frame(self.frames.of(env_id), self.resolution)),
             done: outcome_done || step + 1 == self.config.seconds,
             weights_version: self.version,
             epsilon,
         };
-        let done = transition.done;
         let started = Instant::now();
-        let delivered = self.send(Item::Transition(transition));
+        let sent = self.runtime.block_on(self.sink.send_transition(
+            &transition,
+            first.as_deref(),
+            self.frames.of(env_id),
+            self.resolution,
+        ));
         self.times.send += started.elapsed();
-        if !delivered {
+        if !self.delivered(sent) {
             return Ok(false);
         }
         self.times.steps += 1;
         self.sent += 1;
-        if done {
+        if transition.done {
             let report = EpisodeReport {
                 actor_id: self.config.index,
                 env_id: env_id as u32,
@@ -403,15 +404,18 @@ impl Worker {
                 epsilon,
                 "episode done"
             );
-            return Ok(self.send(Item::Episode(report)));
+            let request = InsertRequest {
+                item: Some(Item::Episode(report)),
+            };
+            let sent = self.runtime.block_on(self.sink.send(request));
+            return Ok(self.delivered(sent));
         }
         Ok(true)
     }
 
-    /// Sends one item; false (and a warning) when the replay is gone.
-    fn send(&mut self, item: Item) -> bool {
-        let request = InsertRequest { item: Some(item) };
-        match self.runtime.block_on(self.sink.send(request)) {
+    /// Whether a send went through; a warning when the replay is gone.
+    fn delivered(&self, sent: Result<(), ReplayError>) -> bool {
+        match sent {
             Ok(()) => true,
             Err(error) => {
                 tracing::warn!(actor = self.config.index, %error, "lost the replay; reconnecting");
@@ -442,6 +446,16 @@ fn select_action(q: &[f32], epsilon: f32, rng: &mut ChaCha8Rng) -> Action {
         Action::ALL[rng.random_range(0..4)]
     } else {
         Action::ALL[pedreg_qnet::argmax(q) as usize]
+    }
+}
+
+/// A square RGB frame of the actor's resolution, borrowed.
+fn frame_ref(data: &[u8], resolution: u32) -> FrameRef<'_> {
+    FrameRef {
+        channels: 3,
+        height: resolution,
+        width: resolution,
+        data,
     }
 }
 
@@ -656,6 +670,34 @@ impl Sink {
             match sink {
                 Ok(sink) => return Ok(sink),
                 Err(error) => retry.wait(config.index, "replay unreachable", error).await,
+            }
+        }
+    }
+
+    /// A transition with its frames (x_0 at step 0, then x_{t+1}) borrowed from the actor's
+    /// buffer: written straight into shared memory, or wrapped into the wire message for gRPC.
+    async fn send_transition(
+        &mut self,
+        transition: &TransitionMeta,
+        first: Option<&[u8]>,
+        next: &[u8],
+        resolution: u32,
+    ) -> Result<(), ReplayError> {
+        match self {
+            Sink::Shm(sink) => sink.send_transition(
+                transition,
+                first.map(|f| frame_ref(f, resolution)),
+                Some(frame_ref(next, resolution)),
+            ),
+            Sink::Grpc(sink) => {
+                let t = transition.into_proto(
+                    first.map(|f| frame(f, resolution)),
+                    Some(frame(next, resolution)),
+                );
+                sink.send(InsertRequest {
+                    item: Some(Item::Transition(t)),
+                })
+                .await
             }
         }
     }

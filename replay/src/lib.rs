@@ -53,7 +53,9 @@ pub use grpc::{GrpcSink, ReplayService, grpc_service};
 pub use pedreg_proto::v1::InsertSummary;
 pub use shm::{DEFAULT_SHM_SERVICE, ShmIngest, ShmSink};
 pub use snapshot::{OnMismatch, SnapshotInfo};
-pub use store::{Batch, FrameRef, MAX_BATCH, MAX_RETURN_STEPS, NUM_ACTIONS, ReplayStore, Returns};
+pub use store::{
+    Batch, FrameRef, MAX_BATCH, MAX_RETURN_STEPS, NUM_ACTIONS, ReplayStore, Returns, TransitionMeta,
+};
 
 #[cfg(test)]
 mod tests;

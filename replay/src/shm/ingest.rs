@@ -7,7 +7,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::DegradationAction;
-use pedreg_proto::v1::{EpisodeReport, Transition};
+use pedreg_proto::v1::EpisodeReport;
 use prost::Message;
 use rayon::prelude::*;
 
@@ -241,7 +241,7 @@ impl Ingest<'_> {
             Ok(Prepared::Transition(p)) => {
                 // Backpressure: wait for the rate limiter as long as it takes (the queue fills
                 // and the publishers wait), but stop when asked to.
-                match self.store.commit(*p, Wait::UntilStopped(self.stop)) {
+                match self.store.commit(p, Wait::UntilStopped(self.stop)) {
                     Ok(()) => {
                         counters.transitions.fetch_add(1, Ordering::Relaxed);
                     }
@@ -275,7 +275,7 @@ impl Ingest<'_> {
 }
 
 enum Prepared {
-    Transition(Box<crate::store::Prepared>),
+    Transition(crate::store::Prepared),
     Episode(EpisodeReport),
     Sync { publisher: u128, token: u64 },
 }
@@ -314,22 +314,9 @@ fn prepare(v: &View<'_>, store: &ReplayStore) -> Result<Prepared, Rejected> {
                 width: h.next_width,
                 data: &payload[o..],
             });
-            let t = Transition {
-                actor_id: h.actor_id,
-                env_id: h.env_id,
-                episode: h.episode,
-                step: h.step,
-                observation: None,
-                action: h.action,
-                reward: h.reward,
-                next_observation: None,
-                done: h.done != 0,
-                weights_version: h.weights_version,
-                epsilon: h.epsilon,
-            };
             store
-                .prepare(t, obs, next)
-                .map(|p| Prepared::Transition(Box::new(p)))
+                .prepare(h.meta(), obs, next)
+                .map(Prepared::Transition)
                 .map_err(|_| Rejected::Counted)
         }
         KIND_EPISODE => EpisodeReport::decode(payload)

@@ -21,7 +21,7 @@ use iceoryx2::signal_handling_mode::SignalHandlingMode;
 pub use ingest::{ShmCounters, ShmIngest};
 pub use sink::ShmSink;
 
-use crate::ReplayError;
+use crate::{FrameRef, ReplayError, TransitionMeta};
 
 /// The service actors publish into and the replay subscribes to.
 pub const DEFAULT_SHM_SERVICE: &str = "pedreg/transitions";
@@ -77,6 +77,64 @@ pub struct ShmHeader {
     pub next_height: u32,
     pub next_width: u32,
     pub next_len: u32,
+}
+
+impl ShmHeader {
+    /// The header of a transition whose frames follow it in the payload, x_t (if any) first;
+    /// an absent frame has shape and length 0.
+    fn transition(
+        t: &TransitionMeta,
+        obs: Option<FrameRef<'_>>,
+        next: Option<FrameRef<'_>>,
+    ) -> Result<Self, ReplayError> {
+        let absent = FrameRef {
+            channels: 0,
+            height: 0,
+            width: 0,
+            data: &[],
+        };
+        let (o, n) = (obs.unwrap_or(absent), next.unwrap_or(absent));
+        Ok(Self {
+            kind: KIND_TRANSITION,
+            actor_id: t.actor_id,
+            env_id: t.env_id,
+            step: t.step,
+            episode: t.episode,
+            weights_version: t.weights_version,
+            action: t.action,
+            reward: t.reward,
+            epsilon: t.epsilon,
+            done: u32::from(t.done),
+            obs_channels: o.channels,
+            obs_height: o.height,
+            obs_width: o.width,
+            obs_len: len32(o.data.len())?,
+            next_channels: n.channels,
+            next_height: n.height,
+            next_width: n.width,
+            next_len: len32(n.data.len())?,
+        })
+    }
+
+    /// A transition header's scalars.
+    fn meta(&self) -> TransitionMeta {
+        TransitionMeta {
+            actor_id: self.actor_id,
+            env_id: self.env_id,
+            episode: self.episode,
+            step: self.step,
+            action: self.action,
+            reward: self.reward,
+            done: self.done != 0,
+            weights_version: self.weights_version,
+            epsilon: self.epsilon,
+        }
+    }
+}
+
+fn len32(n: usize) -> Result<u32, ReplayError> {
+    u32::try_from(n)
+        .map_err(|_| ReplayError::invalid("observation", format!("{n} bytes is too large")))
 }
 
 fn transport(what: &str, e: impl std::fmt::Debug) -> ReplayError {

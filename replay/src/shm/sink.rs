@@ -8,16 +8,16 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo, DegradationAction};
 use iceoryx2::prelude::*;
+use pedreg_proto::v1::InsertRequest;
 use pedreg_proto::v1::insert_request::Item;
-use pedreg_proto::v1::{Frame, InsertRequest};
 use prost::Message;
 
 use super::{
     BACKPRESSURE_NAP, BACKPRESSURE_SPINS, DROP_FLUSH, Events, INITIAL_SLICE, KIND_EPISODE,
-    KIND_SYNC, KIND_TRANSITION, PubSub, RESYNC, SHM_SEND_TIMEOUT, ShmHeader, Svc, ack_service_name,
-    node, services, transport,
+    KIND_SYNC, PubSub, RESYNC, SHM_SEND_TIMEOUT, ShmHeader, Svc, ack_service_name, node, services,
+    transport,
 };
-use crate::ReplayError;
+use crate::{FrameRef, ReplayError, TransitionMeta};
 
 /// An actor's publisher into the replay's shared-memory service.
 pub struct ShmSink {
@@ -124,56 +124,51 @@ impl ShmSink {
     /// the replay side, exactly as for gRPC. Received for certain once a later
     /// [`ShmSink::flush`] returns.
     pub fn send(&mut self, item: InsertRequest) -> Result<(), ReplayError> {
-        let empty = Frame::default();
-        let encoded;
-        let (header, parts): (ShmHeader, [&[u8]; 2]) = match &item.item {
-            Some(Item::Transition(t)) => {
-                let o = t.observation.as_ref().unwrap_or(&empty);
-                let n = t.next_observation.as_ref().unwrap_or(&empty);
-                (
-                    ShmHeader {
-                        kind: KIND_TRANSITION,
-                        actor_id: t.actor_id,
-                        env_id: t.env_id,
-                        step: t.step,
-                        episode: t.episode,
-                        weights_version: t.weights_version,
-                        action: t.action,
-                        reward: t.reward,
-                        epsilon: t.epsilon,
-                        done: u32::from(t.done),
-                        obs_channels: o.channels,
-                        obs_height: o.height,
-                        obs_width: o.width,
-                        obs_len: len32(o.data.len())?,
-                        next_channels: n.channels,
-                        next_height: n.height,
-                        next_width: n.width,
-                        next_len: len32(n.data.len())?,
-                    },
-                    [&o.data, &n.data],
-                )
-            }
+        match &item.item {
+            Some(Item::Transition(t)) => self.send_transition(
+                &TransitionMeta::from(t),
+                t.observation.as_ref().map(FrameRef::from),
+                t.next_observation.as_ref().map(FrameRef::from),
+            ),
             Some(Item::Episode(e)) => {
-                encoded = e.encode_to_vec();
-                (
-                    ShmHeader {
-                        kind: KIND_EPISODE,
-                        actor_id: e.actor_id,
-                        ..Default::default()
-                    },
-                    [&encoded[..], &[][..]],
-                )
+                let header = ShmHeader {
+                    kind: KIND_EPISODE,
+                    actor_id: e.actor_id,
+                    ..Default::default()
+                };
+                self.publish(header, [&e.encode_to_vec(), &[]])
             }
             // Sent as is, so the replay counts it as rejected, like gRPC does.
-            None => (
-                ShmHeader {
+            None => {
+                let header = ShmHeader {
                     actor_id: self.actor_id,
                     ..Default::default()
-                },
-                [&[][..], &[][..]],
-            ),
-        };
+                };
+                self.publish(header, [&[], &[]])
+            }
+        }
+    }
+
+    /// [`ShmSink::send`] of a transition straight from the caller's frame buffers: its frames
+    /// are copied once, into shared memory, and no protobuf message is built.
+    pub fn send_transition(
+        &mut self,
+        t: &TransitionMeta,
+        obs: Option<FrameRef<'_>>,
+        next: Option<FrameRef<'_>>,
+    ) -> Result<(), ReplayError> {
+        let header = ShmHeader::transition(t, obs, next)?;
+        let no_frame: &[u8] = &[];
+        self.publish(
+            header,
+            [
+                obs.map_or(no_frame, |o| o.data),
+                next.map_or(no_frame, |n| n.data),
+            ],
+        )
+    }
+
+    fn publish(&mut self, header: ShmHeader, parts: [&[u8]; 2]) -> Result<(), ReplayError> {
         self.deliver(header, parts, self.timeout)?;
         self.unconfirmed += 1;
         Ok(())
@@ -334,9 +329,4 @@ impl Drop for ShmSink {
             }
         }
     }
-}
-
-fn len32(n: usize) -> Result<u32, ReplayError> {
-    u32::try_from(n)
-        .map_err(|_| ReplayError::invalid("observation", format!("{n} bytes is too large")))
 }

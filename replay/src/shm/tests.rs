@@ -181,3 +181,37 @@ fn parallel_preparation_keeps_order_and_counts() {
         .is_err()
     );
 }
+
+/// A transition sent from borrowed frames (the actor's path, no protobuf) arrives as sent.
+#[test]
+fn a_transition_from_borrowed_frames_arrives_as_sent() {
+    let Fixture {
+        store,
+        ingest,
+        name,
+    } = fixture("borrowed", 100, 1);
+    let mut sink = ShmSink::connect(&name, 0).unwrap();
+    let (x0, x1) = (frame(3), frame(4));
+    let meta = TransitionMeta {
+        action: 2,
+        reward: 0.5,
+        done: true,
+        weights_version: 7,
+        ..Default::default()
+    };
+    sink.send_transition(&meta, Some(FrameRef::from(&x0)), Some(FrameRef::from(&x1)))
+        .unwrap();
+    sink.flush().unwrap();
+    let b = store.get(0).unwrap();
+    assert_eq!((b.observations, b.next_observations), (x0.data, x1.data));
+    assert_eq!(
+        (
+            b.actions[0],
+            b.rewards[0],
+            b.dones[0],
+            b.weights_versions[0]
+        ),
+        (2, 0.5, true, 7)
+    );
+    ingest.stop();
+}

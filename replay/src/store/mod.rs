@@ -13,7 +13,7 @@ mod validate;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
-use pedreg_proto::v1::{EpisodeReport, ReplayStats, Transition};
+use pedreg_proto::v1::{EpisodeReport, Frame, ReplayStats, Transition};
 
 pub(crate) use limiter::Wait;
 pub(crate) use ring::{Counters, Cursor, Image, Slot, StoredFrame};
@@ -116,6 +116,61 @@ fn to_f32(bytes: &[u8]) -> Vec<f32> {
     bytes.iter().map(|&b| f32::from(b) * SCALE).collect()
 }
 
+/// A transition without its frames: what the store keeps besides them and what the
+/// shared-memory header carries, so that the same-host path never builds a protobuf message.
+/// The frames travel beside it as [`FrameRef`]s.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TransitionMeta {
+    pub actor_id: u32,
+    pub env_id: u32,
+    pub episode: u64,
+    pub step: u32,
+    pub action: u32,
+    pub reward: f32,
+    pub done: bool,
+    pub weights_version: u64,
+    pub epsilon: f32,
+}
+
+impl From<&Transition> for TransitionMeta {
+    fn from(t: &Transition) -> Self {
+        Self {
+            actor_id: t.actor_id,
+            env_id: t.env_id,
+            episode: t.episode,
+            step: t.step,
+            action: t.action,
+            reward: t.reward,
+            done: t.done,
+            weights_version: t.weights_version,
+            epsilon: t.epsilon,
+        }
+    }
+}
+
+impl TransitionMeta {
+    /// The wire message of this transition with its frames (the gRPC path).
+    pub fn into_proto(
+        self,
+        observation: Option<Frame>,
+        next_observation: Option<Frame>,
+    ) -> Transition {
+        Transition {
+            actor_id: self.actor_id,
+            env_id: self.env_id,
+            episode: self.episode,
+            step: self.step,
+            observation,
+            action: self.action,
+            reward: self.reward,
+            next_observation,
+            done: self.done,
+            weights_version: self.weights_version,
+            epsilon: self.epsilon,
+        }
+    }
+}
+
 /// The replay store. `Send + Sync`, internally synchronised; its calls block (async callers use
 /// `spawn_blocking`).
 #[derive(Debug)]
@@ -128,7 +183,7 @@ pub struct ReplayStore {
 
 /// A validated, compressed transition ready to be linked into the store.
 pub(crate) struct Prepared {
-    t: Transition,
+    meta: TransitionMeta,
     obs: Option<Arc<[u8]>>,
     next: Arc<[u8]>,
 }
@@ -209,47 +264,42 @@ impl ReplayStore {
     /// Validates, compresses and stores one transition. Blocks while the rate limiter holds
     /// inserts back, up to `insert_timeout`. A malformed transition is counted and refused with
     /// [`ReplayError::Invalid`]; nothing of it is stored.
-    pub fn insert(&self, mut t: Transition) -> Result<(), ReplayError> {
-        let obs = t.observation.take();
-        let next = t.next_observation.take();
+    pub fn insert(&self, t: Transition) -> Result<(), ReplayError> {
         let p = self.prepare(
-            t,
-            obs.as_ref().map(FrameRef::from),
-            next.as_ref().map(FrameRef::from),
+            TransitionMeta::from(&t),
+            t.observation.as_ref().map(FrameRef::from),
+            t.next_observation.as_ref().map(FrameRef::from),
         )?;
         self.commit(p, Wait::Timeout)
     }
 
-    /// [`ReplayStore::insert`] with the frames borrowed (the transition's own frame fields are
-    /// ignored): what the shared-memory ingest uses to compress straight from shared memory.
+    /// [`ReplayStore::insert`] with the frames borrowed, e.g. straight out of shared memory.
     pub fn insert_borrowed(
         &self,
-        t: Transition,
+        meta: TransitionMeta,
         obs: Option<FrameRef<'_>>,
         next: Option<FrameRef<'_>>,
     ) -> Result<(), ReplayError> {
-        let p = self.prepare(t, obs, next)?;
+        let p = self.prepare(meta, obs, next)?;
         self.commit(p, Wait::Timeout)
     }
 
     /// Validates and compresses, without the lock.
     pub(crate) fn prepare(
         &self,
-        mut t: Transition,
+        meta: TransitionMeta,
         obs: Option<FrameRef<'_>>,
         next: Option<FrameRef<'_>>,
     ) -> Result<Prepared, ReplayError> {
         let cfg = self.config();
-        if let Err(e) = validate_transition(&t, obs, next, &cfg) {
+        if let Err(e) = validate_transition(&meta, obs, next, &cfg) {
             self.count_rejected(&e);
             return Err(e);
         }
         // Compress outside the lock so that inserts from several transports run in parallel.
         let obs = obs.map(|o| compress(o.data));
         let next = compress(next.map_or(&[][..], |n| n.data));
-        t.observation = None;
-        t.next_observation = None;
-        Ok(Prepared { t, obs, next })
+        Ok(Prepared { meta, obs, next })
     }
 
     /// Waits for the rate limiter, links and stores.

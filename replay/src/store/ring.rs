@@ -312,7 +312,7 @@ impl Inner {
     /// Links a validated transition: checks that its previous frame arrived, evicts to make room,
     /// stores. Nothing is changed when it fails.
     pub(super) fn link(&mut self, p: Prepared) -> Result<(), ReplayError> {
-        let t = &p.t;
+        let t = &p.meta;
         let env = (t.actor_id, t.env_id);
         let cursor = self.cursors.get(&env).copied();
         if t.step > 0 {

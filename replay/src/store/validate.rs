@@ -1,14 +1,14 @@
 //! The checks that need no store state: ids in range, finite values, the frames a transition
 //! must and must not carry, frame shapes.
 
-use pedreg_proto::v1::{EpisodeReport, Frame, Transition};
+use pedreg_proto::v1::{EpisodeReport, Frame};
 
-use super::NUM_ACTIONS;
+use super::{NUM_ACTIONS, TransitionMeta};
 use crate::{ReplayConfig, ReplayError};
 
 /// Checks everything about a transition that does not depend on the store's state.
 pub(super) fn validate_transition(
-    t: &Transition,
+    t: &TransitionMeta,
     obs: Option<FrameRef<'_>>,
     next: Option<FrameRef<'_>>,
     config: &ReplayConfig,
