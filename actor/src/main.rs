@@ -18,6 +18,8 @@ use std::time::Duration;
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
+    #[command(flatten)]
+    log: pedreg_cli::LogArgs,
     /// Number of actor processes to start and supervise (1..=256).
     #[arg(long, default_value_t = 1, env = "PEDREG_ACTORS")]
     count: u32,
@@ -219,14 +221,13 @@ mod http_uri {
     pub use tonic::codegen::http::Uri;
 }
 
-fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    cli.log.init();
+    pedreg_cli::run("actor", || run(cli))
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Some(Command::Worker {
             index,
@@ -279,7 +280,7 @@ fn main() -> anyhow::Result<()> {
                 .worker_config(cli.common.first_index, cli.count)?;
             tracing::info!(count = cli.count, first_index = first.index, learner = %first.learner, transport = ?first.transport, "starting actors");
             let exe = std::env::current_exe().context("cannot find the actor executable")?;
-            let (common, count) = (cli.common.clone(), cli.count);
+            let (common, count, log) = (cli.common.clone(), cli.count, cli.log);
             let first_index = cli.common.first_index;
             let config = SupervisorConfig {
                 count,
@@ -290,6 +291,7 @@ fn main() -> anyhow::Result<()> {
                         format!("--count={count}"),
                     ];
                     args.extend(common.to_args());
+                    args.extend(log.to_args());
                     (exe.clone(), args)
                 }),
                 hang_timeout: Duration::from_secs_f64(cli.hang_timeout_s),

@@ -394,14 +394,14 @@ impl Worker {
                 weights_version: acted,
                 seed: start.seed,
             };
-            tracing::info!(
+            tracing::debug!(
                 actor = self.config.index,
                 env = env_id,
                 episode = episode_number,
                 ratio = %start.ratio,
-                accumulated_outflow = info.accumulated_outflow,
+                accumulated_outflow = format!("{:.1}", info.accumulated_outflow),
                 raw_exits = info.raw_exits_total,
-                epsilon,
+                epsilon = format!("{epsilon:.2e}"),
                 "episode done"
             );
             let request = InsertRequest {
@@ -485,13 +485,13 @@ fn heartbeat(sent: u64, t: &StageTimes) {
 
 fn log_times(index: u32, t: &StageTimes) {
     let [simulate, render, infer, send] = t.shares();
-    tracing::info!(
+    tracing::debug!(
         actor = index,
         steps = t.steps,
-        simulate_share = simulate,
-        render_share = render,
-        infer_share = infer,
-        send_share = send,
+        simulate_share = format!("{simulate:.3}"),
+        render_share = format!("{render:.3}"),
+        infer_share = format!("{infer:.3}"),
+        send_share = format!("{send:.3}"),
         "actor time split"
     );
 }

@@ -43,6 +43,18 @@ pub struct LogArgs {
 }
 
 impl LogArgs {
+    /// The same flags for a child process (a supervisor's workers).
+    pub fn to_args(&self) -> Vec<String> {
+        let mut args = Vec::new();
+        if self.quiet {
+            args.push("--quiet".into());
+        }
+        if self.verbose > 0 {
+            args.push(format!("-{}", "v".repeat(usize::from(self.verbose))));
+        }
+        args
+    }
+
     /// The level for pedreg's own events when `RUST_LOG` is not set.
     pub fn default_level(&self) -> &'static str {
         match (self.quiet, self.verbose) {
@@ -172,5 +184,15 @@ mod tests {
         assert_eq!(level(&["x", "-v"]), "debug");
         assert_eq!(level(&["x", "-vv"]), "trace");
         assert!(Cli::try_parse_from(["x", "-q", "-v"]).is_err());
+        // A child gets the same flags back.
+        for flags in [&["x"][..], &["x", "-q"], &["x", "-vv"]] {
+            let log = Cli::parse_from(flags).log;
+            let mut again = vec!["x".to_string()];
+            again.extend(log.to_args());
+            assert_eq!(
+                Cli::parse_from(again).log.default_level(),
+                log.default_level()
+            );
+        }
     }
 }

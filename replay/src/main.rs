@@ -18,6 +18,8 @@ use pedreg_replay::{
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    #[command(flatten)]
+    log: pedreg_cli::LogArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -68,12 +70,8 @@ struct ServeArgs {
     /// What to do when the snapshot was written under a different config.
     #[arg(long, value_enum, default_value = "refuse")]
     on_mismatch: Mismatch,
-    /// Token that may write (actors, learner).
-    #[arg(long, env = "PEDREG_ACTOR_TOKEN", hide_env_values = true)]
-    actor_token: Option<String>,
-    /// Token that may only read (robots).
-    #[arg(long, env = "PEDREG_ROBOT_TOKEN", hide_env_values = true)]
-    robot_token: Option<String>,
+    #[command(flatten)]
+    tokens: pedreg_cli::TokenArgs,
     /// Turn token checks off (loopback development only).
     #[arg(long)]
     insecure_no_auth: bool,
@@ -96,17 +94,12 @@ fn tls_identity(args: &ServeArgs) -> anyhow::Result<Option<tonic::transport::Ide
     Ok(Some(pedreg_proto::read_tls_identity(cert, key)?))
 }
 
-fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    match cli.command {
+    cli.log.init();
+    pedreg_cli::run("replay", || match cli.command {
         Command::Serve(args) => serve(args),
-    }
+    })
 }
 
 fn load_config(args: &ServeArgs) -> anyhow::Result<ReplayConfig> {
@@ -133,7 +126,11 @@ fn load_config(args: &ServeArgs) -> anyhow::Result<ReplayConfig> {
 }
 
 fn tokens(args: &ServeArgs) -> anyhow::Result<Tokens> {
-    match (&args.actor_token, &args.robot_token, args.insecure_no_auth) {
+    match (
+        &args.tokens.actor_token,
+        &args.tokens.robot_token,
+        args.insecure_no_auth,
+    ) {
         (_, _, true) => {
             tracing::warn!("token checks are OFF (--insecure-no-auth)");
             Ok(Tokens::disabled())

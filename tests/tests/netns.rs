@@ -356,7 +356,11 @@ fn start_actors(
         name,
         &binary("pedreg-actor", "actor"),
         &args,
-        &[("PEDREG_ACTOR_TOKEN", ACTOR_TOKEN)],
+        // `-v`'s per-episode time split feeds the bench's send share.
+        &[
+            ("PEDREG_ACTOR_TOKEN", ACTOR_TOKEN),
+            ("RUST_LOG", "info,pedreg_actor=debug"),
+        ],
         dir,
     )
 }

@@ -145,6 +145,9 @@ fn node(name: &str) -> Result<iceoryx2::node::Node<Svc>, ReplayError> {
     let node_name = NodeName::new(name).map_err(|e| transport("node name", e))?;
     let node = NodeBuilder::new()
         .name(&node_name)
+        // iceoryx2's defaults, given explicitly: without a config iceoryx2 looks for a file and
+        // warns at every start that it used these defaults.
+        .config(&iceoryx2::config::Config::default())
         // The replay service and actors handle SIGINT/SIGTERM themselves.
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
