@@ -307,28 +307,31 @@ class SecondProbes:
         return len(self.snapshots[-1]) if self.snapshots else 0
 
 
+def exit_journeys(sim, a):
+    """The exit stage and both flows' journeys: flow A straight to the exit, flow B (headings) via
+    its waypoint, else straight too. Returns (exit_stage, journey_a, journey_b, first_b,
+    turned_zone), where turned_zone holds the convex pieces in which a flow-B agent counts as
+    level with the waypoint (agents_in_polygon takes convex polygons only), or None."""
+    exit_stage = sim.add_exit_stage(box(EXIT_X, 4.0, CORRIDOR_END_X, 8.0))
+    journey_a = sim.add_journey(jps.JourneyDescription([exit_stage]))
+    if a.b_route != "headings":
+        journey_b = sim.add_journey(jps.JourneyDescription([exit_stage]))
+        return exit_stage, journey_a, journey_b, exit_stage, None
+    wp = sim.add_waypoint_stage(a.b_waypoint, a.b_waypoint_distance)
+    jd = jps.JourneyDescription([wp, exit_stage])
+    jd.set_transition_for_stage(wp, jps.Transition.create_fixed_transition(exit_stage))
+    turned_zone = [box(0.0, a.b_turn_y, CORRIDOR_END_X, 8.0),
+                   box(4.0, 4.0, CORRIDOR_END_X, a.b_turn_y)]
+    return exit_stage, journey_a, sim.add_journey(jd), wp, turned_zone
+
+
 def run_episode(a, ep: Episode, per_second_writer, snapshot_dir):
     rng = np.random.default_rng(ep.seed)
     length = a.length
     area = walkable_area(length, ep.robot)
     probes = SecondProbes(a, ep, area, per_second_writer, snapshot_dir)
     sim = jps.Simulation(model=build_model(a), geometry=area, dt=a.dt)
-    exit_stage = sim.add_exit_stage(box(EXIT_X, 4.0, CORRIDOR_END_X, 8.0))
-    journey_a = sim.add_journey(jps.JourneyDescription([exit_stage]))
-    if a.b_route == "headings":
-        wp = sim.add_waypoint_stage(a.b_waypoint, a.b_waypoint_distance)
-        jd = jps.JourneyDescription([wp, exit_stage])
-        jd.set_transition_for_stage(wp, jps.Transition.create_fixed_transition(exit_stage))
-        journey_b = sim.add_journey(jd)
-        first_b = wp
-        # Where a flow-B agent counts as level with the waypoint (or already in the corridor).
-        # (convex pieces: agents_in_polygon takes convex polygons only)
-        turned_zone = [box(0.0, a.b_turn_y, CORRIDOR_END_X, 8.0),
-                       box(4.0, 4.0, CORRIDOR_END_X, a.b_turn_y)]
-    else:
-        journey_b = sim.add_journey(jps.JourneyDescription([exit_stage]))
-        first_b = exit_stage
-        turned_zone = None
+    exit_stage, journey_a, journey_b, first_b, turned_zone = exit_journeys(sim, a)
     exit_zone = box(EXIT_X, 4.0, CORRIDOR_END_X, 8.0)
     heading_wp: set[int] = set()  # flow-B agents still heading for the waypoint
     b_turned = 0
@@ -478,20 +481,8 @@ def run_episode_v2(a, ep: Episode, per_second_writer, snapshot_dir):
         journey_a = journey_b = journey_steer
         stage_a = first_b = steer_stage
     else:
-        exit_stage = sim.add_exit_stage(box(EXIT_X, 4.0, CORRIDOR_END_X, 8.0))
-        journey_a = sim.add_journey(jps.JourneyDescription([exit_stage]))
+        exit_stage, journey_a, journey_b, first_b, turned_zone = exit_journeys(sim, a)
         stage_a = exit_stage
-        if a.b_route == "headings":
-            wp = sim.add_waypoint_stage(a.b_waypoint, a.b_waypoint_distance)
-            jd = jps.JourneyDescription([wp, exit_stage])
-            jd.set_transition_for_stage(wp, jps.Transition.create_fixed_transition(exit_stage))
-            journey_b = sim.add_journey(jd)
-            first_b = wp
-            turned_zone = [box(0.0, a.b_turn_y, CORRIDOR_END_X, 8.0),
-                           box(4.0, 4.0, CORRIDOR_END_X, a.b_turn_y)]
-        else:
-            journey_b = sim.add_journey(jps.JourneyDescription([exit_stage]))
-            first_b = exit_stage
     heading_wp: set[int] = set()
     b_turned = 0
 
