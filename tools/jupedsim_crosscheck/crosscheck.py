@@ -307,6 +307,19 @@ class SecondProbes:
         return len(self.snapshots[-1]) if self.snapshots else 0
 
 
+def entry_regions(flow: int, length: float, radius_max: float):
+    """Where a newcomer of `flow` may be placed: its spawn box, then the channel behind it."""
+    bx0, by0, bx1, by1 = SPAWN_A if flow == 0 else SPAWN_B
+    if flow == 0:
+        behind = (-length + radius_max, by0, bx0, by1)
+    else:
+        behind = (bx0, -length + radius_max, bx1, by0)
+    regions = [(bx0, by0, bx1, by1)]
+    if behind[0] < behind[2] and behind[1] < behind[3]:
+        regions.append(behind)
+    return regions
+
+
 def exit_journeys(sim, a):
     """The exit stage and both flows' journeys: flow A straight to the exit, flow B (headings) via
     its waypoint, else straight too. Returns (exit_stage, journey_a, journey_b, first_b,
@@ -364,15 +377,7 @@ def run_episode(a, ep: Episode, per_second_writer, snapshot_dir):
     def place(flow: int) -> bool:
         nonlocal add_rejects
         r = float(rng.uniform(a.radius_min, a.radius_max))
-        bx0, by0, bx1, by1 = SPAWN_A if flow == 0 else SPAWN_B
-        if flow == 0:
-            behind = (-length + a.radius_max, by0, bx0, by1)
-        else:
-            behind = (bx0, -length + a.radius_max, bx1, by0)
-        regions = [(bx0, by0, bx1, by1)]
-        if behind[0] < behind[2] and behind[1] < behind[3]:
-            regions.append(behind)
-        for x0, y0, x1, y1 in regions:
+        for x0, y0, x1, y1 in entry_regions(flow, length, a.radius_max):
             for _ in range(a.spawn_tries):
                 px = float(rng.uniform(x0, x1))
                 py = float(rng.uniform(y0, y1))
@@ -588,15 +593,7 @@ def run_episode_v2(a, ep: Episode, per_second_writer, snapshot_dir):
     def place(flow: int) -> bool:
         """The queue: no overlap, in the spawn box, else in the channel behind it."""
         r = float(rng.uniform(a.radius_min, a.radius_max))
-        bx0, by0, bx1, by1 = SPAWN_A if flow == 0 else SPAWN_B
-        if flow == 0:
-            behind = (-length + a.radius_max, by0, bx0, by1)
-        else:
-            behind = (bx0, -length + a.radius_max, bx1, by0)
-        regions = [(bx0, by0, bx1, by1)]
-        if behind[0] < behind[2] and behind[1] < behind[3]:
-            regions.append(behind)
-        for x0, y0, x1, y1 in regions:
+        for x0, y0, x1, y1 in entry_regions(flow, length, a.radius_max):
             for _ in range(a.spawn_tries):
                 px = float(rng.uniform(x0, x1))
                 py = float(rng.uniform(y0, y1))
