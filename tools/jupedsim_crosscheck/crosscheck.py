@@ -306,6 +306,28 @@ class SecondProbes:
     def agents_end(self) -> int:
         return len(self.snapshots[-1]) if self.snapshots else 0
 
+    def row(self, t, wall, agents_max, warnings, errors, exception, population, counts):
+        """The episode's results row: the run, its outflow and size, the loop's own `counts`
+        (in their order), then the stability probes."""
+        a, ep = self.a, self.ep
+        row = {"model": a.model, "b_route": a.b_route}
+        if population is not None:
+            row["population"] = population
+        row |= {
+            "ratio": ratio_name(ep.ratio), "robot": robot_name(ep.robot), "seed": ep.seed,
+            "seconds": t, "accumulated_outflow": round(self.accumulated, 3), "raw_exits": self.raw,
+            "wall_seconds": round(wall, 1), "agents_max": agents_max,
+            "agents_end": self.agents_end(),
+        }
+        row |= counts
+        row |= {
+            "stuck_end": self.stuck(), "zero_exit_run_max_s": self.zero_run_max,
+            "nan_agent_seconds": self.nan_agent_seconds,
+            "outside_agent_seconds": self.outside_agent_seconds,
+            "jps_warnings": warnings, "jps_errors": errors, "exception": exception,
+        }
+        return row
+
 
 def entry_regions(flow: int, length: float, radius_max: float):
     """Where a newcomer of `flow` may be placed: its spawn box, then the channel behind it."""
@@ -435,31 +457,14 @@ def run_episode(a, ep: Episode, per_second_writer, snapshot_dir):
         if exception:
             break
     wall = time.perf_counter() - t0
-    return {
-        "model": a.model,
-        "b_route": a.b_route,
-        "ratio": ratio_name(ep.ratio),
-        "robot": robot_name(ep.robot),
-        "seed": ep.seed,
-        "seconds": t,
-        "accumulated_outflow": round(probes.accumulated, 3),
-        "raw_exits": probes.raw,
-        "wall_seconds": round(wall, 1),
-        "agents_max": agents_max,
-        "agents_end": probes.agents_end(),
-        "spawned_a": spawned[0],
-        "spawned_b": spawned[1],
-        "spawn_waits": spawn_waits,
-        "add_rejects": add_rejects,
-        "b_turned_by_rule": b_turned,
-        "stuck_end": probes.stuck(),
-        "zero_exit_run_max_s": probes.zero_run_max,
-        "nan_agent_seconds": probes.nan_agent_seconds,
-        "outside_agent_seconds": probes.outside_agent_seconds,
-        "jps_warnings": MESSAGES.warnings - warn0,
-        "jps_errors": MESSAGES.errors - err0,
-        "exception": exception,
-    }
+    return probes.row(t, wall, agents_max, MESSAGES.warnings - warn0, MESSAGES.errors - err0,
+                      exception, population=None, counts={
+            "spawned_a": spawned[0],
+            "spawned_b": spawned[1],
+            "spawn_waits": spawn_waits,
+            "add_rejects": add_rejects,
+            "b_turned_by_rule": b_turned,
+    })
 
 
 def run_episode_v2(a, ep: Episode, per_second_writer, snapshot_dir):
@@ -719,40 +724,22 @@ def run_episode_v2(a, ep: Episode, per_second_writer, snapshot_dir):
         if exception:
             break
     wall = time.perf_counter() - t0
-    return {
-        "model": a.model,
-        "b_route": a.b_route,
-        "population": a.population,
-        "ratio": ratio_name(ep.ratio),
-        "robot": robot_name(ep.robot),
-        "seed": ep.seed,
-        "seconds": t,
-        "accumulated_outflow": round(probes.accumulated, 3),
-        "raw_exits": probes.raw,
-        "wall_seconds": round(wall, 1),
-        "agents_max": agents_max,
-        "agents_end": probes.agents_end(),
-        "spawned_a": spawned[0],
-        "spawned_b": spawned[1],
-        "spawn_waits": spawn_waits,
-        "add_rejects": add_rejects,
-        "reentries": reentries,
-        "reentry_deferred": reentry_deferred,
-        "reentry_failed_steps": reentry_failed_steps,
-        "reentry_pending_agent_s": round(pending_steps * a.dt, 2),
-        "reentry_pending_max": pending_max,
-        "steer_fallbacks": steer_fallbacks,
-        "stage_exits": stage_exits,
-        "escaped": escaped,
-        "b_turned_by_rule": b_turned,
-        "stuck_end": probes.stuck(),
-        "zero_exit_run_max_s": probes.zero_run_max,
-        "nan_agent_seconds": probes.nan_agent_seconds,
-        "outside_agent_seconds": probes.outside_agent_seconds,
-        "jps_warnings": MESSAGES.warnings - warn0,
-        "jps_errors": MESSAGES.errors - err0,
-        "exception": exception,
-    }
+    return probes.row(t, wall, agents_max, MESSAGES.warnings - warn0, MESSAGES.errors - err0,
+                      exception, population=a.population, counts={
+            "spawned_a": spawned[0],
+            "spawned_b": spawned[1],
+            "spawn_waits": spawn_waits,
+            "add_rejects": add_rejects,
+            "reentries": reentries,
+            "reentry_deferred": reentry_deferred,
+            "reentry_failed_steps": reentry_failed_steps,
+            "reentry_pending_agent_s": round(pending_steps * a.dt, 2),
+            "reentry_pending_max": pending_max,
+            "steer_fallbacks": steer_fallbacks,
+            "stage_exits": stage_exits,
+            "escaped": escaped,
+            "b_turned_by_rule": b_turned,
+    })
 
 
 def write_snapshot(snapshot_dir, a, ep, t, area, pos, radius):
