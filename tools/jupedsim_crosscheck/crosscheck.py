@@ -342,6 +342,19 @@ def entry_regions(flow: int, length: float, radius_max: float):
     return regions
 
 
+def turn_level_agents(sim, heading_wp, turned_zone, journey, stage) -> int:
+    """Flow-B agents still heading for the waypoint that are now level with it go on to the exit
+    (`journey`, `stage`); returns how many did."""
+    turned = 0
+    for zone in turned_zone if heading_wp else []:
+        for aid in sim.agents_in_polygon(zone):
+            if aid in heading_wp:
+                sim.switch_agent_journey(aid, journey, stage)
+                heading_wp.discard(aid)
+                turned += 1
+    return turned
+
+
 def exit_journeys(sim, a):
     """The exit stage and both flows' journeys: flow A straight to the exit, flow B (headings) via
     its waypoint, else straight too. Returns (exit_stage, journey_a, journey_b, first_b,
@@ -437,13 +450,7 @@ def run_episode(a, ep: Episode, per_second_writer, snapshot_dir):
                 # flow-B agent pushed past its waypoint would otherwise turn back).
                 for aid in sim.agents_in_polygon(exit_zone):
                     sim.mark_agent_for_removal(aid)
-                if heading_wp:
-                    for zone in turned_zone:
-                        for aid in sim.agents_in_polygon(zone):
-                            if aid in heading_wp:
-                                sim.switch_agent_journey(aid, journey_a, exit_stage)
-                                heading_wp.discard(aid)
-                                b_turned += 1
+                b_turned += turn_level_agents(sim, heading_wp, turned_zone, journey_a, exit_stage)
                 sim.iterate()
                 removed = sim.removed_agents()
                 exits += len(removed)
@@ -669,13 +676,7 @@ def run_episode_v2(a, ep: Episode, per_second_writer, snapshot_dir):
                         spawned[flow] += 1
                         entered += 1
                         present += 1
-                if heading_wp:
-                    for zone in turned_zone:
-                        for aid in sim.agents_in_polygon(zone):
-                            if aid in heading_wp:
-                                sim.switch_agent_journey(aid, journey_a, stage_a)
-                                heading_wp.discard(aid)
-                                b_turned += 1
+                b_turned += turn_level_agents(sim, heading_wp, turned_zone, journey_a, stage_a)
                 sim.iterate()
                 # The agents marked after the last step are gone now; JuPedSim does not list
                 # them in removed_agents() (they were counted when marked). What it lists are
