@@ -28,7 +28,7 @@ for transport in $transports; do
   for n in $counts; do
     port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
     shm="pedreg-bench-$$-$transport-$n"
-    target/release/learner serve --preset cpu --insecure-no-auth --listen "127.0.0.1:$port" \
+    target/release/learner serve --preset cpu --insecure-no-auth --listen "127.0.0.1:$port" --set evaluation.every_s=0 \
       --run-dir "$run/$transport-$n" --prometheus "" "${hold[@]}" \
       --set "replay_source.shm_service=$shm" \
       >"$run/learner-$transport-$n.log" 2>&1 &

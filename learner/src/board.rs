@@ -31,6 +31,8 @@ pub struct LiveMetrics {
     pub policy_lag_mean: f64,
     pub episodes: u64,
     pub recent_accumulated_outflow: f64,
+    /// The latest evaluation: (case, start, % of the oracle's gain).
+    pub evaluation: Vec<(u32, String, f64)>,
 }
 
 /// What the trainer publishes and the service reads.

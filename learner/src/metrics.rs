@@ -244,6 +244,18 @@ pub fn prometheus_text(m: &LiveMetrics, replay: Option<&ReplayStats>) -> String 
             r.sample_blocked_seconds,
         );
     }
+    if !m.evaluation.is_empty() {
+        use std::fmt::Write as _;
+        let name = "pedreg_learner_eval_percent_of_oracle";
+        let _ = writeln!(
+            out,
+            "# HELP {name} The latest in-training evaluation: the policy's gain as % of the oracle's, per case and start.\n# TYPE {name} gauge"
+        );
+        for (case, start, percent) in &m.evaluation {
+            let start = start.replace('\\', "\\\\").replace('"', "\\\"");
+            let _ = writeln!(out, "{name}{{case=\"{case}\",start=\"{start}\"}} {percent}");
+        }
+    }
     out
 }
 

@@ -28,9 +28,9 @@ use crate::forward::ForwardReplay;
 use crate::metrics::start_prometheus;
 use crate::service::{LearnerService, ReplayStatsFn};
 use crate::{
-    Baselines, BatchSource, DoubleDqn, LearnerConfig, LearnerError, LoopOptions, LoopOutcome,
-    Progress, RemoteReplay, RemoteReplayConfig, Trainer, ValidConfig, Watch, latest_checkpoint,
-    load_checkpoint,
+    Baselines, BatchSource, DoubleDqn, Evaluator, LearnerConfig, LearnerError, LoopOptions,
+    LoopOutcome, Progress, RemoteReplay, RemoteReplayConfig, Trainer, ValidConfig, Watch,
+    latest_checkpoint, load_checkpoint,
 };
 
 /// Choices of one run that are not hyper-parameters.
@@ -122,7 +122,13 @@ pub async fn serve(
         loop_options,
         start.progress,
     )
-    .with_watch(watch);
+    .with_watch(watch)
+    .with_evaluator(Evaluator::new(
+        &config.evaluation,
+        &config.calibration,
+        config.network.input_size,
+        &config.output.dir,
+    )?);
     let stop = Arc::new(AtomicBool::new(false));
     let cancel = CancellationToken::new();
     let trainer_thread = spawn_trainer(trainer, stop.clone(), cancel.clone())?;

@@ -10,6 +10,7 @@ use pedreg_proto::v1::WeightsKind;
 
 use crate::board::Board;
 use crate::checkpoint::{CheckpointState, write_checkpoint};
+use crate::evaluation::Evaluator;
 use crate::metrics::{
     JsonLines, draw_training_curve, episode_outflows, episode_record, update_record,
 };
@@ -91,6 +92,9 @@ pub struct Trainer {
     outflows: Vec<f64>,
     /// What a person watching sees (none in tests and benchmarks).
     watch: Option<Watch>,
+    /// Evaluation during training (off in tests and benchmarks).
+    evaluator: Option<Evaluator>,
+    started: Instant,
 }
 
 /// The progress log's window: since when, from which update count, and the time spent waiting
@@ -129,6 +133,8 @@ impl Trainer {
             progress,
             outflows: Vec::new(),
             watch: None,
+            evaluator: None,
+            started: Instant::now(),
         };
         trainer.publish_main();
         trainer.publish_target();
@@ -139,6 +145,46 @@ impl Trainer {
     pub fn with_watch(mut self, watch: Watch) -> Self {
         self.watch = Some(watch);
         self
+    }
+
+    /// Evaluates the main weights against the HRI maps as the loop runs.
+    pub fn with_evaluator(mut self, evaluator: Option<Evaluator>) -> Self {
+        self.evaluator = evaluator;
+        self
+    }
+
+    /// Starts a due evaluation of the current main weights and reports one that finished: to
+    /// `metrics.jsonl`, the live view and Prometheus.
+    fn evaluate(&mut self, lines: &mut Option<JsonLines>) -> Result<(), LearnerError> {
+        let Some(evaluator) = self.evaluator.as_mut() else {
+            return Ok(());
+        };
+        let board = self.board.clone();
+        let Some((updates, results)) = evaluator.poll(self.dqn.updates(), || {
+            board
+                .current(WeightsKind::WeightsMain)
+                .map(|p| p.blob.clone())
+        }) else {
+            return Ok(());
+        };
+        let minutes = self.started.elapsed().as_secs_f64() / 60.0;
+        if let Some(lines) = lines {
+            for r in &results {
+                lines.write(&r.record(updates, minutes))?;
+            }
+        }
+        let text = crate::evaluation::summary(&results, updates);
+        tracing::info!("evaluation: {text}");
+        if let Some(watch) = self.watch.as_mut() {
+            watch.evaluation(text);
+        }
+        self.board.update_metrics(|m| {
+            m.evaluation = results
+                .iter()
+                .filter_map(|r| Some((r.case, r.start.clone(), r.percent_of_oracle()?)))
+                .collect();
+        });
+        Ok(())
     }
 
     /// Feeds the watch the loop's figures (about once a second: the replay's counts take a lock).
@@ -286,6 +332,7 @@ impl Trainer {
                     .filter(|_| o.checkpoint_dir.is_some())
                     .map(|every| every.saturating_sub(last_checkpoint.elapsed()));
                 self.show(next);
+                self.evaluate(&mut lines)?;
                 last_shown = Instant::now();
             }
             if let (Some(every), Some(_)) = (o.checkpoint_every, &o.checkpoint_dir)
@@ -324,6 +371,9 @@ impl Trainer {
         // The updates' time only: the final publication and checkpoint below are not updates.
         let loop_seconds = first_batch.map_or(0.0, |t| t.elapsed().as_secs_f64());
         drop(prefetch);
+        if let Some(evaluator) = self.evaluator.as_mut() {
+            evaluator.stop();
+        }
         self.take_episodes(&mut lines)?;
         if let Some(png) = &o.curve_png
             && !self.outflows.is_empty()

@@ -1,0 +1,320 @@
+//! Evaluation during training. Every `evaluation.every_s` the current main weights are written
+//! to `<output.dir>/evaluations/<updates>/main.safetensors` and played by a `deploy eval` child
+//! (the robot's own evaluation code, at nice 10 so that training keeps the cores): greedy episodes
+//! at fixed seeds, for each case and the paper's two starts, beside no robot and the oracle (the
+//! HRI maps' best fixed position) on the same crowds. Each result is then reported as a
+//! percentage of the oracle's gain.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::{EvaluationConfig, LearnerError};
+
+/// One case and start of one evaluation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalResult {
+    pub case: u32,
+    pub start: String,
+    /// The network's gain over no robot, %.
+    pub gain: f64,
+    /// The oracle's gain over no robot on the same crowds, %.
+    pub oracle_gain: f64,
+}
+
+impl EvalResult {
+    /// The network's gain as % of the oracle's, where the oracle gains anything.
+    pub fn percent_of_oracle(&self) -> Option<f64> {
+        (self.oracle_gain > 0.0).then(|| 100.0 * self.gain / self.oracle_gain)
+    }
+
+    /// One JSON line of `metrics.jsonl`.
+    pub fn record(&self, updates: u64, minutes: f64) -> serde_json::Value {
+        serde_json::json!({
+            "event": "evaluation",
+            "updates": updates,
+            "minutes": (minutes * 100.0).round() / 100.0,
+            "case": self.case,
+            "start": self.start,
+            "gain_percent": (self.gain * 1000.0).round() / 1000.0,
+            "oracle_gain_percent": (self.oracle_gain * 1000.0).round() / 1000.0,
+            "percent_of_oracle": self.percent_of_oracle().map(|p| (p * 10.0).round() / 10.0),
+        })
+    }
+}
+
+/// A few words for the live view: "case 1 62% / 55%, case 2 ..." (% of the oracle's gain from
+/// each start, or the gain itself where the oracle gains nothing).
+pub fn summary(results: &[EvalResult], updates: u64) -> String {
+    let mut cases: Vec<u32> = results.iter().map(|r| r.case).collect();
+    cases.dedup();
+    let parts: Vec<String> = cases
+        .iter()
+        .map(|&case| {
+            let of: Vec<String> = results
+                .iter()
+                .filter(|r| r.case == case)
+                .map(|r| match r.percent_of_oracle() {
+                    Some(p) => format!("{p:.0}%"),
+                    None => format!("{:+.1}% gain", r.gain),
+                })
+                .collect();
+            format!("case {case} {}", of.join(" / "))
+        })
+        .collect();
+    format!("{} of the oracle (at {updates} updates)", parts.join(", "))
+}
+
+/// Reads `deploy eval`'s `results.csv`: the network's rows, each with its case's no-robot gain of
+/// the oracle row. Rows are `case,policy,start,episodes,mean,std,raw,gain_percent` with quoted
+/// policy and start.
+pub fn read_results(path: &Path) -> Result<Vec<EvalResult>, LearnerError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(LearnerError::io(format!("reading {}", path.display())))?;
+    let mut reader = csv::Reader::from_reader(text.as_bytes());
+    let mut rows = Vec::new();
+    for row in reader.records() {
+        let row = row.map_err(|e| {
+            LearnerError::Config(format!(
+                "{} is not deploy eval's results.csv: {e}",
+                path.display()
+            ))
+        })?;
+        let field = |i: usize| row.get(i).unwrap_or_default().to_string();
+        let (Ok(case), Ok(gain)) = (field(0).parse::<u32>(), field(7).parse::<f64>()) else {
+            return Err(LearnerError::Config(format!(
+                "{}: a row without a case number and a gain: {row:?}",
+                path.display()
+            )));
+        };
+        rows.push((case, field(1), field(2), gain));
+    }
+    let oracle = |case: u32| {
+        rows.iter()
+            .find(|(c, policy, _, _)| *c == case && policy.starts_with("oracle"))
+            .map(|r| r.3)
+    };
+    Ok(rows
+        .iter()
+        .filter(|(_, policy, _, _)| policy.starts_with("network"))
+        .filter_map(|(case, _, start, gain)| {
+            Some(EvalResult {
+                case: *case,
+                start: start.clone(),
+                gain: *gain,
+                oracle_gain: oracle(*case)?,
+            })
+        })
+        .collect())
+}
+
+/// Starts evaluations when due and collects them when done; never blocks the training loop.
+pub struct Evaluator {
+    config: EvaluationConfig,
+    calibration: String,
+    resolution: u32,
+    deploy: PathBuf,
+    dir: PathBuf,
+    last: Instant,
+    running: Option<(Child, PathBuf, u64)>,
+}
+
+impl Evaluator {
+    /// `None` when evaluation is off, or cannot run (no `deploy` binary next to this executable,
+    /// or a map missing: both said in a warning).
+    pub fn new(
+        config: &EvaluationConfig,
+        calibration: &str,
+        resolution: u32,
+        run_dir: &Path,
+    ) -> Result<Option<Self>, LearnerError> {
+        if config.every_s == 0 {
+            return Ok(None);
+        }
+        // Evaluation only watches training: without its binary or maps the run goes on without
+        // it, and says once what would turn it on.
+        let exe =
+            std::env::current_exe().map_err(LearnerError::io("locating the current executable"))?;
+        let Some(deploy) = exe
+            .parent()
+            .map(|d| d.join("deploy"))
+            .filter(|p| p.is_file())
+        else {
+            tracing::warn!(
+                "no evaluation during training: it needs the `deploy` binary next to {} (cargo build -p pedreg-deploy, same profile); evaluation.every_s = 0 silences this",
+                exe.display()
+            );
+            return Ok(None);
+        };
+        let missing: Vec<&str> = config
+            .hri_maps
+            .iter()
+            .filter_map(|spec| spec.split_once('=').map(|(_, f)| f))
+            .filter(|f| !Path::new(f).is_file())
+            .collect();
+        if !missing.is_empty() {
+            tracing::warn!(
+                "no evaluation during training: evaluation.hri_maps names no such file: {} (run from the project's root or give other maps; evaluation.every_s = 0 silences this)",
+                missing.join(", ")
+            );
+            return Ok(None);
+        }
+        Ok(Some(Self {
+            config: config.clone(),
+            calibration: calibration.to_string(),
+            resolution,
+            deploy,
+            dir: run_dir.join("evaluations"),
+            last: Instant::now(),
+            running: None,
+        }))
+    }
+
+    /// Starts an evaluation of `weights` (a safetensors blob at `updates`) if one is due and none
+    /// is running; returns one that finished, with the update count of the weights it played.
+    pub fn poll(
+        &mut self,
+        updates: u64,
+        weights: impl FnOnce() -> Option<Vec<u8>>,
+    ) -> Option<(u64, Vec<EvalResult>)> {
+        let done = self.collect();
+        if self.running.is_none() && self.last.elapsed() >= Duration::from_secs(self.config.every_s)
+        {
+            self.last = Instant::now();
+            if let Some(blob) = weights()
+                && let Err(e) = self.start(updates, &blob)
+            {
+                tracing::warn!(error = %e, "evaluation not started");
+            }
+        }
+        done
+    }
+
+    fn start(&mut self, updates: u64, blob: &[u8]) -> Result<(), LearnerError> {
+        let out = self.dir.join(format!("{updates:012}"));
+        std::fs::create_dir_all(&out)
+            .map_err(LearnerError::io(format!("creating {}", out.display())))?;
+        let weights = out.join("main.safetensors");
+        std::fs::write(&weights, blob)
+            .map_err(LearnerError::io(format!("writing {}", weights.display())))?;
+        let cases: Vec<String> = self.config.cases.iter().map(u32::to_string).collect();
+        let mut command = Command::new("nice");
+        command
+            .arg("-n")
+            .arg("10")
+            .arg(&self.deploy)
+            .arg("eval")
+            .arg(format!("--policy=checkpoint:{}", weights.display()))
+            .arg("--baselines=none,oracle")
+            .arg(format!("--cases={}", cases.join(",")))
+            .arg(format!("--runs={}", self.config.runs))
+            .arg("--boundary-starts=0")
+            .arg(format!("--resolution={}", self.resolution))
+            .arg(format!("--calibration={}", self.calibration))
+            .arg("--threads=1")
+            .arg("--no-plots")
+            .arg(format!("--out={}", out.display()));
+        if self.config.seconds > 0 {
+            command.arg(format!("--seconds={}", self.config.seconds));
+        }
+        for spec in &self.config.hri_maps {
+            command.arg(format!("--hri-map={spec}"));
+        }
+        let log = std::fs::File::create(out.join("eval.log")).map_err(LearnerError::io(
+            format!("creating {}", out.join("eval.log").display()),
+        ))?;
+        let child = command
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().map_err(LearnerError::io("eval.log"))?)
+            .stderr(log)
+            .spawn()
+            .map_err(LearnerError::io(format!(
+                "starting {}",
+                self.deploy.display()
+            )))?;
+        tracing::debug!(updates, out = %out.display(), "evaluation started");
+        self.running = Some((child, out, updates));
+        Ok(())
+    }
+
+    fn collect(&mut self) -> Option<(u64, Vec<EvalResult>)> {
+        let (child, out, updates) = self.running.as_mut()?;
+        let status = match child.try_wait() {
+            Ok(None) => return None,
+            Ok(Some(status)) => status,
+            Err(e) => {
+                tracing::warn!(error = %e, "lost the evaluation process");
+                self.running = None;
+                return None;
+            }
+        };
+        let (out, updates) = (out.clone(), *updates);
+        self.running = None;
+        if !status.success() {
+            tracing::warn!(%status, log = %out.join("eval.log").display(), "evaluation failed");
+            return None;
+        }
+        match read_results(&out.join("results.csv")) {
+            Ok(results) => {
+                tracing::debug!(updates, results = results.len(), "evaluation done");
+                Some((updates, results))
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "evaluation unreadable");
+                None
+            }
+        }
+    }
+
+    /// Stops a running evaluation (the learner is shutting down).
+    pub fn stop(&mut self) {
+        if let Some((mut child, _, _)) = self.running.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const RESULTS: &str = "case,policy,start,episodes,mean_accumulated_outflow,std_accumulated_outflow,mean_raw_exits,gain_percent
+1,\"no robot\",\"—\",2,5732.0,50.0,5760.0,0.000
+1,\"oracle: fixed [2.4, 3.2]\",\"—\",2,6127.5,40.0,6150.0,6.900
+1,\"network main\",\"[0.4, 2]\",2,6000.0,40.0,6020.0,4.675
+1,\"network main\",\"[3.4, 7.4]\",2,5700.0,40.0,5720.0,-0.558
+2,\"no robot\",\"—\",2,5734.0,50.0,5760.0,0.000
+2,\"oracle: fixed [2.4, 3.2]\",\"—\",2,5734.0,50.0,5760.0,0.000
+2,\"network main\",\"[0.4, 2]\",2,5700.0,40.0,5720.0,-0.593
+";
+
+    #[test]
+    fn results_become_percent_of_the_oracle() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("results.csv");
+        std::fs::write(&path, RESULTS).unwrap();
+        let r = read_results(&path).unwrap();
+        assert_eq!(r.len(), 3);
+        assert_eq!((r[0].case, r[0].start.as_str()), (1, "[0.4, 2]"));
+        assert!((r[0].percent_of_oracle().unwrap() - 67.75).abs() < 0.01);
+        assert_eq!(r[2].percent_of_oracle(), None, "an oracle without gain");
+        assert_eq!(
+            summary(&r, 1200),
+            "case 1 68% / -8%, case 2 -0.6% gain of the oracle (at 1200 updates)"
+        );
+        let line = r[0].record(1200, 5.0);
+        assert_eq!(line["event"], "evaluation");
+        assert_eq!(line["percent_of_oracle"], 67.8);
+    }
+
+    #[test]
+    fn a_file_that_is_not_results_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("results.csv");
+        std::fs::write(&path, "a,b\nx,y\n").unwrap();
+        let e = read_results(&path).unwrap_err().to_string();
+        assert!(e.contains("without a case number"), "{e}");
+        assert!(read_results(&dir.path().join("none.csv")).is_err());
+    }
+}

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# K seeds of one training configuration, one after the other, each trained for a fixed wall time
+# on both cores (the main job: learner serve with its actors), then evaluated with deploy eval
+# against the HRI maps, then one report over the seeds (interquartile mean per case and start with
+# its 95% stratified bootstrap interval, as % of the oracle's gain; the time-to-90% curves).
+# Resumable: a seed whose evaluation exists is skipped; a seed cut off mid-training resumes.
+#
+#   scripts/seeds.sh NAME K MINUTES [learner serve flags...]
+#   scripts/seeds.sh baseline 3 30
+#   scripts/seeds.sh advantage 3 30 --set train.advantage_learning=0.9
+# Environment: PEDREG_EVAL_RUNS (10), PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10),
+# PEDREG_MAPS (the default calibration's maps: docs/hri/closed-v2), PEDREG_ACTORS (2),
+# PEDREG_EVAL_RESOLUTION (84: the cpu preset's input).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+[ $# -ge 3 ] || { sed -n 2,14p "$0"; exit 2; }
+name=$1 k=$2 minutes=$3
+shift 3
+case "$k$minutes" in *[!0-9]*) echo "seeds: K and MINUTES must be whole numbers (got $k, $minutes)"; exit 2;; esac
+maps=${PEDREG_MAPS:-docs/hri/closed-v2}
+runs=${PEDREG_EVAL_RUNS:-10}
+cases=${PEDREG_EVAL_CASES:-1,2,3}
+starts=${PEDREG_BOUNDARY_STARTS:-10}
+actors=${PEDREG_ACTORS:-2}
+out=runs/seeds/$name
+mkdir -p "$out"
+printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $maps" > "$out/README.txt"
+cargo build --release -p pedreg-learner -p pedreg-actor -p pedreg-deploy
+map_args=(--hri-map "1:3=$maps/1-3/map.csv" --hri-map "2:1=$maps/2-1/map.csv"
+  --hri-map "5:1=$maps/5-1/map.csv" --hri-map "1:11=$maps/1-11-stride2/map.csv")
+for s in $(seq 0 $((k - 1))); do
+  dir=$out/seed-$s
+  if [ -e "$dir/eval/results.csv" ]; then echo "seeds: seed $s already evaluated"; continue; fi
+  # The wall-time budget counts across resumes: what the seed has used is kept in its folder.
+  used=$(cat "$dir/seconds-trained" 2>/dev/null || echo 0)
+  left=$((minutes * 60 - used))
+  if [ "$left" -gt 0 ]; then
+    echo "seeds: seed $s, training for $left s more"
+    t0=$(date +%s)
+    # The actors it spawns inherit PEDREG_RUN_SEED: their crowds differ between seeds too.
+    PEDREG_RUN_SEED=$s timeout -s TERM --kill-after 60 "$left" target/release/learner serve --preset cpu \
+      --insecure-no-auth --listen 127.0.0.1:50051 --run-dir "$dir" --spawn-actors "$actors" \
+      --resume --set train.seed="$s" "$@" || [ $? -eq 124 ]
+    echo $((used + $(date +%s) - t0)) > "$dir/seconds-trained"
+  fi
+  ckpt=$(ls -d "$dir"/checkpoints/ckpt-* | sort | tail -1)
+  echo "seeds: seed $s, evaluating $ckpt"
+  target/release/deploy eval --policy "checkpoint:$ckpt/main.safetensors" --baselines none,oracle \
+    --resolution "${PEDREG_EVAL_RESOLUTION:-84}" \
+    "${map_args[@]}" --cases "$cases" --runs "$runs" --boundary-starts "$starts" --out "$dir/eval.partial"
+  mv "$dir/eval.partial" "$dir/eval"
+done
+target/release/deploy seeds-report --out "$out/report" "$out"/seed-*
