@@ -2,22 +2,22 @@
 //! [`PureNet`] everywhere, libtorch's `TchNet` with the `tch` feature.
 
 use crate::DeployError;
-use crate::config::Shape;
 use crate::pure::PureNet;
-use crate::weights::Weights;
+use crate::weights::read_weights;
+use pedreg_proto::NetConfig;
 use pedreg_proto::v1::NetworkConfig;
 use std::sync::Arc;
 
 /// Something that turns one CHW u8 image into one Q-value per action.
 pub trait QFunction: Send {
-    fn shape(&self) -> &Shape;
+    fn config(&self) -> &NetConfig;
     /// Q-values in `Action` order; an image of the wrong size is an error.
     fn q_values(&mut self, image: &[u8]) -> Result<Vec<f32>, DeployError>;
 }
 
 impl QFunction for PureNet {
-    fn shape(&self) -> &Shape {
-        PureNet::shape(self)
+    fn config(&self) -> &NetConfig {
+        PureNet::config(self)
     }
     fn q_values(&mut self, image: &[u8]) -> Result<Vec<f32>, DeployError> {
         PureNet::q_values(self, image)
@@ -79,7 +79,7 @@ pub fn load_network(
 ) -> Result<Box<dyn QFunction>, DeployError> {
     match kind {
         BackendKind::Pure => {
-            let weights = Weights::from_safetensors(blob, announced)?;
+            let weights = read_weights(blob, announced)?;
             Ok(Box::new(PureNet::new(Arc::new(weights))))
         }
         #[cfg(feature = "tch")]

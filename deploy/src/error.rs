@@ -9,9 +9,20 @@ pub enum DeployError {
     /// A network shape that cannot be built, or one that disagrees with its weights.
     #[error("network config: {0}")]
     Config(String),
-    /// A weights blob that is not the safetensors layout the planner expects.
+    /// A network shape that cannot be built.
+    #[error("network config: {0}")]
+    NetConfig(#[from] pedreg_proto::ConfigError),
+    /// A weights blob that is not the safetensors layout of the wire contract, or does not fit
+    /// its config.
     #[error("weights: {0}")]
-    Weights(String),
+    Weights(#[from] pedreg_proto::NetError),
+    /// Weights that hold a NaN or an infinity, which the planner refuses.
+    #[error("weights: tensor `{tensor}` holds a non-finite value ({value}) at index {index}")]
+    NonFinite {
+        tensor: &'static str,
+        index: usize,
+        value: f32,
+    },
     /// An image of the wrong size for the network.
     #[error(
         "image holds {got} bytes but the network takes {channels}x{size}x{size} (CxHxW) = {expected} bytes"
@@ -36,8 +47,9 @@ pub enum DeployError {
     #[error("learner {addr}: {message}")]
     Learner { addr: String, message: String },
     /// The libtorch backend failed.
+    #[cfg(feature = "tch")]
     #[error("tch backend: {0}")]
-    Tch(String),
+    Tch(#[from] pedreg_qnet::QNetError),
     /// The simulator refused a scenario or failed.
     #[error("simulator: {0}")]
     Sim(String),

@@ -9,7 +9,7 @@
 use crate::DeployError;
 use crate::planner::Planner;
 use crate::pure::PureNet;
-use crate::weights::Weights;
+use pedreg_proto::Weights;
 use pedreg_sim::{
     Action, Env, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, SimConfig,
 };

@@ -6,19 +6,17 @@
 //! `TchNet` (libtorch through `pedreg-qnet`).
 //!
 //! ```
-//! use pedreg_deploy::{PureNet, Weights};
-//! use pedreg_proto::v1::NetworkConfig;
+//! use pedreg_deploy::{NetConfig, PureNet, random_weights, read_weights};
 //! use std::sync::Arc;
-//! let weights = Weights::random(NetworkConfig::paper(36), 1).unwrap();
+//! let weights = random_weights(NetConfig::paper(36), 1).unwrap();
 //! let blob = weights.to_safetensors();          // what the learner sends
-//! let weights = Weights::from_safetensors(&blob, None).unwrap();
+//! let weights = read_weights(&blob, None).unwrap();
 //! let mut net = PureNet::new(Arc::new(weights));
 //! let q = net.q_values(&vec![0u8; 3 * 36 * 36]).unwrap();
 //! assert_eq!(q.len(), 4);
 //! ```
 
 mod backend;
-mod config;
 mod error;
 mod eval;
 mod feed;
@@ -32,7 +30,6 @@ mod tch_backend;
 mod weights;
 
 pub use backend::{BackendKind, QFunction, argmax, load_network};
-pub use config::{MAX_INPUT_SIZE, Shape};
 pub use error::DeployError;
 pub use eval::{
     Case, Episode, EvalPlan, HriPoint, Job, Policy, Row, Start, boundary_starts, episode_seed,
@@ -42,11 +39,11 @@ pub use feed::{FeedConfig, FeedStatus, Received, WeightsFeed};
 pub use frames::{
     FRAME_CHANNELS, Frame, FrameSource, MAX_PNG_BYTES, PngDir, PngStream, decode_png, encode_png,
 };
+/// The network's shape and weights codec, shared with the learner (`pedreg_proto`).
+pub use pedreg_proto::{MAX_INPUT_SIZE, NETWORK_METADATA_KEY, NetConfig, TENSOR_NAMES, Weights};
 pub use planner::{ACTION_NAMES, Decision, Planner};
 pub use pure::PureNet;
 pub use remote::RemotePlanner;
 #[cfg(feature = "tch")]
 pub use tch_backend::TchNet;
-pub use weights::{
-    NETWORK_METADATA_KEY, TENSOR_NAMES, Weights, config_from_metadata, metadata_for,
-};
+pub use weights::{random_weights, read_weights};

@@ -9,12 +9,11 @@
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use pedreg_deploy::{
-    BackendKind, Case, DeployError, EvalPlan, FeedConfig, FeedStatus, FrameSource, Planner, PngDir,
-    PngStream, Policy, RemotePlanner, Weights, WeightsFeed, boundary_starts, decode_png,
-    encode_png, oracle_position, paper_starts, plots, read_hri_map, summarize, table_csv,
-    table_markdown,
+    BackendKind, Case, DeployError, EvalPlan, FeedConfig, FeedStatus, FrameSource, NetConfig,
+    Planner, PngDir, PngStream, Policy, RemotePlanner, Weights, WeightsFeed, boundary_starts,
+    decode_png, encode_png, oracle_position, paper_starts, plots, random_weights, read_hri_map,
+    read_weights, summarize, table_csv, table_markdown,
 };
-use pedreg_proto::v1::NetworkConfig;
 use pedreg_sim::{Calibration, Env, Ratio, RobotMode, Scenario, SimConfig};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -293,7 +292,7 @@ fn run(a: RunArgs) -> Result<()> {
         bail!("give --learner ADDR or --weights FILE (or --planner remote --learner ADDR)");
     };
     let size = match &brain {
-        Brain::Local(p) => p.shape().config.input_size,
+        Brain::Local(p) => p.config().input_size,
         Brain::Remote(_) => a.resolution,
     };
     let mut source = match a.source.as_str() {
@@ -464,10 +463,7 @@ fn fetch_once(
             .map_err(|_| {
                 anyhow::anyhow!("no weights from {addr} within 60 s: {:?}", feed.status())
             })?;
-        Ok((
-            Weights::from_safetensors(&got.blob, got.network.as_ref())?,
-            got.version,
-        ))
+        Ok((read_weights(&got.blob, got.network.as_ref())?, got.version))
     })
 }
 
@@ -485,10 +481,7 @@ fn policy_from(
             let stem = path
                 .file_stem()
                 .map_or(arg.into(), |s| s.to_string_lossy().into_owned());
-            (
-                format!("network {stem}"),
-                Weights::from_safetensors(&blob, None)?,
-            )
+            (format!("network {stem}"), read_weights(&blob, None)?)
         }
         "learner" => {
             let (w, version) = fetch_once(arg, token.clone(), tls_ca.clone())?;
@@ -502,7 +495,7 @@ fn policy_from(
             };
             (
                 format!("untrained network (seed {seed})"),
-                Weights::random(NetworkConfig::paper(resolution), seed)?,
+                random_weights(NetConfig::paper(resolution), seed)?,
             )
         }
         _ => bail!("--policy {spec:?}: use checkpoint:FILE, learner:ADDR or untrained[:SEED]"),
@@ -787,7 +780,7 @@ fn bench(a: BenchArgs) -> Result<()> {
             pngs.push(encode_png(step.observation, a.size)?);
         }
     }
-    let blob = Weights::random(NetworkConfig::paper(a.size), 1)?.to_safetensors();
+    let blob = random_weights(NetConfig::paper(a.size), 1)?.to_safetensors();
     println!(
         "decision latency at {} px: PNG decode + Q-values + argmax, batch 1, one thread, {} decisions, {} distinct frames (mean PNG {} bytes)",
         a.size,

@@ -3,7 +3,7 @@
 
 use crate::DeployError;
 use crate::backend::{BackendKind, QFunction, argmax, load_network};
-use crate::config::Shape;
+use pedreg_proto::NetConfig;
 use pedreg_proto::v1::{Action, NetworkConfig};
 
 /// Lower-case names of the moves in `Action` order, as the planner prints them.
@@ -43,7 +43,7 @@ impl std::fmt::Debug for Planner {
         f.debug_struct("Planner")
             .field("backend", &self.kind)
             .field("version", &self.version)
-            .field("config", &self.net.shape().config)
+            .field("config", self.net.config())
             .finish()
     }
 }
@@ -97,8 +97,8 @@ impl Planner {
         self.version
     }
 
-    pub fn shape(&self) -> &Shape {
-        self.net.shape()
+    pub fn config(&self) -> &NetConfig {
+        self.net.config()
     }
 
     pub fn backend(&self) -> BackendKind {

@@ -6,8 +6,8 @@
 //! compiler vectorises them. All buffers are allocated once per network.
 
 use crate::DeployError;
-use crate::config::Shape;
-use crate::weights::Weights;
+use crate::weights::check_image;
+use pedreg_proto::{NetConfig, Weights};
 use std::sync::Arc;
 
 /// A network ready to plan: shared weights plus this planner's own scratch buffers.
@@ -33,12 +33,12 @@ impl PureNet {
     /// Allocates the scratch buffers for `weights`' shape. Clone a `PureNet` (cheap: the weights
     /// are shared) to plan on several threads.
     pub fn new(weights: Arc<Weights>) -> Self {
-        let shape = *weights.shape();
-        let c = &shape.config;
-        let (p1, p2) = (shape.map1 * shape.map1, shape.map2 * shape.map2);
+        let c = *weights.config();
+        let (side1, side2) = weights.map_sizes();
+        let (p1, p2) = (side1 * side1, side2 * side2);
         let k1 = (c.input_channels * c.conv1_kernel * c.conv1_kernel) as usize;
         let k2 = (c.conv1_filters * c.conv2_kernel * c.conv2_kernel) as usize;
-        let (hidden, flat) = (c.hidden as usize, shape.flat_features());
+        let (hidden, flat) = (c.hidden as usize, c.flat_features() as usize);
         let fc1 = weights.tensor(4);
         let mut fc1_t = vec![0.0; hidden * flat];
         for (h, row) in fc1.chunks_exact(flat).enumerate() {
@@ -51,7 +51,7 @@ impl PureNet {
             cols1: vec![0.0; k1 * p1],
             map1: vec![0.0; c.conv1_filters as usize * p1],
             cols2: vec![0.0; k2 * p2],
-            map2: vec![0.0; shape.flat_features()],
+            map2: vec![0.0; flat],
             hidden: vec![0.0; c.hidden as usize],
             weights,
         }
@@ -61,22 +61,22 @@ impl PureNet {
         &self.weights
     }
 
-    pub fn shape(&self) -> &Shape {
-        self.weights.shape()
+    pub fn config(&self) -> &NetConfig {
+        self.weights.config()
     }
 
     /// Q-values, one per action, for one CHW u8 image (scaled by 1/255 inside).
     pub fn q_values(&mut self, image: &[u8]) -> Result<Vec<f32>, DeployError> {
-        let mut out = vec![0.0; self.shape().config.actions as usize];
+        let mut out = vec![0.0; self.config().actions as usize];
         self.q_values_into(image, &mut out)?;
         Ok(out)
     }
 
     /// As [`Self::q_values`], into a caller's buffer of `actions` values.
     pub fn q_values_into(&mut self, image: &[u8], out: &mut [f32]) -> Result<(), DeployError> {
-        let shape = *self.shape();
-        shape.check_image(image)?;
-        let c = &shape.config;
+        let c = *self.config();
+        check_image(&c, image)?;
+        let (side1, side2) = self.weights.map_sizes();
         assert_eq!(out.len(), c.actions as usize, "one output per action");
         let w = &self.weights;
         let table = scale_table();
@@ -89,11 +89,11 @@ impl PureNet {
                 side: size,
                 kernel: c.conv1_kernel as usize,
                 stride: c.conv1_stride as usize,
-                out_side: shape.map1,
+                out_side: side1,
             },
             &mut self.cols1,
         );
-        let p1 = shape.map1 * shape.map1;
+        let p1 = side1 * side1;
         let k1 = (c.input_channels * c.conv1_kernel * c.conv1_kernel) as usize;
         gemm(
             c.conv1_filters as usize,
@@ -110,14 +110,14 @@ impl PureNet {
             |v| v,
             Conv {
                 channels: c.conv1_filters as usize,
-                side: shape.map1,
+                side: side1,
                 kernel: c.conv2_kernel as usize,
                 stride: c.conv2_stride as usize,
-                out_side: shape.map2,
+                out_side: side2,
             },
             &mut self.cols2,
         );
-        let p2 = shape.map2 * shape.map2;
+        let p2 = side2 * side2;
         let k2 = (c.conv1_filters * c.conv2_kernel * c.conv2_kernel) as usize;
         gemm(
             c.conv2_filters as usize,
@@ -288,12 +288,12 @@ fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use pedreg_proto::v1::NetworkConfig;
+    use crate::weights::random_weights;
 
     /// A direct (loop-nest) evaluation of the same network, to check im2col + gemm against.
     fn reference(weights: &Weights, image: &[u8]) -> Vec<f32> {
-        let shape = weights.shape();
-        let c = &shape.config;
+        let c = weights.config();
+        let (side1, side2) = weights.map_sizes();
         let conv = |input: &[f32],
                     cin: usize,
                     side: usize,
@@ -333,18 +333,18 @@ mod tests {
             c.conv1_filters as usize,
             c.conv1_kernel as usize,
             c.conv1_stride as usize,
-            shape.map1,
+            side1,
         );
         let m2 = conv(
             &m1,
             c.conv1_filters as usize,
-            shape.map1,
+            side1,
             weights.tensor(2),
             weights.tensor(3),
             c.conv2_filters as usize,
             c.conv2_kernel as usize,
             c.conv2_stride as usize,
-            shape.map2,
+            side2,
         );
         let lin = |x: &[f32], w: &[f32], b: &[f32], relu: bool| -> Vec<f32> {
             w.chunks_exact(x.len())
@@ -362,7 +362,7 @@ mod tests {
     #[test]
     fn matches_a_direct_loop_nest() {
         for (size, seed) in [(36u32, 1u64), (52, 2)] {
-            let weights = Arc::new(Weights::random(NetworkConfig::paper(size), seed).unwrap());
+            let weights = Arc::new(random_weights(NetConfig::paper(size), seed).unwrap());
             let mut net = PureNet::new(weights.clone());
             let image: Vec<u8> = (0..3 * size * size)
                 .map(|i| ((i * 37 + seed as u32) % 256) as u8)
@@ -379,7 +379,7 @@ mod tests {
 
     #[test]
     fn wrong_image_size_is_an_error() {
-        let weights = Arc::new(Weights::random(NetworkConfig::paper(36), 1).unwrap());
+        let weights = Arc::new(random_weights(NetConfig::paper(36), 1).unwrap());
         let err = PureNet::new(weights)
             .q_values(&[0; 17])
             .unwrap_err()

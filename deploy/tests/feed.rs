@@ -1,7 +1,9 @@
 //! A robot that loses the learner keeps planning on its last weights and catches up when the
 //! learner comes back. A minimal in-test `Learner` server on 127.0.0.1 stands in for the learner.
 
-use pedreg_deploy::{BackendKind, FeedConfig, FeedStatus, Planner, Weights, WeightsFeed};
+use pedreg_deploy::{
+    BackendKind, FeedConfig, FeedStatus, NetConfig, Planner, WeightsFeed, random_weights,
+};
 use pedreg_proto::auth::{Access, Tokens};
 use pedreg_proto::chunk_weights;
 use pedreg_proto::v1::learner_server::{Learner, LearnerServer};
@@ -29,7 +31,7 @@ fn chunks(version: u64, blob: &[u8]) -> Vec<WeightsChunk> {
     let info = WeightsInfo {
         kind: WeightsKind::WeightsMain as i32,
         version,
-        network: Some(NetworkConfig::paper(SIZE)),
+        network: Some(NetConfig::paper(SIZE).into()),
         ..Default::default()
     };
     chunk_weights(info, blob)
@@ -145,7 +147,7 @@ impl Running {
 }
 
 fn blob(seed: u64) -> Vec<u8> {
-    Weights::random(NetworkConfig::paper(SIZE), seed)
+    random_weights(NetConfig::paper(SIZE), seed)
         .unwrap()
         .to_safetensors()
 }

@@ -2,9 +2,11 @@
 //! weights and images, within 1e-4.
 #![cfg(feature = "tch")]
 
-use pedreg_deploy::{BackendKind, PureNet, QFunction, TchNet, Weights, load_network};
-use pedreg_proto::v1::NetworkConfig;
-use pedreg_qnet::{NetConfig, QNet};
+use pedreg_deploy::{
+    BackendKind, PureNet, QFunction, TchNet, load_network, random_weights, read_weights,
+};
+use pedreg_proto::NetConfig;
+use pedreg_qnet::QNet;
 use std::sync::Arc;
 
 mod common;
@@ -15,11 +17,11 @@ fn pure_backend_matches_qnet_within_1e_4() {
     for size in [200u32, 84] {
         let qnet = QNet::new(NetConfig::paper(size), tch::Device::Cpu).unwrap();
         let blob = qnet.to_safetensors();
-        let weights = Weights::from_safetensors(&blob, None).unwrap();
-        assert_eq!(*weights.config(), NetworkConfig::paper(size));
+        let weights = read_weights(&blob, None).unwrap();
+        assert_eq!(*weights.config(), NetConfig::paper(size));
         let mut pure = PureNet::new(Arc::new(weights));
         let mut tch_net =
-            TchNet::from_safetensors(&blob, Some(&NetworkConfig::paper(size))).unwrap();
+            TchNet::from_safetensors(&blob, Some(&NetConfig::paper(size).into())).unwrap();
         let frames = common::frames(size, 6);
         let mut worst = 0.0f32;
         for frame in &frames {
@@ -44,7 +46,7 @@ fn pure_backend_matches_qnet_within_1e_4() {
 
 #[test]
 fn both_backends_load_the_same_blob_through_the_seam() {
-    let blob = Weights::random(NetworkConfig::paper(36), 5)
+    let blob = random_weights(NetConfig::paper(36), 5)
         .unwrap()
         .to_safetensors();
     let frame = &common::frames(36, 1)[0];

@@ -2,15 +2,16 @@
 //! the same frames rendered in memory by the simulator; malformed frames in the directory are
 //! refused with a message and the rest still plan.
 
-use pedreg_deploy::{BackendKind, FrameSource, Planner, PngDir, Weights, encode_png};
-use pedreg_proto::v1::NetworkConfig;
+use pedreg_deploy::{
+    BackendKind, FrameSource, NetConfig, Planner, PngDir, encode_png, random_weights,
+};
 use pedreg_sim::{Action, Env, RobotMode, Scenario, SimConfig};
 
 const SIZE: u32 = 84;
 
 #[test]
 fn png_directory_plans_like_in_memory_frames() {
-    let blob = Weights::random(NetworkConfig::paper(SIZE), 3)
+    let blob = random_weights(NetConfig::paper(SIZE), 3)
         .unwrap()
         .to_safetensors();
     let mut planner = Planner::from_safetensors(BackendKind::Pure, &blob, None, 7).unwrap();

@@ -1,5 +1,6 @@
 //! pedreg's one wire contract: the messages and services of `proto/pedreg.proto`, compiled by
-//! tonic/prost, plus the few conversions every side needs (weights chunking, frame checks).
+//! tonic/prost, plus the few conversions every side needs (weights chunking, frame checks), and
+//! the network's shape and weights codec ([`NetConfig`], [`Weights`]) without a DL backend.
 //!
 //! ```
 //! use pedreg_proto::{chunk_weights, WeightsAssembler, v1::{WeightsInfo, WeightsKind}};
@@ -16,26 +17,15 @@
 
 pub mod auth;
 pub mod client;
+mod net;
 pub mod shutdown;
 mod weights;
 
+pub use net::{
+    ConfigError, MAX_INPUT_SIZE, NETWORK_METADATA_KEY, NamedTensor, NetConfig, NetError,
+    TENSOR_NAMES, TensorRef, Weights, tensors_from_safetensors, tensors_to_safetensors,
+};
 pub use weights::{WEIGHTS_CHUNK_BYTES, WeightsAssembler, WeightsError, chunk_weights};
-
-/// Names of the Q-network's tensors in a weights blob, in layer order (PyTorch's `state_dict`
-/// names, so `safetensors.torch.load` gives a loadable state dict).
-pub const TENSOR_NAMES: [&str; 8] = [
-    "conv1.weight",
-    "conv1.bias",
-    "conv2.weight",
-    "conv2.bias",
-    "fc1.weight",
-    "fc1.bias",
-    "fc2.weight",
-    "fc2.bias",
-];
-
-/// Safetensors metadata key holding the network config as JSON.
-pub const NETWORK_METADATA_KEY: &str = "pedreg_network";
 
 /// Reads the certificate and private key (PEM) a TLS server presents (`--tls-cert`/`--tls-key`
 /// of `learner serve` and `replay serve`), with a message that names the file that failed.
@@ -105,24 +95,6 @@ pub fn check_frame_shape(
         ));
     }
     Ok(())
-}
-
-impl v1::NetworkConfig {
-    /// The paper's network (SPEC 4) for a square input of `input_size` pixels.
-    pub fn paper(input_size: u32) -> Self {
-        Self {
-            input_channels: 3,
-            input_size,
-            conv1_filters: 16,
-            conv1_kernel: 8,
-            conv1_stride: 4,
-            conv2_filters: 32,
-            conv2_kernel: 4,
-            conv2_stride: 2,
-            hidden: 256,
-            actions: 4,
-        }
-    }
 }
 
 #[cfg(test)]

@@ -142,7 +142,7 @@ fn learner_messages_round_trip() {
     let info = WeightsInfo {
         kind: WeightsKind::WeightsMain as i32,
         version: 42,
-        network: Some(NetworkConfig::paper(200)),
+        network: Some(crate::NetConfig::paper(200).into()),
         updates: 42,
         ..Default::default()
     };
@@ -175,7 +175,7 @@ fn learner_messages_round_trip() {
         data_wait_fraction: 0.01,
         policy_lag_mean: 250.0,
         replay: Some(replay_stats()),
-        network: Some(NetworkConfig::paper(84)),
+        network: Some(crate::NetConfig::paper(84).into()),
         episodes: 900,
         recent_accumulated_outflow: 6100.0,
     });

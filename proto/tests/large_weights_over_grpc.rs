@@ -26,7 +26,7 @@ impl Learner for OneBlob {
     ) -> Result<Response<ChunkStream>, Status> {
         let info = WeightsInfo {
             version: 1,
-            network: Some(NetworkConfig::paper(200)),
+            network: Some(pedreg_proto::NetConfig::paper(200).into()),
             ..Default::default()
         };
         let chunks = chunk_weights(info, &self.0);

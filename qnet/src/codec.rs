@@ -1,40 +1,43 @@
-//! Weights as in-memory safetensors: the PyTorch layout names (`conv1.weight`, …, `fc2.bias`),
-//! f32 little-endian, with the network config in the metadata so a receiver can rebuild the
-//! network before loading. The blob is deterministic: the same weights give the same bytes.
+//! Weights in and out of a [`QNet`]: the codec itself (safetensors, PyTorch names, the config in
+//! the metadata) is `pedreg_proto`'s [`Weights`]; this file only moves tensors between it and
+//! libtorch.
 
 use std::collections::HashMap;
 
-use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use pedreg_proto::{NamedTensor, TENSOR_NAMES, TensorRef, Weights};
 use tch::{Device, Kind, Tensor};
 
 use crate::{NetConfig, QNet, QNetError};
 
-pub use pedreg_proto::{NETWORK_METADATA_KEY, TENSOR_NAMES};
+/// A tensor's values as f32 on the CPU, row-major.
+fn values(tensor: &Tensor) -> Result<Vec<f32>, QNetError> {
+    let flat = tensor
+        .to_device(Device::Cpu)
+        .to_kind(Kind::Float)
+        .contiguous()
+        .flatten(0, -1);
+    Ok(Vec::<f32>::try_from(flat)?)
+}
 
-/// Serialises named f32 tensors (any device) to safetensors bytes with optional metadata.
+fn dims(tensor: &Tensor) -> Vec<usize> {
+    tensor.size().iter().map(|&d| d as usize).collect()
+}
+
+/// Serialises named f32 tensors (any device) to safetensors bytes with optional metadata: the
+/// optimizer state of a checkpoint, which is not a network.
 pub fn tensors_to_safetensors(
     tensors: &[(String, Tensor)],
     metadata: Option<HashMap<String, String>>,
 ) -> Result<Vec<u8>, QNetError> {
-    let mut raw = Vec::with_capacity(tensors.len());
-    for (name, tensor) in tensors {
-        let tensor = tensor
-            .to_device(Device::Cpu)
-            .to_kind(Kind::Float)
-            .contiguous();
-        let numel = tensor.numel();
-        let mut bytes = vec![0u8; numel * 4];
-        tensor.copy_data_u8(&mut bytes, numel);
-        let shape: Vec<usize> = tensor.size().iter().map(|&d| d as usize).collect();
-        raw.push((name.clone(), shape, bytes));
-    }
-    let views = raw
+    let owned = tensors
         .iter()
-        .map(|(name, shape, bytes)| {
-            TensorView::new(Dtype::F32, shape.clone(), bytes).map(|view| (name.as_str(), view))
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    Ok(safetensors::serialize(views, metadata)?)
+        .map(|(name, tensor)| Ok((name.as_str(), dims(tensor), values(tensor)?)))
+        .collect::<Result<Vec<_>, QNetError>>()?;
+    let refs: Vec<TensorRef<'_>> = owned
+        .iter()
+        .map(|(name, dims, values)| TensorRef { name, dims, values })
+        .collect();
+    Ok(pedreg_proto::tensors_to_safetensors(&refs, metadata)?)
 }
 
 /// Reads every tensor of a safetensors blob (f32 only) onto `device`.
@@ -42,69 +45,73 @@ pub fn tensors_from_safetensors(
     bytes: &[u8],
     device: Device,
 ) -> Result<Vec<(String, Tensor)>, QNetError> {
-    let file = SafeTensors::deserialize(bytes)?;
-    let mut out = Vec::new();
-    for (name, view) in file.iter() {
-        if view.dtype() != Dtype::F32 {
-            return Err(QNetError::Dtype {
-                name: name.to_owned(),
-                dtype: format!("{:?}", view.dtype()),
-            });
-        }
-        let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
-        let tensor = Tensor::from_data_size(view.data(), &shape, Kind::Float).to_device(device);
-        out.push((name.to_owned(), tensor));
-    }
-    Ok(out)
+    pedreg_proto::tensors_from_safetensors(bytes)?
+        .into_iter()
+        .map(|NamedTensor { name, dims, values }| {
+            let shape: Vec<i64> = dims.iter().map(|&d| d as i64).collect();
+            let tensor = Tensor::f_from_slice(&values)?.f_view(shape.as_slice())?;
+            Ok((name, tensor.to_device(device)))
+        })
+        .collect()
 }
 
 /// The network config stored in a blob's metadata.
 pub fn config_from_safetensors(bytes: &[u8]) -> Result<NetConfig, QNetError> {
-    let (_, metadata) = SafeTensors::read_metadata(bytes)?;
-    let json = metadata
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get(NETWORK_METADATA_KEY))
-        .ok_or(QNetError::NoConfig)?;
-    serde_json::from_str(json).map_err(|e| QNetError::BadConfig(e.to_string()))
+    Ok(*Weights::from_safetensors(bytes, None)?.config())
 }
 
 impl QNet {
-    /// The weights as safetensors bytes, the network config in the metadata.
-    pub fn to_safetensors(&self) -> Vec<u8> {
-        self.try_to_safetensors()
-            .expect("serialising f32 tensors of known shapes cannot fail")
+    /// The weights as plain f32 tensors (copied to the CPU).
+    pub fn to_weights(&self) -> Weights {
+        let vars = self.vars().variables();
+        let tensors = TENSOR_NAMES
+            .map(|name| values(&vars[name]).expect("a float variable converts to f32 values"));
+        Weights::new(*self.config(), tensors).expect("the variables have the config's shapes")
     }
 
-    fn try_to_safetensors(&self) -> Result<Vec<u8>, QNetError> {
-        let vars = self.vars().variables();
-        let named: Vec<(String, Tensor)> = TENSOR_NAMES
-            .iter()
-            .map(|&name| (name.to_owned(), vars[name].shallow_clone()))
-            .collect();
-        let json = serde_json::to_string(self.config())
-            .map_err(|e| QNetError::BadConfig(e.to_string()))?;
-        let metadata = HashMap::from([(NETWORK_METADATA_KEY.to_owned(), json)]);
-        tensors_to_safetensors(&named, Some(metadata))
+    /// The weights as safetensors bytes, the network config in the metadata.
+    pub fn to_safetensors(&self) -> Vec<u8> {
+        self.to_weights().to_safetensors()
+    }
+
+    /// Builds a network holding `weights`.
+    pub fn from_weights(weights: &Weights, device: Device) -> Result<QNet, QNetError> {
+        let mut net = QNet::new(*weights.config(), device)?;
+        net.load_weights(weights)?;
+        Ok(net)
     }
 
     /// Rebuilds a network from [`QNet::to_safetensors`] bytes (config from the metadata).
     pub fn from_safetensors(bytes: &[u8], device: Device) -> Result<QNet, QNetError> {
-        let config = config_from_safetensors(bytes)?;
-        let mut net = QNet::new(config, device)?;
-        net.load_safetensors(bytes)?;
-        Ok(net)
+        QNet::from_weights(&Weights::from_safetensors(bytes, None)?, device)
     }
 
-    /// Loads weights of the same shape into this network; every tensor must be present with
-    /// its exact shape, and no other tensor may be.
+    /// Loads weights of this network's shape: a blob with another config in its metadata, or
+    /// without one but with tensors of other shapes, is refused.
     pub fn load_safetensors(&mut self, bytes: &[u8]) -> Result<(), QNetError> {
-        let loaded = tensors_from_safetensors(bytes, self.device())?;
-        let loaded: HashMap<String, Tensor> = loaded.into_iter().collect();
-        self.load_named(&loaded)
+        let weights = Weights::from_safetensors(bytes, Some(self.config()))?;
+        self.load_weights(&weights)
     }
 
-    /// Copies named tensors into the variables (names as in [`TENSOR_NAMES`]).
+    /// Copies `weights` (of this network's shape) into the variables.
+    pub fn load_weights(&mut self, weights: &Weights) -> Result<(), QNetError> {
+        if weights.config() != self.config() {
+            return Err(QNetError::ShapeMismatch {
+                ours: *self.config(),
+                theirs: *weights.config(),
+            });
+        }
+        let mut vars = self.vars().variables();
+        for (name, values) in TENSOR_NAMES.iter().zip(weights.tensors()) {
+            let var = vars.get_mut(*name).expect("the network owns every name");
+            let source = Tensor::f_from_slice(values)?.f_view(var.size().as_slice())?;
+            tch::no_grad(|| var.f_copy_(&source.to_device(var.device())))?;
+        }
+        Ok(())
+    }
+
+    /// Copies named tensors into the variables (names as in [`TENSOR_NAMES`]); every tensor
+    /// must be present with its exact shape, and no other tensor may be.
     pub fn load_named(&mut self, tensors: &HashMap<String, Tensor>) -> Result<(), QNetError> {
         if let Some(extra) = tensors
             .keys()
@@ -143,6 +150,7 @@ impl QNet {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use pedreg_proto::NetError;
 
     #[test]
     fn weights_round_trip_bit_exactly_with_their_config() {
@@ -157,15 +165,26 @@ mod tests {
         assert_eq!(back.to_safetensors(), blob);
         let other = QNet::new(NetConfig::paper(36), Device::Cpu).unwrap();
         assert_ne!(other.to_safetensors(), blob, "fresh networks differ");
-        let names: Vec<String> = SafeTensors::deserialize(&blob)
+        let names: Vec<String> = tensors_from_safetensors(&blob, Device::Cpu)
             .unwrap()
-            .names()
-            .iter()
-            .map(|s| s.to_string())
+            .into_iter()
+            .map(|(name, _)| name)
             .collect();
         for name in TENSOR_NAMES {
             assert!(names.contains(&name.to_owned()), "{name}");
         }
+    }
+
+    #[test]
+    fn a_committed_model_loads_and_writes_back_to_the_same_bytes() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../models/pedreg-cpu-84px.safetensors"
+        );
+        let file = std::fs::read(path).unwrap();
+        let net = QNet::from_safetensors(&file, Device::Cpu).unwrap();
+        assert_eq!(*net.config(), NetConfig::paper(84));
+        assert!(net.to_safetensors() == file, "the format is unchanged");
     }
 
     #[test]
@@ -175,14 +194,19 @@ mod tests {
         let mut big = QNet::new(NetConfig::paper(44), Device::Cpu).unwrap();
         let err = big.load_safetensors(&small.to_safetensors()).unwrap_err();
         assert!(
-            matches!(err, QNetError::TensorShape { ref name, .. } if name == "fc1.weight"),
+            matches!(err, QNetError::Net(NetError::Disagree { .. })),
             "{err}"
         );
         let no_meta = tensors_to_safetensors(&small.named_tensors(), None).unwrap();
         assert!(matches!(
             QNet::from_safetensors(&no_meta, Device::Cpu),
-            Err(QNetError::NoConfig)
+            Err(QNetError::Net(NetError::NoConfig))
         ));
+        let err = big.load_safetensors(&no_meta).unwrap_err();
+        assert!(
+            matches!(err, QNetError::Net(NetError::TensorShape { ref name, .. }) if name == "fc1.weight"),
+            "{err}"
+        );
         let mut partial = small.named_tensors();
         partial.pop();
         let partial: HashMap<String, Tensor> = partial.into_iter().collect();

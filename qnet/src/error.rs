@@ -1,10 +1,13 @@
 use crate::{ConfigError, NetConfig};
 
-/// Everything that can go wrong building, feeding or (de)serialising a [`crate::QNet`].
+/// Everything that can go wrong building, feeding or loading a [`crate::QNet`].
 #[derive(Debug, thiserror::Error)]
 pub enum QNetError {
     #[error(transparent)]
     Config(#[from] ConfigError),
+    /// A weights blob that cannot be read or does not fit the network.
+    #[error(transparent)]
+    Net(#[from] pedreg_proto::NetError),
     #[error(
         "{got} image bytes for a batch of {batch}; the network needs {expected} (batch × C × H × W u8)"
     )]
@@ -15,12 +18,6 @@ pub enum QNetError {
     },
     #[error("networks differ in shape ({ours:?} vs {theirs:?}); weights cannot be copied")]
     ShapeMismatch { ours: NetConfig, theirs: NetConfig },
-    #[error("safetensors blob has no `pedreg_network` metadata, so the network cannot be rebuilt")]
-    NoConfig,
-    #[error("network config in the safetensors metadata is invalid: {0}")]
-    BadConfig(String),
-    #[error("tensor `{name}` is {dtype}; only F32 weights are supported")]
-    Dtype { name: String, dtype: String },
     #[error("weights lack tensor `{0}`")]
     MissingTensor(String),
     #[error("weights hold tensor `{0}`, which the network does not have")]
@@ -31,8 +28,6 @@ pub enum QNetError {
         expected: Vec<i64>,
         got: Vec<i64>,
     },
-    #[error("safetensors: {0}")]
-    Safetensors(#[from] safetensors::SafeTensorError),
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
 }

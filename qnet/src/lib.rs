@@ -1,6 +1,6 @@
 //! The paper's Q-network (SPEC §4) on `tch`: conv 8×8/4 → 16, ReLU, conv 4×4/2 → 32, ReLU,
 //! flatten, linear 256, ReLU, linear 4, for any square input resolution; its weights as
-//! safetensors bytes (PyTorch names, config in the metadata); greedy and ε-greedy selection on
+//! safetensors bytes (`pedreg_proto`'s codec: PyTorch names, config in the metadata); greedy and ε-greedy selection on
 //! batches of u8 CHW images.
 //!
 //! ```
@@ -22,15 +22,13 @@
 mod codec;
 mod error;
 mod network;
-mod proto;
 mod select;
 
-pub use codec::{
-    NETWORK_METADATA_KEY, TENSOR_NAMES, config_from_safetensors, tensors_from_safetensors,
-    tensors_to_safetensors,
-};
+pub use codec::{config_from_safetensors, tensors_from_safetensors, tensors_to_safetensors};
 pub use error::QNetError;
-pub use network::{ConfigError, NetConfig, QNet, u8_bytes_to_input, u8_images_to_input};
+pub use network::{QNet, u8_bytes_to_input, u8_images_to_input};
+/// The network's shape and its plain weights live in `pedreg_proto`, which has no DL backend.
+pub use pedreg_proto::{ConfigError, NETWORK_METADATA_KEY, NetConfig, TENSOR_NAMES, Weights};
 pub use select::{argmax, epsilon_greedy_row, tensor_to_vec};
 
 /// CUDA when libtorch sees a GPU, the CPU otherwise.

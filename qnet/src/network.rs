@@ -1,103 +1,6 @@
 use tch::{Device, Tensor, nn, nn::Module};
 
-use crate::QNetError;
-
-/// The network's shape: what a receiver of weights needs to rebuild it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct NetConfig {
-    pub input_channels: u32,
-    pub input_size: u32,
-    pub conv1_filters: u32,
-    pub conv1_kernel: u32,
-    pub conv1_stride: u32,
-    pub conv2_filters: u32,
-    pub conv2_kernel: u32,
-    pub conv2_stride: u32,
-    pub hidden: u32,
-    pub actions: u32,
-}
-
-/// A network shape that cannot be built.
-#[derive(Debug, thiserror::Error, PartialEq, Eq)]
-pub enum ConfigError {
-    #[error("network field `{field}` is 0; it must be at least 1")]
-    Zero { field: &'static str },
-    #[error(
-        "input of {input_size} px is too small for the convolutions (kernel {kernel}, stride {stride} at layer {layer}); use at least 36 px"
-    )]
-    InputTooSmall {
-        input_size: u32,
-        layer: u8,
-        kernel: u32,
-        stride: u32,
-    },
-}
-
-/// The paper's network at the paper's 200 px.
-impl Default for NetConfig {
-    fn default() -> Self {
-        Self::paper(200)
-    }
-}
-
-impl NetConfig {
-    /// The paper's network for a square input of `input_size` pixels (200 in the paper).
-    pub fn paper(input_size: u32) -> Self {
-        Self {
-            input_channels: 3,
-            input_size,
-            conv1_filters: 16,
-            conv1_kernel: 8,
-            conv1_stride: 4,
-            conv2_filters: 32,
-            conv2_kernel: 4,
-            conv2_stride: 2,
-            hidden: 256,
-            actions: 4,
-        }
-    }
-
-    /// Side of the feature maps after conv 1 and conv 2 (49 and 23 at 200 px), if the input is large enough.
-    pub fn map_sizes(&self) -> Result<(u32, u32), ConfigError> {
-        let fields = [
-            ("input_channels", self.input_channels),
-            ("input_size", self.input_size),
-            ("conv1_filters", self.conv1_filters),
-            ("conv1_kernel", self.conv1_kernel),
-            ("conv1_stride", self.conv1_stride),
-            ("conv2_filters", self.conv2_filters),
-            ("conv2_kernel", self.conv2_kernel),
-            ("conv2_stride", self.conv2_stride),
-            ("hidden", self.hidden),
-            ("actions", self.actions),
-        ];
-        if let Some((field, _)) = fields.iter().find(|(_, v)| *v == 0) {
-            return Err(ConfigError::Zero { field });
-        }
-        let out = |input: u32, kernel: u32, stride: u32, layer: u8| {
-            if input < kernel {
-                Err(ConfigError::InputTooSmall {
-                    input_size: self.input_size,
-                    layer,
-                    kernel,
-                    stride,
-                })
-            } else {
-                Ok((input - kernel) / stride + 1)
-            }
-        };
-        let first = out(self.input_size, self.conv1_kernel, self.conv1_stride, 1)?;
-        let second = out(first, self.conv2_kernel, self.conv2_stride, 2)?;
-        Ok((first, second))
-    }
-
-    /// Length of the flattened conv 2 output (16 928 at 200 px); 0 if the shape is invalid.
-    pub fn flat_features(&self) -> u32 {
-        self.map_sizes()
-            .map_or(0, |(_, side)| self.conv2_filters * side * side)
-    }
-}
+use crate::{ConfigError, NetConfig, QNetError};
 
 /// Moves a u8 image tensor to `device` and scales it to f32 in [0, 1] (divides by 255).
 pub fn u8_images_to_input(images: &Tensor, device: Device) -> Tensor {
@@ -225,8 +128,7 @@ impl QNet {
 
     /// Bytes one input image holds: channels × size × size.
     pub fn image_len(&self) -> usize {
-        let c = &self.config;
-        c.input_channels as usize * c.input_size as usize * c.input_size as usize
+        self.config.image_len()
     }
 
     /// Copies every variable of `other` (same shape) into this network: the target sync.
@@ -339,17 +241,12 @@ mod tests {
 
     #[test]
     fn smaller_resolutions_work_and_too_small_ones_are_refused() {
-        assert_eq!(NetConfig::paper(84).map_sizes(), Ok((20, 9)));
-        assert_eq!(NetConfig::paper(84).flat_features(), 32 * 9 * 9);
         let net = QNet::new(NetConfig::paper(84), Device::Cpu).unwrap();
         let q = net.forward(&Tensor::zeros([1, 3, 84, 84], (Kind::Float, Device::Cpu)));
         assert_eq!(q.size(), [1, 4]);
         assert!(matches!(
-            NetConfig::paper(8).map_sizes(),
-            Err(ConfigError::InputTooSmall { layer: 2, .. })
+            QNet::new(NetConfig::paper(8), Device::Cpu),
+            Err(crate::ConfigError::InputTooSmall { layer: 2, .. })
         ));
-        let mut zero = NetConfig::paper(84);
-        zero.hidden = 0;
-        assert_eq!(zero.map_sizes(), Err(ConfigError::Zero { field: "hidden" }));
     }
 }
