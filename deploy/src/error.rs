@@ -52,7 +52,7 @@ pub enum DeployError {
     Tch(#[from] pedreg_qnet::QNetError),
     /// The simulator refused a scenario or failed.
     #[error("simulator: {0}")]
-    Sim(String),
+    Sim(#[from] pedreg_sim::SimError),
     /// A bad evaluation setting or an unreadable HRI map.
     #[error("evaluation: {0}")]
     Eval(String),

@@ -450,8 +450,7 @@ impl EvalPlan {
             Policy::Network { weights, .. } => Some(PureNet::new(weights.clone())),
             _ => None,
         };
-        env.reset(job.seed, &scenario)
-            .map_err(|e| DeployError::Sim(e.to_string()))?;
+        env.reset(job.seed, &scenario)?;
         let n = scenario.seconds as usize;
         let mut out = Episode {
             job,
@@ -495,7 +494,7 @@ impl EvalPlan {
             .map_init(
                 || Env::new(sim),
                 |env, job| {
-                    let env = env.as_mut().map_err(|e| DeployError::Sim(e.to_string()))?;
+                    let env = env.as_mut().map_err(|e| DeployError::Sim(e.clone()))?;
                     let episode = self.run_job(env, job);
                     tick();
                     episode

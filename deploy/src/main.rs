@@ -216,7 +216,7 @@ fn parse_xy(text: &str) -> Result<(f32, f32)> {
 }
 
 fn parse_ratio(text: &str) -> Result<Ratio> {
-    text.parse::<Ratio>().map_err(|e| anyhow::anyhow!("{e}"))
+    Ok(text.parse::<Ratio>()?)
 }
 
 // ------------------------------------------------------------------------------------------
@@ -304,10 +304,8 @@ fn run(a: RunArgs) -> Result<()> {
             let mut env = Env::new(SimConfig {
                 params: a.calibration.params(),
                 resolution: size,
-            })
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-            env.reset(a.seed, &scenario)
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            })?;
+            env.reset(a.seed, &scenario)?;
             Source::Sim {
                 env: Box::new(env),
                 steps_left: a.seconds,
@@ -766,13 +764,11 @@ fn bench(a: BenchArgs) -> Result<()> {
     let mut env = Env::new(SimConfig {
         resolution: a.size,
         ..Default::default()
-    })
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    })?;
     let scenario = Scenario::case2()
         .robot(RobotMode::Fixed { x: 3.0, y: 3.0 })
         .seconds(60);
-    env.reset(1, &scenario)
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    env.reset(1, &scenario)?;
     let mut pngs = Vec::new();
     for t in 0..60 {
         let step = env.step(pedreg_sim::Action::Up);
@@ -846,10 +842,8 @@ fn frames(a: FramesArgs) -> Result<()> {
     let mut env = Env::new(SimConfig {
         resolution: a.resolution,
         ..Default::default()
-    })
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
-    env.reset(a.seed, &scenario)
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    })?;
+    env.reset(a.seed, &scenario)?;
     std::fs::create_dir_all(&a.out)?;
     for t in 0..a.count {
         let step = env.step(pedreg_sim::Action::Up);
