@@ -24,8 +24,8 @@ impl QFunction for PureNet {
     }
 }
 
-/// Which implementation runs the network.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Which implementation runs the network (`--backend`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum BackendKind {
     /// Pure Rust (im2col + sgemm); needs no libtorch.
     Pure,
@@ -54,19 +54,6 @@ impl BackendKind {
 impl std::fmt::Display for BackendKind {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for BackendKind {
-    type Err = DeployError;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "pure" => Ok(BackendKind::Pure),
-            "tch" => Ok(BackendKind::Tch),
-            other => Err(DeployError::Config(format!(
-                "backend {other:?} is unknown; use `pure` or `tch`"
-            ))),
-        }
     }
 }
 
@@ -113,13 +100,5 @@ mod tests {
     fn argmax_takes_the_first_maximum_and_skips_nan() {
         assert_eq!(argmax(&[1.0, 3.0, 3.0, 2.0]), 1);
         assert_eq!(argmax(&[f32::NAN, 0.5, 0.7, 0.1]), 2);
-        assert_eq!("pure".parse::<BackendKind>().unwrap(), BackendKind::Pure);
-        assert!(
-            "cuda"
-                .parse::<BackendKind>()
-                .unwrap_err()
-                .to_string()
-                .contains("`pure`")
-        );
     }
 }

@@ -56,6 +56,12 @@ pub enum DeployError {
     /// A bad evaluation setting or an unreadable HRI map.
     #[error("evaluation: {0}")]
     Eval(String),
+    /// The async runtime could not start.
+    #[error("cannot start the async runtime: {0}")]
+    Runtime(#[source] std::io::Error),
+    /// Writing decisions or notices failed.
+    #[error("writing output: {0}")]
+    Output(#[source] std::io::Error),
     /// Writing a plot failed.
     #[error("plot {path}: {message}")]
     Plot { path: PathBuf, message: String },

@@ -638,6 +638,25 @@ pub fn table_markdown(rows: &[Row]) -> String {
     out
 }
 
+/// Every episode as CSV (one header line): case, policy, start, run, seed and the outcome.
+pub fn episodes_csv(plan: &EvalPlan, episodes: &[Episode]) -> String {
+    let mut out = String::from("case,policy,start,run,seed,accumulated_outflow,raw_exits\n");
+    for e in episodes {
+        let start = e.job.start.map_or("-".into(), |s| plan.starts[s].label());
+        out.push_str(&format!(
+            "{},\"{}\",\"{}\",{},{},{:.3},{}\n",
+            e.job.case.number(),
+            plan.policies[e.job.policy].label(),
+            start,
+            e.job.run,
+            e.job.seed,
+            e.accumulated_outflow,
+            e.raw_exits
+        ));
+    }
+    out
+}
+
 /// The table as CSV (one header line).
 pub fn table_csv(rows: &[Row]) -> String {
     let mut out = String::from(

@@ -19,12 +19,14 @@
 mod backend;
 mod error;
 mod eval;
+mod evaluate;
 mod feed;
 mod frames;
 mod planner;
 pub mod plots;
 mod pure;
 mod remote;
+mod run;
 #[cfg(feature = "tch")]
 mod tch_backend;
 mod weights;
@@ -33,8 +35,10 @@ pub use backend::{BackendKind, QFunction, argmax, load_network};
 pub use error::DeployError;
 pub use eval::{
     Case, Episode, EvalPlan, HriPoint, Job, Policy, Row, Start, boundary_starts, episode_seed,
-    oracle_position, paper_starts, read_hri_map, sim_action, summarize, table_csv, table_markdown,
+    episodes_csv, oracle_position, paper_starts, read_hri_map, sim_action, summarize, table_csv,
+    table_markdown,
 };
+pub use evaluate::{Baseline, EvalConfig, HriMapSource, PolicySource, check_map_calibration};
 pub use feed::{FeedConfig, FeedStatus, Received, WeightsFeed};
 pub use frames::{
     FRAME_CHANNELS, Frame, FrameSource, MAX_PNG_BYTES, PngDir, PngStream, decode_png, encode_png,
@@ -44,6 +48,7 @@ pub use pedreg_proto::{MAX_INPUT_SIZE, NETWORK_METADATA_KEY, NetConfig, TENSOR_N
 pub use planner::{ACTION_NAMES, Decision, Planner};
 pub use pure::PureNet;
 pub use remote::RemotePlanner;
+pub use run::{Brain, ImageSource, RunConfig, SimSource, run};
 #[cfg(feature = "tch")]
 pub use tch_backend::TchNet;
 pub use weights::{random_weights, read_weights};

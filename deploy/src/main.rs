@@ -7,17 +7,13 @@
 //! - `deploy frames`: renders simulator frames to PNG files (a stand-in camera feed).
 
 use anyhow::{Context, Result, bail};
-use clap::{Args, Parser, Subcommand};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use pedreg_deploy::{
-    BackendKind, Case, DeployError, EvalPlan, FeedConfig, FeedStatus, FrameSource, NetConfig,
-    Planner, PngDir, PngStream, Policy, RemotePlanner, Weights, WeightsFeed, boundary_starts,
-    decode_png, encode_png, oracle_position, paper_starts, plots, random_weights, read_hri_map,
-    read_weights, summarize, table_csv, table_markdown,
+    BackendKind, Baseline, Brain, Case, EvalConfig, FeedConfig, HriMapSource, ImageSource,
+    NetConfig, Planner, PolicySource, RunConfig, SimSource, decode_png, encode_png, random_weights,
 };
 use pedreg_sim::{Calibration, Env, Ratio, RobotMode, Scenario, SimConfig};
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 #[derive(Parser, Debug)]
@@ -58,14 +54,14 @@ struct RunArgs {
     #[arg(long, conflicts_with = "learner")]
     weights: Option<PathBuf>,
     /// `local`: run the network here; `remote`: ask the learner's planner RPC for each decision.
-    #[arg(long, default_value = "local", env = "PEDREG_PLANNER")]
-    planner: String,
+    #[arg(long, value_enum, default_value_t = PlannerKind::Local, env = "PEDREG_PLANNER")]
+    planner: PlannerKind,
     /// Network backend for local planning: `pure` (no libtorch) or `tch`.
-    #[arg(long, default_value = "pure", env = "PEDREG_BACKEND")]
-    backend: String,
+    #[arg(long, value_enum, default_value_t = BackendKind::Pure, env = "PEDREG_BACKEND")]
+    backend: BackendKind,
     /// Image source: `sim`, `png-dir` (with --frames DIR) or `png-stream` (PNG files on stdin).
-    #[arg(long, default_value = "sim")]
-    source: String,
+    #[arg(long, value_enum, default_value_t = SourceKind::Sim)]
+    source: SourceKind,
     /// Directory of PNG frames, read in name order.
     #[arg(long)]
     frames: Option<PathBuf>,
@@ -74,10 +70,10 @@ struct RunArgs {
     follow: bool,
     /// Simulator: inflow ratio q1:q2.
     #[arg(long, default_value = "1:3")]
-    ratio: String,
+    ratio: Ratio,
     /// Simulator: robot start `x,y` in metres on the 0.2 m grid.
-    #[arg(long, default_value = "0.4,2")]
-    start: String,
+    #[arg(long, default_value = "0.4,2", value_parser = parse_xy)]
+    start: (f32, f32),
     /// Simulator: episode seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -108,7 +104,7 @@ struct RunArgs {
 struct EvalArgs {
     /// A policy to evaluate: `checkpoint:FILE`, `learner:ADDR` (uses --token) or `untrained[:SEED]`.
     #[arg(long = "policy")]
-    policies: Vec<String>,
+    policies: Vec<PolicySource>,
     /// Token for `learner:` policies.
     #[arg(long, env = "PEDREG_TOKEN", hide_env_values = true)]
     token: Option<String>,
@@ -116,17 +112,22 @@ struct EvalArgs {
     #[arg(long, env = "PEDREG_TLS_CA")]
     tls_ca: Option<PathBuf>,
     /// Baselines: any of `none` (no robot), `random`, `oracle` (needs --hri-map), comma separated.
-    #[arg(long, default_value = "none,random,oracle")]
-    baselines: String,
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "none,random,oracle"
+    )]
+    baselines: Vec<Baseline>,
     /// A robot fixed at `x,y` (repeatable).
-    #[arg(long = "fixed")]
-    fixed: Vec<String>,
+    #[arg(long = "fixed", value_parser = parse_xy)]
+    fixed: Vec<(f32, f32)>,
     /// An HRI map from `sim hri-map`, as `FILE` (with a ratio column) or `RATIO=FILE` (repeatable).
     #[arg(long = "hri-map")]
-    hri_maps: Vec<String>,
+    hri_maps: Vec<HriMapSource>,
     /// Cases to run, comma separated.
-    #[arg(long, default_value = "1,2,3")]
-    cases: String,
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    cases: Vec<Case>,
     /// Runs per (case, policy, start), each with its own seed.
     #[arg(long, default_value_t = 10)]
     runs: u32,
@@ -160,8 +161,8 @@ struct EvalArgs {
 #[derive(Args, Debug)]
 struct BenchArgs {
     /// Backends to time, comma separated (`pure`, `tch`).
-    #[arg(long, default_value = "pure,tch")]
-    backends: String,
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "pure,tch")]
+    backends: Vec<BackendKind>,
     /// Image side in pixels.
     #[arg(long, default_value_t = 200)]
     size: u32,
@@ -176,7 +177,7 @@ struct FramesArgs {
     #[arg(long)]
     out: PathBuf,
     #[arg(long, default_value = "1:3")]
-    ratio: String,
+    ratio: Ratio,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     #[arg(long, default_value_t = 20)]
@@ -184,8 +185,25 @@ struct FramesArgs {
     #[arg(long, default_value_t = 200)]
     resolution: u32,
     /// A fixed robot at `x,y` in the frames.
-    #[arg(long)]
-    robot: Option<String>,
+    #[arg(long, value_parser = parse_xy)]
+    robot: Option<(f32, f32)>,
+}
+
+/// `--planner`: where decisions are made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum PlannerKind {
+    /// The network runs here.
+    Local,
+    /// The learner's planner RPC, one call per decision.
+    Remote,
+}
+
+/// `--source`: where images come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum SourceKind {
+    Sim,
+    PngDir,
+    PngStream,
 }
 
 fn main() -> Result<()> {
@@ -203,378 +221,103 @@ fn main() -> Result<()> {
     }
 }
 
-fn parse_xy(text: &str) -> Result<(f32, f32)> {
+fn parse_xy(text: &str) -> Result<(f32, f32), String> {
     let (x, y) = text
         .split_once(',')
-        .with_context(|| format!("position {text:?} must be `x,y` in metres, e.g. 0.4,2"))?;
+        .ok_or_else(|| format!("position {text:?} must be `x,y` in metres, e.g. 0.4,2"))?;
     let parse = |v: &str| {
         v.trim()
             .parse::<f32>()
-            .with_context(|| format!("{v:?} in position {text:?} is not a number"))
+            .map_err(|_| format!("{v:?} in position {text:?} is not a number"))
     };
     Ok((parse(x)?, parse(y)?))
-}
-
-fn parse_ratio(text: &str) -> Result<Ratio> {
-    Ok(text.parse::<Ratio>()?)
 }
 
 // ------------------------------------------------------------------------------------------
 // deploy run
 
-enum Source {
-    Sim { env: Box<Env>, steps_left: u32 },
-    Frames(Box<dyn FrameSource>),
-}
-
-enum Brain {
-    Local(Planner),
-    Remote(Box<RemotePlanner>),
-}
-
 fn run(a: RunArgs) -> Result<()> {
-    let backend: BackendKind = a.backend.parse()?;
-    let remote = match a.planner.as_str() {
-        "local" => false,
-        "remote" => true,
-        other => bail!("--planner {other:?} is unknown; use `local` or `remote`"),
-    };
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()?;
     let tls_ca = a
         .tls_ca
         .as_deref()
         .map(pedreg_proto::client::read_ca_pem)
         .transpose()?;
-    let feed_config = a
+    let feed = a
         .learner
         .as_ref()
         .map(|addr| FeedConfig::new(addr.clone(), a.token.clone()).with_tls_ca(tls_ca));
-    let mut feed = None;
-    let mut brain = if remote {
-        let config = feed_config
-            .clone()
-            .context("--planner remote needs --learner ADDR")?;
-        let _guard = runtime.enter();
-        Brain::Remote(Box::new(RemotePlanner::new(
-            config,
-            Duration::from_secs(2),
-        )?))
-    } else if let Some(path) = &a.weights {
-        Brain::Local(Planner::from_file(backend, path)?)
-    } else if let Some(config) = feed_config.clone() {
-        let addr = config.addr.clone();
-        let mut f = {
-            let _guard = runtime.enter();
-            WeightsFeed::spawn(config)
-        };
-        tracing::info!(%addr, "waiting for the first weights from the learner");
-        let wait = a.wait_weights;
-        let first = runtime.block_on(async {
-            let fut = f.wait_for_version(0);
-            if wait == 0 {
-                Ok(fut.await)
-            } else {
-                tokio::time::timeout(Duration::from_secs(wait), fut).await
-            }
-        });
-        let first = first.map_err(|_| {
-            anyhow::anyhow!("no weights from {addr} within {wait} s: {:?}", f.status())
-        })?;
-        let planner =
-            Planner::from_safetensors(backend, &first.blob, first.network.as_ref(), first.version)?;
-        tracing::info!(version = first.version, backend = %backend, "planning with the learner's weights");
-        feed = Some(f);
-        Brain::Local(planner)
-    } else {
-        bail!("give --learner ADDR or --weights FILE (or --planner remote --learner ADDR)");
+    let brain = match (a.planner, &a.weights, feed) {
+        (PlannerKind::Remote, _, Some(feed)) => Brain::Remote(feed),
+        (PlannerKind::Remote, _, None) => bail!("--planner remote needs --learner ADDR"),
+        (PlannerKind::Local, Some(path), _) => Brain::File {
+            backend: a.backend,
+            path: path.clone(),
+        },
+        (PlannerKind::Local, None, Some(feed)) => Brain::Learner {
+            backend: a.backend,
+            feed,
+            wait: (a.wait_weights > 0).then(|| Duration::from_secs(a.wait_weights)),
+        },
+        (PlannerKind::Local, None, None) => {
+            bail!("give --learner ADDR or --weights FILE (or --planner remote --learner ADDR)")
+        }
     };
-    let size = match &brain {
-        Brain::Local(p) => p.config().input_size,
-        Brain::Remote(_) => a.resolution,
+    let source = match a.source {
+        SourceKind::Sim => ImageSource::Sim(SimSource {
+            ratio: a.ratio,
+            start: a.start,
+            seed: a.seed,
+            calibration: a.calibration,
+            seconds: a.seconds,
+        }),
+        SourceKind::PngDir => ImageSource::PngDir {
+            dir: a.frames.context("--source png-dir needs --frames DIR")?,
+            follow: a.follow,
+        },
+        SourceKind::PngStream => ImageSource::PngStream,
     };
-    let mut source = match a.source.as_str() {
-        "sim" => {
-            let (x, y) = parse_xy(&a.start)?;
-            let scenario = Scenario::with_ratio(parse_ratio(&a.ratio)?)
-                .robot(RobotMode::Controlled { x, y })
-                .seconds(a.seconds);
-            let mut env = Env::new(SimConfig {
-                params: a.calibration.params(),
-                resolution: size,
-            })?;
-            env.reset(a.seed, &scenario)?;
-            Source::Sim {
-                env: Box::new(env),
-                steps_left: a.seconds,
-            }
-        }
-        "png-dir" => {
-            let dir = a
-                .frames
-                .clone()
-                .context("--source png-dir needs --frames DIR")?;
-            let mut d = PngDir::open(&dir, size)?;
-            if a.follow {
-                d = d.follow(Duration::from_millis(100));
-            }
-            Source::Frames(Box::new(d))
-        }
-        "png-stream" => Source::Frames(Box::new(PngStream::new(std::io::stdin(), size))),
-        other => bail!("--source {other:?} is unknown; use sim, png-dir or png-stream"),
+    let config = RunConfig {
+        brain,
+        source,
+        resolution: a.resolution,
+        period: Duration::from_millis(a.period_ms),
+        steps: a.steps,
+        json: a.json,
     };
-    let period = Duration::from_millis(a.period_ms);
-    let mut next_tick = Instant::now();
-    let mut t = 0u64;
-    let mut last_status = None;
-    loop {
-        if a.steps > 0 && t >= a.steps {
-            break;
-        }
-        // Newer weights from the learner replace the planner's; bad ones are refused.
-        if let (Some(f), Brain::Local(planner)) = (&feed, &mut brain) {
-            if let Some(r) = f.latest()
-                && r.version > planner.version()
-            {
-                match planner.replace(&r.blob, r.network.as_ref(), r.version) {
-                    Ok(()) => tracing::info!(version = r.version, "planning with new weights"),
-                    Err(e) => {
-                        tracing::error!(version = r.version, error = %e, "new weights refused; keeping the last good ones")
-                    }
-                }
-            }
-            let status = f.status();
-            if last_status.as_ref() != Some(&status) {
-                if let FeedStatus::Unreachable {
-                    last_version,
-                    error,
-                    ..
-                } = &status
-                {
-                    eprintln!(
-                        "learner unreachable ({error}); planning on the last good weights v{}",
-                        last_version.unwrap_or(planner.version())
-                    );
-                }
-                last_status = Some(status);
-            }
-        }
-        let (name, image) = match &mut source {
-            Source::Sim { env, steps_left } => {
-                if *steps_left == 0 {
-                    break;
-                }
-                (format!("sim t={t}"), env.observation().to_vec())
-            }
-            Source::Frames(frames) => match frames.next_frame() {
-                None => break,
-                Some(Ok(f)) => (f.name, f.data),
-                Some(Err(e)) => {
-                    eprintln!("refused: {e}");
-                    continue;
-                }
-            },
-        };
-        let started = Instant::now();
-        let decision = match &mut brain {
-            Brain::Local(p) => p.decide(&image).map_err(anyhow::Error::from),
-            Brain::Remote(r) => runtime
-                .block_on(r.plan(&image, size))
-                .map_err(anyhow::Error::from),
-        };
-        let latency = started.elapsed();
-        let stale = matches!(last_status, Some(FeedStatus::Unreachable { .. }));
-        match &decision {
-            Ok(d) if a.json => println!(
-                "{}",
-                serde_json::json!({
-                    "t": t, "frame": name, "action": d.action_name(), "q_values": d.q_values,
-                    "weights_version": d.weights_version, "latency_ms": latency.as_secs_f64() * 1e3,
-                    "learner_unreachable": stale,
-                })
-            ),
-            Ok(d) => println!(
-                "t={t} frame={name} action={} q=[{}] weights=v{} latency={:.2}ms{}",
-                d.action_name(),
-                d.q_values
-                    .iter()
-                    .map(|q| format!("{q:.4}"))
-                    .collect::<Vec<_>>()
-                    .join(", "),
-                d.weights_version,
-                latency.as_secs_f64() * 1e3,
-                if stale {
-                    " (learner unreachable: last good weights)"
-                } else {
-                    ""
-                }
-            ),
-            Err(e) => eprintln!("t={t} frame={name}: no decision: {e}"),
-        }
-        if let Source::Sim { env, steps_left } = &mut source {
-            // The simulator's own frames always fit the network; a failure here is a bug.
-            let d = decision?;
-            let action =
-                pedreg_sim::Action::from_index(d.action as u32).context("action out of range")?;
-            let step = env.step(action);
-            *steps_left -= 1;
-            if step.done {
-                eprintln!(
-                    "episode done: accumulated outflow {:.1}, raw exits {}",
-                    step.info.accumulated_outflow, step.info.raw_exits_total
-                );
-                *steps_left = 0;
-            }
-        }
-        t += 1;
-        if !period.is_zero() {
-            next_tick += period;
-            let now = Instant::now();
-            if next_tick > now {
-                std::thread::sleep(next_tick - now);
-            } else {
-                next_tick = now;
-            }
-        }
-    }
-    drop(feed);
+    pedreg_deploy::run(
+        &config,
+        &mut std::io::stdout().lock(),
+        &mut std::io::stderr(),
+    )?;
     Ok(())
 }
 
 // ------------------------------------------------------------------------------------------
 // deploy eval
 
-fn fetch_once(
-    addr: &str,
-    token: Option<String>,
-    tls_ca: Option<Vec<u8>>,
-) -> Result<(Weights, u64)> {
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?;
-    runtime.block_on(async {
-        let mut feed = WeightsFeed::spawn(FeedConfig::new(addr, token).with_tls_ca(tls_ca));
-        let got = tokio::time::timeout(Duration::from_secs(60), feed.wait_for_version(0))
-            .await
-            .map_err(|_| {
-                anyhow::anyhow!("no weights from {addr} within 60 s: {:?}", feed.status())
-            })?;
-        Ok((read_weights(&got.blob, got.network.as_ref())?, got.version))
-    })
-}
-
-fn policy_from(
-    spec: &str,
-    token: &Option<String>,
-    tls_ca: &Option<Vec<u8>>,
-    resolution: u32,
-) -> Result<Policy> {
-    let (kind, arg) = spec.split_once(':').unwrap_or((spec, ""));
-    let (name, weights) = match kind {
-        "checkpoint" => {
-            let path = Path::new(arg);
-            let blob = std::fs::read(path).with_context(|| format!("reading checkpoint {arg}"))?;
-            let stem = path
-                .file_stem()
-                .map_or(arg.into(), |s| s.to_string_lossy().into_owned());
-            (format!("network {stem}"), read_weights(&blob, None)?)
-        }
-        "learner" => {
-            let (w, version) = fetch_once(arg, token.clone(), tls_ca.clone())?;
-            (format!("network learner v{version}"), w)
-        }
-        "untrained" => {
-            let seed = if arg.is_empty() {
-                0
-            } else {
-                arg.parse().context("untrained:SEED needs a number")?
-            };
-            (
-                format!("untrained network (seed {seed})"),
-                random_weights(NetConfig::paper(resolution), seed)?,
-            )
-        }
-        _ => bail!("--policy {spec:?}: use checkpoint:FILE, learner:ADDR or untrained[:SEED]"),
-    };
-    Ok(Policy::Network {
-        name,
-        weights: Arc::new(weights),
-    })
-}
-
 fn eval(a: EvalArgs) -> Result<()> {
-    let cases: Vec<Case> = a
-        .cases
-        .split(',')
-        .map(str::parse)
-        .collect::<Result<_, DeployError>>()?;
-    let mut policies = Vec::new();
-    let mut want_oracle = false;
-    for b in a
-        .baselines
-        .split(',')
-        .map(str::trim)
-        .filter(|b| !b.is_empty())
-    {
-        match b {
-            "none" => policies.push(Policy::NoRobot),
-            "random" => policies.push(Policy::Random),
-            "oracle" => want_oracle = true,
-            other => bail!("--baselines: {other:?} is unknown; use none, random, oracle"),
-        }
-    }
-    for f in &a.fixed {
-        let (x, y) = parse_xy(f)?;
-        policies.push(Policy::Fixed { x, y });
-    }
-    let mut oracle = HashMap::new();
-    if want_oracle {
-        let mut points = Vec::new();
-        for spec in &a.hri_maps {
-            let (ratio, path) = match spec.split_once('=') {
-                Some((r, p)) => (Some(parse_ratio(r)?), p),
-                None => (None, spec.as_str()),
-            };
-            check_map_calibration(Path::new(path), a.calibration)?;
-            points.extend(read_hri_map(Path::new(path), ratio)?);
-        }
-        if points.is_empty() {
-            eprintln!("no --hri-map given: the oracle baseline is left out");
-        } else {
-            for &case in &cases {
-                let pos = oracle_position(&points, case)?;
-                eprintln!("oracle for {case}: fixed at [{}, {}]", pos.0, pos.1);
-                oracle.insert(case, pos);
-            }
-            policies.push(Policy::Oracle);
-        }
-    }
-    let tls_ca = a
-        .tls_ca
-        .as_deref()
-        .map(pedreg_proto::client::read_ca_pem)
-        .transpose()?;
-    for spec in &a.policies {
-        policies.push(policy_from(spec, &a.token, &tls_ca, a.resolution)?);
-    }
-    let mut starts = paper_starts();
-    starts.extend(boundary_starts(a.boundary_starts, a.seed));
-    let plan = EvalPlan {
-        cases,
-        policies,
-        starts,
+    let config = EvalConfig {
+        cases: a.cases,
+        baselines: a.baselines,
+        fixed: a.fixed,
+        hri_maps: a.hri_maps,
+        policies: a.policies,
+        token: a.token,
+        tls_ca: a
+            .tls_ca
+            .as_deref()
+            .map(pedreg_proto::client::read_ca_pem)
+            .transpose()?,
         runs: a.runs,
         seconds: a.seconds,
+        boundary_starts: a.boundary_starts,
         seed: a.seed,
-        sim: SimConfig {
-            params: a.calibration.params(),
-            resolution: a.resolution,
-        },
-        oracle,
+        resolution: a.resolution,
+        calibration: a.calibration,
+        out: a.out,
+        plots: !a.no_plots,
     };
-    plan.validate()?;
+    let plan = config.plan(&mut std::io::stderr())?;
     if a.threads > 0 {
         rayon::ThreadPoolBuilder::new()
             .num_threads(a.threads)
@@ -596,163 +339,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         "{jobs} episodes in {:.1} s",
         started.elapsed().as_secs_f64()
     );
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let rows = summarize(&plan, &episodes);
-    let md = format!(
-        "Simulator calibration: {}\n\n{}",
-        a.calibration,
-        table_markdown(&rows)
-    );
-    std::fs::write(a.out.join("results.md"), &md)?;
-    std::fs::write(a.out.join("results.csv"), table_csv(&rows))?;
-    let mut per = String::from("case,policy,start,run,seed,accumulated_outflow,raw_exits\n");
-    for e in &episodes {
-        let start = e.job.start.map_or("-".into(), |s| plan.starts[s].label());
-        per.push_str(&format!(
-            "{},\"{}\",\"{}\",{},{},{:.3},{}\n",
-            e.job.case.number(),
-            plan.policies[e.job.policy].label(),
-            start,
-            e.job.run,
-            e.job.seed,
-            e.accumulated_outflow,
-            e.raw_exits
-        ));
-    }
-    std::fs::write(a.out.join("episodes.csv"), per)?;
+    let md = config.write_results(&plan, &episodes)?;
     print!("{md}");
-    if !a.no_plots {
-        write_plots(&plan, &episodes, &rows, &a.out)?;
-    }
-    eprintln!("wrote {}", a.out.display());
-    Ok(())
-}
-
-/// Refuses an HRI map made with another calibration than the evaluation's: its oracle would be
-/// another simulator's. The map's `meta.txt` names it; maps older than the names have none and
-/// were made with `geodesic-v3`. A map made with `--set` overrides is another simulator too.
-fn check_map_calibration(map: &Path, calibration: Calibration) -> Result<()> {
-    let meta = map.with_file_name("meta.txt");
-    let Ok(text) = std::fs::read_to_string(&meta) else {
-        return Ok(());
-    };
-    let made_with = text
-        .lines()
-        .find_map(|l| l.strip_prefix("calibration "))
-        .map_or(Calibration::GeodesicV3.name(), str::trim);
-    if made_with != calibration.name() {
-        bail!(
-            "--hri-map {} was made with calibration {made_with} ({}), but this evaluation runs {calibration}; pass --calibration {made_with} or a map of {calibration}",
-            map.display(),
-            meta.display()
-        );
-    }
-    Ok(())
-}
-
-fn slug(text: &str) -> String {
-    let s: String = text
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() {
-                c.to_ascii_lowercase()
-            } else {
-                '-'
-            }
-        })
-        .collect();
-    s.split('-')
-        .filter(|p| !p.is_empty())
-        .collect::<Vec<_>>()
-        .join("-")
-}
-
-fn write_plots(
-    plan: &EvalPlan,
-    episodes: &[pedreg_deploy::Episode],
-    rows: &[pedreg_deploy::Row],
-    out: &Path,
-) -> Result<()> {
-    let no_robot = plan
-        .policies
-        .iter()
-        .position(|p| matches!(p, Policy::NoRobot));
-    for &case in &plan.cases {
-        let c = case.number();
-        let find = |p: usize, s: Option<usize>, run: u32| {
-            episodes.iter().find(|e| {
-                e.job.case == case && e.job.policy == p && e.job.start == s && e.job.run == run
-            })
-        };
-        let baseline = no_robot.and_then(|p| find(p, None, 0));
-        for (p, policy) in plan.policies.iter().enumerate().filter(|(_, p)| p.moves()) {
-            let tag = slug(&policy.label());
-            for (s, start) in plan.starts.iter().enumerate().filter(|(_, s)| s.named) {
-                let Some(e) = find(p, Some(s), 0) else {
-                    continue;
-                };
-                let where_ = slug(&start.label());
-                plots::trajectory(
-                    &out.join(format!("case{c}-{tag}-start-{where_}-trajectory.png")),
-                    &format!("case {c}, {}, start {}", policy.label(), start.label()),
-                    (start.x, start.y),
-                    &e.track,
-                )?;
-                if let Some(b) = baseline {
-                    plots::outflow(
-                        &out.join(format!("case{c}-{tag}-start-{where_}-outflow.png")),
-                        &format!(
-                            "case {c}: q_t with {} from {} ({:.0}) and without robot ({:.0})",
-                            policy.label(),
-                            start.label(),
-                            e.accumulated_outflow,
-                            b.accumulated_outflow
-                        ),
-                        &e.outflow,
-                        &b.outflow,
-                    )?;
-                }
-            }
-            let tracks: Vec<Vec<(f32, f32)>> = plan
-                .starts
-                .iter()
-                .enumerate()
-                .filter(|(_, s)| !s.named)
-                .filter_map(|(s, _)| find(p, Some(s), 0).map(|e| e.track.clone()))
-                .collect();
-            if !tracks.is_empty() {
-                plots::position_band(
-                    &out.join(format!("case{c}-{tag}-boundary-starts-xy.png")),
-                    &format!(
-                        "case {c}, {}, {} boundary starts",
-                        policy.label(),
-                        tracks.len()
-                    ),
-                    &tracks,
-                )?;
-            }
-        }
-        let bars: Vec<(String, f64, f64)> = rows
-            .iter()
-            .filter(|r| r.case == case)
-            .map(|r| {
-                (
-                    if r.start == "—" {
-                        r.policy.clone()
-                    } else {
-                        format!("{} {}", r.policy, r.start)
-                    },
-                    r.mean,
-                    r.std,
-                )
-            })
-            .collect();
-        plots::bars(
-            &out.join(format!("case{c}-bars.png")),
-            &format!("case {c}: accumulated outflow, mean ± std"),
-            &bars,
-        )?;
-    }
+    eprintln!("wrote {}", config.out.display());
     Ok(())
 }
 
@@ -789,8 +378,8 @@ fn bench(a: BenchArgs) -> Result<()> {
         tch::set_num_threads(1);
         tch::set_num_interop_threads(1);
     }
-    for name in a.backends.split(',').map(str::trim) {
-        let kind: BackendKind = name.parse()?;
+    for kind in a.backends {
+        let name = kind.name();
         if !BackendKind::available().contains(&kind) {
             println!("{name}: not in this build (built without the `tch` feature)");
             continue;
@@ -829,14 +418,11 @@ fn bench(a: BenchArgs) -> Result<()> {
 // deploy frames
 
 fn frames(a: FramesArgs) -> Result<()> {
-    let mode = match &a.robot {
-        Some(p) => {
-            let (x, y) = parse_xy(p)?;
-            RobotMode::Fixed { x, y }
-        }
+    let mode = match a.robot {
+        Some((x, y)) => RobotMode::Fixed { x, y },
         None => RobotMode::Absent,
     };
-    let scenario = Scenario::with_ratio(parse_ratio(&a.ratio)?)
+    let scenario = Scenario::with_ratio(a.ratio)
         .robot(mode)
         .seconds(a.count.max(1));
     let mut env = Env::new(SimConfig {
@@ -854,45 +440,4 @@ fn frames(a: FramesArgs) -> Result<()> {
     }
     eprintln!("wrote {} frames to {}", a.count, a.out.display());
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_map_of_another_calibration_is_refused() {
-        let dir = tempfile::tempdir().unwrap();
-        let map = dir.path().join("map.csv");
-        // No meta.txt: nothing to check against.
-        check_map_calibration(&map, Calibration::ClosedV2).unwrap();
-        // A map from before the names: geodesic-v3.
-        std::fs::write(dir.path().join("meta.txt"), "ratio 2:1\nseconds 400\n").unwrap();
-        check_map_calibration(&map, Calibration::GeodesicV3).unwrap();
-        let e = check_map_calibration(&map, Calibration::ClosedV2)
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("geodesic-v3") && e.contains("--calibration geodesic-v3"),
-            "{e}"
-        );
-        std::fs::write(
-            dir.path().join("meta.txt"),
-            "calibration closed-v2 with --set v0=3\nratio 2:1\n",
-        )
-        .unwrap();
-        let e = check_map_calibration(&map, Calibration::ClosedV2)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("closed-v2 with --set v0=3"), "{e}");
-        std::fs::write(
-            dir.path().join("meta.txt"),
-            "calibration closed-v2
-ratio 2:1
-",
-        )
-        .unwrap();
-        check_map_calibration(&map, Calibration::ClosedV2).unwrap();
-        assert!(check_map_calibration(&map, Calibration::GeodesicV3).is_err());
-    }
 }

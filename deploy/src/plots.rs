@@ -3,7 +3,7 @@
 //! instantaneous outflow with and without the robot (Figs. 8c–13c), and mean ± std bars
 //! (Figs. 10, 14).
 
-use crate::DeployError;
+use crate::{DeployError, Episode, EvalPlan, Policy, Row};
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -285,5 +285,115 @@ pub fn bars(path: &Path, title: &str, bars: &[(String, f64, f64)]) -> Result<(),
         path
     );
     tryp!(root.present(), path);
+    Ok(())
+}
+
+/// `text` as a file-name part: lower-case ASCII letters and digits joined by single dashes.
+fn slug(text: &str) -> String {
+    let s: String = text
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '-'
+            }
+        })
+        .collect();
+    s.split('-')
+        .filter(|p| !p.is_empty())
+        .collect::<Vec<_>>()
+        .join("-")
+}
+
+/// Every plot of an evaluation into `out`: per case and moving policy, the trajectory and the
+/// outflow against no robot from each named start and the band of boundary starts; per case, the
+/// bars of every row.
+pub fn write_plots(
+    plan: &EvalPlan,
+    episodes: &[Episode],
+    rows: &[Row],
+    out: &Path,
+) -> Result<(), DeployError> {
+    let no_robot = plan
+        .policies
+        .iter()
+        .position(|p| matches!(p, Policy::NoRobot));
+    for &case in &plan.cases {
+        let c = case.number();
+        let find = |p: usize, s: Option<usize>, run: u32| {
+            episodes.iter().find(|e| {
+                e.job.case == case && e.job.policy == p && e.job.start == s && e.job.run == run
+            })
+        };
+        let baseline = no_robot.and_then(|p| find(p, None, 0));
+        for (p, policy) in plan.policies.iter().enumerate().filter(|(_, p)| p.moves()) {
+            let tag = slug(&policy.label());
+            for (s, start) in plan.starts.iter().enumerate().filter(|(_, s)| s.named) {
+                let Some(e) = find(p, Some(s), 0) else {
+                    continue;
+                };
+                let where_ = slug(&start.label());
+                trajectory(
+                    &out.join(format!("case{c}-{tag}-start-{where_}-trajectory.png")),
+                    &format!("case {c}, {}, start {}", policy.label(), start.label()),
+                    (start.x, start.y),
+                    &e.track,
+                )?;
+                if let Some(b) = baseline {
+                    outflow(
+                        &out.join(format!("case{c}-{tag}-start-{where_}-outflow.png")),
+                        &format!(
+                            "case {c}: q_t with {} from {} ({:.0}) and without robot ({:.0})",
+                            policy.label(),
+                            start.label(),
+                            e.accumulated_outflow,
+                            b.accumulated_outflow
+                        ),
+                        &e.outflow,
+                        &b.outflow,
+                    )?;
+                }
+            }
+            let tracks: Vec<Vec<(f32, f32)>> = plan
+                .starts
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| !s.named)
+                .filter_map(|(s, _)| find(p, Some(s), 0).map(|e| e.track.clone()))
+                .collect();
+            if !tracks.is_empty() {
+                position_band(
+                    &out.join(format!("case{c}-{tag}-boundary-starts-xy.png")),
+                    &format!(
+                        "case {c}, {}, {} boundary starts",
+                        policy.label(),
+                        tracks.len()
+                    ),
+                    &tracks,
+                )?;
+            }
+        }
+        let bar_rows: Vec<(String, f64, f64)> = rows
+            .iter()
+            .filter(|r| r.case == case)
+            .map(|r| {
+                (
+                    if r.start == "—" {
+                        r.policy.clone()
+                    } else {
+                        format!("{} {}", r.policy, r.start)
+                    },
+                    r.mean,
+                    r.std,
+                )
+            })
+            .collect();
+        bars(
+            &out.join(format!("case{c}-bars.png")),
+            &format!("case {c}: accumulated outflow, mean ± std"),
+            &bar_rows,
+        )?;
+    }
     Ok(())
 }
