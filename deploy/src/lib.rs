@@ -22,10 +22,12 @@ mod eval;
 mod evaluate;
 mod feed;
 mod frames;
+mod hri;
 mod planner;
 pub mod plots;
 mod pure;
 mod remote;
+mod report;
 mod run;
 #[cfg(feature = "tch")]
 mod tch_backend;
@@ -34,20 +36,21 @@ mod weights;
 pub use backend::{BackendKind, QFunction, argmax, load_network};
 pub use error::DeployError;
 pub use eval::{
-    Case, Episode, EvalPlan, HriPoint, Job, Policy, Row, Start, boundary_starts, episode_seed,
-    episodes_csv, oracle_position, paper_starts, read_hri_map, sim_action, summarize, table_csv,
-    table_markdown,
+    Case, Episode, EvalPlan, Job, Policy, Start, boundary_starts, episode_seed, paper_starts,
+    sim_action,
 };
 pub use evaluate::{Baseline, EvalConfig, HriMapSource, PolicySource, check_map_calibration};
 pub use feed::{FeedConfig, FeedStatus, Received, WeightsFeed};
 pub use frames::{
     FRAME_CHANNELS, Frame, FrameSource, MAX_PNG_BYTES, PngDir, PngStream, decode_png, encode_png,
 };
+pub use hri::{HriPoint, oracle_position, read_hri_map};
 /// The network's shape and weights codec, shared with the learner (`pedreg_proto`).
 pub use pedreg_proto::{MAX_INPUT_SIZE, NETWORK_METADATA_KEY, NetConfig, TENSOR_NAMES, Weights};
 pub use planner::{ACTION_NAMES, Decision, Planner};
 pub use pure::PureNet;
 pub use remote::RemotePlanner;
+pub use report::{Row, episodes_csv, summarize, table_csv, table_markdown};
 pub use run::{Brain, ImageSource, RunConfig, SimSource, run};
 #[cfg(feature = "tch")]
 pub use tch_backend::TchNet;

@@ -1,0 +1,180 @@
+//! The evaluation's results: one row per (case, policy, start) with the mean ± std accumulated
+//! outflow and the gain over no robot, as Markdown and CSV, and every episode as CSV.
+
+use crate::{Case, Episode, EvalPlan, Job, Policy};
+
+/// One line of the results table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    pub case: Case,
+    pub policy: String,
+    /// A start label, `—` for policies that do not move, or `N boundary starts`.
+    pub start: String,
+    pub episodes: usize,
+    pub mean: f64,
+    pub std: f64,
+    pub raw_exits_mean: f64,
+    /// Mean over no robot's mean, minus one, in percent (when no robot was evaluated).
+    pub gain_percent: Option<f64>,
+}
+
+fn mean_std(values: &[f64]) -> (f64, f64) {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let var = if values.len() > 1 {
+        values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (mean, var.sqrt())
+}
+
+/// Mean ± sample std of the accumulated outflow per (case, policy, start), plus one row per moving
+/// policy over all random boundary starts together.
+pub fn summarize(plan: &EvalPlan, episodes: &[Episode]) -> Vec<Row> {
+    let mut rows = Vec::new();
+    for &case in &plan.cases {
+        let of = |pred: &dyn Fn(&Job) -> bool| -> Vec<&Episode> {
+            episodes
+                .iter()
+                .filter(|e| e.job.case == case && pred(&e.job))
+                .collect()
+        };
+        let baseline = plan
+            .policies
+            .iter()
+            .position(|p| matches!(p, Policy::NoRobot))
+            .map(|p| {
+                let v: Vec<f64> = of(&|j| j.policy == p)
+                    .iter()
+                    .map(|e| e.accumulated_outflow)
+                    .collect();
+                mean_std(&v).0
+            });
+        let mut push = |policy: &Policy, start: String, group: Vec<&Episode>| {
+            if group.is_empty() {
+                return;
+            }
+            let values: Vec<f64> = group.iter().map(|e| e.accumulated_outflow).collect();
+            let raw: Vec<f64> = group.iter().map(|e| e.raw_exits as f64).collect();
+            let (mean, std) = mean_std(&values);
+            rows.push(Row {
+                case,
+                policy: match (policy, plan.oracle.get(&case)) {
+                    (Policy::Oracle, Some((x, y))) => format!("oracle: fixed [{x}, {y}]"),
+                    _ => policy.label(),
+                },
+                start,
+                episodes: group.len(),
+                mean,
+                std,
+                raw_exits_mean: mean_std(&raw).0,
+                gain_percent: baseline.map(|b| (mean / b - 1.0) * 100.0),
+            });
+        };
+        for (p, policy) in plan.policies.iter().enumerate() {
+            if !policy.moves() {
+                push(policy, "—".into(), of(&|j| j.policy == p));
+                continue;
+            }
+            for (s, start) in plan.starts.iter().enumerate().filter(|(_, s)| s.named) {
+                push(
+                    policy,
+                    start.label(),
+                    of(&|j| j.policy == p && j.start == Some(s)),
+                );
+                let _ = start;
+            }
+            let boundary: Vec<usize> = plan
+                .starts
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| !s.named)
+                .map(|(i, _)| i)
+                .collect();
+            if !boundary.is_empty() {
+                push(
+                    policy,
+                    format!("{} boundary starts", boundary.len()),
+                    of(&|j| j.policy == p && j.start.is_some_and(|s| boundary.contains(&s))),
+                );
+            }
+        }
+    }
+    rows
+}
+
+/// The table in Markdown.
+pub fn table_markdown(rows: &[Row]) -> String {
+    let mut out = String::from(
+        "| case | policy | start | episodes | accumulated outflow (mean ± std) | raw exits (mean) | gain over no robot |\n\
+         | --- | --- | --- | ---: | ---: | ---: | ---: |\n",
+    );
+    for r in rows {
+        let gain = r.gain_percent.map_or("—".into(), |g| format!("{g:+.2}%"));
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {:.1} ± {:.1} | {:.1} | {} |\n",
+            r.case.number(),
+            r.policy,
+            r.start,
+            r.episodes,
+            r.mean,
+            r.std,
+            r.raw_exits_mean,
+            gain
+        ));
+    }
+    out
+}
+
+/// Every episode as CSV (one header line): case, policy, start, run, seed and the outcome.
+pub fn episodes_csv(plan: &EvalPlan, episodes: &[Episode]) -> String {
+    let mut out = String::from("case,policy,start,run,seed,accumulated_outflow,raw_exits\n");
+    for e in episodes {
+        let start = e.job.start.map_or("-".into(), |s| plan.starts[s].label());
+        out.push_str(&format!(
+            "{},\"{}\",\"{}\",{},{},{:.3},{}\n",
+            e.job.case.number(),
+            plan.policies[e.job.policy].label(),
+            start,
+            e.job.run,
+            e.job.seed,
+            e.accumulated_outflow,
+            e.raw_exits
+        ));
+    }
+    out
+}
+
+/// The table as CSV (one header line).
+pub fn table_csv(rows: &[Row]) -> String {
+    let mut out = String::from(
+        "case,policy,start,episodes,mean_accumulated_outflow,std_accumulated_outflow,mean_raw_exits,gain_percent\n",
+    );
+    let quote = |s: &str| format!("\"{}\"", s.replace('"', "\"\""));
+    for r in rows {
+        out.push_str(&format!(
+            "{},{},{},{},{:.3},{:.3},{:.3},{}\n",
+            r.case.number(),
+            quote(&r.policy),
+            quote(&r.start),
+            r.episodes,
+            r.mean,
+            r.std,
+            r.raw_exits_mean,
+            r.gain_percent.map_or(String::new(), |g| format!("{g:.3}"))
+        ));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn summary_statistics_and_gain() {
+        assert_eq!(mean_std(&[1.0, 3.0]), (2.0, 2.0f64.sqrt()));
+        assert_eq!(mean_std(&[5.0]), (5.0, 0.0));
+    }
+}
