@@ -10,6 +10,7 @@ use crate::DeployError;
 use crate::planner::Planner;
 use crate::pure::PureNet;
 use pedreg_proto::Weights;
+use pedreg_sim::splitmix64 as mix;
 use pedreg_sim::{
     Action, Env, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, SimConfig,
 };
@@ -218,14 +219,6 @@ pub struct Episode {
     pub exits: Vec<u32>,
     /// The robot's position after each decision (empty without a robot).
     pub track: Vec<(f32, f32)>,
-}
-
-fn mix(mut z: u64) -> u64 {
-    // splitmix64: distinct, well-spread seeds from small indices.
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
 }
 
 /// The crowd seed of (case, run): the same for every policy and start.

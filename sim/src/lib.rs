@@ -26,6 +26,7 @@ mod geometry;
 mod params;
 mod render;
 mod scenario;
+mod seed;
 mod world;
 
 pub use env::{Env, EpisodeResult, Step, StepInfo, run_episode};
@@ -36,6 +37,7 @@ pub use render::{Frame, ROBOT_HALF_SIDE, RgbImage, VIEW, render_into, render_rgb
 pub use scenario::{
     Action, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, grid_cell, grid_pos,
 };
+pub use seed::splitmix64;
 pub use world::{Counters, Flow, SPAWN_A, SPAWN_B};
 
 #[cfg(test)]
