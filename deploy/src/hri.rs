@@ -2,11 +2,11 @@
 //! baseline's position, the best fixed position of the map of each case's ratio.
 
 use crate::{Case, DeployError};
-use pedreg_sim::Ratio;
+use pedreg_sim::{HriRow, Ratio};
 use std::collections::HashMap;
 use std::path::Path;
 
-/// One row of an HRI-map CSV: the mean accumulated outflow with the robot fixed at (x, y).
+/// One position of an HRI map: the mean accumulated outflow with the robot fixed at (x, y).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HriPoint {
     pub ratio: Option<Ratio>,
@@ -15,71 +15,33 @@ pub struct HriPoint {
     pub mean: f64,
 }
 
-/// Reads an HRI map written by `sim hri-map`: a CSV with a header naming at least `x`, `y` and a
-/// mean accumulated outflow column (`mean_accumulated_outflow`, `accumulated_outflow_mean`,
-/// `mean` or `accumulated_outflow`), optionally `ratio` (as `1:3`). `ratio` is used for files
-/// without a ratio column.
+/// Reads an HRI map written by `sim hri-map` (rows of [`HriRow`]); the no-robot baseline row is
+/// left out. The file holds one ratio, which `ratio` names (`None`: the map serves every case).
 pub fn read_hri_map(path: &Path, ratio: Option<Ratio>) -> Result<Vec<HriPoint>, DeployError> {
-    let text = std::fs::read_to_string(path).map_err(|e| DeployError::io(path, e))?;
+    let file = std::fs::File::open(path).map_err(|e| DeployError::io(path, e))?;
     let bad = |why: String| DeployError::Eval(format!("HRI map {}: {why}", path.display()));
-    let mut lines = text
-        .lines()
-        .filter(|l| !l.trim().is_empty() && !l.starts_with('#'));
-    let header: Vec<String> = lines
-        .next()
-        .ok_or_else(|| bad("is empty".into()))?
-        .split(',')
-        .map(|h| h.trim().to_ascii_lowercase())
-        .collect();
-    let column = |names: &[&str]| {
-        names
-            .iter()
-            .find_map(|n| header.iter().position(|h| h == n))
-    };
-    let x = column(&["x", "x_m", "robot_x"])
-        .ok_or_else(|| bad(format!("no `x` column in {header:?}")))?;
-    let y = column(&["y", "y_m", "robot_y"])
-        .ok_or_else(|| bad(format!("no `y` column in {header:?}")))?;
-    let mean = column(&[
-        "mean_accumulated_outflow",
-        "accumulated_outflow_mean",
-        "mean",
-        "accumulated_outflow",
-    ])
-    .ok_or_else(|| bad(format!("no mean accumulated outflow column in {header:?}")))?;
-    let ratio_col = column(&["ratio"]);
+    let mut reader = csv::ReaderBuilder::new()
+        .comment(Some(b'#'))
+        .from_reader(file);
+    let header = reader.headers().map_err(|e| bad(e.to_string()))?.clone();
+    if header.iter().ne(HriRow::HEADER) {
+        return Err(bad(format!(
+            "the header is {:?}, not `sim hri-map`'s {:?}",
+            header.iter().collect::<Vec<_>>(),
+            HriRow::HEADER.join(",")
+        )));
+    }
     let mut points = Vec::new();
-    for (n, line) in lines.enumerate() {
-        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
-        // `sim hri-map` writes its no-robot baseline as a row at x = y = "none".
-        if cells.get(x) == Some(&"none") || cells.get(y) == Some(&"none") {
-            continue;
+    for (n, row) in reader.deserialize::<HriRow>().enumerate() {
+        let row = row.map_err(|e| bad(format!("row {}: {e}", n + 2)))?;
+        if let Some((x, y)) = row.position() {
+            points.push(HriPoint {
+                ratio,
+                x,
+                y,
+                mean: row.mean,
+            });
         }
-        let get = |i: usize| {
-            cells
-                .get(i)
-                .copied()
-                .ok_or_else(|| bad(format!("row {} has {} cells", n + 2, cells.len())))
-        };
-        let num = |i: usize| -> Result<f64, DeployError> {
-            get(i)?
-                .parse()
-                .map_err(|_| bad(format!("row {}: {:?} is not a number", n + 2, cells[i])))
-        };
-        let row_ratio = match ratio_col {
-            Some(i) => Some(
-                get(i)?
-                    .parse::<Ratio>()
-                    .map_err(|e| bad(format!("row {}: {e}", n + 2)))?,
-            ),
-            None => ratio,
-        };
-        points.push(HriPoint {
-            ratio: row_ratio,
-            x: num(x)? as f32,
-            y: num(y)? as f32,
-            mean: num(mean)?,
-        });
     }
     if points.is_empty() {
         return Err(bad("has a header but no rows".into()));
@@ -125,32 +87,73 @@ mod tests {
     #[test]
     fn hri_maps_are_read_and_the_oracle_takes_the_best_position() {
         let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("map.csv");
-        std::fs::write(&path, "ratio,x,y,runs,mean_accumulated_outflow,std\n1:3,0.2,0.4,5,100.0,1\n1:3,3.0,3.2,5,130.5,2\n2:1,1.0,5.0,5,90,1\n5:1,1.0,5.0,5,80,1\n1:11,1.0,5.0,5,80,1\n5:1,2.0,5.0,5,85,1\n").unwrap();
-        let points = read_hri_map(&path, None).unwrap();
-        assert_eq!(points.len(), 6);
+        let write = |name: &str, rows: &str| {
+            let path = dir.path().join(name);
+            std::fs::write(&path, format!("x,y,runs,mean,sd,raw_mean,values\n{rows}")).unwrap();
+            path
+        };
+        let map = |name: &str, ratio: &str, rows: &str| {
+            read_hri_map(&write(name, rows), Some(ratio.parse().unwrap())).unwrap()
+        };
+        let mut points = map(
+            "1-3.csv",
+            "1:3",
+            "none,none,1,90.000,0.000,9.00,90.00\n0.2,0.4,1,100.000,0.000,10.00,100.00\n3,3.2,1,130.500,0.000,13.00,130.50\n",
+        );
+        assert_eq!(points.len(), 2, "the baseline row is left out");
+        points.extend(map("2-1.csv", "2:1", "1,5,1,90.000,0.000,9.00,90.00\n"));
+        points.extend(map(
+            "5-1.csv",
+            "5:1",
+            "1,5,1,80.000,0.000,8.00,80.00\n2,5,1,85.000,0.000,8.00,85.00\n",
+        ));
+        points.extend(map("1-11.csv", "1:11", "1,5,1,80.000,0.000,8.00,80.00\n"));
         assert_eq!(oracle_position(&points, Case::One).unwrap(), (3.0, 3.2));
         assert_eq!(oracle_position(&points, Case::Two).unwrap(), (1.0, 5.0));
         // Case 3 needs both of its ratios at a position: only (1, 5) has them.
         assert_eq!(oracle_position(&points, Case::Three).unwrap(), (1.0, 5.0));
-        std::fs::write(
-            &path,
-            "x,y,runs,mean,sd,raw_mean,values\nnone,none,2,4,0,4,4 4\n0.2,0.4,2,5,0,5,5 5\n",
-        )
-        .unwrap();
-        let one = read_hri_map(&path, Some(Ratio { a: 1, b: 3 })).unwrap();
+        let one = map("one.csv", "1:3", "0.2,0.4,2,5.000,0.000,5.00,5.00;5.00\n");
         assert!(
             oracle_position(&one, Case::Two)
                 .unwrap_err()
                 .to_string()
                 .contains("2:1")
         );
-        std::fs::write(&path, "a,b\n1,2\n").unwrap();
-        assert!(
-            read_hri_map(&path, None)
-                .unwrap_err()
-                .to_string()
-                .contains("no `x` column")
+        let unratioed = read_hri_map(&write("any.csv", "0.2,0.4,1,5.000,0.000,5.00,5.00\n"), None);
+        assert_eq!(
+            oracle_position(&unratioed.unwrap(), Case::Two).unwrap(),
+            (0.2, 0.4)
         );
+        let path = dir.path().join("other.csv");
+        std::fs::write(&path, "a,b\n1,2\n").unwrap();
+        let err = read_hri_map(&path, None).unwrap_err().to_string();
+        assert!(err.contains("sim hri-map"), "{err}");
+        let err = read_hri_map(&write("bad.csv", "0.2,0.4,1,x,0,5,5\n"), None)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("row 2"), "{err}");
+    }
+
+    /// Every map committed under docs/ reads.
+    #[test]
+    fn the_committed_maps_read() {
+        let docs = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs");
+        let mut maps = Vec::new();
+        let mut dirs = vec![std::path::PathBuf::from(docs)];
+        while let Some(dir) = dirs.pop() {
+            for entry in std::fs::read_dir(&dir).unwrap() {
+                let path = entry.unwrap().path();
+                if path.is_dir() {
+                    dirs.push(path);
+                } else if path.file_name().is_some_and(|n| n == "map.csv") {
+                    maps.push(path);
+                }
+            }
+        }
+        assert!(maps.len() >= 10, "{maps:?}");
+        for map in &maps {
+            let points = read_hri_map(map, None).unwrap_or_else(|e| panic!("{e}"));
+            assert!(!points.is_empty());
+        }
     }
 }

@@ -127,45 +127,97 @@ pub fn table_markdown(rows: &[Row]) -> String {
     out
 }
 
+/// One line of results.csv.
+#[derive(serde::Serialize)]
+struct ResultRecord<'a> {
+    case: u8,
+    policy: &'a str,
+    start: &'a str,
+    episodes: usize,
+    #[serde(serialize_with = "decimals3")]
+    mean_accumulated_outflow: f64,
+    #[serde(serialize_with = "decimals3")]
+    std_accumulated_outflow: f64,
+    #[serde(serialize_with = "decimals3")]
+    mean_raw_exits: f64,
+    /// Empty when the no-robot baseline was not evaluated.
+    #[serde(serialize_with = "optional_decimals3")]
+    gain_percent: Option<f64>,
+}
+
+/// One line of episodes.csv.
+#[derive(serde::Serialize)]
+struct EpisodeRecord<'a> {
+    case: u8,
+    policy: &'a str,
+    /// The start's label, `-` for policies that do not move.
+    start: &'a str,
+    run: u32,
+    seed: u64,
+    #[serde(serialize_with = "decimals3")]
+    accumulated_outflow: f64,
+    raw_exits: u64,
+}
+
+fn decimals3<S: serde::Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+    s.collect_str(&format_args!("{v:.3}"))
+}
+
+fn optional_decimals3<S: serde::Serializer>(v: &Option<f64>, s: S) -> Result<S::Ok, S::Error> {
+    match v {
+        Some(v) => decimals3(v, s),
+        None => s.serialize_str(""),
+    }
+}
+
+/// Records as CSV text with a header line (fields quoted where CSV needs it).
+fn to_csv<T: serde::Serialize>(records: impl IntoIterator<Item = T>) -> String {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    for record in records {
+        w.serialize(record)
+            .expect("serialising into memory cannot fail");
+    }
+    String::from_utf8(w.into_inner().expect("writing into memory cannot fail"))
+        .expect("the records are text")
+}
+
 /// Every episode as CSV (one header line): case, policy, start, run, seed and the outcome.
 pub fn episodes_csv(plan: &EvalPlan, episodes: &[Episode]) -> String {
-    let mut out = String::from("case,policy,start,run,seed,accumulated_outflow,raw_exits\n");
-    for e in episodes {
-        let start = e.job.start.map_or("-".into(), |s| plan.starts[s].label());
-        out.push_str(&format!(
-            "{},\"{}\",\"{}\",{},{},{:.3},{}\n",
-            e.job.case.number(),
-            plan.policies[e.job.policy].label(),
-            start,
-            e.job.run,
-            e.job.seed,
-            e.accumulated_outflow,
-            e.raw_exits
-        ));
-    }
-    out
+    let labels: Vec<(String, String)> = episodes
+        .iter()
+        .map(|e| {
+            let start = e.job.start.map_or("-".into(), |s| plan.starts[s].label());
+            (plan.policies[e.job.policy].label(), start)
+        })
+        .collect();
+    to_csv(
+        episodes
+            .iter()
+            .zip(&labels)
+            .map(|(e, (policy, start))| EpisodeRecord {
+                case: e.job.case.number(),
+                policy,
+                start,
+                run: e.job.run,
+                seed: e.job.seed,
+                accumulated_outflow: e.accumulated_outflow,
+                raw_exits: e.raw_exits,
+            }),
+    )
 }
 
 /// The table as CSV (one header line).
 pub fn table_csv(rows: &[Row]) -> String {
-    let mut out = String::from(
-        "case,policy,start,episodes,mean_accumulated_outflow,std_accumulated_outflow,mean_raw_exits,gain_percent\n",
-    );
-    let quote = |s: &str| format!("\"{}\"", s.replace('"', "\"\""));
-    for r in rows {
-        out.push_str(&format!(
-            "{},{},{},{},{:.3},{:.3},{:.3},{}\n",
-            r.case.number(),
-            quote(&r.policy),
-            quote(&r.start),
-            r.episodes,
-            r.mean,
-            r.std,
-            r.raw_exits_mean,
-            r.gain_percent.map_or(String::new(), |g| format!("{g:.3}"))
-        ));
-    }
-    out
+    to_csv(rows.iter().map(|r| ResultRecord {
+        case: r.case.number(),
+        policy: &r.policy,
+        start: &r.start,
+        episodes: r.episodes,
+        mean_accumulated_outflow: r.mean,
+        std_accumulated_outflow: r.std,
+        mean_raw_exits: r.raw_exits_mean,
+        gain_percent: r.gain_percent,
+    }))
 }
 
 #[cfg(test)]
@@ -176,5 +228,24 @@ mod tests {
     fn summary_statistics_and_gain() {
         assert_eq!(mean_std(&[1.0, 3.0]), (2.0, 2.0f64.sqrt()));
         assert_eq!(mean_std(&[5.0]), (5.0, 0.0));
+    }
+
+    #[test]
+    fn results_csv_has_its_header_and_quotes_labels_with_commas() {
+        let row = Row {
+            case: Case::Two,
+            policy: "fixed [0.4, 2]".into(),
+            start: "—".into(),
+            episodes: 3,
+            mean: 1.0,
+            std: 0.5,
+            raw_exits_mean: 2.25,
+            gain_percent: None,
+        };
+        assert_eq!(
+            table_csv(&[row]),
+            "case,policy,start,episodes,mean_accumulated_outflow,std_accumulated_outflow,mean_raw_exits,gain_percent\n\
+             2,\"fixed [0.4, 2]\",—,3,1.000,0.500,2.250,\n"
+        );
     }
 }

@@ -23,6 +23,7 @@
 mod env;
 mod error;
 mod geometry;
+mod hri_row;
 mod params;
 mod render;
 mod scenario;
@@ -32,6 +33,7 @@ mod world;
 pub use env::{Env, EpisodeResult, Step, StepInfo, run_episode};
 pub use error::SimError;
 pub use geometry::{EXIT_X, GUARD_DEPTH, Geometry, Layout, Wall};
+pub use hri_row::HriRow;
 pub use params::{Calibration, Injection, Navigation, SimConfig, SimParams};
 pub use render::{Frame, ROBOT_HALF_SIDE, RgbImage, VIEW, render_into, render_rgb};
 pub use scenario::{

@@ -5,14 +5,14 @@
 
 use std::collections::BTreeMap;
 use std::fs::{self, OpenOptions};
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use pedreg_sim::{Action, Env, RobotMode, SimConfig, grid_pos, run_episode};
+use pedreg_sim::{Action, Env, HriRow, RobotMode, SimConfig, grid_pos, run_episode};
 use rayon::prelude::*;
 
 use crate::opts::{PhysicsArgs, parse_scenario, parse_seconds};
@@ -48,84 +48,52 @@ pub struct HriArgs {
     physics: PhysicsArgs,
 }
 
-/// One finished position (or the baseline, `pos == None`).
-#[derive(Debug, Clone)]
-struct Row {
-    pos: Option<(i32, i32)>,
-    runs: Vec<f64>,
-    raw_mean: f64,
-}
+/// A grid cell (`None`: the no-robot baseline) and its row of the map.
+type Cell = Option<(i32, i32)>;
 
-impl Row {
-    fn mean(&self) -> f64 {
-        self.runs.iter().sum::<f64>() / self.runs.len() as f64
-    }
-    fn sd(&self) -> f64 {
-        let m = self.mean();
-        let n = self.runs.len() as f64;
-        (self.runs.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt()
-    }
-}
-
-const HEADER: &str = "x,y,runs,mean,sd,raw_mean,values";
-
-fn format_row(r: &Row) -> String {
-    let (x, y) = match r.pos {
-        Some((gx, gy)) => (format!("{}", grid_pos(gx)), format!("{}", grid_pos(gy))),
-        None => ("none".into(), "none".into()),
-    };
-    let vals: Vec<String> = r.runs.iter().map(|v| format!("{v:.2}")).collect();
-    format!(
-        "{x},{y},{},{:.3},{:.3},{:.2},{}",
-        r.runs.len(),
-        r.mean(),
-        r.sd(),
-        r.raw_mean,
-        vals.join(";")
+/// The row of `cell`, its position in metres, mean and sd computed from `values`.
+fn row_at(cell: Cell, values: Vec<f64>, raw_mean: f64) -> HriRow {
+    HriRow::new(
+        cell.map(|(gx, gy)| (grid_pos(gx), grid_pos(gy))),
+        values,
+        raw_mean,
     )
 }
 
-fn parse_row(line: &str) -> Option<Row> {
-    let f: Vec<&str> = line.split(',').collect();
-    if f.len() != 7 {
-        return None;
+/// Writes rows (no header) to `out`, flushing after each so a kill tears at most one line.
+fn write_rows<'a>(out: impl Write, rows: impl IntoIterator<Item = &'a HriRow>) -> Result<()> {
+    let mut w = csv::WriterBuilder::new()
+        .has_headers(false)
+        .from_writer(out);
+    for row in rows {
+        w.serialize(row)?;
+        w.flush()?;
     }
-    let pos = if f[0] == "none" {
-        None
-    } else {
-        let x: f32 = f[0].parse().ok()?;
-        let y: f32 = f[1].parse().ok()?;
-        Some(pedreg_sim::grid_cell(x, y).ok()?)
-    };
-    let runs: Vec<f64> = f[6]
-        .split(';')
-        .map(|v| v.parse().ok())
-        .collect::<Option<_>>()?;
-    if runs.is_empty() {
-        return None;
-    }
-    Some(Row {
-        pos,
-        runs,
-        raw_mean: f[5].parse().ok()?,
-    })
+    Ok(())
 }
 
-/// Reads the rows already written (a torn last line from a kill is ignored).
-fn read_rows(path: &Path) -> Result<Vec<Row>> {
+/// Reads the rows already written, by grid cell; a torn last line from a kill, or any row that
+/// does not parse or is off the grid, is ignored. Mean and sd are recomputed from the values, as
+/// they were when the row was first written.
+fn read_rows(path: &Path) -> Result<BTreeMap<Cell, HriRow>> {
+    let mut rows = BTreeMap::new();
     if !path.exists() {
-        return Ok(Vec::new());
+        return Ok(rows);
     }
     let f = fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let mut rows = Vec::new();
-    for line in BufReader::new(f).lines() {
-        let line = line?;
-        if line.starts_with('x') || line.trim().is_empty() {
+    for row in csv::Reader::from_reader(f).deserialize::<HriRow>() {
+        let Ok(row) = row else { continue };
+        let cell = match row.position() {
+            None => None,
+            Some((x, y)) => match pedreg_sim::grid_cell(x, y) {
+                Ok(cell) => Some(cell),
+                Err(_) => continue,
+            },
+        };
+        if row.values.is_empty() {
             continue;
         }
-        if let Some(r) = parse_row(&line) {
-            rows.push(r);
-        }
+        rows.insert(cell, row_at(cell, row.values, row.raw_mean));
     }
     Ok(rows)
 }
@@ -174,11 +142,7 @@ pub fn hri_map(a: HriArgs) -> Result<()> {
     } else {
         fs::write(&meta_path, &meta)?;
     }
-    let done = read_rows(&csv)?;
-    let mut have: BTreeMap<Option<(i32, i32)>, Row> = BTreeMap::new();
-    for r in done {
-        have.insert(r.pos, r);
-    }
+    let mut have = read_rows(&csv)?;
     let mut todo: Vec<Option<(i32, i32)>> = vec![None];
     for gy in 0..40 {
         for gx in 0..20 {
@@ -202,10 +166,8 @@ pub fn hri_map(a: HriArgs) -> Result<()> {
         // The file is rewritten from the complete rows (dropping a torn line), then appended to.
         {
             let mut f = fs::File::create(&csv)?;
-            writeln!(f, "{HEADER}")?;
-            for r in have.values() {
-                writeln!(f, "{}", format_row(r))?;
-            }
+            writeln!(f, "{}", HriRow::HEADER.join(","))?;
+            write_rows(f, have.values())?;
         }
         let file = Mutex::new(OpenOptions::new().append(true).open(&csv)?);
         let pool = rayon::ThreadPoolBuilder::new()
@@ -220,28 +182,24 @@ pub fn hri_map(a: HriArgs) -> Result<()> {
         );
         bar.set_position((total - todo.len()) as u64);
         let start = Instant::now();
-        let results: Vec<Result<Row>> = pool.install(|| {
+        let results: Vec<Result<(Cell, HriRow)>> = pool.install(|| {
             todo.iter()
                 .par_bridge()
                 .map_init(
                     || Env::new(config).expect("validated config"),
                     |env, &pos| {
                         let row = run_position(env, &config, &scenario, pos, runs, a.seed_base)?;
-                        {
-                            let mut f = file.lock().expect("csv lock");
-                            writeln!(f, "{}", format_row(&row))?;
-                            f.flush()?;
-                        }
+                        write_rows(&*file.lock().expect("csv lock"), [&row])?;
                         bar.inc(1);
-                        Ok(row)
+                        Ok((pos, row))
                     },
                 )
                 .collect()
         });
         bar.finish();
         for r in results {
-            let r = r?;
-            have.insert(r.pos, r);
+            let (cell, row) = r?;
+            have.insert(cell, row);
         }
         println!(
             "ran {} positions x {runs} runs in {:.1} s wall ({} threads)",
@@ -257,10 +215,10 @@ fn run_position(
     env: &mut Env,
     _config: &SimConfig,
     scenario: &pedreg_sim::Scenario,
-    pos: Option<(i32, i32)>,
+    pos: Cell,
     runs: u32,
     seed_base: u64,
-) -> Result<Row> {
+) -> Result<HriRow> {
     let robot = match pos {
         None => RobotMode::Absent,
         Some((gx, gy)) => RobotMode::Fixed {
@@ -276,11 +234,7 @@ fn run_position(
         vals.push(r.accumulated_outflow);
         raw += r.raw_exits as f64;
     }
-    Ok(Row {
-        pos,
-        runs: vals,
-        raw_mean: raw / f64::from(runs),
-    })
+    Ok(row_at(pos, vals, raw / f64::from(runs)))
 }
 
 fn summarise(
@@ -288,44 +242,44 @@ fn summarise(
     ratio: &str,
     seconds: u32,
     runs: u32,
-    rows: &BTreeMap<Option<(i32, i32)>, Row>,
+    rows: &BTreeMap<Cell, HriRow>,
 ) -> Result<()> {
     let Some(base) = rows.get(&None) else {
         bail!("no baseline row in {}", out.join("map.csv").display());
     };
-    let bm = base.mean();
+    let bm = base.mean;
     println!(
         "ratio {ratio}, {seconds} s, {runs} runs: no-robot baseline accumulated outflow {bm:.1} (sd {:.1}, raw exits {:.1})",
-        base.sd(),
-        base.raw_mean
+        base.sd, base.raw_mean
     );
-    let mut pos: Vec<&Row> = rows.values().filter(|r| r.pos.is_some()).collect();
-    pos.sort_by(|a, b| b.mean().total_cmp(&a.mean()));
+    let mut pos: Vec<(&(i32, i32), &HriRow)> = rows
+        .iter()
+        .filter_map(|(cell, r)| cell.as_ref().map(|c| (c, r)))
+        .collect();
+    pos.sort_by(|(_, a), (_, b)| b.mean.total_cmp(&a.mean));
     println!("positions: {}", pos.len());
     println!("best positions (x, y): mean (sd), gain over no robot");
-    for r in pos.iter().take(10) {
-        let (gx, gy) = r.pos.expect("position rows");
+    for &(&(gx, gy), r) in pos.iter().take(10) {
         println!(
             "  ({:.1}, {:.1}): {:.1} ({:.1}), {:+.2}%",
             grid_pos(gx),
             grid_pos(gy),
-            r.mean(),
-            r.sd(),
-            100.0 * (r.mean() / bm - 1.0)
+            r.mean,
+            r.sd,
+            100.0 * (r.mean / bm - 1.0)
         );
     }
-    if let Some(w) = pos.last() {
-        let (gx, gy) = w.pos.expect("position rows");
+    if let Some(&(&(gx, gy), w)) = pos.last() {
         println!(
             "worst position ({:.1}, {:.1}): {:.1}, {:+.2}%",
             grid_pos(gx),
             grid_pos(gy),
-            w.mean(),
-            100.0 * (w.mean() / bm - 1.0)
+            w.mean,
+            100.0 * (w.mean / bm - 1.0)
         );
     }
-    let above5 = pos.iter().filter(|r| r.mean() >= 1.05 * bm).count();
-    let above0 = pos.iter().filter(|r| r.mean() > bm).count();
+    let above5 = pos.iter().filter(|(_, r)| r.mean >= 1.05 * bm).count();
+    let above0 = pos.iter().filter(|(_, r)| r.mean > bm).count();
     println!("positions beating no robot: {above0}; by at least 5%: {above5}");
     let png = out.join("heatmap.png");
     crate::heatmap::draw(
@@ -334,8 +288,8 @@ fn summarise(
         seconds,
         runs,
         bm,
-        rows.values()
-            .filter_map(|r| r.pos.map(|p| (p, r.mean())))
+        rows.iter()
+            .filter_map(|(cell, r)| cell.map(|p| (p, r.mean)))
             .collect(),
     )?;
     println!("heatmap: {}", png.display());
@@ -350,27 +304,41 @@ mod tests {
     fn rows_round_trip_and_a_torn_line_is_dropped() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("map.csv");
-        let a = Row {
-            pos: Some((19, 39)),
-            runs: vec![100.5, 101.25],
-            raw_mean: 102.0,
-        };
-        let b = Row {
-            pos: None,
-            runs: vec![99.0],
-            raw_mean: 99.5,
-        };
-        let text = format!(
-            "{HEADER}\n{}\n{}\n3.8,7.0,2,10",
-            format_row(&a),
-            format_row(&b)
-        );
-        fs::write(&p, text).unwrap();
+        let a = row_at(Some((19, 39)), vec![100.5, 101.25], 102.0);
+        let b = row_at(None, vec![99.0], 99.5);
+        let mut text = format!("{}\n", HriRow::HEADER.join(",")).into_bytes();
+        write_rows(&mut text, [&a, &b]).unwrap();
+        text.extend_from_slice(b"3.8,7.0,2,10");
+        fs::write(&p, &text).unwrap();
         let rows = read_rows(&p).unwrap();
         assert_eq!(rows.len(), 2, "the torn last line is ignored");
-        assert_eq!(rows[0].pos, Some((19, 39)));
-        assert_eq!(rows[0].runs, vec![100.5, 101.25]);
-        assert!((rows[0].mean() - 100.875).abs() < 1e-9);
-        assert_eq!(rows[1].pos, None);
+        let a = &rows[&Some((19, 39))];
+        assert_eq!(a.values, vec![100.5, 101.25]);
+        assert!((a.mean - 100.875).abs() < 1e-9);
+        assert!(rows.contains_key(&None));
+    }
+
+    /// Every line of a committed map (docs/hri/1-3: the baseline and 800 positions), read as a
+    /// row and written again, is the same line byte for byte, and the header is the same. (A
+    /// resumed run recomputes mean and sd from the rounded values, as it always has.)
+    #[test]
+    fn a_committed_map_is_written_back_byte_identically() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/hri/1-3/map.csv");
+        let text = fs::read_to_string(path).unwrap();
+        let rows: Vec<HriRow> = csv::Reader::from_reader(text.as_bytes())
+            .deserialize()
+            .collect::<Result<_, _>>()
+            .unwrap();
+        assert_eq!(rows.len(), 801);
+        let mut out = format!("{}\n", HriRow::HEADER.join(",")).into_bytes();
+        write_rows(&mut out, &rows).unwrap();
+        assert!(String::from_utf8(out).unwrap() == text);
+        // The serde field names are the header too.
+        let mut with_header = csv::Writer::from_writer(Vec::new());
+        for row in &rows {
+            with_header.serialize(row).unwrap();
+        }
+        assert!(with_header.into_inner().unwrap() == text.as_bytes());
+        assert_eq!(read_rows(Path::new(path)).unwrap().len(), 801);
     }
 }
