@@ -3,10 +3,9 @@
 //! so, keeps what it last received (the planner keeps planning on it), and reconnects with
 //! exponential backoff; when the learner is back the feed catches up with its newest version.
 
-use pedreg_proto::auth::with_token;
+use pedreg_proto::client;
 use pedreg_proto::v1::learner_client::LearnerClient;
-use pedreg_proto::v1::{GetWeightsRequest, NetworkConfig, SubscribeWeightsRequest, WeightsKind};
-use pedreg_proto::{MAX_MESSAGE_BYTES, WeightsAssembler};
+use pedreg_proto::v1::{NetworkConfig, WeightsKind};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
@@ -179,6 +178,7 @@ async fn run(
 }
 
 /// One connection: get the newest weights, then follow the subscription until it breaks.
+/// `reached` is set once the learner answered (so the backoff starts again from its minimum).
 async fn session(
     config: &FeedConfig,
     weights: &watch::Sender<Option<Received>>,
@@ -186,27 +186,12 @@ async fn session(
     reached: &mut bool,
 ) -> Result<(), String> {
     let mut client = connect(config).await?;
-    let kind = config.kind as i32;
+    let token = config.token.as_deref();
     let current = |w: &watch::Sender<Option<Received>>| w.borrow().as_ref().map(|r| r.version);
-    let request = with_token(
-        tonic::Request::new(GetWeightsRequest {
-            kind,
-            min_version: 0,
-        }),
-        config.token.as_deref(),
-    )
-    .map_err(|s| s.message().to_owned())?;
-    match client.get_weights(request).await {
-        Ok(response) => {
+    match client::fetch_weights(&mut client, config.kind, 0, token).await {
+        Ok(blob) => {
             *reached = true;
-            let mut stream = response.into_inner();
-            let mut assembler = WeightsAssembler::default();
-            while let Some(chunk) = stream.next().await {
-                let chunk = chunk.map_err(|s| describe(&s))?;
-                if let Some(blob) = assembler.push(chunk).map_err(|e| e.to_string())? {
-                    publish(weights, blob);
-                }
-            }
+            publish(weights, blob);
         }
         // The learner is up but has published nothing yet: subscribe and wait.
         Err(s) if s.code() == tonic::Code::NotFound => *reached = true,
@@ -215,28 +200,17 @@ async fn session(
     status.send_replace(FeedStatus::Live {
         version: current(weights),
     });
-    let request = with_token(
-        tonic::Request::new(SubscribeWeightsRequest {
-            kind,
-            after_version: current(weights).unwrap_or(0),
-        }),
-        config.token.as_deref(),
-    )
-    .map_err(|s| s.message().to_owned())?;
-    let mut stream = client
-        .subscribe_weights(request)
-        .await
-        .map_err(|s| describe(&s))?
-        .into_inner();
-    let mut assembler = WeightsAssembler::default();
-    while let Some(chunk) = stream.next().await {
-        let chunk = chunk.map_err(|s| describe(&s))?;
-        if let Some(blob) = assembler.push(chunk).map_err(|e| e.to_string())? {
-            publish(weights, blob);
-            status.send_replace(FeedStatus::Live {
-                version: current(weights),
-            });
-        }
+    let mut blobs = client::subscribe_weights(
+        client,
+        config.kind,
+        current(weights).unwrap_or(0),
+        config.token.clone(),
+    );
+    while let Some(blob) = blobs.next().await {
+        publish(weights, blob.map_err(|s| describe(&s))?);
+        status.send_replace(FeedStatus::Live {
+            version: current(weights),
+        });
     }
     Ok(())
 }
@@ -247,7 +221,7 @@ async fn connect(config: &FeedConfig) -> Result<LearnerClient<Channel>, String> 
         .connect()
         .await
         .map_err(|e| format!("cannot connect: {}", error_chain(&e)))?;
-    Ok(LearnerClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES))
+    Ok(client::learner_client(channel))
 }
 
 /// Publishes a blob if it is newer than what the feed holds.
@@ -273,15 +247,22 @@ fn publish(
     }
 }
 
+/// A status in one line: its code and message (with a hint when the token was refused), and the
+/// transport error under it (e.g. "connection refused"), which tonic keeps as the source.
 pub(crate) fn describe(status: &tonic::Status) -> String {
-    match status.code() {
+    let text = match status.code() {
         tonic::Code::Unauthenticated | tonic::Code::PermissionDenied => {
             format!("{} ({}); check --token", status.message(), status.code())
         }
         code => format!("{code}: {}", status.message()),
+    };
+    match std::error::Error::source(status) {
+        Some(source) => format!("{text} ({})", error_chain(source)),
+        None => text,
     }
 }
 
+/// An error and its sources in one line, joined by `: `.
 pub(crate) fn error_chain(e: &dyn std::error::Error) -> String {
     let mut text = e.to_string();
     let mut source = e.source();

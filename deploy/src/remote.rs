@@ -1,7 +1,7 @@
 //! The learner's planner RPC, for robots that do not run the network themselves.
 
 use crate::DeployError;
-use crate::feed::{FeedConfig, describe, error_chain};
+use crate::feed::{FeedConfig, describe};
 use crate::planner::Decision;
 use pedreg_proto::auth::with_token;
 use pedreg_proto::v1::learner_client::LearnerClient;
@@ -29,8 +29,7 @@ impl RemotePlanner {
             })?
             .connect_lazy();
         Ok(Self {
-            client: LearnerClient::new(channel)
-                .max_decoding_message_size(pedreg_proto::MAX_MESSAGE_BYTES),
+            client: pedreg_proto::client::learner_client(channel),
             config,
             timeout,
         })
@@ -59,13 +58,7 @@ impl RemotePlanner {
             .client
             .plan(request)
             .await
-            .map_err(|s| {
-                let text = describe(&s);
-                match std::error::Error::source(&s) {
-                    Some(src) => learner(format!("{text} ({})", error_chain(src))),
-                    None => learner(text),
-                }
-            })?
+            .map_err(|s| learner(describe(&s)))?
             .into_inner();
         Ok(Decision {
             action: response.action as usize,
