@@ -3,7 +3,11 @@
 //!
 //! Two backends compute Q-values from the same safetensors weights: [`PureNet`] (pure Rust, no
 //! libtorch: what a robot builds with `--no-default-features`) and, with the `tch` feature,
-//! `TchNet` (libtorch through `pedreg-qnet`).
+//! `TchNet` (libtorch through `pedreg-qnet`). The weights codec itself is `pedreg_proto`'s
+//! [`Weights`], the one the learner writes.
+//!
+//! The `deploy` binary only turns flags into a [`RunConfig`] (for [`run`]) or an [`EvalConfig`]
+//! (for [`EvalConfig::plan`], [`EvalPlan::run`] and [`EvalConfig::write_results`]).
 //!
 //! ```
 //! use pedreg_deploy::{NetConfig, PureNet, random_weights, read_weights};
@@ -24,7 +28,7 @@ mod feed;
 mod frames;
 mod hri;
 mod planner;
-pub mod plots;
+mod plots;
 mod pure;
 mod remote;
 mod report;

@@ -2,9 +2,9 @@
 
 use crate::DeployError;
 use crate::backend::QFunction;
-use crate::weights::check_image;
+use crate::weights::{check_image, decode_weights};
+use pedreg_proto::NetConfig;
 use pedreg_proto::v1::NetworkConfig;
-use pedreg_proto::{NetConfig, Weights};
 use pedreg_qnet::QNet;
 
 /// `pedreg-qnet`'s `QNet` on the CPU behind [`QFunction`].
@@ -19,8 +19,7 @@ impl TchNet {
         blob: &[u8],
         announced: Option<&NetworkConfig>,
     ) -> Result<Self, DeployError> {
-        let announced = announced.map(|c| NetConfig::try_from(*c)).transpose()?;
-        let weights = Weights::from_safetensors(blob, announced.as_ref())?;
+        let weights = decode_weights(blob, announced)?;
         let mut net = QNet::from_weights(&weights, tch::Device::Cpu)?;
         net.freeze();
         Ok(Self { net })

@@ -14,8 +14,7 @@ pub fn read_weights(
     blob: &[u8],
     announced: Option<&NetworkConfig>,
 ) -> Result<Weights, DeployError> {
-    let announced = announced.map(|c| NetConfig::try_from(*c)).transpose()?;
-    let weights = Weights::from_safetensors(blob, announced.as_ref())?;
+    let weights = decode_weights(blob, announced)?;
     if let Some((tensor, index, value)) = weights.first_non_finite() {
         return Err(DeployError::NonFinite {
             tensor,
@@ -24,6 +23,15 @@ pub fn read_weights(
         });
     }
     Ok(weights)
+}
+
+/// [`Weights::from_safetensors`] with the config announced on the wire, checked first.
+pub(crate) fn decode_weights(
+    blob: &[u8],
+    announced: Option<&NetworkConfig>,
+) -> Result<Weights, DeployError> {
+    let announced = announced.map(|c| NetConfig::try_from(*c)).transpose()?;
+    Ok(Weights::from_safetensors(blob, announced.as_ref())?)
 }
 
 /// Freshly initialised weights, as PyTorch initialises `Conv2d` and `Linear`
