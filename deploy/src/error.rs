@@ -46,6 +46,13 @@ pub enum DeployError {
     /// The learner refused or could not be reached.
     #[error("learner {addr}: {message}")]
     Learner { addr: String, message: String },
+    /// No weights arrived from the learner in time; `feed` is what the feed was doing then.
+    #[error("no weights from {addr} within {seconds} s: {feed}")]
+    NoWeights {
+        addr: String,
+        seconds: u64,
+        feed: String,
+    },
     /// The libtorch backend failed.
     #[cfg(feature = "tch")]
     #[error("tch backend: {0}")]

@@ -233,9 +233,10 @@ fn fetch_once(feed: FeedConfig) -> Result<(crate::Weights, u64), DeployError> {
         let mut feed = WeightsFeed::spawn(feed);
         let got = tokio::time::timeout(Duration::from_secs(60), feed.wait_for_version(0))
             .await
-            .map_err(|_| DeployError::Learner {
+            .map_err(|_| DeployError::NoWeights {
                 addr,
-                message: format!("no weights within 60 s: {:?}", feed.status()),
+                seconds: 60,
+                feed: format!("{:?}", feed.status()),
             })?;
         Ok((read_weights(&got.blob, got.network.as_ref())?, got.version))
     })

@@ -116,13 +116,10 @@ pub fn run(
                     Some(wait) => tokio::time::timeout(*wait, fut).await,
                 }
             });
-            let first = first.map_err(|_| DeployError::Learner {
+            let first = first.map_err(|_| DeployError::NoWeights {
                 addr: addr.clone(),
-                message: format!(
-                    "no weights within {} s: {:?}",
-                    wait.unwrap_or_default().as_secs(),
-                    f.status()
-                ),
+                seconds: wait.unwrap_or_default().as_secs(),
+                feed: format!("{:?}", f.status()),
             })?;
             let planner = Planner::from_safetensors(
                 *backend,
