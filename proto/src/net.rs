@@ -7,6 +7,7 @@
 //! receiver can rebuild the network. The config also travels in the proto `WeightsInfo` beside
 //! the blob; a reader takes either, and refuses the blob when both are present and disagree.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
@@ -312,10 +313,7 @@ pub fn tensors_to_safetensors(
     tensors: &[TensorRef<'_>],
     metadata: Option<HashMap<String, String>>,
 ) -> Result<Vec<u8>, NetError> {
-    let bytes: Vec<Vec<u8>> = tensors
-        .iter()
-        .map(|t| t.values.iter().flat_map(|v| v.to_le_bytes()).collect())
-        .collect();
+    let bytes: Vec<Cow<'_, [u8]>> = tensors.iter().map(|t| le_bytes(t.values)).collect();
     let mut views = Vec::with_capacity(tensors.len());
     for (t, data) in tensors.iter().zip(&bytes) {
         let view = TensorView::new(Dtype::F32, t.dims.to_vec(), data).map_err(|_| {
@@ -345,6 +343,20 @@ pub fn tensors_from_safetensors(bytes: &[u8]) -> Result<Vec<NamedTensor>, NetErr
         .collect()
 }
 
+/// f32 values as little-endian bytes: borrowed on little-endian machines (a weights blob is
+/// 17 MB at 200 px, published again and again), converted elsewhere.
+fn le_bytes(values: &[f32]) -> Cow<'_, [u8]> {
+    if cfg!(target_endian = "little") {
+        // SAFETY: any f32 is four initialised bytes without padding, u8 needs no alignment, and
+        // the slice borrows `values` for its whole lifetime.
+        Cow::Borrowed(unsafe {
+            std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values))
+        })
+    } else {
+        Cow::Owned(values.iter().flat_map(|v| v.to_le_bytes()).collect())
+    }
+}
+
 fn parse(bytes: &[u8]) -> Result<SafeTensors<'_>, NetError> {
     SafeTensors::deserialize(bytes).map_err(|source| NetError::NotSafetensors {
         len: bytes.len(),
@@ -359,11 +371,20 @@ fn read_f32(name: &str, view: &TensorView<'_>) -> Result<Vec<f32>, NetError> {
             dtype: format!("{:?}", view.dtype()),
         });
     }
-    Ok(view
-        .data()
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect())
+    let data = view.data();
+    let mut values = vec![0f32; data.len() / 4];
+    let whole = values.len() * 4;
+    if cfg!(target_endian = "little") {
+        // SAFETY: `values` owns exactly `whole` initialised bytes, any bit pattern is a valid
+        // f32, and u8 needs no alignment.
+        unsafe { std::slice::from_raw_parts_mut(values.as_mut_ptr().cast::<u8>(), whole) }
+            .copy_from_slice(&data[..whole]);
+    } else {
+        for (v, b) in values.iter_mut().zip(data.chunks_exact(4)) {
+            *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        }
+    }
+    Ok(values)
 }
 
 /// Plain f32 weights of one network: a validated config and its eight tensors, row-major in
