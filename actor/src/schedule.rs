@@ -1,5 +1,6 @@
 //! Exploration schedules and seed derivation: pure functions, so runs are reproducible.
 
+use pedreg_sim::splitmix64;
 use serde::Deserialize;
 
 /// How an actor's ε is chosen.
@@ -115,22 +116,14 @@ impl ApeXSpread {
     }
 }
 
-/// SplitMix64 finaliser: spreads nearby inputs (run seed, index) over the whole u64 range.
-fn mix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 /// The seed of actor `index` in a run: a pure function of the run seed and the index.
 pub fn actor_seed(run_seed: u64, index: u32) -> u64 {
-    mix(mix(run_seed) ^ u64::from(index))
+    splitmix64(splitmix64(run_seed) ^ u64::from(index))
 }
 
 /// The seed of one environment's episode within an actor.
 pub fn episode_seed(actor_seed: u64, env: u32, episode: u64) -> u64 {
-    mix(mix(actor_seed ^ (u64::from(env) << 48)) ^ episode)
+    splitmix64(splitmix64(actor_seed ^ (u64::from(env) << 48)) ^ episode)
 }
 
 #[cfg(test)]
