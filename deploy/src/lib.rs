@@ -33,6 +33,8 @@ mod pure;
 mod remote;
 mod report;
 mod run;
+pub mod seeds;
+pub mod stats;
 #[cfg(feature = "tch")]
 mod tch_backend;
 mod weights;
@@ -54,7 +56,9 @@ pub use pedreg_proto::{MAX_INPUT_SIZE, NETWORK_METADATA_KEY, NetConfig, TENSOR_N
 pub use planner::{ACTION_NAMES, Decision, Planner};
 pub use pure::PureNet;
 pub use remote::RemotePlanner;
-pub use report::{Row, episodes_csv, summarize, table_csv, table_markdown};
+pub use report::{
+    ResultLine, Row, episodes_csv, read_results_csv, summarize, table_csv, table_markdown,
+};
 pub use run::{Brain, ImageSource, RunConfig, SimSource, run};
 #[cfg(feature = "tch")]
 pub use tch_backend::TchNet;

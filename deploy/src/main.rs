@@ -25,6 +25,8 @@ use std::time::{Duration, Instant};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    #[command(flatten)]
+    log: pedreg_cli::LogArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -37,6 +39,31 @@ enum Command {
     Bench(BenchArgs),
     /// Writes simulator frames as PNG files, the format `run --source png-dir` reads.
     Frames(FramesArgs),
+    /// The report over training seeds (scripts/seeds.sh): per case and start, the interquartile
+    /// mean of the seeds' % of the oracle's gain with its 95% stratified bootstrap interval, and
+    /// each seed's minutes to 90% of the oracle during training.
+    SeedsReport(SeedsReportArgs),
+}
+
+#[derive(Args, Debug)]
+struct SeedsReportArgs {
+    /// Seed folders, each with eval/results.csv (deploy eval with --baselines none,oracle) and
+    /// the learner's metrics.jsonl.
+    #[arg(required = true)]
+    seeds: Vec<PathBuf>,
+    /// Where report.md, report.csv, report.png and time-to-90.png go.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn seeds_report(a: SeedsReportArgs) -> Result<()> {
+    use pedreg_deploy::seeds;
+    let (scores, curves) = seeds::read_seeds(&a.seeds)?;
+    let rows = seeds::report(&scores);
+    seeds::write_report(&a.out, &rows, &curves)?;
+    print!("{}", seeds::markdown(&rows));
+    eprintln!("report of {} seeds in {}", a.seeds.len(), a.out.display());
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -206,19 +233,16 @@ enum SourceKind {
     PngStream,
 }
 
-fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
-    match Cli::parse().command {
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    cli.log.init();
+    pedreg_cli::run("deploy", || match cli.command {
         Command::Run(a) => run(a),
         Command::Eval(a) => eval(a),
         Command::Bench(a) => bench(a),
         Command::Frames(a) => frames(a),
-    }
+        Command::SeedsReport(a) => seeds_report(a),
+    })
 }
 
 fn parse_xy(text: &str) -> Result<(f32, f32), String> {

@@ -171,6 +171,32 @@ fn optional_decimals3<S: serde::Serializer>(v: &Option<f64>, s: S) -> Result<S::
 }
 
 /// Records as CSV text with a header line (fields quoted where CSV needs it).
+/// One line of results.csv as read back (the report over seeds, the learner's evaluation).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub struct ResultLine {
+    pub case: u8,
+    pub policy: String,
+    pub start: String,
+    pub episodes: usize,
+    pub mean_accumulated_outflow: f64,
+    pub std_accumulated_outflow: f64,
+    pub mean_raw_exits: f64,
+    /// `None` when the no-robot baseline was not evaluated.
+    pub gain_percent: Option<f64>,
+}
+
+/// Reads a results.csv that `deploy eval` wrote.
+pub fn read_results_csv(path: &std::path::Path) -> Result<Vec<ResultLine>, crate::DeployError> {
+    let bad = |e: csv::Error| {
+        crate::DeployError::Eval(format!(
+            "{} is not a results.csv of deploy eval: {e}",
+            path.display()
+        ))
+    };
+    let mut reader = csv::Reader::from_path(path).map_err(bad)?;
+    reader.deserialize().collect::<Result<_, _>>().map_err(bad)
+}
+
 fn to_csv<T: serde::Serialize>(records: impl IntoIterator<Item = T>) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
     for record in records {
@@ -228,6 +254,28 @@ mod tests {
     fn summary_statistics_and_gain() {
         assert_eq!(mean_std(&[1.0, 3.0]), (2.0, 2.0f64.sqrt()));
         assert_eq!(mean_std(&[5.0]), (5.0, 0.0));
+    }
+
+    #[test]
+    fn results_csv_reads_back_what_it_wrote() {
+        let rows = [Row {
+            case: Case::One,
+            policy: "network main".into(),
+            start: "[0.4, 2]".into(),
+            episodes: 10,
+            mean: 6000.125,
+            std: 40.0,
+            raw_exits_mean: 6020.0,
+            gain_percent: Some(4.675),
+        }];
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("results.csv");
+        std::fs::write(&path, table_csv(&rows)).unwrap();
+        let back = read_results_csv(&path).unwrap();
+        assert_eq!((back[0].case, back[0].start.as_str()), (1, "[0.4, 2]"));
+        assert_eq!(back[0].gain_percent, Some(4.675));
+        std::fs::write(&path, "a,b\n1,2\n").unwrap();
+        assert!(read_results_csv(&path).is_err());
     }
 
     #[test]

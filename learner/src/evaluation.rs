@@ -65,44 +65,24 @@ pub fn summary(results: &[EvalResult], updates: u64) -> String {
     format!("{} of the oracle (at {updates} updates)", parts.join(", "))
 }
 
-/// Reads `deploy eval`'s `results.csv`: the network's rows, each with its case's no-robot gain of
-/// the oracle row. Rows are `case,policy,start,episodes,mean,std,raw,gain_percent` with quoted
-/// policy and start.
+/// The network's rows of `deploy eval`'s `results.csv`, each with its case's oracle gain.
 pub fn read_results(path: &Path) -> Result<Vec<EvalResult>, LearnerError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(LearnerError::io(format!("reading {}", path.display())))?;
-    let mut reader = csv::Reader::from_reader(text.as_bytes());
-    let mut rows = Vec::new();
-    for row in reader.records() {
-        let row = row.map_err(|e| {
-            LearnerError::Config(format!(
-                "{} is not deploy eval's results.csv: {e}",
-                path.display()
-            ))
-        })?;
-        let field = |i: usize| row.get(i).unwrap_or_default().to_string();
-        let (Ok(case), Ok(gain)) = (field(0).parse::<u32>(), field(7).parse::<f64>()) else {
-            return Err(LearnerError::Config(format!(
-                "{}: a row without a case number and a gain: {row:?}",
-                path.display()
-            )));
-        };
-        rows.push((case, field(1), field(2), gain));
-    }
-    let oracle = |case: u32| {
+    let rows = pedreg_deploy::read_results_csv(path)
+        .map_err(|e| LearnerError::Config(format!("evaluation: {e}")))?;
+    let oracle = |case: u8| {
         rows.iter()
-            .find(|(c, policy, _, _)| *c == case && policy.starts_with("oracle"))
-            .map(|r| r.3)
+            .find(|r| r.case == case && r.policy.starts_with("oracle"))
+            .and_then(|r| r.gain_percent)
     };
     Ok(rows
         .iter()
-        .filter(|(_, policy, _, _)| policy.starts_with("network"))
-        .filter_map(|(case, _, start, gain)| {
+        .filter(|r| r.policy.starts_with("network"))
+        .filter_map(|r| {
             Some(EvalResult {
-                case: *case,
-                start: start.clone(),
-                gain: *gain,
-                oracle_gain: oracle(*case)?,
+                case: u32::from(r.case),
+                start: r.start.clone(),
+                gain: r.gain_percent?,
+                oracle_gain: oracle(r.case)?,
             })
         })
         .collect())
@@ -203,6 +183,7 @@ impl Evaluator {
             .arg("-n")
             .arg("10")
             .arg(&self.deploy)
+            .arg("--quiet")
             .arg("eval")
             .arg(format!("--policy=checkpoint:{}", weights.display()))
             .arg("--baselines=none,oracle")
@@ -314,7 +295,7 @@ mod tests {
         let path = dir.path().join("results.csv");
         std::fs::write(&path, "a,b\nx,y\n").unwrap();
         let e = read_results(&path).unwrap_err().to_string();
-        assert!(e.contains("without a case number"), "{e}");
+        assert!(e.contains("not a results.csv"), "{e}");
         assert!(read_results(&dir.path().join("none.csv")).is_err());
     }
 }

@@ -1,0 +1,498 @@
+//! The report over training seeds: for every case and start, the network's gain of each seed as a
+//! percentage of the oracle's gain measured in the same evaluation (same crowds), summarised by its
+//! interquartile mean with a 95% stratified bootstrap interval (`crate::stats`).
+//!
+//! Where the oracle itself gains less than [`REGULATING_GAIN`] there is nothing to reach, and the
+//! row reports the raw gain over no robot instead (the bar there is "cost at most 1%").
+
+use crate::DeployError;
+use crate::stats::{Estimate, stratified_iqm};
+use plotters::prelude::*;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// The oracle gain (%) from which a case counts as regulating.
+pub const REGULATING_GAIN: f64 = 3.0;
+
+/// Bootstrap replicates per interval.
+const REPLICATES: usize = 5000;
+
+/// One seed's evaluation of one case and start.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeedScore {
+    /// The seed's name (its folder).
+    pub seed: String,
+    pub case: u32,
+    /// As `deploy eval` names it: `[0.4, 2]`, `10 boundary starts`, ...
+    pub start: String,
+    /// The network's gain over no robot, %.
+    pub gain: f64,
+    /// The oracle's gain over no robot in the same evaluation, %.
+    pub oracle_gain: f64,
+}
+
+/// What a report row measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Measure {
+    /// The network's gain as % of the oracle's.
+    PercentOfOracle,
+    /// The network's gain over no robot, % (no position regulates).
+    Gain,
+}
+
+/// One row of the report.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReportRow {
+    pub case: u32,
+    pub start: String,
+    pub measure: Measure,
+    pub estimate: Estimate,
+    /// Every seed's score, in seed order.
+    pub per_seed: Vec<(String, f64)>,
+    /// The IQM of the oracle's gain over the seeds' evaluations, %.
+    pub oracle_gain: f64,
+}
+
+/// The rows, one per (case, start) in the order first seen.
+pub fn report(scores: &[SeedScore]) -> Vec<ReportRow> {
+    let mut keys: Vec<(u32, String)> = Vec::new();
+    for s in scores {
+        let key = (s.case, s.start.clone());
+        if !keys.contains(&key) {
+            keys.push(key);
+        }
+    }
+    keys.into_iter()
+        .filter_map(|(case, start)| {
+            let mut of: Vec<&SeedScore> = scores
+                .iter()
+                .filter(|s| s.case == case && s.start == start)
+                .collect();
+            of.sort_by(|a, b| a.seed.cmp(&b.seed));
+            let oracle: Vec<f64> = of.iter().map(|s| s.oracle_gain).collect();
+            let oracle_gain = crate::stats::iqm(&oracle)?;
+            let measure = if oracle_gain >= REGULATING_GAIN {
+                Measure::PercentOfOracle
+            } else {
+                Measure::Gain
+            };
+            let per_seed: Vec<(String, f64)> = of
+                .iter()
+                .map(|s| {
+                    let v = match measure {
+                        Measure::PercentOfOracle => 100.0 * s.gain / s.oracle_gain,
+                        Measure::Gain => s.gain,
+                    };
+                    (s.seed.clone(), v)
+                })
+                .collect();
+            let values = vec![per_seed.iter().map(|(_, v)| *v).collect()];
+            let estimate = stratified_iqm(&values, REPLICATES, u64::from(case))?;
+            Some(ReportRow {
+                case,
+                start,
+                measure,
+                estimate,
+                per_seed,
+                oracle_gain,
+            })
+        })
+        .collect()
+}
+
+/// The report as a Markdown table.
+pub fn markdown(rows: &[ReportRow]) -> String {
+    let mut out = String::from(
+        "| case | start | measure | IQM over seeds | 95% interval | seeds | per seed | oracle gain |\n\
+         | --- | --- | --- | ---: | --- | ---: | --- | ---: |\n",
+    );
+    for r in rows {
+        let (measure, unit) = match r.measure {
+            Measure::PercentOfOracle => ("% of the oracle's gain", "%"),
+            Measure::Gain => ("gain over no robot (no position regulates)", "%"),
+        };
+        let per_seed: Vec<String> = r.per_seed.iter().map(|(_, v)| format!("{v:.1}")).collect();
+        let _ = writeln!(
+            out,
+            "| {} | {} | {measure} | {:.1}{unit} | [{:.1}, {:.1}] | {} | {} | {:+.2}% |",
+            r.case,
+            r.start,
+            r.estimate.iqm,
+            r.estimate.low,
+            r.estimate.high,
+            r.per_seed.len(),
+            per_seed.join(", "),
+            r.oracle_gain
+        );
+    }
+    out
+}
+
+/// The share of the oracle's gain that counts as reached.
+pub const REACHED: f64 = 90.0;
+
+/// One seed's in-training evaluations: (minutes, case, % of the oracle, mean over the starts).
+pub type Curve = Vec<(f64, u32, f64)>;
+
+/// Every seed's final scores, and each seed's curve by name.
+pub type Seeds = (Vec<SeedScore>, Vec<(String, Curve)>);
+
+/// Reads every seed folder: `eval/results.csv` (its final evaluation) and `metrics.jsonl` (its
+/// evaluations during training).
+pub fn read_seeds(dirs: &[PathBuf]) -> Result<Seeds, DeployError> {
+    let mut scores = Vec::new();
+    let mut curves = Vec::new();
+    for dir in dirs {
+        let seed = dir.file_name().map_or_else(
+            || dir.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
+        let rows = crate::read_results_csv(&dir.join("eval").join("results.csv"))?;
+        let oracle = |case: u8| {
+            rows.iter()
+                .find(|r| r.case == case && r.policy.starts_with("oracle"))
+                .and_then(|r| r.gain_percent)
+        };
+        for r in rows.iter().filter(|r| r.policy.starts_with("network")) {
+            let (Some(gain), Some(oracle_gain)) = (r.gain_percent, oracle(r.case)) else {
+                return Err(DeployError::Eval(format!(
+                    "{}: case {} has no no-robot or oracle row; evaluate with --baselines none,oracle and --hri-map",
+                    dir.display(),
+                    r.case
+                )));
+            };
+            scores.push(SeedScore {
+                seed: seed.clone(),
+                case: u32::from(r.case),
+                start: r.start.clone(),
+                gain,
+                oracle_gain,
+            });
+        }
+        curves.push((seed, read_curve(&dir.join("metrics.jsonl"))));
+    }
+    Ok((scores, curves))
+}
+
+/// The evaluations in a learner's metrics.jsonl, averaged over the starts of each case (none
+/// when the file is missing or evaluation was off).
+fn read_curve(path: &Path) -> Curve {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    let mut points: Vec<(f64, u32, f64, usize)> = Vec::new();
+    for v in text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+    {
+        if v["event"] != "evaluation" {
+            continue;
+        }
+        let (Some(minutes), Some(case), Some(pct)) = (
+            v["minutes"].as_f64(),
+            v["case"].as_u64(),
+            v["percent_of_oracle"].as_f64(),
+        ) else {
+            continue;
+        };
+        let case = case as u32;
+        match points.iter_mut().find(|p| p.0 == minutes && p.1 == case) {
+            Some(p) => {
+                p.2 += pct;
+                p.3 += 1;
+            }
+            None => points.push((minutes, case, pct, 1)),
+        }
+    }
+    points
+        .into_iter()
+        .map(|(m, c, sum, n)| (m, c, sum / n as f64))
+        .collect()
+}
+
+/// The first minute at which a seed's curve reaches [`REACHED`] for a case.
+pub fn time_to_reach(curve: &Curve, case: u32) -> Option<f64> {
+    curve
+        .iter()
+        .filter(|p| p.1 == case && p.2 >= REACHED)
+        .map(|p| p.0)
+        .reduce(f64::min)
+}
+
+/// Writes report.md, report.csv, report.png (IQM and interval per row) and
+/// time-to-90.png (each seed's evaluations during training) into `out`.
+pub fn write_report(
+    out: &Path,
+    rows: &[ReportRow],
+    curves: &[(String, Curve)],
+) -> Result<(), DeployError> {
+    std::fs::create_dir_all(out).map_err(|e| DeployError::io(out, e))?;
+    let mut md = format!(
+        "# Report over {} seeds\n\nInterquartile mean over seeds with its 95% stratified bootstrap interval (Agarwal et al. 2021).\n\n",
+        curves.len()
+    );
+    md.push_str(&markdown(rows));
+    let mut cases: Vec<u32> = rows.iter().map(|r| r.case).collect();
+    cases.sort_unstable();
+    cases.dedup();
+    md.push_str("\n## Minutes to 90% of the oracle during training (mean of the paper's two starts)\n\n| seed |");
+    for c in &cases {
+        let _ = write!(md, " case {c} |");
+    }
+    md.push_str("\n| --- |");
+    md.push_str(&" ---: |".repeat(cases.len()));
+    md.push('\n');
+    for (seed, curve) in curves {
+        let _ = write!(md, "| {seed} |");
+        for &c in &cases {
+            match time_to_reach(curve, c) {
+                Some(m) => {
+                    let _ = write!(md, " {m:.1} |");
+                }
+                None => md.push_str(" not reached |"),
+            }
+        }
+        md.push('\n');
+    }
+    let write = |name: &str, text: &str| {
+        let path = out.join(name);
+        std::fs::write(&path, text).map_err(|e| DeployError::io(&path, e))
+    };
+    write("report.md", &md)?;
+    let mut csv = String::from("case,start,measure,iqm,low,high,seeds,oracle_gain_percent\n");
+    for r in rows {
+        let measure = match r.measure {
+            Measure::PercentOfOracle => "percent_of_oracle",
+            Measure::Gain => "gain_percent",
+        };
+        let _ = writeln!(
+            csv,
+            "{},\"{}\",{measure},{:.3},{:.3},{:.3},{},{:.3}",
+            r.case,
+            r.start.replace('"', "\"\""),
+            r.estimate.iqm,
+            r.estimate.low,
+            r.estimate.high,
+            r.per_seed.len(),
+            r.oracle_gain
+        );
+    }
+    write("report.csv", &csv)?;
+    plot_rows(&out.join("report.png"), rows)?;
+    plot_curves(&out.join("time-to-90.png"), curves, &cases)
+}
+
+fn plot_error(path: &Path) -> impl Fn(String) -> DeployError + '_ {
+    move |message| DeployError::Plot {
+        path: path.to_owned(),
+        message,
+    }
+}
+
+/// The IQM of each row as a point with its interval, every seed as a small dot.
+fn plot_rows(path: &Path, rows: &[ReportRow]) -> Result<(), DeployError> {
+    let err = plot_error(path);
+    let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let values = rows.iter().flat_map(|r| {
+        [r.estimate.low, r.estimate.high]
+            .into_iter()
+            .chain(r.per_seed.iter().map(|p| p.1))
+    });
+    let (lo, hi) = values.fold((0.0f64, 100.0f64), |(a, b), v| (a.min(v), b.max(v)));
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "Each case and start: IQM over seeds, 95% interval, seeds",
+            ("sans-serif", 18),
+        )
+        .margin(12)
+        .x_label_area_size(60)
+        .y_label_area_size(60)
+        .build_cartesian_2d(-0.5f64..rows.len() as f64 - 0.5, (lo - 5.0)..(hi + 5.0))
+        .map_err(|e| err(e.to_string()))?;
+    let labels: Vec<String> = rows
+        .iter()
+        .map(|r| format!("case {} {}", r.case, r.start))
+        .collect();
+    chart
+        .configure_mesh()
+        .x_labels(rows.len().max(1))
+        .x_label_formatter(&|x| labels.get(x.round() as usize).cloned().unwrap_or_default())
+        .y_desc("% of the oracle's gain (or gain %, where none regulates)")
+        .draw()
+        .map_err(|e| err(e.to_string()))?;
+    for (i, r) in rows.iter().enumerate() {
+        let x = i as f64;
+        chart
+            .draw_series([PathElement::new(
+                [(x, r.estimate.low), (x, r.estimate.high)],
+                BLACK.stroke_width(2),
+            )])
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .draw_series([Circle::new((x, r.estimate.iqm), 6, BLUE.filled())])
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .draw_series(
+                r.per_seed
+                    .iter()
+                    .map(|(_, v)| Circle::new((x + 0.15, *v), 3, RED.filled())),
+            )
+            .map_err(|e| err(e.to_string()))?;
+    }
+    chart
+        .draw_series([PathElement::new(
+            [(-0.5, REACHED), (rows.len() as f64 - 0.5, REACHED)],
+            GREEN.stroke_width(1),
+        )])
+        .map_err(|e| err(e.to_string()))?;
+    root.present().map_err(|e| err(e.to_string()))
+}
+
+/// Each seed's % of the oracle (mean of the starts) against wall-clock minutes, one panel per case.
+fn plot_curves(path: &Path, curves: &[(String, Curve)], cases: &[u32]) -> Result<(), DeployError> {
+    let err = plot_error(path);
+    let root = BitMapBackend::new(path, (400 * cases.len().max(1) as u32, 400)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let panels = root.split_evenly((1, cases.len().max(1)));
+    let end = curves
+        .iter()
+        .flat_map(|(_, c)| c.iter().map(|p| p.0))
+        .fold(1.0f64, f64::max);
+    for (panel, &case) in panels.iter().zip(cases) {
+        let mut chart = ChartBuilder::on(panel)
+            .caption(format!("case {case}"), ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(36)
+            .y_label_area_size(44)
+            .build_cartesian_2d(0.0..end, -50.0f64..120.0)
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc("minutes")
+            .y_desc("% of the oracle")
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        for (i, (_, curve)) in curves.iter().enumerate() {
+            let color = Palette99::pick(i).to_rgba();
+            let points: Vec<(f64, f64)> = curve
+                .iter()
+                .filter(|p| p.1 == case)
+                .map(|p| (p.0, p.2))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(points, color.stroke_width(2)))
+                .map_err(|e| err(e.to_string()))?;
+        }
+        chart
+            .draw_series([PathElement::new(
+                [(0.0, REACHED), (end, REACHED)],
+                GREEN.stroke_width(1),
+            )])
+            .map_err(|e| err(e.to_string()))?;
+    }
+    root.present().map_err(|e| err(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn score(seed: &str, case: u32, start: &str, gain: f64, oracle_gain: f64) -> SeedScore {
+        SeedScore {
+            seed: seed.into(),
+            case,
+            start: start.into(),
+            gain,
+            oracle_gain,
+        }
+    }
+
+    #[test]
+    fn rows_are_percent_of_oracle_where_a_position_regulates_and_raw_gain_elsewhere() {
+        let scores = [
+            score("seed-0", 2, "[0.4, 2]", 9.0, 10.0),
+            score("seed-1", 2, "[0.4, 2]", 10.0, 10.0),
+            score("seed-2", 2, "[0.4, 2]", 8.0, 10.0),
+            score("seed-0", 1, "[0.4, 2]", -0.5, 1.0),
+            score("seed-1", 1, "[0.4, 2]", -1.5, 1.0),
+        ];
+        let rows = report(&scores);
+        assert_eq!(rows.len(), 2);
+        let case2 = &rows[0];
+        assert_eq!((case2.case, case2.measure), (2, Measure::PercentOfOracle));
+        assert_eq!(
+            case2.per_seed.iter().map(|(_, v)| *v).collect::<Vec<_>>(),
+            [90.0, 100.0, 80.0]
+        );
+        assert!(case2.estimate.low >= 80.0 && case2.estimate.high <= 100.0);
+        assert!((case2.estimate.iqm - 90.0).abs() < 1e-9);
+        let case1 = &rows[1];
+        assert_eq!(case1.measure, Measure::Gain);
+        assert!((case1.estimate.iqm + 1.0).abs() < 1e-9);
+        let table = markdown(&rows);
+        assert!(
+            table.contains("| 2 | [0.4, 2] | % of the oracle's gain | 90.0% |"),
+            "{table}"
+        );
+        assert!(table.contains("no position regulates"), "{table}");
+    }
+
+    #[test]
+    fn the_time_to_reach_is_the_first_evaluation_at_90_percent() {
+        let curve: Curve = vec![
+            (5.0, 2, 40.0),
+            (10.0, 2, 91.0),
+            (15.0, 2, 85.0),
+            (10.0, 1, 50.0),
+        ];
+        assert_eq!(time_to_reach(&curve, 2), Some(10.0));
+        assert_eq!(time_to_reach(&curve, 1), None);
+    }
+
+    #[test]
+    fn a_report_is_written_from_seed_folders() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut dirs = Vec::new();
+        for (i, gain) in [8.0, 9.0, 10.0].iter().enumerate() {
+            let seed = dir.path().join(format!("seed-{i}"));
+            std::fs::create_dir_all(seed.join("eval")).unwrap();
+            std::fs::write(
+                seed.join("eval/results.csv"),
+                format!(
+                    "case,policy,start,episodes,mean_accumulated_outflow,std_accumulated_outflow,mean_raw_exits,gain_percent\n\
+                     2,no robot,—,10,5734.0,50.0,5760.0,0.000\n\
+                     2,\"oracle: fixed [2.4, 3.2]\",—,10,6300.0,40.0,6320.0,10.000\n\
+                     2,network main,\"[0.4, 2]\",10,6200.0,40.0,6220.0,{gain}\n"
+                ),
+            )
+            .unwrap();
+            std::fs::write(
+                seed.join("metrics.jsonl"),
+                "{\"event\":\"evaluation\",\"minutes\":5.0,\"case\":2,\"start\":\"[0.4, 2]\",\"percent_of_oracle\":95.0}\n",
+            )
+            .unwrap();
+            dirs.push(seed);
+        }
+        let (scores, curves) = read_seeds(&dirs).unwrap();
+        let rows = report(&scores);
+        assert_eq!(rows.len(), 1);
+        assert!((rows[0].estimate.iqm - 90.0).abs() < 1e-9);
+        let out = dir.path().join("report");
+        write_report(&out, &rows, &curves).unwrap();
+        let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+        assert!(md.contains("| seed-0 | 5.0 |"), "{md}");
+        for f in ["report.csv", "report.png", "time-to-90.png"] {
+            assert!(out.join(f).is_file(), "{f}");
+        }
+        // A seed folder without an evaluation says what is missing.
+        let empty = dir.path().join("seed-9");
+        std::fs::create_dir_all(&empty).unwrap();
+        assert!(
+            read_seeds(&[empty])
+                .unwrap_err()
+                .to_string()
+                .contains("results.csv")
+        );
+    }
+}

@@ -1,0 +1,135 @@
+//! Statistics over training seeds, as Agarwal et al. (2021, "Deep RL at the edge of the
+//! statistical precipice") recommend for few runs: the interquartile mean (IQM) and its 95%
+//! stratified bootstrap confidence interval.
+//!
+//! Scores come in strata (tasks: for example the starts of one case), each holding one score per
+//! seed. The IQM is taken over all scores together; the bootstrap resamples the seeds within each
+//! stratum independently, so every replicate keeps the strata's sizes.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// The mean of the middle half: the scores sorted, a quarter cut from each end, fractional at
+/// the cut points (so that 1, 2, 3 scores give their median-like mean and 4k scores drop exactly
+/// k from each end). `None` for no scores.
+pub fn iqm(scores: &[f64]) -> Option<f64> {
+    if scores.is_empty() {
+        return None;
+    }
+    let mut s = scores.to_vec();
+    s.sort_by(f64::total_cmp);
+    let n = s.len() as f64;
+    // Weight each sorted score by its overlap with the middle interval [n/4, 3n/4].
+    let (lo, hi) = (n / 4.0, 3.0 * n / 4.0);
+    let mut sum = 0.0;
+    for (i, v) in s.iter().enumerate() {
+        let (a, b) = (i as f64, i as f64 + 1.0);
+        let w = (b.min(hi) - a.max(lo)).max(0.0);
+        sum += w * v;
+    }
+    Some(sum / (hi - lo))
+}
+
+/// An IQM with its confidence interval.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    pub iqm: f64,
+    /// The 2.5th and 97.5th percentiles of the bootstrap replicates.
+    pub low: f64,
+    pub high: f64,
+    /// Scores behind it (seeds × strata).
+    pub n: usize,
+}
+
+impl Estimate {
+    /// Half the interval's width: the margin a difference must exceed.
+    pub fn half_width(&self) -> f64 {
+        (self.high - self.low) / 2.0
+    }
+}
+
+/// The IQM of every stratum's scores together, with a 95% stratified bootstrap interval from
+/// `replicates` resamples drawn from `seed` (deterministic). `None` when there are no scores.
+pub fn stratified_iqm(strata: &[Vec<f64>], replicates: usize, seed: u64) -> Option<Estimate> {
+    let all: Vec<f64> = strata.iter().flatten().copied().collect();
+    let point = iqm(&all)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut boot = Vec::with_capacity(replicates);
+    let mut sample = Vec::with_capacity(all.len());
+    for _ in 0..replicates {
+        sample.clear();
+        for stratum in strata.iter().filter(|s| !s.is_empty()) {
+            for _ in 0..stratum.len() {
+                sample.push(stratum[rng.random_range(0..stratum.len())]);
+            }
+        }
+        boot.push(iqm(&sample).expect("non-empty"));
+    }
+    boot.sort_by(f64::total_cmp);
+    let pick = |q: f64| -> f64 {
+        if boot.is_empty() {
+            return point;
+        }
+        let at = (q * (boot.len() - 1) as f64).round() as usize;
+        boot[at]
+    };
+    Some(Estimate {
+        iqm: point,
+        low: pick(0.025),
+        high: pick(0.975),
+        n: all.len(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn iqm_drops_a_quarter_from_each_end() {
+        // 8 scores: the middle four are 3, 4, 5, 6.
+        let s = [100.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -100.0];
+        assert_eq!(iqm(&s), Some(3.5));
+        assert_eq!(iqm(&[7.0]), Some(7.0));
+        assert_eq!(iqm(&[]), None);
+        // 3 scores: the middle interval [0.75, 2.25] weights them 0.25, 1, 0.25.
+        assert!((iqm(&[0.0, 1.0, 10.0]).unwrap() - (1.0 + 2.5) / 1.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_interval_holds_the_estimate_and_shrinks_with_agreeing_seeds() {
+        let noisy = vec![vec![1.0, 9.0, 5.0, 2.0, 8.0]];
+        let tight = vec![vec![5.0, 5.1, 4.9, 5.0, 5.05]];
+        let a = stratified_iqm(&noisy, 2000, 1).unwrap();
+        let b = stratified_iqm(&tight, 2000, 1).unwrap();
+        assert!(a.low <= a.iqm && a.iqm <= a.high, "{a:?}");
+        assert!(b.half_width() < a.half_width() / 10.0, "{a:?} {b:?}");
+        // Same seed, same interval.
+        assert_eq!(a, stratified_iqm(&noisy, 2000, 1).unwrap());
+    }
+
+    #[test]
+    fn resampling_keeps_strata_apart() {
+        // Two strata that never mix: every replicate holds three 0s and three 10s, so its IQM
+        // is always 5 and the interval has no width. Pooled resampling would spread it.
+        let strata = vec![vec![0.0; 3], vec![10.0; 3]];
+        let e = stratified_iqm(&strata, 500, 3).unwrap();
+        assert_eq!((e.iqm, e.low, e.high, e.n), (5.0, 5.0, 5.0, 6));
+    }
+
+    proptest! {
+        /// The IQM lies between the scores' extremes, and shifting every score shifts it.
+        #[test]
+        fn iqm_is_a_location_estimate(
+            scores in proptest::collection::vec(-1e3f64..1e3, 1..40),
+            shift in -100f64..100.0,
+        ) {
+            let m = iqm(&scores).unwrap();
+            let (min, max) = scores.iter().fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+            prop_assert!(m >= min - 1e-9 && m <= max + 1e-9);
+            let shifted: Vec<f64> = scores.iter().map(|v| v + shift).collect();
+            prop_assert!((iqm(&shifted).unwrap() - (m + shift)).abs() < 1e-6);
+        }
+    }
+}
