@@ -10,6 +10,7 @@ use pedreg_qnet::NetConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::LearnerError;
+use crate::evaluation::EvaluationConfig;
 
 /// Loss on the TD error.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -199,82 +200,6 @@ impl Default for OutputConfig {
             curve_every_s: 60,
             summary_every_s: 30,
         }
-    }
-}
-
-/// Evaluation during training: every `every_s`, the current main weights play greedy episodes
-/// at fixed seeds (a `deploy eval` child process, at low priority) for each case and the paper's
-/// two starts, and each result is reported as a percentage of the oracle's gain (the best fixed
-/// position of the HRI maps, played on the same crowds).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct EvaluationConfig {
-    /// Seconds between evaluations; 0 turns evaluation off.
-    pub every_s: u64,
-    /// The HRI maps the oracle comes from, as `RATIO=FILE` (`sim hri-map`'s map.csv, made under
-    /// the learner's calibration). Cases whose ratios no map covers are left out.
-    pub hri_maps: Vec<String>,
-    /// The paper's cases to play (1: 1:3, 2: 2:1, 3: 5:1 then 1:11).
-    pub cases: Vec<u32>,
-    /// Runs (crowd seeds) per case and start.
-    pub runs: u32,
-    /// Episode length, s (0: the paper's 400 s, 600 s for case 3).
-    pub seconds: u32,
-}
-
-impl Default for EvaluationConfig {
-    fn default() -> Self {
-        let map = |ratio: &str, dir: &str| format!("{ratio}=docs/hri/closed-v2/{dir}/map.csv");
-        Self {
-            every_s: 0,
-            hri_maps: vec![
-                map("1:3", "1-3"),
-                map("2:1", "2-1"),
-                map("5:1", "5-1"),
-                map("1:11", "1-11-stride2"),
-            ],
-            cases: vec![1, 2, 3],
-            runs: 2,
-            seconds: 0,
-        }
-    }
-}
-
-impl EvaluationConfig {
-    fn validate(&self) -> Result<(), LearnerError> {
-        if self.every_s == 0 {
-            return Ok(());
-        }
-        if self.every_s < 60 {
-            return bad("evaluation.every_s", self.every_s, "0 (off) or >= 60");
-        }
-        if self.cases.is_empty() || self.cases.iter().any(|c| !(1..=3).contains(c)) {
-            return bad(
-                "evaluation.cases",
-                format!("{:?}", self.cases),
-                "a list of 1, 2 and 3",
-            );
-        }
-        if !(1..=20).contains(&self.runs) {
-            return bad("evaluation.runs", self.runs, "1..=20");
-        }
-        for spec in &self.hri_maps {
-            let Some((ratio, file)) = spec.split_once('=') else {
-                return bad(
-                    "evaluation.hri_maps",
-                    format!("{spec:?}"),
-                    "RATIO=FILE, e.g. 2:1=docs/hri/closed-v2/2-1/map.csv",
-                );
-            };
-            if ratio.parse::<pedreg_sim::Ratio>().is_err() || file.is_empty() {
-                return bad(
-                    "evaluation.hri_maps",
-                    format!("{spec:?}"),
-                    "RATIO=FILE, e.g. 2:1=docs/hri/closed-v2/2-1/map.csv",
-                );
-            }
-        }
-        Ok(())
     }
 }
 
@@ -516,7 +441,11 @@ impl ValidConfig {
 }
 
 /// The error for `key = value` outside `range`.
-fn bad(key: &str, value: impl std::fmt::Display, range: &str) -> Result<(), LearnerError> {
+pub(crate) fn bad(
+    key: &str,
+    value: impl std::fmt::Display,
+    range: &str,
+) -> Result<(), LearnerError> {
     Err(LearnerError::Config(format!(
         "{key} = {value} is invalid; it must be {range}"
     )))

@@ -40,13 +40,13 @@ mod watch;
 pub use board::{Board, LiveMetrics, Published};
 pub use checkpoint::{CheckpointState, latest_checkpoint, load_checkpoint, write_checkpoint};
 pub use config::{
-    DeviceChoice, EvaluationConfig, LearnerConfig, Loss, OutputConfig, PRESETS, ReplaySourceConfig,
-    ServerConfig, TrainConfig, ValidConfig,
+    DeviceChoice, LearnerConfig, Loss, OutputConfig, PRESETS, ReplaySourceConfig, ServerConfig,
+    TrainConfig, ValidConfig,
 };
 pub use dqn::{DeviceBatch, DoubleDqn, DqnCounters, UpdateStats};
 pub use embedded::EmbeddedReplay;
 pub use error::LearnerError;
-pub use evaluation::{EvalResult, Evaluator};
+pub use evaluation::{EvalResult, EvaluationConfig, Evaluator};
 pub use metrics::{JsonLines, draw_training_curve, prometheus_text};
 pub use prefetch::{PrefetchConfig, Prefetcher};
 pub use remote::{RECONNECT_MAX, RemoteReplay, RemoteReplayConfig, replay_uri};

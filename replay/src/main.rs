@@ -16,10 +16,11 @@ use pedreg_replay::{
 #[derive(Parser, Debug)]
 #[command(name = "replay", version, about = "pedreg's replay service")]
 struct Cli {
-    #[command(subcommand)]
-    command: Command,
+    /// --quiet, -v: for every subcommand.
     #[command(flatten)]
     log: pedreg_cli::LogArgs,
+    #[command(subcommand)]
+    command: Command,
 }
 
 #[derive(Subcommand, Debug)]
