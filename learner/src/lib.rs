@@ -23,6 +23,7 @@
 mod board;
 mod checkpoint;
 mod config;
+mod curve;
 mod dqn;
 mod embedded;
 mod error;
@@ -43,11 +44,12 @@ pub use config::{
     DeviceChoice, LearnerConfig, Loss, OutputConfig, PRESETS, ReplaySourceConfig, ServerConfig,
     TrainConfig, ValidConfig,
 };
+pub use curve::{EpisodePoint, draw_training_curve, read_history};
 pub use dqn::{DeviceBatch, DoubleDqn, DqnCounters, UpdateStats};
 pub use embedded::EmbeddedReplay;
 pub use error::LearnerError;
 pub use evaluation::{EvalResult, EvaluationConfig, Evaluator};
-pub use metrics::{JsonLines, draw_training_curve, prometheus_text};
+pub use metrics::{JsonLines, prometheus_text};
 pub use prefetch::{PrefetchConfig, Prefetcher};
 pub use remote::{RECONNECT_MAX, RemoteReplay, RemoteReplayConfig, replay_uri};
 pub use serve::{ServeOptions, ServeOutcome, checkpoint_dir, has_checkpoint, serve};

@@ -7,7 +7,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use pedreg_proto::v1::{EpisodeReport, ReplayStats};
-use plotters::prelude::*;
 
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
@@ -94,23 +93,6 @@ pub fn episode_record(e: &EpisodeReport) -> serde_json::Value {
         "weights_version": e.weights_version,
         "seed": e.seed,
     })
-}
-
-/// The accumulated outflows of the episodes already in a metrics file, in order, so that the
-/// training curve of a resumed run starts from the first episode, not from the restart. A line
-/// that does not parse (the last one, cut by a kill) is skipped; no file is no episodes.
-pub fn episode_outflows(path: &Path) -> Result<Vec<f64>, LearnerError> {
-    let text = match std::fs::read_to_string(path) {
-        Ok(text) => text,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
-        Err(e) => return Err(LearnerError::io(format!("reading {}", path.display()))(e)),
-    };
-    Ok(text
-        .lines()
-        .filter_map(|line| serde_json::from_str::<serde_json::Value>(line).ok())
-        .filter(|v| v["event"] == "episode")
-        .filter_map(|v| v["accumulated_outflow"].as_f64())
-        .collect())
 }
 
 fn unix_seconds() -> f64 {
@@ -259,59 +241,6 @@ pub fn prometheus_text(m: &LiveMetrics, replay: Option<&ReplayStats>) -> String 
     out
 }
 
-/// Draws accumulated outflow per epoch (episode, in arrival order) with a moving average.
-pub fn draw_training_curve(path: &Path, outflows: &[f64]) -> Result<(), LearnerError> {
-    let draw = || -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
-        let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let n = outflows.len().max(1);
-        let (lo, hi) = outflows
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
-                (l.min(v), h.max(v))
-            });
-        let (lo, hi) = if lo.is_finite() {
-            (lo.min(0.0), hi.max(lo + 1.0) * 1.05)
-        } else {
-            (0.0, 1.0)
-        };
-        let mut chart = ChartBuilder::on(&root)
-            .caption("Accumulated outflow per epoch", ("sans-serif", 22))
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(0..n, lo..hi)?;
-        chart
-            .configure_mesh()
-            .x_desc("epoch")
-            .y_desc("accumulated outflow")
-            .draw()?;
-        chart.draw_series(
-            outflows
-                .iter()
-                .enumerate()
-                .map(|(i, &v)| Circle::new((i, v), 2, BLUE.mix(0.4).filled())),
-        )?;
-        let window = 50.min(n);
-        let average: Vec<(usize, f64)> = (0..outflows.len())
-            .map(|i| {
-                let from = (i + 1).saturating_sub(window);
-                let slice = &outflows[from..=i];
-                (i, slice.iter().sum::<f64>() / slice.len() as f64)
-            })
-            .collect();
-        chart
-            .draw_series(LineSeries::new(average, RED.stroke_width(2)))?
-            .label(format!("mean of last {window}"));
-        root.present()?;
-        Ok(())
-    };
-    draw().map_err(|e| LearnerError::Io {
-        context: format!("drawing {}", path.display()),
-        source: std::io::Error::other(e),
-    })
-}
-
 /// Serves the Prometheus text at `listen` until `cancel` (nothing when `listen` is empty).
 pub(crate) async fn start_prometheus(
     listen: &str,
@@ -409,36 +338,5 @@ mod tests {
             .collect();
         assert_eq!(parsed[0]["updates"], 5);
         assert_eq!(parsed[1]["event"], "episode");
-        let png = dir.path().join("curve.png");
-        let outflows: Vec<f64> = (0..120).map(|i| 5000.0 + (i as f64) * 3.0).collect();
-        draw_training_curve(&png, &outflows).unwrap();
-        let bytes = std::fs::read(&png).unwrap();
-        assert_eq!(&bytes[1..4], b"PNG");
-    }
-
-    #[test]
-    fn episode_outflows_reads_back_episodes_and_skips_a_cut_line() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("m.jsonl");
-        assert!(episode_outflows(&path).unwrap().is_empty(), "no file yet");
-        let mut lines = JsonLines::open(&path).unwrap();
-        for outflow in [8100.5, 8900.0] {
-            let report = EpisodeReport {
-                accumulated_outflow: outflow,
-                ..Default::default()
-            };
-            lines.write(&episode_record(&report)).unwrap();
-            lines
-                .write(&update_record(&LiveMetrics::default(), None))
-                .unwrap();
-        }
-        drop(lines);
-        let mut file = std::fs::OpenOptions::new()
-            .append(true)
-            .open(&path)
-            .unwrap();
-        file.write_all(br#"{"event":"episode","accumulated_outf"#)
-            .unwrap();
-        assert_eq!(episode_outflows(&path).unwrap(), vec![8100.5, 8900.0]);
     }
 }

@@ -10,10 +10,9 @@ use pedreg_proto::v1::WeightsKind;
 
 use crate::board::Board;
 use crate::checkpoint::{CheckpointState, write_checkpoint};
+use crate::curve::{EpisodePoint, EvalPoint, draw_training_curve, read_history};
 use crate::evaluation::Evaluator;
-use crate::metrics::{
-    JsonLines, draw_training_curve, episode_outflows, episode_record, update_record,
-};
+use crate::metrics::{JsonLines, episode_record, update_record};
 use crate::watch::{Figures, Watch};
 use crate::{BatchSource, DoubleDqn, LearnerError, PrefetchConfig, Prefetcher, UpdateStats};
 
@@ -88,8 +87,12 @@ pub struct Trainer {
     board: Arc<Board>,
     options: LoopOptions,
     progress: Progress,
-    /// Every reported episode's accumulated outflow, for the curve and the recent mean.
-    outflows: Vec<f64>,
+    /// Every reported episode (its ratio, length and accumulated outflow) and every evaluation,
+    /// for the curve and the recent mean.
+    episodes: Vec<EpisodePoint>,
+    evaluations: Vec<EvalPoint>,
+    /// Minutes trained before this start (the last evaluation's, on a resume).
+    minutes_before: f64,
     /// What a person watching sees (none in tests and benchmarks).
     watch: Option<Watch>,
     /// Evaluation during training (off in tests and benchmarks).
@@ -131,7 +134,9 @@ impl Trainer {
             board,
             options,
             progress,
-            outflows: Vec::new(),
+            episodes: Vec::new(),
+            evaluations: Vec::new(),
+            minutes_before: 0.0,
             watch: None,
             evaluator: None,
             started: Instant::now(),
@@ -167,12 +172,17 @@ impl Trainer {
         }) else {
             return Ok(());
         };
-        let minutes = self.started.elapsed().as_secs_f64() / 60.0;
+        let minutes = self.minutes_before + self.started.elapsed().as_secs_f64() / 60.0;
         if let Some(lines) = lines {
             for r in &results {
                 lines.write(&r.record(updates, minutes))?;
             }
         }
+        self.evaluations.extend(
+            results
+                .iter()
+                .filter_map(|r| Some((minutes, r.case, r.percent_of_oracle()?))),
+        );
         let text = crate::evaluation::summary(&results, updates);
         tracing::info!("evaluation: {text}");
         if let Some(watch) = self.watch.as_mut() {
@@ -185,6 +195,16 @@ impl Trainer {
                 .collect();
         });
         Ok(())
+    }
+
+    /// Redraws the training curve (with the watch's baselines: without a watch there is none).
+    fn draw_curve(&self, png: &std::path::Path) {
+        let Some(watch) = &self.watch else { return };
+        if let Err(e) =
+            draw_training_curve(png, &self.episodes, &self.evaluations, watch.baselines())
+        {
+            tracing::warn!(error = %e, "training curve not drawn");
+        }
     }
 
     /// Feeds the watch the loop's figures (about once a second: the replay's counts take a lock).
@@ -271,11 +291,15 @@ impl Trainer {
             if let Some(lines) = lines {
                 lines.write(&episode_record(report))?;
             }
-            self.outflows.push(report.accumulated_outflow);
+            self.episodes.push(EpisodePoint {
+                ratio: (report.ratio_a, report.ratio_b),
+                steps: report.steps,
+                outflow: report.accumulated_outflow,
+            });
         }
         self.progress.episodes += reports.len() as u64;
-        let recent = &self.outflows[self.outflows.len().saturating_sub(20)..];
-        let mean = recent.iter().sum::<f64>() / recent.len() as f64;
+        let recent = &self.episodes[self.episodes.len().saturating_sub(20)..];
+        let mean = recent.iter().map(|e| e.outflow).sum::<f64>() / recent.len() as f64;
         let episodes = self.progress.episodes;
         self.board.update_metrics(|m| {
             m.episodes = episodes;
@@ -302,7 +326,8 @@ impl Trainer {
             .map(JsonLines::open)
             .transpose()?;
         if let Some(path) = &o.metrics_jsonl {
-            self.outflows = episode_outflows(path)?;
+            (self.episodes, self.evaluations) = read_history(path)?;
+            self.minutes_before = self.evaluations.iter().map(|e| e.0).fold(0.0, f64::max);
         }
         let mut losses = Vec::new();
         let (mut wait, mut first_batch) = (Duration::ZERO, None::<Instant>);
@@ -343,11 +368,9 @@ impl Trainer {
             }
             if let Some(png) = &o.curve_png
                 && last_curve.elapsed() >= o.curve_every
-                && !self.outflows.is_empty()
+                && !self.episodes.is_empty()
             {
-                if let Err(e) = draw_training_curve(png, &self.outflows) {
-                    tracing::warn!(error = %e, "training curve not drawn");
-                }
+                self.draw_curve(png);
                 last_curve = Instant::now();
             }
             let Some(batch) = batch else { continue };
@@ -376,10 +399,9 @@ impl Trainer {
         }
         self.take_episodes(&mut lines)?;
         if let Some(png) = &o.curve_png
-            && !self.outflows.is_empty()
-            && let Err(e) = draw_training_curve(png, &self.outflows)
+            && !self.episodes.is_empty()
         {
-            tracing::warn!(error = %e, "training curve not drawn");
+            self.draw_curve(png);
         }
         // The final weights reach subscribers before the loop ends.
         self.progress.main_version = self.progress.main_version.max(self.dqn.updates());

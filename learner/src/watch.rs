@@ -53,6 +53,17 @@ impl Baselines {
         }
     }
 
+    /// Baselines already known, none to simulate (tests).
+    #[cfg(test)]
+    pub(crate) fn known(pairs: &[(Key, f64)]) -> Self {
+        let b = Self::new(Calibration::ClosedV2, None);
+        b.known
+            .lock()
+            .expect("baselines")
+            .extend(pairs.iter().copied());
+        b
+    }
+
     /// The baseline of `key`, or `None` while it is being simulated (the first call starts that).
     pub fn get(&self, key: Key) -> Option<f64> {
         if let Some(v) = self.known.lock().expect("baselines").get(&key) {
@@ -161,6 +172,11 @@ impl Watch {
             evaluation: None,
             baselines,
         }
+    }
+
+    /// The baselines it compares episodes with (the training curve uses the same).
+    pub fn baselines(&self) -> &Baselines {
+        &self.baselines
     }
 
     /// An episode report from an actor.
@@ -287,9 +303,7 @@ mod tests {
     }
 
     fn known(pairs: &[(Key, f64)]) -> Baselines {
-        let b = Baselines::new(Calibration::ClosedV2, None);
-        b.known.lock().unwrap().extend(pairs.iter().copied());
-        b
+        Baselines::known(pairs)
     }
 
     #[test]
