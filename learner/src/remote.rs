@@ -539,13 +539,13 @@ impl Reconnect {
             self.backoff.succeeded();
         }
         let retry_in = self.backoff.failed();
-        let retry_in_s = retry_in.as_secs_f64();
+        let retry_in_s = format!("{:.1}", retry_in.as_secs_f64());
         let outage = self.backoff.outage().expect("a failure was counted");
         if outage.failures == 1 {
             self.logs.said();
-            tracing::warn!(replay = %uri, error, retry_in_s, "external replay unreachable; the learner waits for batches and reconnects with backoff");
+            tracing::warn!(replay = %uri, error, %retry_in_s, "external replay unreachable; the learner waits for batches and reconnects with backoff");
         } else if self.logs.ready() {
-            tracing::warn!(replay = %uri, error, down_s = outage.since.elapsed().as_secs_f64(), attempts = outage.failures, retry_in_s, "external replay still unreachable");
+            tracing::warn!(replay = %uri, error, down_s = format!("{:.1}", outage.since.elapsed().as_secs_f64()), attempts = outage.failures, %retry_in_s, "external replay still unreachable");
         }
         retry_in
     }
@@ -553,7 +553,7 @@ impl Reconnect {
     fn connected(&mut self, uri: &str, prioritized: bool) {
         match self.backoff.reconnected() {
             Some(outage) if self.connected_before => {
-                tracing::info!(replay = %uri, down_s = outage.since.elapsed().as_secs_f64(), attempts = outage.failures, prioritized, "external replay reachable again; sampling resumes");
+                tracing::info!(replay = %uri, down_s = format!("{:.1}", outage.since.elapsed().as_secs_f64()), attempts = outage.failures, prioritized, "external replay reachable again; sampling resumes");
             }
             _ => tracing::info!(replay = %uri, prioritized, "connected to the external replay"),
         }

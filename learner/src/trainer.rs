@@ -265,7 +265,7 @@ impl Trainer {
             source,
             self.options.checkpoints_kept,
         )?;
-        tracing::info!(path = %path.display(), updates = state.counters.updates, seconds = started.elapsed().as_secs_f64(), "checkpoint written");
+        tracing::info!(path = %path.display(), updates = state.counters.updates, seconds = format!("{:.2}", started.elapsed().as_secs_f64()), "checkpoint written");
         Ok(Some(path))
     }
 
