@@ -9,25 +9,18 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// The mean of the middle half: the scores sorted, a quarter cut from each end, fractional at
-/// the cut points (so that 1, 2, 3 scores give their median-like mean and 4k scores drop exactly
-/// k from each end). `None` for no scores.
+/// The interquartile mean as rliable computes it (`scipy.stats.trim_mean(scores, 0.25)`): the
+/// scores sorted, ⌊n/4⌋ cut from each end, the rest averaged (so fewer than 4 scores give their
+/// plain mean). `None` for no scores.
 pub fn iqm(scores: &[f64]) -> Option<f64> {
     if scores.is_empty() {
         return None;
     }
     let mut s = scores.to_vec();
     s.sort_by(f64::total_cmp);
-    let n = s.len() as f64;
-    // Weight each sorted score by its overlap with the middle interval [n/4, 3n/4].
-    let (lo, hi) = (n / 4.0, 3.0 * n / 4.0);
-    let mut sum = 0.0;
-    for (i, v) in s.iter().enumerate() {
-        let (a, b) = (i as f64, i as f64 + 1.0);
-        let w = (b.min(hi) - a.max(lo)).max(0.0);
-        sum += w * v;
-    }
-    Some(sum / (hi - lo))
+    let cut = s.len() / 4;
+    let middle = &s[cut..s.len() - cut];
+    Some(middle.iter().sum::<f64>() / middle.len() as f64)
 }
 
 /// An IQM with its confidence interval.
@@ -93,8 +86,9 @@ mod tests {
         assert_eq!(iqm(&s), Some(3.5));
         assert_eq!(iqm(&[7.0]), Some(7.0));
         assert_eq!(iqm(&[]), None);
-        // 3 scores: the middle interval [0.75, 2.25] weights them 0.25, 1, 0.25.
-        assert!((iqm(&[0.0, 1.0, 10.0]).unwrap() - (1.0 + 2.5) / 1.5).abs() < 1e-12);
+        // Fewer than 4: nothing is cut; 5 scores: one from each end.
+        assert!((iqm(&[0.0, 1.0, 10.0]).unwrap() - 11.0 / 3.0).abs() < 1e-12);
+        assert_eq!(iqm(&[0.0, 1.0, 2.0, 3.0, 100.0]), Some(2.0));
     }
 
     #[test]

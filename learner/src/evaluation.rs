@@ -283,6 +283,12 @@ impl Evaluator {
         let log = std::fs::File::create(out.join("eval.log")).map_err(LearnerError::io(
             format!("creating {}", out.join("eval.log").display()),
         ))?;
+        // At low priority where `nice` exists (not in the from-scratch image).
+        if !Path::new("/usr/bin/nice").is_file() {
+            let args: Vec<_> = command.get_args().skip(3).map(|a| a.to_owned()).collect();
+            command = Command::new(&self.deploy);
+            command.args(args);
+        }
         let child = command
             .stdin(Stdio::null())
             .stdout(log.try_clone().map_err(LearnerError::io("eval.log"))?)
