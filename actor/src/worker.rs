@@ -498,7 +498,7 @@ fn log_times(index: u32, t: &StageTimes) {
 
 /// Retries with exponential backoff, saying so once per `interval`, until `stop`.
 struct Retry {
-    delay: Duration,
+    backoff: pedreg_proto::client::Backoff,
     last_said: Option<Instant>,
 }
 
@@ -508,21 +508,21 @@ impl Retry {
 
     fn new() -> Self {
         Self {
-            delay: Duration::from_millis(100),
+            backoff: pedreg_proto::client::Backoff::new(Duration::from_millis(100), Self::MAX),
             last_said: None,
         }
     }
 
     async fn wait(&mut self, index: u32, what: &str, error: impl std::fmt::Display) {
         let error = error.to_string();
+        let delay = self.backoff.failed();
         if self.last_said.is_none_or(|t| t.elapsed() >= Self::INTERVAL) {
-            tracing::warn!(actor = index, %error, retry_in = ?self.delay, "{what}; retrying");
+            tracing::warn!(actor = index, %error, retry_in = ?delay, "{what}; retrying");
             self.last_said = Some(Instant::now());
         }
         // Waiting is not hanging: keep the supervisor's hang detector quiet.
         heartbeat_waiting();
-        tokio::time::sleep(self.delay).await;
-        self.delay = (self.delay * 2).min(Self::MAX);
+        tokio::time::sleep(delay).await;
     }
 }
 

@@ -144,7 +144,7 @@ async fn run(
     weights: watch::Sender<Option<Received>>,
     status: watch::Sender<FeedStatus>,
 ) {
-    let mut backoff = config.backoff_min;
+    let mut backoff = pedreg_proto::client::Backoff::new(config.backoff_min, config.backoff_max);
     loop {
         let last = weights.borrow().as_ref().map(|r| r.version);
         status.send_replace(FeedStatus::Connecting { last_version: last });
@@ -154,26 +154,26 @@ async fn run(
             Err(e) => e,
         };
         if reached {
-            backoff = config.backoff_min;
+            backoff.succeeded();
         }
+        let retry_in = backoff.failed();
         let last = weights.borrow().as_ref().map(|r| r.version);
         match last {
             Some(v) => tracing::warn!(
-                addr = %config.addr, %error, retry_in_ms = backoff.as_millis() as u64, last_version = v,
+                addr = %config.addr, %error, retry_in_ms = retry_in.as_millis() as u64, last_version = v,
                 "learner unreachable; planning on the last good weights"
             ),
             None => tracing::warn!(
-                addr = %config.addr, %error, retry_in_ms = backoff.as_millis() as u64,
+                addr = %config.addr, %error, retry_in_ms = retry_in.as_millis() as u64,
                 "learner unreachable and no weights received yet"
             ),
         }
         status.send_replace(FeedStatus::Unreachable {
             last_version: last,
             error,
-            retry_in: backoff,
+            retry_in,
         });
-        tokio::time::sleep(backoff).await;
-        backoff = (backoff * 2).min(config.backoff_max);
+        tokio::time::sleep(retry_in).await;
     }
 }
 
