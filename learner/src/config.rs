@@ -373,11 +373,9 @@ impl LearnerConfig {
                         LearnerError::Config(format!("override `{item}`: no section `{section}`"))
                     })?;
             }
-            if !slot.contains_key(*last) {
-                return Err(LearnerError::Config(format!(
-                    "override `{item}`: no key `{last}` (see `learner serve --help` for the keys)"
-                )));
-            }
+            // A key that is absent may be an optional one that is unset (e.g.
+            // replay.samples_per_insert); a misspelt one is refused below by the config's
+            // deny_unknown_fields, with the valid keys in its message.
             slot.insert((*last).to_owned(), value);
         }
         toml::Value::Table(table)
@@ -672,7 +670,13 @@ mod tests {
         assert_eq!(c.train.gamma, 0.5);
         assert_eq!(c.network.input_size, 100);
         assert_eq!(c.output.dir, PathBuf::from("/tmp/x"));
-        assert!(dev().with_overrides(&["train.nope=1".into()]).is_err());
+        let typo = dev().with_overrides(&["train.nope=1".into()]).unwrap_err();
+        assert!(typo.to_string().contains("nope"), "{typo}");
+        // An optional key that is unset can be set.
+        let limited = dev()
+            .with_overrides(&["replay.samples_per_insert=8.0".into()])
+            .unwrap();
+        assert_eq!(limited.replay.samples_per_insert, Some(8.0));
         for (key, message) in [
             ("train.gamma=1.5", "train.gamma = 1.5"),
             ("train.reward_scale=0", "train.reward_scale = 0"),
