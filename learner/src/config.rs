@@ -282,6 +282,11 @@ impl LearnerConfig {
                     channels: 3,
                     size: 200,
                 },
+                // DQN's replay ratio (Mnih et al. 2015: a batch of 32 every 4 steps), within
+                // 100 batches either way: the learner cannot run far ahead of its data, and on
+                // two shared cores the actors leave it CPU (BENCHMARKS.md, "Replay").
+                samples_per_insert: Some(8.0),
+                spi_tolerance: 3200.0,
                 ..pedreg_replay::ReplayConfig::default()
             },
             spawn_actors: 0,

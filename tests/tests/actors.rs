@@ -113,6 +113,14 @@ fn both_actors_train(transport: &str) {
         },
     );
     assert!(later.updates > first.updates, "{}", context());
+    // The rate limiter keeps the tiny replay from being sampled thousands of times per insert,
+    // which drove this configuration's Q to about 1e10 when it was off.
+    assert!(
+        later.mean_q.is_finite() && later.mean_q.abs() < 1e3,
+        "mean Q {} diverged\n{}",
+        later.mean_q,
+        context()
+    );
     assert_eq!(
         per_actor(&later).iter().map(|a| a.0).collect::<Vec<_>>(),
         [0, 1]
