@@ -2,6 +2,7 @@
 
 use std::path::Path;
 use std::sync::Arc;
+use std::time::Duration;
 
 use pedreg_proto::v1::{EpisodeReport, ReplayStats};
 use pedreg_replay::{Batch, ReplayError, ReplayStore, Returns};
@@ -22,7 +23,12 @@ impl EmbeddedReplay {
 
 impl BatchSource for EmbeddedReplay {
     fn sample(&self, batch_size: usize) -> Result<Option<Batch>, LearnerError> {
-        match self.store.sample_returns(batch_size, self.returns) {
+        // A short wait, so that the prefetch thread sees a stop request while the rate limiter
+        // holds it back (the actors stop first at shutdown; none insert any more).
+        match self
+            .store
+            .sample_returns_within(batch_size, self.returns, Duration::from_millis(250))
+        {
             Ok(batch) => Ok(Some(batch)),
             // The rate limiter or a still-filling store: try again, nothing is wrong.
             Err(ReplayError::Timeout { .. }) => Ok(None),

@@ -326,7 +326,7 @@ fn run(command: Command, terminal: Option<indicatif::MultiProgress>) -> anyhow::
         Command::Serve(args) => {
             let config = resolve(&args.config)?.validate()?;
             let runtime = tokio::runtime::Runtime::new()?;
-            runtime.block_on(async move {
+            let served = runtime.block_on(async move {
                 // Before anything is served: a SIGTERM from then on stops with a checkpoint.
                 let signals = pedreg_proto::shutdown::ShutdownSignals::install()
                     .context("installing the SIGINT/SIGTERM handlers")?;
@@ -350,7 +350,11 @@ fn run(command: Command, terminal: Option<indicatif::MultiProgress>) -> anyhow::
                 .await?;
                 tracing::info!(updates = outcome.updates, checkpoint = ?outcome.checkpoint, "learner stopped");
                 anyhow::Ok(())
-            })
+            });
+            // Inserts of actors that outlive this learner may still wait on the rate limiter
+            // in blocking threads: the checkpoint is written, so they must not hold up the exit.
+            runtime.shutdown_timeout(std::time::Duration::from_secs(1));
+            served
         }
     }
 }

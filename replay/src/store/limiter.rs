@@ -190,16 +190,17 @@ impl ReplayStore {
         Ok(g)
     }
 
-    /// Waits up to `sample_timeout` until the store holds enough and the limiter lets a sample
-    /// through; the time blocked is counted.
+    /// Waits up to `wait` (`sample_timeout` when `None`) until the store holds enough and the
+    /// limiter lets a sample through; the time blocked is counted.
     pub(super) fn wait_to_sample<'s>(
         &'s self,
         mut g: MutexGuard<'s, Inner>,
+        wait: Option<Duration>,
     ) -> Result<MutexGuard<'s, Inner>, ReplayError> {
         if g.sample_allowed() {
             return Ok(g);
         }
-        let timeout = g.config.sample_timeout;
+        let timeout = wait.unwrap_or(g.config.sample_timeout);
         let start = Instant::now();
         while !g.sample_allowed() {
             let waited = start.elapsed();

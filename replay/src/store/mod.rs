@@ -12,6 +12,7 @@ mod validate;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::Duration;
 
 use pedreg_proto::v1::{EpisodeReport, Frame, ReplayStats, Transition};
 
@@ -349,13 +350,34 @@ impl ReplayStore {
         batch_size: usize,
         returns: Returns,
     ) -> Result<Batch, ReplayError> {
+        self.sample_waiting(batch_size, returns, None)
+    }
+
+    /// [`ReplayStore::sample_returns`] that waits at most `wait` for the store or the rate
+    /// limiter (then [`ReplayError::Timeout`]): for a caller that must notice a stop request,
+    /// such as the learner's prefetch thread when the actors have gone.
+    pub fn sample_returns_within(
+        &self,
+        batch_size: usize,
+        returns: Returns,
+        wait: Duration,
+    ) -> Result<Batch, ReplayError> {
+        self.sample_waiting(batch_size, returns, Some(wait))
+    }
+
+    fn sample_waiting(
+        &self,
+        batch_size: usize,
+        returns: Returns,
+        wait: Option<Duration>,
+    ) -> Result<Batch, ReplayError> {
         returns.validate()?;
         if batch_size == 0 || batch_size > MAX_BATCH {
             return Err(ReplayError::BadRequest(format!(
                 "batch_size {batch_size} is outside 1 ..= {MAX_BATCH}"
             )));
         }
-        let mut g = self.wait_to_sample(lock(&self.inner))?;
+        let mut g = self.wait_to_sample(lock(&self.inner), wait)?;
         let picked = g.pick(batch_size, returns)?;
         g.counters.sampled_total += batch_size as u64;
         g.limiter.sampled(batch_size);
