@@ -14,6 +14,7 @@ actors=${PEDREG_ACTORS:-2}
 # policy from the start. PEDREG_EXPLORATION=paper gives the paper's epoch schedule.
 export PEDREG_EXPLORATION=${PEDREG_EXPLORATION:-ape-x}
 run_dir=${PEDREG_RUN_DIR:-runs/cpu}
-cargo build --release -p pedreg-learner -p pedreg-actor
+# deploy plays the in-training evaluations (evaluation.every_s).
+cargo build --release -p pedreg-learner -p pedreg-actor -p pedreg-deploy
 exec target/release/learner serve --preset "${PEDREG_PRESET:-cpu}" --insecure-no-auth \
   --listen 127.0.0.1:50051 --run-dir "$run_dir" --spawn-actors "$actors" --resume "$@"
