@@ -142,6 +142,13 @@ fn transport(what: &str, e: impl std::fmt::Debug) -> ReplayError {
 }
 
 fn node(name: &str) -> Result<iceoryx2::node::Node<Svc>, ReplayError> {
+    // iceoryx2 writes its own warnings to stderr in its own format (among them, once per
+    // process, that it found no config file and uses the defaults, which pedreg wants): only its
+    // errors get through; what pedreg needs to say about shared memory it logs itself.
+    static QUIET: std::sync::Once = std::sync::Once::new();
+    QUIET.call_once(|| {
+        iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+    });
     let node_name = NodeName::new(name).map_err(|e| transport("node name", e))?;
     let node = NodeBuilder::new()
         .name(&node_name)
@@ -157,12 +164,20 @@ fn node(name: &str) -> Result<iceoryx2::node::Node<Svc>, ReplayError> {
 }
 
 fn cleanup(node: &iceoryx2::node::Node<Svc>) {
+    // A dead node whose resources cannot be removed (another user's, say) stays: say so once
+    // per process, not at every cleanup.
+    static FAILURE_SAID: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
     let state = node.try_cleanup_dead_nodes();
-    if state.cleanups > 0 || state.failed_cleanups > 0 {
+    if state.cleanups > 0 {
         tracing::info!(
             cleaned = state.cleanups,
-            failed = state.failed_cleanups,
             "removed stale iceoryx2 resources of dead processes"
+        );
+    }
+    if state.failed_cleanups > 0 && !FAILURE_SAID.swap(true, std::sync::atomic::Ordering::Relaxed) {
+        tracing::warn!(
+            failed = state.failed_cleanups,
+            "stale iceoryx2 resources of a dead process could not be removed; if shared memory misbehaves, stop every pedreg process and remove /dev/shm/iox2_* and /tmp/iceoryx2"
         );
     }
 }
