@@ -197,6 +197,52 @@ pub fn read_results_csv(path: &std::path::Path) -> Result<Vec<ResultLine>, crate
     reader.deserialize().collect::<Result<_, _>>().map_err(bad)
 }
 
+/// The network's gain beside the oracle's, for one case and start of one evaluation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OracleShare {
+    pub case: u32,
+    /// As the results name it: `[0.4, 2]`, `10 boundary starts`, ...
+    pub start: String,
+    /// The network's gain over no robot, %.
+    pub gain: f64,
+    /// The oracle's gain over no robot on the same crowds, %.
+    pub oracle_gain: f64,
+}
+
+impl OracleShare {
+    /// The network's gain as % of the oracle's, where the oracle gains anything.
+    pub fn percent_of_oracle(&self) -> Option<f64> {
+        (self.oracle_gain > 0.0).then(|| 100.0 * self.gain / self.oracle_gain)
+    }
+}
+
+/// Each network row of a results.csv with its case's oracle gain: what the learner's evaluation
+/// and the report over seeds read. Refused when a case lacks its no-robot or oracle row.
+pub fn oracle_shares(path: &std::path::Path) -> Result<Vec<OracleShare>, crate::DeployError> {
+    let rows = read_results_csv(path)?;
+    let oracle = |case: u8| {
+        rows.iter()
+            .find(|r| r.case == case && r.policy.starts_with("oracle"))
+            .and_then(|r| r.gain_percent)
+    };
+    rows.iter()
+        .filter(|r| r.policy.starts_with("network"))
+        .map(|r| match (r.gain_percent, oracle(r.case)) {
+            (Some(gain), Some(oracle_gain)) => Ok(OracleShare {
+                case: u32::from(r.case),
+                start: r.start.clone(),
+                gain,
+                oracle_gain,
+            }),
+            _ => Err(crate::DeployError::Eval(format!(
+                "{}: case {} has no no-robot or oracle row; evaluate with --baselines none,oracle and --hri-map",
+                path.display(),
+                r.case
+            ))),
+        })
+        .collect()
+}
+
 fn to_csv<T: serde::Serialize>(records: impl IntoIterator<Item = T>) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
     for record in records {

@@ -147,31 +147,48 @@ pub fn read_seeds(dirs: &[PathBuf]) -> Result<Seeds, DeployError> {
             || dir.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
         );
-        let rows = crate::read_results_csv(&dir.join("eval").join("results.csv"))?;
-        let oracle = |case: u8| {
-            rows.iter()
-                .find(|r| r.case == case && r.policy.starts_with("oracle"))
-                .and_then(|r| r.gain_percent)
-        };
-        for r in rows.iter().filter(|r| r.policy.starts_with("network")) {
-            let (Some(gain), Some(oracle_gain)) = (r.gain_percent, oracle(r.case)) else {
-                return Err(DeployError::Eval(format!(
-                    "{}: case {} has no no-robot or oracle row; evaluate with --baselines none,oracle and --hri-map",
-                    dir.display(),
-                    r.case
-                )));
-            };
+        for share in crate::oracle_shares(&dir.join("eval").join("results.csv"))? {
             scores.push(SeedScore {
                 seed: seed.clone(),
-                case: u32::from(r.case),
-                start: r.start.clone(),
-                gain,
-                oracle_gain,
+                case: share.case,
+                start: share.start,
+                gain: share.gain,
+                oracle_gain: share.oracle_gain,
             });
         }
         curves.push((seed, read_curve(&dir.join("metrics.jsonl"))));
     }
     Ok((scores, curves))
+}
+
+/// One in-training evaluation event of a learner's metrics.jsonl as (minutes, case, % of the
+/// oracle); `None` for any other line.
+pub fn evaluation_point(v: &serde_json::Value) -> Option<(f64, u32, f64)> {
+    if v["event"] != "evaluation" {
+        return None;
+    }
+    Some((
+        v["minutes"].as_f64()?,
+        u32::try_from(v["case"].as_u64()?).ok()?,
+        v["percent_of_oracle"].as_f64()?,
+    ))
+}
+
+/// Evaluation points averaged over the starts of each (minutes, case), in order of appearance.
+pub fn mean_over_starts(points: &[(f64, u32, f64)]) -> Curve {
+    let mut sums: Vec<(f64, u32, f64, usize)> = Vec::new();
+    for &(minutes, case, pct) in points {
+        match sums.iter_mut().find(|p| p.0 == minutes && p.1 == case) {
+            Some(p) => {
+                p.2 += pct;
+                p.3 += 1;
+            }
+            None => sums.push((minutes, case, pct, 1)),
+        }
+    }
+    sums.into_iter()
+        .map(|(m, c, sum, n)| (m, c, sum / n as f64))
+        .collect()
 }
 
 /// The evaluations in a learner's metrics.jsonl, averaged over the starts of each case (none
@@ -180,34 +197,12 @@ fn read_curve(path: &Path) -> Curve {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Vec::new();
     };
-    let mut points: Vec<(f64, u32, f64, usize)> = Vec::new();
-    for v in text
+    let points: Vec<(f64, u32, f64)> = text
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-    {
-        if v["event"] != "evaluation" {
-            continue;
-        }
-        let (Some(minutes), Some(case), Some(pct)) = (
-            v["minutes"].as_f64(),
-            v["case"].as_u64(),
-            v["percent_of_oracle"].as_f64(),
-        ) else {
-            continue;
-        };
-        let case = case as u32;
-        match points.iter_mut().find(|p| p.0 == minutes && p.1 == case) {
-            Some(p) => {
-                p.2 += pct;
-                p.3 += 1;
-            }
-            None => points.push((minutes, case, pct, 1)),
-        }
-    }
-    points
-        .into_iter()
-        .map(|(m, c, sum, n)| (m, c, sum / n as f64))
-        .collect()
+        .filter_map(|v| evaluation_point(&v))
+        .collect();
+    mean_over_starts(&points)
 }
 
 /// The first minute at which a seed's curve reaches [`REACHED`] for a case.

@@ -53,44 +53,24 @@ pub fn read_history(path: &Path) -> Result<(Vec<EpisodePoint>, Vec<EvalPoint>), 
                     outflow,
                 });
             }
-        } else if v["event"] == "evaluation"
-            && let (Some(m), Some(c), Some(p)) = (
-                v["minutes"].as_f64(),
-                v["case"].as_u64(),
-                v["percent_of_oracle"].as_f64(),
-            )
-        {
-            evaluations.push((m, c as u32, p));
+        } else if let Some(point) = pedreg_deploy::seeds::evaluation_point(&v) {
+            evaluations.push(point);
         }
     }
     Ok((episodes, evaluations))
 }
 
-/// Means over the starts of each (minutes, case).
+/// Means over the starts, one line of (minutes, %) per case, cases in order.
 fn per_case(evaluations: &[EvalPoint]) -> Vec<(u32, Vec<(f64, f64)>)> {
-    let mut cases: Vec<u32> = evaluations.iter().map(|e| e.1).collect();
+    let means = pedreg_deploy::seeds::mean_over_starts(evaluations);
+    let mut cases: Vec<u32> = means.iter().map(|e| e.1).collect();
     cases.sort_unstable();
     cases.dedup();
     cases
         .into_iter()
         .map(|case| {
-            let mut points: Vec<(f64, f64, usize)> = Vec::new();
-            for &(m, _, p) in evaluations.iter().filter(|e| e.1 == case) {
-                match points.iter_mut().find(|q| q.0 == m) {
-                    Some(q) => {
-                        q.1 += p;
-                        q.2 += 1;
-                    }
-                    None => points.push((m, p, 1)),
-                }
-            }
-            (
-                case,
-                points
-                    .into_iter()
-                    .map(|(m, s, n)| (m, s / n as f64))
-                    .collect(),
-            )
+            let line = means.iter().filter(|e| e.1 == case).map(|e| (e.0, e.2));
+            (case, line.collect())
         })
         .collect()
 }

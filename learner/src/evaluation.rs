@@ -90,36 +90,21 @@ impl EvaluationConfig {
     }
 }
 
-/// One case and start of one evaluation.
-#[derive(Debug, Clone, PartialEq)]
-pub struct EvalResult {
-    pub case: u32,
-    pub start: String,
-    /// The network's gain over no robot, %.
-    pub gain: f64,
-    /// The oracle's gain over no robot on the same crowds, %.
-    pub oracle_gain: f64,
-}
+/// One case and start of one evaluation: the network's gain beside the oracle's.
+pub use pedreg_deploy::OracleShare as EvalResult;
 
-impl EvalResult {
-    /// The network's gain as % of the oracle's, where the oracle gains anything.
-    pub fn percent_of_oracle(&self) -> Option<f64> {
-        (self.oracle_gain > 0.0).then(|| 100.0 * self.gain / self.oracle_gain)
-    }
-
-    /// One JSON line of `metrics.jsonl`.
-    pub fn record(&self, updates: u64, minutes: f64) -> serde_json::Value {
-        serde_json::json!({
-            "event": "evaluation",
-            "updates": updates,
-            "minutes": (minutes * 100.0).round() / 100.0,
-            "case": self.case,
-            "start": self.start,
-            "gain_percent": (self.gain * 1000.0).round() / 1000.0,
-            "oracle_gain_percent": (self.oracle_gain * 1000.0).round() / 1000.0,
-            "percent_of_oracle": self.percent_of_oracle().map(|p| (p * 10.0).round() / 10.0),
-        })
-    }
+/// One JSON line of `metrics.jsonl` for `r`, played with the weights of `updates`.
+pub fn record(r: &EvalResult, updates: u64, minutes: f64) -> serde_json::Value {
+    serde_json::json!({
+        "event": "evaluation",
+        "updates": updates,
+        "minutes": (minutes * 100.0).round() / 100.0,
+        "case": r.case,
+        "start": r.start,
+        "gain_percent": (r.gain * 1000.0).round() / 1000.0,
+        "oracle_gain_percent": (r.oracle_gain * 1000.0).round() / 1000.0,
+        "percent_of_oracle": r.percent_of_oracle().map(|p| (p * 10.0).round() / 10.0),
+    })
 }
 
 /// A few words for the live view: "case 1 62% / 55%, case 2 ..." (% of the oracle's gain from
@@ -146,25 +131,7 @@ pub fn summary(results: &[EvalResult], updates: u64) -> String {
 
 /// The network's rows of `deploy eval`'s `results.csv`, each with its case's oracle gain.
 pub fn read_results(path: &Path) -> Result<Vec<EvalResult>, LearnerError> {
-    let rows = pedreg_deploy::read_results_csv(path)
-        .map_err(|e| LearnerError::Config(format!("evaluation: {e}")))?;
-    let oracle = |case: u8| {
-        rows.iter()
-            .find(|r| r.case == case && r.policy.starts_with("oracle"))
-            .and_then(|r| r.gain_percent)
-    };
-    Ok(rows
-        .iter()
-        .filter(|r| r.policy.starts_with("network"))
-        .filter_map(|r| {
-            Some(EvalResult {
-                case: u32::from(r.case),
-                start: r.start.clone(),
-                gain: r.gain_percent?,
-                oracle_gain: oracle(r.case)?,
-            })
-        })
-        .collect())
+    pedreg_deploy::oracle_shares(path).map_err(|e| LearnerError::Config(format!("evaluation: {e}")))
 }
 
 /// Starts evaluations when due and collects them when done; never blocks the training loop.
@@ -369,7 +336,7 @@ mod tests {
             summary(&r, 1200),
             "case 1 68% / -8%, case 2 -0.6% gain of the oracle (at 1200 updates)"
         );
-        let line = r[0].record(1200, 5.0);
+        let line = record(&r[0], 1200, 5.0);
         assert_eq!(line["event"], "evaluation");
         assert_eq!(line["percent_of_oracle"], 67.8);
     }

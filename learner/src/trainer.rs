@@ -175,7 +175,7 @@ impl Trainer {
         let minutes = self.minutes_before + self.started.elapsed().as_secs_f64() / 60.0;
         if let Some(lines) = lines {
             for r in &results {
-                lines.write(&r.record(updates, minutes))?;
+                lines.write(&crate::evaluation::record(r, updates, minutes))?;
             }
         }
         self.evaluations.extend(
