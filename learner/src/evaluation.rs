@@ -224,11 +224,16 @@ impl Evaluator {
         std::fs::write(&weights, blob)
             .map_err(LearnerError::io(format!("writing {}", weights.display())))?;
         let cases: Vec<String> = self.config.cases.iter().map(u32::to_string).collect();
-        let mut command = Command::new("nice");
+        // At low priority where `nice` exists (not in the from-scratch image).
+        let nice = Path::new("/usr/bin/nice");
+        let mut command = if nice.is_file() {
+            let mut c = Command::new(nice);
+            c.arg("-n").arg("10").arg(&self.deploy);
+            c
+        } else {
+            Command::new(&self.deploy)
+        };
         command
-            .arg("-n")
-            .arg("10")
-            .arg(&self.deploy)
             .arg("--quiet")
             .arg("eval")
             .arg(format!("--policy=checkpoint:{}", weights.display()))
@@ -250,12 +255,6 @@ impl Evaluator {
         let log = std::fs::File::create(out.join("eval.log")).map_err(LearnerError::io(
             format!("creating {}", out.join("eval.log").display()),
         ))?;
-        // At low priority where `nice` exists (not in the from-scratch image).
-        if !Path::new("/usr/bin/nice").is_file() {
-            let args: Vec<_> = command.get_args().skip(3).map(|a| a.to_owned()).collect();
-            command = Command::new(&self.deploy);
-            command.args(args);
-        }
         let child = command
             .stdin(Stdio::null())
             .stdout(log.try_clone().map_err(LearnerError::io("eval.log"))?)
@@ -284,7 +283,12 @@ impl Evaluator {
         let (out, updates) = (out.clone(), *updates);
         self.running = None;
         if !status.success() {
-            tracing::warn!(%status, log = %out.join("eval.log").display(), "evaluation failed");
+            // A signal is Ctrl-C or SIGTERM reaching the child with the learner: not a failure.
+            if std::os::unix::process::ExitStatusExt::signal(&status).is_some() {
+                tracing::debug!(%status, "evaluation stopped");
+            } else {
+                tracing::warn!(%status, log = %out.join("eval.log").display(), "evaluation failed");
+            }
             return None;
         }
         match read_results(&out.join("results.csv")) {
