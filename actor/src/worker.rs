@@ -134,8 +134,9 @@ enum EpisodeEnd {
     Finished,
     /// `stop` was set.
     Stopped,
-    /// A send failed: the replay (a learner restart) lost its episode state, so the worker
-    /// reconnects and starts fresh episodes rather than send orphaned steps.
+    /// A send failed: the replay refused the stream (after a learner restart, say, it lost the
+    /// episodes' earlier steps), so the worker reconnects and starts fresh episodes rather than
+    /// send orphaned steps. A merely broken stream does not end here: the gRPC sink resends.
     ReplayLost,
 }
 
@@ -713,7 +714,7 @@ impl Sink {
         if let Sink::Grpc(sink) = self
             && let Err(error) = sink.finish().await
         {
-            tracing::warn!(%error, "closing the insert stream");
+            tracing::warn!(%error, "lost the replay while closing the insert stream");
         }
     }
 }

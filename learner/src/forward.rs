@@ -74,14 +74,17 @@ impl ForwardReplay {
     }
 }
 
-type SampleStream = Pin<Box<dyn Stream<Item = Result<SampleBatch, Status>> + Send>>;
+/// A stream of the external replay's answers, passed through.
+type Relayed<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl Replay for ForwardReplay {
+    type InsertStream = Relayed<InsertSummary>;
+
     async fn insert(
         &self,
         request: Request<Streaming<InsertRequest>>,
-    ) -> Result<Response<InsertSummary>, Status> {
+    ) -> Result<Response<Self::InsertStream>, Status> {
         self.tokens.authorize(&request, Access::Write)?;
         let remote = self.remote.clone();
         // Items flow as the replay takes them, so its backpressure reaches the actor. An actor
@@ -96,19 +99,22 @@ impl Replay for ForwardReplay {
             Some(item)
         });
         let onward = self.onward(items)?;
-        self.client
+        let acks = self
+            .client
             .clone()
             .insert(onward)
             .await
-            .map_err(|s| self.relay(s))
+            .map_err(|s| self.relay(s))?
+            .into_inner();
+        Ok(Response::new(Box::pin(acks)))
     }
 
-    type SampleStream = SampleStream;
+    type SampleStream = Relayed<SampleBatch>;
 
     async fn sample(
         &self,
         request: Request<SampleRequest>,
-    ) -> Result<Response<SampleStream>, Status> {
+    ) -> Result<Response<Self::SampleStream>, Status> {
         self.tokens.authorize(&request, Access::Write)?;
         let onward = self.onward(request.into_inner())?;
         let stream = self

@@ -280,8 +280,14 @@ fn status(args: &StatusArgs) -> anyhow::Result<()> {
     );
     if let Some(r) = &status.replay {
         println!(
-            "replay: {} of {} transitions stored, {} inserted, {} sampled, {} refused",
-            r.size, r.capacity, r.inserted_total, r.sampled_total, r.rejected_total
+            "replay: {} of {} transitions stored, {} inserted, {} sampled, {} refused, {} resent \
+             duplicates dropped",
+            r.size,
+            r.capacity,
+            r.inserted_total,
+            r.sampled_total,
+            r.rejected_total,
+            r.duplicates_total
         );
         for a in &r.actors {
             println!(

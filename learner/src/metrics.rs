@@ -202,6 +202,12 @@ pub fn prometheus_text(m: &LiveMetrics, replay: Option<&ReplayStats>) -> String 
             r.rejected_total as f64,
         );
         metric(
+            "replay_duplicates_total",
+            "counter",
+            "Resent items dropped because the store held them already.",
+            r.duplicates_total as f64,
+        );
+        metric(
             "replay_insert_rate",
             "gauge",
             "Transitions inserted per second.",

@@ -208,8 +208,12 @@ async fn serve_authenticates_streams_increasing_versions_and_resumes_bit_identic
         Some(ACTOR),
     )
     .unwrap();
-    let summary = replay.insert(inserted).await.unwrap().into_inner();
-    assert_eq!(summary.transitions_accepted, 20);
+    let mut acks = replay.insert(inserted).await.unwrap().into_inner();
+    let mut summary = None;
+    while let Some(ack) = acks.message().await.unwrap() {
+        summary = Some(ack);
+    }
+    assert_eq!(summary.map(|s| s.transitions_accepted), Some(20));
     let mut assembler = WeightsAssembler::default();
     let mut versions = Vec::new();
     while versions.len() < 4 {

@@ -68,6 +68,12 @@ fn replay_messages_round_trip() {
     round_trip(&InsertSummary {
         transitions_accepted: 1 << 40,
         episodes_accepted: 3,
+        duplicates: 7,
+    });
+    round_trip(&InsertRequest {
+        item: Some(insert_request::Item::Session(InsertSession {
+            id: u64::MAX,
+        })),
     });
     round_trip(&SampleRequest {
         batch_size: 32,
@@ -126,6 +132,7 @@ fn replay_stats() -> ReplayStats {
             .collect(),
         episodes_total: 7500,
         mean_bytes_per_transition: 11_234.5,
+        duplicates_total: 12,
     }
 }
 

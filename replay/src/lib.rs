@@ -54,7 +54,8 @@ pub use pedreg_proto::v1::InsertSummary;
 pub use shm::{DEFAULT_SHM_SERVICE, ShmIngest, ShmSink};
 pub use snapshot::{OnMismatch, SnapshotInfo};
 pub use store::{
-    Batch, FrameRef, MAX_BATCH, MAX_RETURN_STEPS, NUM_ACTIONS, ReplayStore, Returns, TransitionMeta,
+    Batch, FrameRef, Inserted, MAX_BATCH, MAX_RETURN_STEPS, NUM_ACTIONS, ReplayStore, Returns,
+    TransitionMeta,
 };
 
 #[cfg(test)]

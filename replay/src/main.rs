@@ -230,6 +230,7 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         size = st.size,
         inserted = st.inserted_total,
         rejected = st.rejected_total,
+        duplicates = st.duplicates_total,
         "replay stopped"
     );
     Ok(())

@@ -7,7 +7,9 @@ use std::time::Duration;
 use pedreg_proto::v1::{EpisodeReport, Frame, Transition};
 use proptest::prelude::*;
 
-use crate::{FrameShape, OnMismatch, Prioritized, ReplayConfig, ReplayError, ReplayStore, Returns};
+use crate::{
+    FrameShape, Inserted, OnMismatch, Prioritized, ReplayConfig, ReplayError, ReplayStore, Returns,
+};
 
 const SIZE: u32 = 8;
 const FB: usize = 3 * 8 * 8;
@@ -114,6 +116,74 @@ fn interleaved_environments_link_independently() {
         assert_eq!(b.next_observations, frame_of(a, e, 0, s + 1).data);
     }
     store.check_consistency().unwrap();
+}
+
+#[test]
+fn a_session_resending_what_it_stored_is_stored_once() {
+    let store = ReplayStore::with_seed(config(100), 1).unwrap();
+    let report = |episode| EpisodeReport {
+        actor_id: 0,
+        env_id: 1,
+        episode,
+        accumulated_outflow: 10.0,
+        ..Default::default()
+    };
+    let stored = |t| store.insert_in(Some(7), t).unwrap();
+    // Episode 0 of (0, 1): steps 0-2, then a reconnect resends steps 1-2 and goes on to 3-4.
+    for s in 0..3 {
+        assert_eq!(stored(tr(0, 1, 0, s, false)), Inserted::Stored);
+    }
+    for s in 1..3 {
+        assert_eq!(
+            stored(tr(0, 1, 0, s, false)),
+            Inserted::Duplicate,
+            "step {s}"
+        );
+    }
+    for s in 3..5 {
+        assert_eq!(stored(tr(0, 1, 0, s, s == 4)), Inserted::Stored);
+    }
+    assert_eq!(
+        store.report_episode_in(Some(7), report(0)).unwrap(),
+        Inserted::Stored
+    );
+    // A resend across the episode's end: its last step and report, then the next episode.
+    assert_eq!(stored(tr(0, 1, 0, 4, true)), Inserted::Duplicate);
+    assert_eq!(
+        store.report_episode_in(Some(7), report(0)).unwrap(),
+        Inserted::Duplicate
+    );
+    assert_eq!(stored(tr(0, 1, 1, 0, false)), Inserted::Stored);
+    // Another environment, and the same ids from a new session (a restarted actor, which
+    // counts its episodes from 0 again), are new items.
+    assert_eq!(stored(tr(0, 0, 0, 0, false)), Inserted::Stored);
+    assert_eq!(
+        store.insert_in(Some(8), tr(0, 1, 0, 0, false)).unwrap(),
+        Inserted::Stored
+    );
+    assert_eq!(
+        store.report_episode_in(Some(8), report(0)).unwrap(),
+        Inserted::Stored
+    );
+    // Without a session nothing is taken for a resend: step 0 twice opens the episode twice.
+    store.insert(tr(0, 1, 0, 0, false)).unwrap();
+    store.insert(tr(0, 1, 0, 0, false)).unwrap();
+    let stats = store.stats();
+    assert_eq!(
+        (
+            stats.inserted_total,
+            stats.duplicates_total,
+            stats.episodes_total
+        ),
+        (10, 4, 2)
+    );
+    assert_eq!(stats.actors[0].transitions, 10);
+    store.check_consistency().unwrap();
+    // What was stored, in order (weights_version is the step in these transitions).
+    let steps: Vec<u64> = (0..10)
+        .map(|k| store.get(k).unwrap().weights_versions[0])
+        .collect();
+    assert_eq!(steps, [0, 1, 2, 3, 4, 0, 0, 0, 0, 0]);
 }
 
 #[test]

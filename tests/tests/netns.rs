@@ -7,10 +7,10 @@
 //! transitions from both actor hosts arrive and newer weights reach them, that a robot fetches
 //! weights with the read-only token and is refused (UNAUTHENTICATED) without it, then pulls one
 //! actor host's cable (its switch port goes down) for 30 s and plugs it back: that host's actors
-//! reconnect their weights subscriptions and resume streaming, the learner never stops, and the
-//! learner's counts show what arrived with nothing duplicated or corrupted (no item refused,
-//! `inserted_total` the sum of the per-actor counts, and each actor's own count of what it
-//! delivered equal to the learner's).
+//! reconnect their weights subscriptions and resume streaming (their insert sinks resend what
+//! was not acknowledged), the learner never stops, and the learner's counts show that nothing
+//! was lost, duplicated or corrupted (no item refused, `inserted_total` the sum of the per-actor
+//! counts, and each actor's own count of what it delivered exactly equal to the learner's).
 //!
 //! Network namespaces need root and iproute2's `ip`. Where they cannot be made the tests print
 //! `SKIPPED: <reason>` on stderr and pass; with `PEDREG_REQUIRE_NETNS=1` they fail instead.
@@ -41,7 +41,8 @@ const ROBOT_TOKEN: &str = "netns-test-robot-token";
 const CUT_SETTLE: Duration = Duration::from_secs(3);
 /// Seconds of the second part; `PEDREG_NETNS_CUT_S` overrides it. 30 s in all outlasts the
 /// clients' HTTP/2 keepalive (a ping every 10 s, 10 s to answer), so the cut host's weights
-/// subscriptions break and must reconnect; its insert streams only stall (TCP retransmits).
+/// subscriptions and insert streams break: the subscriptions reconnect, the insert sinks
+/// reconnect and resend what was not acknowledged.
 const CUT_HOLD_S: u64 = 27;
 /// A cut at least this long must have made the cut host's actors reconnect their subscriptions.
 const CUT_BREAKS_KEEPALIVE: Duration = Duration::from_secs(25);
@@ -692,36 +693,32 @@ fn actor_hosts_feed_a_learner_across_network_namespaces_and_survive_a_cut_link()
     assert_eq!(counts.keys().copied().collect::<Vec<_>>(), all);
     let mut reports = worker_reports(d, "actors-1");
     reports.append(&mut worker_reports(d, "actors-2"));
-    let mut compared = 0;
+    // The cut broke the host's insert streams (HTTP/2 keepalive); their sinks reconnected and
+    // resent what was unacknowledged, and the store dropped what it held already: every actor's
+    // own count of what it delivered is exactly what the learner stored.
     for id in all {
         let stored = counts[&id].0;
         match reports.get(&id).copied().unwrap_or((None, false)) {
-            // After a reconnect what was queued in the broken stream may be lost, never doubled.
-            (Some(sent), true) => assert!(stored <= sent, "actor {id}: {stored} > sent {sent}"),
-            (Some(sent), false) => {
-                assert_eq!(
-                    stored,
-                    sent,
-                    "actor {id}: stored vs delivered\n{}",
-                    context()
-                );
-                compared += 1;
-            }
-            (None, _) => say(&format!(
-                "actor {id} left no exit report (or was replaced); not compared"
-            )),
+            (Some(sent), false) => assert_eq!(
+                stored,
+                sent,
+                "actor {id}: stored vs delivered\n{}",
+                context()
+            ),
+            (Some(_), true) => panic!(
+                "actor {id} lost the replay: its sink should have resent across the cut\n{}",
+                context()
+            ),
+            (None, _) => panic!("actor {id} left no exit report\n{}", context()),
         }
     }
+    let replay = last.replay.as_ref().expect("status has replay stats");
     say(&format!(
         "END: per actor (transitions, acting version) {counts:?}; inserted_total {} = their sum, \
-         rejected_total 0; {compared} of 4 actors' own delivered counts equal the learner's; \
-         reconnects {:?}",
+         rejected_total 0; all 4 actors' own delivered counts equal the learner's, once each \
+         ({} resent items dropped as duplicates)",
         inserted(&last),
-        reports
-            .iter()
-            .filter(|r| r.1.1)
-            .map(|r| *r.0)
-            .collect::<Vec<_>>()
+        replay.duplicates_total
     ));
     assert!(
         learner.terminate(Duration::from_secs(30)).is_some(),

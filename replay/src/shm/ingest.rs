@@ -242,7 +242,7 @@ impl Ingest<'_> {
                 // Backpressure: wait for the rate limiter as long as it takes (the queue fills
                 // and the publishers wait), but stop when asked to.
                 match self.store.commit(p, Wait::UntilStopped(self.stop)) {
-                    Ok(()) => {
+                    Ok(_) => {
                         counters.transitions.fetch_add(1, Ordering::Relaxed);
                     }
                     Err(ReplayError::Invalid { .. }) => {

@@ -138,6 +138,8 @@ impl ShmSink {
                 };
                 self.publish(header, [&e.encode_to_vec(), &[]])
             }
+            // Shared memory never resends, so it needs no session.
+            Some(Item::Session(_)) => Ok(()),
             // Sent as is, so the replay counts it as rejected, like gRPC does.
             None => {
                 let header = ShmHeader {

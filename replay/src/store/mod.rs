@@ -17,6 +17,7 @@ use std::time::Duration;
 use pedreg_proto::v1::{EpisodeReport, Frame, ReplayStats, Transition};
 
 pub(crate) use limiter::Wait;
+pub use ring::Inserted;
 pub(crate) use ring::{Counters, Cursor, Image, Slot, StoredFrame};
 pub use validate::FrameRef;
 
@@ -185,6 +186,8 @@ pub struct ReplayStore {
 /// A validated, compressed transition ready to be linked into the store.
 pub(crate) struct Prepared {
     meta: TransitionMeta,
+    /// The sending session, within which a resend of a stored transition is dropped.
+    session: Option<u64>,
     obs: Option<Arc<[u8]>>,
     next: Arc<[u8]>,
 }
@@ -266,11 +269,19 @@ impl ReplayStore {
     /// inserts back, up to `insert_timeout`. A malformed transition is counted and refused with
     /// [`ReplayError::Invalid`]; nothing of it is stored.
     pub fn insert(&self, t: Transition) -> Result<(), ReplayError> {
-        let p = self.prepare(
+        self.insert_in(None, t).map(|_| ())
+    }
+
+    /// [`ReplayStore::insert`] from a sender that may resend (the gRPC path after a reconnect):
+    /// a transition of `session` at or before the newest one that session stored for its
+    /// (actor, env) is a duplicate, counted and dropped.
+    pub fn insert_in(&self, session: Option<u64>, t: Transition) -> Result<Inserted, ReplayError> {
+        let mut p = self.prepare(
             TransitionMeta::from(&t),
             t.observation.as_ref().map(FrameRef::from),
             t.next_observation.as_ref().map(FrameRef::from),
         )?;
+        p.session = session;
         self.commit(p, Wait::Timeout)
     }
 
@@ -282,7 +293,7 @@ impl ReplayStore {
         next: Option<FrameRef<'_>>,
     ) -> Result<(), ReplayError> {
         let p = self.prepare(meta, obs, next)?;
-        self.commit(p, Wait::Timeout)
+        self.commit(p, Wait::Timeout).map(|_| ())
     }
 
     /// Validates and compresses, without the lock.
@@ -300,17 +311,26 @@ impl ReplayStore {
         // Compress outside the lock so that inserts from several transports run in parallel.
         let obs = obs.map(|o| compress(o.data));
         let next = compress(next.map_or(&[][..], |n| n.data));
-        Ok(Prepared { meta, obs, next })
+        Ok(Prepared {
+            meta,
+            session: None,
+            obs,
+            next,
+        })
     }
 
     /// Waits for the rate limiter, links and stores.
-    pub(crate) fn commit(&self, prepared: Prepared, wait: Wait<'_>) -> Result<(), ReplayError> {
+    pub(crate) fn commit(
+        &self,
+        prepared: Prepared,
+        wait: Wait<'_>,
+    ) -> Result<Inserted, ReplayError> {
         let mut g = self.wait_to_insert(lock(&self.inner), wait)?;
         match g.link(prepared) {
-            Ok(()) => {
+            Ok(inserted) => {
                 drop(g);
                 self.sample_cv.notify_all();
-                Ok(())
+                Ok(inserted)
             }
             Err(e) => {
                 drop(g);
@@ -322,14 +342,23 @@ impl ReplayStore {
 
     /// Records an episode report (for the training curve) and the actor's statistics.
     pub fn report_episode(&self, e: EpisodeReport) -> Result<(), ReplayError> {
+        self.report_episode_in(None, e).map(|_| ())
+    }
+
+    /// [`ReplayStore::report_episode`] from a sender that may resend: a report of `session` at
+    /// or before the newest episode that session reported for its (actor, env) is a duplicate.
+    pub fn report_episode_in(
+        &self,
+        session: Option<u64>,
+        e: EpisodeReport,
+    ) -> Result<Inserted, ReplayError> {
         let mut g = lock(&self.inner);
         if let Err(err) = validate_report(&e, &g.config) {
             drop(g);
             self.count_rejected(&err);
             return Err(err);
         }
-        g.record_episode(e);
-        Ok(())
+        Ok(g.record_episode(e, session))
     }
 
     /// The episode reports received since the last call, oldest first.

@@ -51,6 +51,25 @@ pub(crate) struct Cursor {
     pub(crate) last_frame: u64,
 }
 
+/// What one insert did: stored, or recognised as a resend of an item its session stored before.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Inserted {
+    Stored,
+    Duplicate,
+}
+
+/// The newest items one sending session stored for one environment: a resent item at or before
+/// them is a duplicate. Not in snapshots (a restored store accepts the first resends again, or
+/// refuses them as orphans when their episode's frames were not saved).
+#[derive(Debug, Clone, Copy)]
+struct Latest {
+    session: u64,
+    /// (episode, step) of the newest transition.
+    transition: Option<(u64, u32)>,
+    /// Episode of the newest report.
+    report: Option<u64>,
+}
+
 #[derive(Debug, Clone, Default, PartialEq)]
 pub(crate) struct Counters {
     pub(crate) inserted_total: u64,
@@ -104,6 +123,10 @@ pub(crate) struct Inner {
     /// Key the next inserted transition gets; the oldest stored key is `next_key - slots.len()`.
     next_key: u64,
     cursors: HashMap<(u32, u32), Cursor>,
+    /// Per (actor, env), what its sending session stored last (duplicate detection).
+    latest: HashMap<(u32, u32), Latest>,
+    /// Resent items dropped as duplicates since start.
+    duplicates: u64,
     /// Compressed bytes of all stored frames.
     frame_bytes: u64,
     /// Priorities (already raised to alpha) by `key % capacity`; `None` for uniform sampling.
@@ -126,6 +149,8 @@ impl Inner {
             slots: VecDeque::new(),
             next_key: 0,
             cursors: HashMap::new(),
+            latest: HashMap::new(),
+            duplicates: 0,
             frame_bytes: 0,
             tree,
             max_priority: 1.0,
@@ -311,9 +336,20 @@ impl Inner {
 
     /// Links a validated transition: checks that its previous frame arrived, evicts to make room,
     /// stores. Nothing is changed when it fails.
-    pub(super) fn link(&mut self, p: Prepared) -> Result<(), ReplayError> {
+    pub(super) fn link(&mut self, p: Prepared) -> Result<Inserted, ReplayError> {
         let t = &p.meta;
         let env = (t.actor_id, t.env_id);
+        if let Some(session) = p.session {
+            let key = (t.episode, t.step);
+            if self
+                .latest_of(session, env)
+                .transition
+                .is_some_and(|last| key <= last)
+            {
+                self.duplicates += 1;
+                return Ok(Inserted::Duplicate);
+            }
+        }
         let cursor = self.cursors.get(&env).copied();
         if t.step > 0 {
             match cursor {
@@ -418,7 +454,25 @@ impl Inner {
         let a = self.actor(t.actor_id);
         a.transitions += 1;
         a.last_weights_version = a.last_weights_version.max(t.weights_version);
-        Ok(())
+        if let Some(session) = p.session {
+            self.latest_of(session, env).transition = Some((t.episode, t.step));
+        }
+        Ok(Inserted::Stored)
+    }
+
+    /// `env`'s newest items from `session`; a new session of the environment (a restarted
+    /// sender) starts from nothing.
+    fn latest_of(&mut self, session: u64, env: (u32, u32)) -> &mut Latest {
+        let fresh = Latest {
+            session,
+            transition: None,
+            report: None,
+        };
+        let latest = self.latest.entry(env).or_insert(fresh);
+        if latest.session != session {
+            *latest = fresh;
+        }
+        latest
     }
 
     fn actor(&mut self, actor_id: u32) -> &mut ActorStats {
@@ -430,7 +484,15 @@ impl Inner {
 
     /// Counts a validated episode report into its actor's statistics and keeps it for
     /// [`Inner::drain_reports`], dropping the oldest beyond [`MAX_EPISODE_REPORTS`].
-    pub(super) fn record_episode(&mut self, e: EpisodeReport) {
+    pub(super) fn record_episode(&mut self, e: EpisodeReport, session: Option<u64>) -> Inserted {
+        if let Some(session) = session {
+            let latest = self.latest_of(session, (e.actor_id, e.env_id));
+            if latest.report.is_some_and(|last| e.episode <= last) {
+                self.duplicates += 1;
+                return Inserted::Duplicate;
+            }
+            latest.report = Some(e.episode);
+        }
         self.counters.episodes_total += 1;
         let a = self.actor(e.actor_id);
         a.episodes += 1;
@@ -445,6 +507,7 @@ impl Inner {
             );
         }
         self.reports.push_back(e);
+        Inserted::Stored
     }
 
     pub(super) fn drain_reports(&mut self) -> Vec<EpisodeReport> {
@@ -497,6 +560,7 @@ impl Inner {
             sampled_total: self.counters.sampled_total,
             evicted_total: self.counters.evicted_total,
             rejected_total,
+            duplicates_total: self.duplicates,
             insert_rate: self.rates.insert_rate,
             sample_rate: self.rates.sample_rate,
             insert_blocked_seconds: self.counters.insert_blocked.as_secs_f64(),
