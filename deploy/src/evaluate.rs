@@ -2,12 +2,12 @@
 //! (results.md, results.csv, episodes.csv) and plots.
 
 use crate::{
-    Case, DeployError, EvalPlan, FeedConfig, Policy, WeightsFeed, boundary_starts, oracle_position,
-    paper_starts, plots, random_weights, read_hri_map, read_weights, summarize, table_csv,
-    table_markdown,
+    Case, DeployError, EvalPlan, FeedConfig, MapScope, Policy, WeightsFeed, boundary_starts,
+    oracle_position, paper_starts, plots, random_weights, read_hri_map, read_weights, summarize,
+    table_csv, table_markdown,
 };
 use pedreg_proto::NetConfig;
-use pedreg_sim::{Calibration, Ratio, SimConfig};
+use pedreg_sim::{Calibration, SimConfig};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -53,10 +53,10 @@ impl std::str::FromStr for PolicySource {
     }
 }
 
-/// An HRI map from `sim hri-map`: `FILE` (the ratio from its column) or `RATIO=FILE`.
+/// An HRI map from `sim hri-map`: `RATIO=FILE`, `case3=FILE`, or `FILE` (serving every case).
 #[derive(Debug, Clone, PartialEq)]
 pub struct HriMapSource {
-    pub ratio: Option<Ratio>,
+    pub scope: MapScope,
     pub path: PathBuf,
 }
 
@@ -64,12 +64,12 @@ impl std::str::FromStr for HriMapSource {
     type Err = String;
     fn from_str(spec: &str) -> Result<Self, Self::Err> {
         Ok(match spec.split_once('=') {
-            Some((ratio, path)) => Self {
-                ratio: Some(ratio.parse().map_err(|e| format!("{e}"))?),
+            Some((scope, path)) => Self {
+                scope: scope.parse()?,
                 path: path.into(),
             },
             None => Self {
-                ratio: None,
+                scope: MapScope::Any,
                 path: spec.into(),
             },
         })
@@ -121,7 +121,7 @@ impl EvalConfig {
             let mut points = Vec::new();
             for map in &self.hri_maps {
                 check_map_calibration(&map.path, self.calibration)?;
-                points.extend(read_hri_map(&map.path, map.ratio)?);
+                points.extend(read_hri_map(&map.path, map.scope)?);
             }
             if points.is_empty() {
                 note(
@@ -129,11 +129,17 @@ impl EvalConfig {
                     format_args!("no --hri-map given: the oracle baseline is left out"),
                 )?;
             } else {
+                let case3_map = points.iter().any(|p| p.scope == MapScope::Case3);
                 for &case in &self.cases {
                     let pos = oracle_position(&points, case)?;
+                    let from = match case {
+                        Case::Three if case3_map => " (the case-3 map's best)",
+                        Case::Three => " (the 5:1 and 1:11 maps weighted by time; no case3= map)",
+                        _ => "",
+                    };
                     note(
                         notes,
-                        format_args!("oracle for {case}: fixed at [{}, {}]", pos.0, pos.1),
+                        format_args!("oracle for {case}: fixed at [{}, {}]{from}", pos.0, pos.1),
                     )?;
                     oracle.insert(case, pos);
                 }
@@ -315,6 +321,16 @@ mod tests {
         assert!("bogus".parse::<PolicySource>().is_err());
         let map: HriMapSource = "2:1=m.csv".parse().unwrap();
         assert_eq!(map.path, PathBuf::from("m.csv"));
-        assert!(map.ratio.is_some());
+        assert_eq!(
+            map.scope,
+            MapScope::Ratio(pedreg_sim::Ratio::new(2, 1).unwrap())
+        );
+        let case3: HriMapSource = "case3=c.csv".parse().unwrap();
+        assert_eq!(case3.scope, MapScope::Case3);
+        assert_eq!(
+            "m.csv".parse::<HriMapSource>().unwrap().scope,
+            MapScope::Any
+        );
+        assert!("3:=m.csv".parse::<HriMapSource>().is_err());
     }
 }

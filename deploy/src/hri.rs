@@ -1,23 +1,45 @@
 //! HRI maps from `sim hri-map` (the paper's HRI characteristics): reading them, and the oracle
-//! baseline's position, the best fixed position of the map of each case's ratio.
+//! baseline's position, the best fixed position of the map of each case's ratio (case 3: of its
+//! own map, or of its two ratios' maps weighted by how long each holds).
 
 use crate::{Case, DeployError};
 use pedreg_sim::{HriRow, Ratio};
 use std::collections::HashMap;
 use std::path::Path;
 
+/// What an HRI map was made for: one ratio (`sim hri-map --ratio 2:1`), case 3's scenario
+/// (`--ratio case3`), or, unnamed, any case.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MapScope {
+    Any,
+    Ratio(Ratio),
+    Case3,
+}
+
+impl std::str::FromStr for MapScope {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s == "case3" {
+            return Ok(Self::Case3);
+        }
+        s.parse().map(Self::Ratio).map_err(|e| {
+            format!("{e}; or `case3` for a map of case 3's scenario (sim hri-map --ratio case3)")
+        })
+    }
+}
+
 /// One position of an HRI map: the mean accumulated outflow with the robot fixed at (x, y).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HriPoint {
-    pub ratio: Option<Ratio>,
+    pub scope: MapScope,
     pub x: f32,
     pub y: f32,
     pub mean: f64,
 }
 
 /// Reads an HRI map written by `sim hri-map` (rows of [`HriRow`]); the no-robot baseline row is
-/// left out. The file holds one ratio, which `ratio` names (`None`: the map serves every case).
-pub fn read_hri_map(path: &Path, ratio: Option<Ratio>) -> Result<Vec<HriPoint>, DeployError> {
+/// left out. `scope` says what the file was made for.
+pub fn read_hri_map(path: &Path, scope: MapScope) -> Result<Vec<HriPoint>, DeployError> {
     let file = std::fs::File::open(path).map_err(|e| DeployError::io(path, e))?;
     let bad = |why: String| DeployError::Eval(format!("HRI map {}: {why}", path.display()));
     let mut reader = csv::ReaderBuilder::new()
@@ -36,7 +58,7 @@ pub fn read_hri_map(path: &Path, ratio: Option<Ratio>) -> Result<Vec<HriPoint>, 
         let row = row.map_err(|e| bad(format!("row {}: {e}", n + 2)))?;
         if let Some((x, y)) = row.position() {
             points.push(HriPoint {
-                ratio,
+                scope,
                 x,
                 y,
                 mean: row.mean,
@@ -50,34 +72,52 @@ pub fn read_hri_map(path: &Path, ratio: Option<Ratio>) -> Result<Vec<HriPoint>, 
 }
 
 /// The oracle's position for a case: the fixed position with the highest mean accumulated
-/// outflow in the HRI map of its ratio; for case 3, of the two ratios weighted by how long each
-/// holds (positions must be in both maps).
+/// outflow in the HRI map of its ratio. For case 3, of case 3's own map if there is one, else of
+/// its two ratios' maps weighted by how long each holds (positions must be in both).
 pub fn oracle_position(points: &[HriPoint], case: Case) -> Result<(f32, f32), DeployError> {
+    if case == Case::Three {
+        let own = points.iter().filter(|p| p.scope == MapScope::Case3);
+        if let Some(best) = best_position(own.map(|p| (p.x, p.y, p.mean))) {
+            return Ok(best);
+        }
+    }
     let mut score: HashMap<(i64, i64), (f32, f32, f64, usize)> = HashMap::new();
     let ratios = case.ratios();
     for (ratio, seconds) in &ratios {
-        for p in points
-            .iter()
-            .filter(|p| p.ratio.is_none_or(|r| r == *ratio))
-        {
+        let of_ratio = |p: &&HriPoint| match p.scope {
+            MapScope::Any => true,
+            MapScope::Ratio(r) => r == *ratio,
+            MapScope::Case3 => false,
+        };
+        for p in points.iter().filter(of_ratio) {
             let key = ((p.x * 1000.0).round() as i64, (p.y * 1000.0).round() as i64);
             let entry = score.entry(key).or_insert((p.x, p.y, 0.0, 0));
             entry.2 += p.mean * f64::from(*seconds) / 400.0;
             entry.3 += 1;
         }
     }
-    score
+    let covered = score
         .values()
         .filter(|(_, _, _, n)| *n >= ratios.len())
-        .max_by(|a, b| a.2.total_cmp(&b.2).then(b.0.total_cmp(&a.0)).then(b.1.total_cmp(&a.1)))
-        .map(|(x, y, _, _)| (*x, *y))
-        .ok_or_else(|| {
-            let names: Vec<String> = ratios.iter().map(|(r, _)| r.to_string()).collect();
-            DeployError::Eval(format!(
-                "no HRI map covers {case} (ratio {}); pass `--hri-map RATIO=FILE` from `sim hri-map`",
-                names.join(" and ")
-            ))
+        .map(|&(x, y, mean, _)| (x, y, mean));
+    best_position(covered).ok_or_else(|| {
+        let names: Vec<String> = ratios.iter().map(|(r, _)| r.to_string()).collect();
+        DeployError::Eval(format!(
+            "no HRI map covers {case} (ratio {}); pass `--hri-map RATIO=FILE` from `sim hri-map`",
+            names.join(" and ")
+        ))
+    })
+}
+
+/// The (x, y) of the highest score; ties go to the smaller x, then the smaller y.
+fn best_position(scored: impl Iterator<Item = (f32, f32, f64)>) -> Option<(f32, f32)> {
+    scored
+        .max_by(|a, b| {
+            a.2.total_cmp(&b.2)
+                .then(b.0.total_cmp(&a.0))
+                .then(b.1.total_cmp(&a.1))
         })
+        .map(|(x, y, _)| (x, y))
 }
 
 #[cfg(test)]
@@ -93,7 +133,7 @@ mod tests {
             path
         };
         let map = |name: &str, ratio: &str, rows: &str| {
-            read_hri_map(&write(name, rows), Some(ratio.parse().unwrap())).unwrap()
+            read_hri_map(&write(name, rows), ratio.parse().unwrap()).unwrap()
         };
         let mut points = map(
             "1-3.csv",
@@ -110,8 +150,18 @@ mod tests {
         points.extend(map("1-11.csv", "1:11", "1,5,1,80.000,0.000,8.00,80.00\n"));
         assert_eq!(oracle_position(&points, Case::One).unwrap(), (3.0, 3.2));
         assert_eq!(oracle_position(&points, Case::Two).unwrap(), (1.0, 5.0));
-        // Case 3 needs both of its ratios at a position: only (1, 5) has them.
+        // Case 3 needs both of its ratios at a position: only (1, 5) has them ...
         assert_eq!(oracle_position(&points, Case::Three).unwrap(), (1.0, 5.0));
+        // ... unless case 3 has its own map, which then decides, and only for case 3.
+        points.extend(map(
+            "case3.csv",
+            "case3",
+            "1,5,1,70.000,0.000,7.00,70.00\n2,4,1,95.000,0.000,9.00,95.00\n",
+        ));
+        assert_eq!(oracle_position(&points, Case::Three).unwrap(), (2.0, 4.0));
+        assert_eq!(oracle_position(&points, Case::Two).unwrap(), (1.0, 5.0));
+        assert_eq!("case3".parse(), Ok(MapScope::Case3));
+        assert!("case4".parse::<MapScope>().unwrap_err().contains("case3"));
         let one = map("one.csv", "1:3", "0.2,0.4,2,5.000,0.000,5.00,5.00;5.00\n");
         assert!(
             oracle_position(&one, Case::Two)
@@ -119,16 +169,19 @@ mod tests {
                 .to_string()
                 .contains("2:1")
         );
-        let unratioed = read_hri_map(&write("any.csv", "0.2,0.4,1,5.000,0.000,5.00,5.00\n"), None);
+        let unratioed = read_hri_map(
+            &write("any.csv", "0.2,0.4,1,5.000,0.000,5.00,5.00\n"),
+            MapScope::Any,
+        );
         assert_eq!(
             oracle_position(&unratioed.unwrap(), Case::Two).unwrap(),
             (0.2, 0.4)
         );
         let path = dir.path().join("other.csv");
         std::fs::write(&path, "a,b\n1,2\n").unwrap();
-        let err = read_hri_map(&path, None).unwrap_err().to_string();
+        let err = read_hri_map(&path, MapScope::Any).unwrap_err().to_string();
         assert!(err.contains("sim hri-map"), "{err}");
-        let err = read_hri_map(&write("bad.csv", "0.2,0.4,1,x,0,5,5\n"), None)
+        let err = read_hri_map(&write("bad.csv", "0.2,0.4,1,x,0,5,5\n"), MapScope::Any)
             .unwrap_err()
             .to_string();
         assert!(err.contains("row 2"), "{err}");
@@ -152,7 +205,7 @@ mod tests {
         }
         assert!(maps.len() >= 10, "{maps:?}");
         for map in &maps {
-            let points = read_hri_map(map, None).unwrap_or_else(|e| panic!("{e}"));
+            let points = read_hri_map(map, MapScope::Any).unwrap_or_else(|e| panic!("{e}"));
             assert!(!points.is_empty());
         }
     }

@@ -50,7 +50,7 @@ pub use feed::{FeedConfig, FeedStatus, Received, WeightsFeed};
 pub use frames::{
     FRAME_CHANNELS, Frame, FrameSource, MAX_PNG_BYTES, PngDir, PngStream, decode_png, encode_png,
 };
-pub use hri::{HriPoint, oracle_position, read_hri_map};
+pub use hri::{HriPoint, MapScope, oracle_position, read_hri_map};
 /// The network's shape and weights codec, shared with the learner (`pedreg_proto`).
 pub use pedreg_proto::{MAX_INPUT_SIZE, NETWORK_METADATA_KEY, NetConfig, TENSOR_NAMES, Weights};
 pub use planner::{ACTION_NAMES, Decision, Planner};

@@ -149,7 +149,8 @@ struct EvalArgs {
     /// A robot fixed at `x,y` (repeatable).
     #[arg(long = "fixed", value_parser = parse_xy)]
     fixed: Vec<(f32, f32)>,
-    /// An HRI map from `sim hri-map`, as `FILE` (with a ratio column) or `RATIO=FILE` (repeatable).
+    /// An HRI map from `sim hri-map`, as `RATIO=FILE`, `case3=FILE` (case 3's own map, which
+    /// then gives its oracle) or `FILE` (serving every case); repeatable.
     #[arg(long = "hri-map")]
     hri_maps: Vec<HriMapSource>,
     /// Cases to run, comma separated.

@@ -44,6 +44,7 @@ impl Default for EvaluationConfig {
                 map("2:1", "2-1"),
                 map("5:1", "5-1"),
                 map("1:11", "1-11-stride2"),
+                map("case3", "case3-stride2"),
             ],
             cases: vec![1, 2, 3],
             runs: 2,
@@ -71,18 +72,14 @@ impl EvaluationConfig {
             return bad("evaluation.runs", self.runs, "1..=20");
         }
         for spec in &self.hri_maps {
-            let Some((ratio, file)) = spec.split_once('=') else {
+            let named = spec
+                .parse::<pedreg_deploy::HriMapSource>()
+                .is_ok_and(|m| m.scope != pedreg_deploy::MapScope::Any);
+            if !named || !spec.ends_with(".csv") {
                 return bad(
                     "evaluation.hri_maps",
                     format!("{spec:?}"),
-                    "RATIO=FILE, e.g. 2:1=docs/hri/closed-v2/2-1/map.csv",
-                );
-            };
-            if ratio.parse::<pedreg_sim::Ratio>().is_err() || file.is_empty() {
-                return bad(
-                    "evaluation.hri_maps",
-                    format!("{spec:?}"),
-                    "RATIO=FILE, e.g. 2:1=docs/hri/closed-v2/2-1/map.csv",
+                    "RATIO=FILE or case3=FILE, e.g. 2:1=docs/hri/closed-v2/2-1/map.csv",
                 );
             }
         }
