@@ -27,7 +27,8 @@ mkdir -p "$out"
 printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $maps" > "$out/README.txt"
 cargo build --release -p pedreg-learner -p pedreg-actor -p pedreg-deploy
 map_args=(--hri-map "1:3=$maps/1-3/map.csv" --hri-map "2:1=$maps/2-1/map.csv"
-  --hri-map "5:1=$maps/5-1/map.csv" --hri-map "1:11=$maps/1-11-stride2/map.csv")
+  --hri-map "5:1=$maps/5-1/map.csv" --hri-map "1:11=$maps/1-11-stride2/map.csv"
+  --hri-map "case3=$maps/case3-stride2/map.csv")
 for s in $(seq 0 $((k - 1))); do
   dir=$out/seed-$s
   if [ -e "$dir/eval/results.csv" ]; then echo "seeds: seed $s already evaluated"; continue; fi
