@@ -38,8 +38,8 @@ for s in $(seq 0 $((k - 1))); do
   if [ "$left" -gt 0 ]; then
     echo "seeds: seed $s, training for $left s more"
     t0=$(date +%s)
-    # The actors it spawns inherit PEDREG_RUN_SEED: their crowds differ between seeds too.
-    PEDREG_RUN_SEED=$s timeout -s TERM --kill-after 60 "$left" target/release/learner serve --preset cpu \
+    # The actors it spawns get --run-seed = train.seed: their crowds differ between seeds too.
+    timeout -s TERM --kill-after 60 "$left" target/release/learner serve --preset cpu \
       --insecure-no-auth --listen 127.0.0.1:50051 --run-dir "$dir" --spawn-actors "$actors" \
       --resume --set train.seed="$s" "$@" || [ $? -eq 124 ]
     echo $((used + $(date +%s) - t0)) > "$dir/seconds-trained"

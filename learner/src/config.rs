@@ -93,7 +93,8 @@ pub struct TrainConfig {
     pub max_updates: u64,
     /// Added to |TD error| to make a priority (prioritized replay only). > 0.
     pub priority_eps: f64,
-    /// Seed of the network initialisation (libtorch's generator).
+    /// Seed of the network initialisation (libtorch's generator), and the run seed of the
+    /// actors `spawn_actors` starts.
     pub seed: u64,
     /// Start θ and θ̄ from these weights instead of a random initialisation: a safetensors file
     /// as `deploy` loads (`models/pedreg-cpu-84px.safetensors`, a checkpoint's
@@ -298,15 +299,17 @@ impl LearnerConfig {
     /// The same network at 84 px, for training on a few CPU cores. One libtorch thread: the
     /// actors share these cores, and two OpenMP threads under load spend most of their time
     /// waiting for each other (BENCHMARKS.md, "Learner": 4-20x slower than one thread).
-    /// Rewards centred on a typical outflow (20 persons/s) and scaled by 0.2, γ = 0.95 and a
-    /// target copy every 250 updates: with the raw outflow and γ = 0.99 a 24-minute run stayed
-    /// flat, with these a 68-minute one improved steadily (docs/training/).
+    /// Rewards centred on a typical outflow and scaled by 0.2, γ = 0.95 and a target copy every
+    /// 250 updates: with the raw outflow and γ = 0.99 a 24-minute run stayed flat, with these
+    /// (centred on geodesic-v3's 20 persons/s) a 68-minute one improved steadily
+    /// (docs/training/). The centre follows the default calibration: closed-v2's no-robot
+    /// outflow is 14.0-14.6 persons/s at the training ratios (docs/hri/closed-v2/*/map.csv).
     pub fn cpu() -> Self {
         let mut config = Self::paper();
         config.network = NetConfig::paper(84);
         config.replay.frame.size = 84;
         config.train.threads = 1;
-        config.train.reward_offset = 20.0;
+        config.train.reward_offset = 14.0;
         config.train.reward_scale = 0.2;
         config.train.gamma = 0.95;
         config.train.target_sync_every = 250;

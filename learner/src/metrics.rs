@@ -1,14 +1,20 @@
-//! Metrics outputs: JSON lines, the Prometheus text format, and the training curve PNG
-//! (accumulated outflow per epoch, like the paper's Fig. 7).
+//! Metrics outputs: JSON lines and the Prometheus endpoint (`prometheus-client`'s text format
+//! served by axum).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Duration;
 
 use pedreg_proto::v1::{EpisodeReport, ReplayStats};
 
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use axum::http::{StatusCode, header};
+use prometheus_client::encoding::prometheus_text::{CONTENT_TYPE, encode};
+use prometheus_client::encoding::{EncodeCounterValue, EncodeGaugeValue, EncodeLabelSet};
+use prometheus_client::metrics::counter::ConstCounter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::{ConstGauge, Gauge};
+use prometheus_client::registry::Registry;
+use std::sync::atomic::AtomicU64;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
@@ -101,150 +107,178 @@ fn unix_seconds() -> f64 {
         .map_or(0.0, |d| d.as_secs_f64())
 }
 
-/// The Prometheus text exposition of the learner's and replay's figures.
+/// The Prometheus text exposition (format 0.0.4, through `prometheus-client`) of the learner's
+/// and replay's figures, as they are now.
 pub fn prometheus_text(m: &LiveMetrics, replay: Option<&ReplayStats>) -> String {
-    let mut out = String::new();
-    let mut metric = |name: &str, kind: &str, help: &str, value: f64| {
-        out.push_str(&format!(
-            "# HELP pedreg_{name} {help}\n# TYPE pedreg_{name} {kind}\npedreg_{name} {value}\n"
-        ));
-    };
-    metric(
-        "learner_updates_total",
-        "counter",
-        "Double-DQN updates done.",
-        m.updates as f64,
+    let mut r = Registry::with_prefix("pedreg");
+    // Counters get their `_total` suffix from the encoder; counts stay integers.
+    fn counter<N>(r: &mut Registry, name: &str, help: &str, value: N)
+    where
+        N: EncodeCounterValue + Send + Sync + std::fmt::Debug + 'static,
+    {
+        r.register(name, help, ConstCounter::new(value));
+    }
+    fn gauge<N>(r: &mut Registry, name: &str, help: &str, value: N)
+    where
+        N: EncodeGaugeValue + Send + Sync + std::fmt::Debug + 'static,
+    {
+        r.register(name, help, ConstGauge::new(value));
+    }
+    counter(
+        &mut r,
+        "learner_updates",
+        "Double-DQN updates done",
+        m.updates,
     );
-    metric(
+    gauge(
+        &mut r,
         "learner_loss",
-        "gauge",
-        "Loss of the last update.",
+        "Loss of the last update",
         m.last_loss,
     );
-    metric(
+    gauge(
+        &mut r,
         "learner_mean_q",
-        "gauge",
-        "Mean Q(x,u) of the last batch.",
+        "Mean Q(x,u) of the last batch",
         m.mean_q,
     );
-    metric(
+    gauge(
+        &mut r,
         "learner_updates_per_second",
-        "gauge",
-        "Updates per second over the last window.",
+        "Updates per second over the last window",
         m.updates_per_second,
     );
-    metric(
+    gauge(
+        &mut r,
         "learner_data_wait_fraction",
-        "gauge",
-        "Share of learner time spent waiting for batches.",
+        "Share of learner time spent waiting for batches",
         m.data_wait_fraction,
     );
-    metric(
-        "learner_data_wait_seconds_total",
-        "counter",
-        "Seconds the learner waited for batches.",
+    counter(
+        &mut r,
+        "learner_data_wait_seconds",
+        "Seconds the learner waited for batches",
         m.data_wait_seconds,
     );
-    metric(
+    gauge(
+        &mut r,
         "learner_main_version",
-        "gauge",
-        "Newest published main-weights version.",
-        m.main_version as f64,
+        "Newest published main-weights version",
+        m.main_version,
     );
-    metric(
+    gauge(
+        &mut r,
         "learner_target_version",
-        "gauge",
-        "Newest target-weights version.",
-        m.target_version as f64,
+        "Newest target-weights version",
+        m.target_version,
     );
-    metric(
+    gauge(
+        &mut r,
         "learner_policy_lag_mean",
-        "gauge",
-        "Learner version minus the version that acted, batch mean.",
+        "Learner version minus the version that acted, batch mean",
         m.policy_lag_mean,
     );
-    metric(
-        "learner_episodes_total",
-        "counter",
-        "Episode reports received from actors.",
-        m.episodes as f64,
+    counter(
+        &mut r,
+        "learner_episodes",
+        "Episode reports received from actors",
+        m.episodes,
     );
-    metric(
+    gauge(
+        &mut r,
         "learner_recent_accumulated_outflow",
-        "gauge",
-        "Mean accumulated outflow of recent episodes.",
+        "Mean accumulated outflow of recent episodes",
         m.recent_accumulated_outflow,
     );
-    if let Some(r) = replay {
-        metric("replay_size", "gauge", "Transitions stored.", r.size as f64);
-        metric(
-            "replay_bytes",
-            "gauge",
-            "Bytes held by the replay.",
-            r.bytes as f64,
+    if let Some(s) = replay {
+        gauge(&mut r, "replay_size", "Transitions stored", s.size);
+        gauge(&mut r, "replay_bytes", "Bytes held by the replay", s.bytes);
+        counter(
+            &mut r,
+            "replay_inserted",
+            "Transitions accepted",
+            s.inserted_total,
         );
-        metric(
-            "replay_inserted_total",
-            "counter",
-            "Transitions accepted.",
-            r.inserted_total as f64,
+        counter(
+            &mut r,
+            "replay_sampled",
+            "Transitions sampled",
+            s.sampled_total,
         );
-        metric(
-            "replay_sampled_total",
-            "counter",
-            "Transitions sampled.",
-            r.sampled_total as f64,
+        counter(
+            &mut r,
+            "replay_rejected",
+            "Malformed items refused",
+            s.rejected_total,
         );
-        metric(
-            "replay_rejected_total",
-            "counter",
-            "Malformed items refused.",
-            r.rejected_total as f64,
+        counter(
+            &mut r,
+            "replay_duplicates",
+            "Resent items dropped because the store held them already",
+            s.duplicates_total,
         );
-        metric(
-            "replay_duplicates_total",
-            "counter",
-            "Resent items dropped because the store held them already.",
-            r.duplicates_total as f64,
-        );
-        metric(
+        gauge(
+            &mut r,
             "replay_insert_rate",
-            "gauge",
-            "Transitions inserted per second.",
-            r.insert_rate,
+            "Transitions inserted per second",
+            s.insert_rate,
         );
-        metric(
+        gauge(
+            &mut r,
             "replay_sample_rate",
-            "gauge",
-            "Transitions sampled per second.",
-            r.sample_rate,
+            "Transitions sampled per second",
+            s.sample_rate,
         );
-        metric(
-            "replay_insert_blocked_seconds_total",
-            "counter",
-            "Seconds inserts waited on the rate limiter.",
-            r.insert_blocked_seconds,
+        counter(
+            &mut r,
+            "replay_insert_blocked_seconds",
+            "Seconds inserts waited on the rate limiter",
+            s.insert_blocked_seconds,
         );
-        metric(
-            "replay_sample_blocked_seconds_total",
-            "counter",
-            "Seconds samples waited on the rate limiter.",
-            r.sample_blocked_seconds,
+        counter(
+            &mut r,
+            "replay_sample_blocked_seconds",
+            "Seconds samples waited on the rate limiter",
+            s.sample_blocked_seconds,
         );
     }
     if !m.evaluation.is_empty() {
-        use std::fmt::Write as _;
-        let name = "pedreg_learner_eval_percent_of_oracle";
-        let _ = writeln!(
-            out,
-            "# HELP {name} The latest in-training evaluation: the policy's gain as % of the oracle's, per case and start.\n# TYPE {name} gauge"
-        );
+        let family = Family::<EvalLabels, Gauge<f64, AtomicU64>>::default();
         for (case, start, percent) in &m.evaluation {
-            let start = start.replace('\\', "\\\\").replace('"', "\\\"");
-            let _ = writeln!(out, "{name}{{case=\"{case}\",start=\"{start}\"}} {percent}");
+            let labels = EvalLabels {
+                case: *case,
+                start: start.clone(),
+            };
+            family.get_or_create(&labels).set(*percent);
         }
+        r.register(
+            "learner_eval_percent_of_oracle",
+            "The latest in-training evaluation: the policy's gain as % of the oracle's, per case and start",
+            family,
+        );
     }
+    let mut out = String::new();
+    encode(&mut out, &r).expect("writing into a String cannot fail");
     out
+}
+
+/// `GET /metrics`: the Prometheus text of the figures at the time of the request; anything
+/// else 404.
+fn prometheus_app(board: Arc<Board>, replay_stats: ReplayStatsFn) -> axum::Router {
+    let scrape = move || {
+        let body = prometheus_text(&board.metrics(), replay_stats().as_ref());
+        async move { ([(header::CONTENT_TYPE, CONTENT_TYPE)], body) }
+    };
+    axum::Router::new()
+        .route("/metrics", axum::routing::get(scrape))
+        .fallback(|| async { (StatusCode::NOT_FOUND, "try GET /metrics\n") })
+}
+
+/// The labels of one in-training evaluation figure.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct EvalLabels {
+    case: u32,
+    start: String,
 }
 
 /// Serves the Prometheus text at `listen` until `cancel` (nothing when `listen` is empty).
@@ -264,56 +298,58 @@ pub(crate) async fn start_prometheus(
             "binding the Prometheus endpoint {listen} (output.prometheus_listen: pass --prometheus ADDR to move it, --prometheus \"\" to turn it off)"
         )))?;
     tracing::info!(addr = %listener.local_addr().map_err(LearnerError::io("prometheus address"))?, "Prometheus text at /metrics");
-    Ok(Some(tokio::spawn(serve_prometheus(
-        listener,
-        board,
-        replay_stats,
-        cancel,
-    ))))
-}
-
-/// A minimal HTTP/1.1 responder: `GET /metrics` gets the Prometheus text, anything else 404.
-async fn serve_prometheus(
-    listener: TcpListener,
-    board: Arc<Board>,
-    replay_stats: ReplayStatsFn,
-    cancel: CancellationToken,
-) {
-    loop {
-        let accepted = tokio::select! {
-            a = listener.accept() => a,
-            () = cancel.cancelled() => return,
-        };
-        let Ok((mut stream, _)) = accepted else {
-            continue;
-        };
-        let (board, replay_stats) = (board.clone(), replay_stats.clone());
-        tokio::spawn(async move {
-            let mut buf = [0u8; 2048];
-            let Ok(Ok(n)) =
-                tokio::time::timeout(Duration::from_secs(5), stream.read(&mut buf)).await
-            else {
-                return;
-            };
-            let request = String::from_utf8_lossy(&buf[..n]);
-            let (status, body) = if request.starts_with("GET /metrics") {
-                let stats = replay_stats();
-                ("200 OK", prometheus_text(&board.metrics(), stats.as_ref()))
-            } else {
-                ("404 Not Found", "try GET /metrics\n".to_owned())
-            };
-            let response = format!(
-                "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-                body.len()
-            );
-            let _ = stream.write_all(response.as_bytes()).await;
-        });
-    }
+    let app = prometheus_app(board, replay_stats);
+    Ok(Some(tokio::spawn(async move {
+        let served = axum::serve(listener, app)
+            .with_graceful_shutdown(cancel.cancelled_owned())
+            .await;
+        if let Err(error) = served {
+            tracing::warn!(%error, "the Prometheus endpoint stopped");
+        }
+    })))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+    /// One HTTP/1.1 request to `addr`; the whole response.
+    async fn http_get(addr: std::net::SocketAddr, path: &str) -> String {
+        let mut stream = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let request = format!("GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+        stream.write_all(request.as_bytes()).await.unwrap();
+        let mut response = String::new();
+        stream.read_to_string(&mut response).await.unwrap();
+        response
+    }
+
+    #[tokio::test]
+    async fn the_endpoint_serves_the_text_at_metrics_only() {
+        let board = Board::new(pedreg_proto::NetConfig::paper(36));
+        let stats: ReplayStatsFn = Arc::new(|| {
+            Some(ReplayStats {
+                inserted_total: 42,
+                ..Default::default()
+            })
+        });
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let cancel = CancellationToken::new();
+        let server = tokio::spawn(
+            axum::serve(listener, prometheus_app(board, stats))
+                .with_graceful_shutdown(cancel.clone().cancelled_owned())
+                .into_future(),
+        );
+        let ok = http_get(addr, "/metrics").await;
+        assert!(ok.starts_with("HTTP/1.1 200 OK"), "{ok}");
+        assert!(ok.contains("text/plain; version=0.0.4"), "{ok}");
+        assert!(ok.contains("pedreg_replay_inserted_total 42\n"), "{ok}");
+        let missing = http_get(addr, "/other").await;
+        assert!(missing.starts_with("HTTP/1.1 404"), "{missing}");
+        cancel.cancel();
+        server.await.unwrap().unwrap();
+    }
 
     #[test]
     fn outputs_are_well_formed() {
@@ -329,8 +365,27 @@ mod tests {
                 ..Default::default()
             }),
         );
-        assert!(text.contains("pedreg_learner_updates_total 5\n"));
-        assert!(text.contains("pedreg_replay_size 9\n"));
+        assert!(
+            text.contains("# TYPE pedreg_learner_updates_total counter\n"),
+            "{text}"
+        );
+        assert!(text.contains("pedreg_learner_updates_total 5\n"), "{text}");
+        assert!(
+            text.contains("# HELP pedreg_learner_loss Loss of the last update.\n"),
+            "{text}"
+        );
+        assert!(text.contains("pedreg_replay_size 9\n"), "{text}");
+        let evaluated = LiveMetrics {
+            evaluation: vec![(2, "[0.4, 2]".into(), 87.5)],
+            ..Default::default()
+        };
+        let text = prometheus_text(&evaluated, None);
+        assert!(
+            text.contains(
+                "pedreg_learner_eval_percent_of_oracle{case=\"2\",start=\"[0.4, 2]\"} 87.5\n"
+            ),
+            "{text}"
+        );
         let dir = tempfile::tempdir().unwrap();
         let mut lines = JsonLines::open(&dir.path().join("m.jsonl")).unwrap();
         lines.write(&update_record(&m, None)).unwrap();

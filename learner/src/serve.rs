@@ -318,7 +318,8 @@ fn loop_options(config: &LearnerConfig, checkpoint_dir: PathBuf) -> LoopOptions 
     }
 }
 
-/// Starts `actor --count N --learner http://ADDR` from next to this executable.
+/// Starts `actor --count N --learner http://ADDR --run-seed <train.seed>` from next to this
+/// executable.
 fn spawn_actors(
     count: u32,
     addr: SocketAddr,
@@ -355,7 +356,10 @@ fn spawn_actors(
         .arg("--shm-service")
         .arg(&config.replay_source.shm_service)
         .arg("--calibration")
-        .arg(&config.calibration);
+        .arg(&config.calibration)
+        // One seed for the run: the network's initialisation and the actors' crowds and draws.
+        .arg("--run-seed")
+        .arg(config.train.seed.to_string());
     if !config.replay_source.external.is_empty() {
         // Through the learner, which forwards inserts to the external replay (the learner's shm
         // service does not exist then).
@@ -367,7 +371,7 @@ fn spawn_actors(
     let child = command
         .spawn()
         .map_err(LearnerError::io(format!("starting {}", actor.display())))?;
-    tracing::info!(pid = child.id(), count, calibration = %config.calibration, actor = %actor.display(), "actors started");
+    tracing::info!(pid = child.id(), count, calibration = %config.calibration, run_seed = config.train.seed, actor = %actor.display(), "actors started");
     Ok(child)
 }
 
