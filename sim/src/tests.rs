@@ -17,7 +17,7 @@ fn small() -> SimConfig {
 /// Checks every invariant of the state after a decision; returns the worst wall and robot
 /// penetration as fractions of the guard distance.
 fn check_state(env: &Env, entered_before: u64) {
-    let f = env.frame();
+    let f = env.scene();
     let p = env.params();
     let g = env.geometry();
     let (vx, vy) = env.velocities();
@@ -45,9 +45,14 @@ fn check_state(env: &Env, entered_before: u64) {
         );
         if let Some((rx, ry)) = f.robot {
             let d = ((x - rx).powi(2) + (y - ry).powi(2)).sqrt();
+            // The guard keeps the robot clearance, except where a pedestrian is squeezed
+            // between a wall and a robot too close to it for both clearances: walls win, and
+            // the pedestrian sits at its wall clearance, its centre still outside the robot.
+            let walls_won = dw <= p.guard_fraction * r + 1e-3;
             assert!(
-                d >= p.guard_fraction * (r + p.robot_radius) - 1e-3,
-                "pedestrian {i} at ({x}, {y}) is {d} m from the robot at ({rx}, {ry})"
+                d >= p.guard_fraction * (r + p.robot_radius) - 1e-3
+                    || (walls_won && d >= p.robot_radius),
+                "pedestrian {i} at ({x}, {y}) is {d} m from the robot at ({rx}, {ry}), {dw} m from a wall"
             );
         }
         assert!(x < crate::EXIT_X);
@@ -222,7 +227,7 @@ fn same_seed_is_bit_identical() {
         a.accumulated_outflow.to_bits(),
         b.accumulated_outflow.to_bits()
     );
-    let (f1, f2) = (e1.frame(), e2.frame());
+    let (f1, f2) = (e1.scene(), e2.scene());
     assert_eq!(
         f1.x.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
         f2.x.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
@@ -296,7 +301,7 @@ fn every_rule_is_deterministic() {
         let a = run_episode(&mut e1, 21, &s, |_, _| Action::Up).unwrap();
         let b = run_episode(&mut e2, 21, &s, |_, _| Action::Up).unwrap();
         assert_eq!(a, b, "{:?}", config.params);
-        let bits = |e: &Env| e.frame().y.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let bits = |e: &Env| e.scene().y.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&e1), bits(&e2));
     }
 }
@@ -382,7 +387,7 @@ fn inflow_follows_the_ratio() {
     for _ in 0..30 {
         env.step(Action::Up);
     }
-    let f = env.frame();
+    let f = env.scene();
     let a = f.flow.iter().filter(|&&fl| fl == crate::Flow::A).count();
     let b = f.flow.len() - a;
     seen.insert((a, b));
@@ -399,7 +404,7 @@ fn case3_switches_ratio() {
         env.step(Action::Up);
     }
     // 30 s after the switch to 1:11 the branch already holds most of the newcomers.
-    let f = env.frame();
+    let f = env.scene();
     let b_in_branch = (0..f.x.len())
         .filter(|&i| f.flow[i] == crate::Flow::B && f.y[i] < 0.0)
         .count();
