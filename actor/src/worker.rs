@@ -353,7 +353,7 @@ impl Worker {
         let (reward, outcome_done, info) = (outcome.reward, outcome.done, outcome.info);
         if self.times.steps.is_multiple_of(RENDER_SAMPLE_EVERY) {
             let started = Instant::now();
-            pedreg_sim::render_into(&env.frame(), self.resolution, &mut self.render_scratch)
+            pedreg_sim::render_into(&env.scene(), self.resolution, &mut self.render_scratch)
                 .map_err(ActorError::sim("re-render for timing"))?;
             self.times.render += started.elapsed() * RENDER_SAMPLE_EVERY as u32;
         }

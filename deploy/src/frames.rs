@@ -1,7 +1,7 @@
 //! Frames as PNG files: how a camera feed reaches the planner. A frame is an 8-bit RGB PNG of
 //! the network's input size whose red, green and blue channels are the observation's channels
 //! 0 (flow A), 1 (flow B) and 2 (the robot), row 0 at the top (y = 8 m), as `pedreg.proto` lays
-//! out a `Frame`. Anything else (another size, grey, RGBA, 16-bit, a truncated or corrupt file) is
+//! out a `CameraFrame`. Anything else (another size, grey, RGBA, 16-bit, a truncated or corrupt file) is
 //! refused with a message that names the frame and what was wrong; it never crashes the planner.
 
 use crate::DeployError;
@@ -16,7 +16,7 @@ pub const MAX_PNG_BYTES: usize = 16 * 1024 * 1024;
 
 /// One decoded frame: its name (file name or stream index) and CHW u8 data.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Frame {
+pub struct CameraFrame {
     pub name: String,
     pub data: Vec<u8>,
 }
@@ -100,7 +100,7 @@ pub fn encode_png(chw: &[u8], size: u32) -> Result<Vec<u8>, DeployError> {
 pub trait FrameSource: Send {
     /// The next frame; `None` when the source is exhausted. A malformed frame is `Some(Err)`
     /// and the source goes on with the next one.
-    fn next_frame(&mut self) -> Option<Result<Frame, DeployError>>;
+    fn next_frame(&mut self) -> Option<Result<CameraFrame, DeployError>>;
 }
 
 /// The `*.png` files of a directory in name order (a camera feed turned into numbered frames).
@@ -154,19 +154,19 @@ impl PngDir {
         Ok(())
     }
 
-    fn read(&self, path: &Path) -> Result<Frame, DeployError> {
+    fn read(&self, path: &Path) -> Result<CameraFrame, DeployError> {
         let name = path.file_name().map_or_else(
             || path.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
         );
         let bytes = std::fs::read(path).map_err(|e| DeployError::io(path, e))?;
         let data = decode_png(&bytes, &name, self.size)?;
-        Ok(Frame { name, data })
+        Ok(CameraFrame { name, data })
     }
 }
 
 impl FrameSource for PngDir {
-    fn next_frame(&mut self) -> Option<Result<Frame, DeployError>> {
+    fn next_frame(&mut self) -> Option<Result<CameraFrame, DeployError>> {
         loop {
             if let Some(path) = self.pending.pop_front() {
                 return Some(self.read(&path));
@@ -244,7 +244,7 @@ impl<R: Read + Send> PngStream<R> {
 }
 
 impl<R: Read + Send> FrameSource for PngStream<R> {
-    fn next_frame(&mut self) -> Option<Result<Frame, DeployError>> {
+    fn next_frame(&mut self) -> Option<Result<CameraFrame, DeployError>> {
         if self.failed {
             return None;
         }
@@ -258,7 +258,7 @@ impl<R: Read + Send> FrameSource for PngStream<R> {
                 Some(Err(DeployError::Frame { name, message }))
             }
             Ok(Some(bytes)) => {
-                Some(decode_png(&bytes, &name, self.size).map(|data| Frame { name, data }))
+                Some(decode_png(&bytes, &name, self.size).map(|data| CameraFrame { name, data }))
             }
         }
     }

@@ -48,7 +48,8 @@ pub use eval::{
 pub use evaluate::{Baseline, EvalConfig, HriMapSource, PolicySource, check_map_calibration};
 pub use feed::{FeedConfig, FeedStatus, Received, WeightsFeed};
 pub use frames::{
-    FRAME_CHANNELS, Frame, FrameSource, MAX_PNG_BYTES, PngDir, PngStream, decode_png, encode_png,
+    CameraFrame, FRAME_CHANNELS, FrameSource, MAX_PNG_BYTES, PngDir, PngStream, decode_png,
+    encode_png,
 };
 pub use hri::{HriPoint, MapScope, oracle_position, read_hri_map};
 /// The network's shape and weights codec, shared with the learner (`pedreg_proto`).

@@ -13,7 +13,7 @@ use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 use tonic::{Request, Status};
 
 /// A whole weights blob: its description and the safetensors bytes.
-pub type Weights = (WeightsInfo, Vec<u8>);
+pub type WeightsBlob = (WeightsInfo, Vec<u8>);
 
 /// Connects to a pedreg server (`http://host:port`, or `host:port`) with a connect timeout.
 pub async fn connect(endpoint: &str) -> Result<Channel, tonic::transport::Error> {
@@ -191,7 +191,7 @@ pub async fn fetch_weights(
     kind: WeightsKind,
     min_version: u64,
     token: Option<&str>,
-) -> Result<Weights, Status> {
+) -> Result<WeightsBlob, Status> {
     let request = with_token(
         Request::new(GetWeightsRequest {
             kind: kind as i32,
@@ -220,7 +220,7 @@ pub fn subscribe_weights(
     kind: WeightsKind,
     after_version: u64,
     token: Option<String>,
-) -> Pin<Box<dyn Stream<Item = Result<Weights, Status>> + Send>> {
+) -> Pin<Box<dyn Stream<Item = Result<WeightsBlob, Status>> + Send>> {
     Box::pin(async_stream(move |tx| async move {
         let request = match with_token(
             Request::new(SubscribeWeightsRequest {

@@ -1,6 +1,6 @@
 //! The environment API: `reset(seed, scenario)` / `step(action)`, and the episode helper.
 
-use crate::render::{Frame, RgbImage, render_rgb, render_unchecked};
+use crate::render::{RgbImage, Scene, render_rgb, render_unchecked};
 use crate::scenario::{GRID_MAX_X, GRID_MAX_Y, grid_cell, grid_pos};
 use crate::world::{Counters, RobotState, World};
 use crate::{Action, Geometry, RobotMode, Scenario, SimConfig, SimError, SimParams};
@@ -228,8 +228,8 @@ impl Env {
     }
 
     /// The pedestrians and the robot as columns (for renderers and checks).
-    pub fn frame(&self) -> Frame<'_> {
-        Frame {
+    pub fn scene(&self) -> Scene<'_> {
+        Scene {
             x: &self.world.x,
             y: &self.world.y,
             radius: &self.world.r,
@@ -245,11 +245,11 @@ impl Env {
 
     /// A figure of the current state (see [`render_rgb`]).
     pub fn snapshot(&self, view: (f32, f32, f32, f32), px_per_m: f32) -> RgbImage {
-        render_rgb(&self.frame(), &self.world.geom, view, px_per_m)
+        render_rgb(&self.scene(), &self.world.geom, view, px_per_m)
     }
 
     fn render(&mut self) {
-        let frame = Frame {
+        let frame = Scene {
             x: &self.world.x,
             y: &self.world.y,
             radius: &self.world.r,

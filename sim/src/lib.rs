@@ -35,7 +35,7 @@ pub use error::SimError;
 pub use geometry::{EXIT_X, GUARD_DEPTH, Geometry, Layout, Wall};
 pub use hri_row::HriRow;
 pub use params::{Calibration, Injection, Navigation, SimConfig, SimParams};
-pub use render::{Frame, ROBOT_HALF_SIDE, RgbImage, VIEW, render_into, render_rgb};
+pub use render::{ROBOT_HALF_SIDE, RgbImage, Scene, VIEW, render_into, render_rgb};
 pub use scenario::{
     Action, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, grid_cell, grid_pos,
 };

@@ -9,7 +9,7 @@ pub const VIEW: f32 = 8.0;
 
 /// What the renderers draw: the pedestrians (columns) and the robot.
 #[derive(Debug, Clone, Copy)]
-pub struct Frame<'a> {
+pub struct Scene<'a> {
     /// Pedestrian x, m.
     pub x: &'a [f32],
     /// Pedestrian y, m.
@@ -27,7 +27,7 @@ pub const ROBOT_HALF_SIDE: f32 = 0.2;
 
 /// Renders the observation into `out` (3 × res × res, CHW): channel 0 flow A, 1 flow B, 2 the
 /// robot, 255 where covered, 0 elsewhere. Row 0 is y = 8 (north up), column 0 is x = 0.
-pub fn render_into(frame: &Frame<'_>, resolution: u32, out: &mut [u8]) -> Result<(), SimError> {
+pub fn render_into(frame: &Scene<'_>, resolution: u32, out: &mut [u8]) -> Result<(), SimError> {
     let res = resolution as usize;
     if !(8..=1024).contains(&resolution) {
         return Err(SimError::InvalidResolution { value: resolution });
@@ -43,7 +43,7 @@ pub fn render_into(frame: &Frame<'_>, resolution: u32, out: &mut [u8]) -> Result
     Ok(())
 }
 
-pub(crate) fn render_unchecked(frame: &Frame<'_>, res: usize, out: &mut [u8]) {
+pub(crate) fn render_unchecked(frame: &Scene<'_>, res: usize, out: &mut [u8]) {
     out.fill(0);
     let s = res as f32 / VIEW; // pixels per metre
     let plane = res * res;
@@ -98,7 +98,7 @@ pub struct RgbImage {
 /// Renders a figure in the paper's Fig. 3 look: white floor, grey walls, red flow A, blue flow
 /// B, a black robot square, the exit line in green. `view` is (x0, y0, x1, y1) in metres.
 pub fn render_rgb(
-    frame: &Frame<'_>,
+    frame: &Scene<'_>,
     geom: &Geometry,
     view: (f32, f32, f32, f32),
     px_per_m: f32,
@@ -189,7 +189,7 @@ mod tests {
         let y = [6.0, 2.0, 6.0];
         let radius = [0.3, 0.3, 0.3];
         let flow = [Flow::A, Flow::B, Flow::A];
-        let f = Frame {
+        let f = Scene {
             x: &x,
             y: &y,
             radius: &radius,
