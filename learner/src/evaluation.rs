@@ -72,10 +72,11 @@ impl EvaluationConfig {
             return bad("evaluation.runs", self.runs, "1..=20");
         }
         for spec in &self.hri_maps {
-            let named = spec
-                .parse::<pedreg_deploy::HriMapSource>()
-                .is_ok_and(|m| m.scope != pedreg_deploy::MapScope::Any);
-            if !named || !spec.ends_with(".csv") {
+            // A scope and a file, as before the case-3 maps: no new constraint on the name.
+            let named = spec.parse::<pedreg_deploy::HriMapSource>().is_ok_and(|m| {
+                m.scope != pedreg_deploy::MapScope::Any && !m.path.as_os_str().is_empty()
+            });
+            if !named {
                 return bad(
                     "evaluation.hri_maps",
                     format!("{spec:?}"),
@@ -350,5 +351,28 @@ mod tests {
         let e = read_results(&path).unwrap_err().to_string();
         assert!(e.contains("not a results.csv"), "{e}");
         assert!(read_results(&dir.path().join("none.csv")).is_err());
+    }
+
+    #[test]
+    fn map_specs_need_a_scope_and_a_file() {
+        let with = |spec: &str| EvaluationConfig {
+            every_s: 300,
+            hri_maps: vec![spec.into()],
+            ..Default::default()
+        };
+        for good in ["2:1=docs/hri/closed-v2/2-1/map.csv", "case3=maps/case3.txt"] {
+            with(good)
+                .validate()
+                .unwrap_or_else(|e| panic!("{good}: {e}"));
+        }
+        for bad in [
+            "docs/hri/closed-v2/2-1/map.csv",
+            "2:1=",
+            "x:y=m.csv",
+            "case4=m.csv",
+        ] {
+            let e = with(bad).validate().expect_err(bad).to_string();
+            assert!(e.contains("evaluation.hri_maps"), "{bad}: {e}");
+        }
     }
 }
