@@ -3,7 +3,7 @@
 use crate::render::{RgbImage, Scene, render_rgb, render_unchecked};
 use crate::scenario::{GRID_MAX_X, GRID_MAX_Y, grid_cell, grid_pos};
 use crate::world::{Counters, RobotState, World};
-use crate::{Action, Geometry, RobotMode, Scenario, SimConfig, SimError, SimParams};
+use crate::{Action, Geometry, Kernel, RobotMode, Scenario, SimConfig, SimError, SimParams};
 
 /// What one decision did.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -74,6 +74,18 @@ impl Env {
             robot_cell: None,
             controlled: false,
         })
+    }
+
+    /// Selects the simulator's pair kernel (`Kernel::fastest()` unless set). Every kernel gives
+    /// the same bits; this is for benchmarks and checks.
+    pub fn set_kernel(&mut self, kernel: Kernel) -> Result<(), SimError> {
+        if !kernel.available() {
+            return Err(SimError::KernelUnavailable {
+                kernel: kernel.name(),
+            });
+        }
+        self.world.set_kernel(kernel);
+        Ok(())
     }
 
     /// Starts an episode: empty corridor, the robot placed, demand at the scenario's ratio.

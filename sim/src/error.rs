@@ -73,4 +73,10 @@ pub enum SimError {
         /// The resolution.
         resolution: u32,
     },
+    /// A pair kernel this CPU cannot run.
+    #[error("the {kernel} kernel needs CPU instructions this machine lacks: use Kernel::fastest()")]
+    KernelUnavailable {
+        /// The kernel's name.
+        kernel: &'static str,
+    },
 }

@@ -40,7 +40,7 @@ pub use scenario::{
     Action, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, grid_cell, grid_pos,
 };
 pub use seed::splitmix64;
-pub use world::{Counters, Flow, SPAWN_A, SPAWN_B};
+pub use world::{Counters, Flow, Kernel, SPAWN_A, SPAWN_B};
 
 #[cfg(test)]
 mod tests;

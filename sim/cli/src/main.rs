@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use pedreg_sim::{Action, Env, RgbImage, RobotMode, Scenario, SimConfig};
+use pedreg_sim::{Action, Env, Kernel, RgbImage, RobotMode, Scenario, SimConfig};
 
 use crate::opts::{PhysicsArgs, parse_robot, parse_seconds};
 
@@ -69,9 +69,13 @@ struct BenchArgs {
     /// Inflow ratio for the merging scenario.
     #[arg(long, default_value = "2:1")]
     ratio: String,
-    /// Episodes to time.
+    /// Episodes to time (per kernel).
     #[arg(long, default_value_t = 3)]
     episodes: u32,
+    /// Pair kernels to time, in turn on the same seeds (each must give the same outflows):
+    /// scalar, avx2 (default: every kernel this CPU runs).
+    #[arg(long, value_delimiter = ',', value_parser = parse_kernel)]
+    kernels: Vec<Kernel>,
     /// Warm-up seconds before the steady-state measurement (the system fills to its cap).
     #[arg(long, default_value_t = 60)]
     warmup: u32,
@@ -170,53 +174,91 @@ fn run(a: RunArgs) -> Result<()> {
     Ok(())
 }
 
+fn parse_kernel(s: &str) -> Result<Kernel, String> {
+    match s {
+        "scalar" => Ok(Kernel::Scalar),
+        "avx2" => Ok(Kernel::Avx2),
+        _ => Err(format!("unknown kernel {s:?}: expected scalar or avx2")),
+    }
+}
+
 fn bench(a: BenchArgs) -> Result<()> {
     let config = a.physics.config()?;
     let scenario = opts::parse_scenario(&a.ratio)?;
+    let kernels = if a.kernels.is_empty() {
+        [Kernel::Scalar, Kernel::Avx2]
+            .into_iter()
+            .filter(|k| k.available())
+            .collect()
+    } else {
+        a.kernels.clone()
+    };
     let mut env = Env::new(config)?;
     // Steady state at the cap: warm up, then time 100 s of simulation without rendering cost
     // separated out (rendering is one frame per decision, as in training).
-    env.reset(1, &scenario.seconds(a.warmup + 100))?;
-    for _ in 0..a.warmup {
-        env.step(Action::Up);
-    }
-    let c0 = env.counters();
-    let t0 = Instant::now();
-    let mut present = 0u64;
-    for _ in 0..100 {
-        present += u64::from(env.step(Action::Up).info.present);
-    }
-    let dt = t0.elapsed().as_secs_f64();
-    let c1 = env.counters();
-    let agent_steps = c1.agent_steps - c0.agent_steps;
-    println!(
-        "steady state: mean present {:.1}, {:.2} M agent-steps/s on one core ({} agent-steps in {:.3} s, incl. 100 rendered frames)",
-        present as f64 / 100.0,
-        agent_steps as f64 / dt / 1e6,
-        agent_steps,
-        dt
-    );
-    let mut times = Vec::new();
-    for s in 0..a.episodes {
+    let mut steady = Vec::new();
+    for &kernel in &kernels {
+        env.set_kernel(kernel)?;
+        env.reset(1, &scenario.seconds(a.warmup + 100))?;
+        for _ in 0..a.warmup {
+            env.step(Action::Up);
+        }
+        let c0 = env.counters();
         let t0 = Instant::now();
-        let r = pedreg_sim::run_episode(&mut env, u64::from(s), &scenario, |_, _| Action::Up)?;
-        let e = t0.elapsed().as_secs_f64();
-        times.push(e);
-        let c = env.counters();
+        let mut present = 0u64;
+        for _ in 0..100 {
+            present += u64::from(env.step(Action::Up).info.present);
+        }
+        let dt = t0.elapsed().as_secs_f64();
+        let agent_steps = env.counters().agent_steps - c0.agent_steps;
+        let rate = agent_steps as f64 / dt / 1e6;
+        steady.push(rate);
         println!(
-            "episode seed {s}: {:.3} s for {} s simulated, accumulated outflow {:.1}, raw exits {}, {:.2} M agent-steps/s",
-            e,
-            scenario.seconds,
-            r.accumulated_outflow,
-            r.raw_exits,
-            c.agent_steps as f64 / e / 1e6
+            "{} kernel, steady state: mean present {:.1}, {rate:.2} M agent-steps/s on one core ({agent_steps} agent-steps in {dt:.3} s, incl. 100 rendered frames)",
+            kernel.name(),
+            present as f64 / 100.0,
         );
     }
-    if !times.is_empty() {
-        let mean = times.iter().sum::<f64>() / times.len() as f64;
+    // Whole episodes, the kernels in turn on each seed, so that a noisy machine slows them alike.
+    let mut times = vec![Vec::new(); kernels.len()];
+    for s in 0..a.episodes {
+        let mut outflows = Vec::new();
+        for (k, &kernel) in kernels.iter().enumerate() {
+            env.set_kernel(kernel)?;
+            let t0 = Instant::now();
+            let r = pedreg_sim::run_episode(&mut env, u64::from(s), &scenario, |_, _| Action::Up)?;
+            let e = t0.elapsed().as_secs_f64();
+            times[k].push(e);
+            println!(
+                "{} kernel, episode seed {s}: {e:.3} s for {} s simulated, accumulated outflow {:.1}, raw exits {}, {:.2} M agent-steps/s",
+                kernel.name(),
+                scenario.seconds,
+                r.accumulated_outflow,
+                r.raw_exits,
+                env.counters().agent_steps as f64 / e / 1e6
+            );
+            outflows.push((r.accumulated_outflow.to_bits(), r.raw_exits));
+        }
+        if outflows.windows(2).any(|w| w[0] != w[1]) {
+            anyhow::bail!("the kernels gave different results on seed {s}: {outflows:?}");
+        }
+    }
+    println!(
+        "kernel  M agent-steps/s (steady)  s per {} s episode  speed vs the first",
+        scenario.seconds
+    );
+    let mean = |t: &[f64]| t.iter().sum::<f64>() / t.len().max(1) as f64;
+    for (k, kernel) in kernels.iter().enumerate() {
         println!(
-            "mean seconds per {} s episode (one core, one rendered frame per decision): {:.3}",
-            scenario.seconds, mean
+            "{:7} {:>24.2}  {:>20.3}  {:>17.2}x",
+            kernel.name(),
+            steady[k],
+            mean(&times[k]),
+            if times[k].is_empty() {
+                steady[k] / steady[0]
+            } else {
+                mean(&times[0]) / mean(&times[k])
+            }
         );
     }
     if a.convergence_seeds > 0 {

@@ -27,7 +27,8 @@ mod pairs;
 mod spawn;
 
 use navigation::heading;
-use pairs::{PairBuf, PairLaw, fast_exp};
+pub use pairs::Kernel;
+use pairs::{CellList, PairBuf, PairLaw, fast_exp};
 
 /// Which flow a pedestrian belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -111,12 +112,16 @@ pub(crate) struct World {
     cursor: Vec<u32>,
     sorted: Vec<u32>,
     /// x, y, r of the agents in `sorted` order.
-    sorted_xyr: Vec<[f32; 3]>,
+    sorted_x: Vec<f32>,
+    sorted_y: Vec<f32>,
+    sorted_r: Vec<f32>,
     grid: Grid,
     /// Grid cell → index among the cells that touch the walkable area (u32::MAX: none).
     compact: Vec<u32>,
     /// Per compact cell: its forward half-stencil neighbours E, NW, N, NE (u32::MAX: none).
     fwd: Vec<[u32; 4]>,
+    /// Per compact cell: the same half stencil as two contiguous runs (see `CellList`).
+    stencil: Vec<[u32; 3]>,
     /// The step's neighbour pairs (see `PairBuf`).
     pairs: PairBuf,
     /// Grid cell → bit set of the walls whose reach can touch a point of the cell (every wall in
@@ -160,6 +165,40 @@ fn cancel_inward(vx: f32, vy: f32, nx: f32, ny: f32, vn: f32) -> (f32, f32) {
     } else {
         (vx, vy)
     }
+}
+
+/// The forward half stencil (E, NW, N, NE per cell; u32::MAX where absent) as two cell ranges
+/// per cell c, `[c, own_end)` and `[up_first, up_end)`. Cells are numbered in row-major order
+/// over the cells that exist, so c's east neighbour is c + 1 and the row above's existing cells
+/// are consecutive: the ranges hold exactly the stencil's cells, in the stencil's order.
+fn merged_stencil(fwd: &[[u32; 4]]) -> Vec<[u32; 3]> {
+    fwd.iter()
+        .enumerate()
+        .map(|(c, &[east, nw, n, ne])| {
+            let c = c as u32;
+            let own_end = if east == u32::MAX {
+                c + 1
+            } else {
+                assert_eq!(
+                    east,
+                    c + 1,
+                    "east neighbour of cell {c} is not the next cell"
+                );
+                c + 2
+            };
+            let above: Vec<u32> = [nw, n, ne].into_iter().filter(|&q| q != u32::MAX).collect();
+            let (first, end) = match (above.first(), above.last()) {
+                (Some(&f), Some(&l)) => (f, l + 1),
+                _ => (c, c),
+            };
+            assert_eq!(
+                end - first,
+                above.len() as u32,
+                "row above cell {c} is not contiguous"
+            );
+            [own_end, first, end]
+        })
+        .collect()
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -228,6 +267,7 @@ impl World {
             }
         }
         let ncompact = ncompact as usize;
+        let stencil = merged_stencil(&fwd);
         assert!(
             geom.walls.len() <= 32,
             "wall bit sets hold at most 32 walls"
@@ -278,10 +318,17 @@ impl World {
             cursor: vec![0; ncompact],
             compact,
             fwd,
-            pairs: PairBuf::default(),
+            stencil,
+            pairs: {
+                let mut pairs = PairBuf::default();
+                pairs.set_kernel(Kernel::fastest());
+                pairs
+            },
             wall_cells,
             sorted: vec![0; cap],
-            sorted_xyr: vec![[0.0; 3]; cap],
+            sorted_x: vec![0.0; cap],
+            sorted_y: vec![0.0; cap],
+            sorted_r: vec![0.0; cap],
             grid: Grid {
                 x0,
                 y0,
@@ -421,51 +468,36 @@ impl World {
             acc,
             cell_start,
             sorted,
-            fwd,
+            stencil,
             pairs,
-            sorted_xyr,
+            sorted_x,
+            sorted_y,
+            sorted_r,
             ..
         } = &mut *self;
         let cols = &cols[..n];
         // x, y, r in cell-sorted order, so that each cell's agents are one contiguous run.
-        for (slot, &i) in sorted_xyr[..n].iter_mut().zip(&sorted[..n]) {
+        for (k, &i) in sorted[..n].iter().enumerate() {
             let c = &cols[i as usize];
-            *slot = [c[0], c[1], c[4]];
+            (sorted_x[k], sorted_y[k], sorted_r[k]) = (c[0], c[1], c[4]);
         }
-        let xyr = &sorted_xyr[..n];
-        pairs.clear();
-        let cell = |c: u32| {
-            (
-                cell_start[c as usize] as usize,
-                cell_start[c as usize + 1] as usize,
-            )
+        let cells = CellList {
+            cell_start,
+            stencil,
+            sorted: &sorted[..n],
+            x: &sorted_x[..n],
+            y: &sorted_y[..n],
+            r: &sorted_r[..n],
         };
-        for (c, fwd) in fwd.iter().enumerate() {
-            let (s, e) = (cell_start[c] as usize, cell_start[c + 1] as usize);
-            if s == e {
-                continue;
-            }
-            // The forward cells' runs (empty where there is no cell) and how many agents they hold.
-            let mut stencil = [(0usize, 0usize); 4];
-            let mut in_stencil = 0;
-            for (slot, &q) in stencil.iter_mut().zip(fwd) {
-                if q != u32::MAX {
-                    *slot = cell(q);
-                    in_stencil += slot.1 - slot.0;
-                }
-            }
-            for a in s..e {
-                pairs.reserve(e - a - 1 + in_stencil);
-                let i = sorted[a] as usize;
-                pairs.push_run(i, xyr[a], &xyr[a + 1..e], &sorted[a + 1..e], cutoff);
-                for &(qs, qe) in &stencil {
-                    pairs.push_run(i, xyr[a], &xyr[qs..qe], &sorted[qs..qe], cutoff);
-                }
-            }
-        }
+        pairs.collect(&cells, cutoff);
         pairs.compute(cols, law);
         pairs.scatter(cols, &mut acc[..n]);
         self.counters.pairs += self.pairs.len() as u64;
+    }
+
+    /// Selects the pair kernel (every kernel gives the same bits; `Kernel::fastest` by default).
+    pub fn set_kernel(&mut self, kernel: Kernel) {
+        self.pairs.set_kernel(kernel);
     }
 
     /// Walls (static) and the robot (moving, passive): their terms and the near-wall flags.
