@@ -91,7 +91,8 @@ impl EvaluationConfig {
 /// One case and start of one evaluation: the network's gain beside the oracle's.
 pub use pedreg_deploy::OracleShare as EvalResult;
 
-/// One JSON line of `metrics.jsonl` for `r`, played with the weights of `updates`.
+/// One JSON line of `metrics.jsonl` for `r`, played with the weights of `updates`, taken at
+/// `minutes` of training (not when the evaluation finished, minutes later).
 pub fn record(r: &EvalResult, updates: u64, minutes: f64) -> serde_json::Value {
     serde_json::json!({
         "event": "evaluation",
@@ -140,7 +141,22 @@ pub struct Evaluator {
     deploy: PathBuf,
     dir: PathBuf,
     last: Instant,
-    running: Option<(Child, PathBuf, u64)>,
+    running: Option<Running>,
+}
+
+/// The evaluation in progress.
+struct Running {
+    child: Child,
+    out: PathBuf,
+    updates: u64,
+    taken: Instant,
+}
+
+/// A finished evaluation: the weights of `updates`, taken from training at `taken`.
+pub(crate) struct Played {
+    pub(crate) updates: u64,
+    pub(crate) taken: Instant,
+    pub(crate) results: Vec<EvalResult>,
 }
 
 impl Evaluator {
@@ -195,12 +211,13 @@ impl Evaluator {
     }
 
     /// Starts an evaluation of `weights` (a safetensors blob at `updates`) if one is due and none
-    /// is running; returns one that finished, with the update count of the weights it played.
-    pub fn poll(
+    /// is running; returns one that finished, with the update count of the weights it played and
+    /// when they were taken.
+    pub(crate) fn poll(
         &mut self,
         updates: u64,
         weights: impl FnOnce() -> Option<Vec<u8>>,
-    ) -> Option<(u64, Vec<EvalResult>)> {
+    ) -> Option<Played> {
         let done = self.collect();
         if self.running.is_none() && self.last.elapsed() >= Duration::from_secs(self.config.every_s)
         {
@@ -263,13 +280,17 @@ impl Evaluator {
                 self.deploy.display()
             )))?;
         tracing::debug!(updates, out = %out.display(), "evaluation started");
-        self.running = Some((child, out, updates));
+        self.running = Some(Running {
+            child,
+            out,
+            updates,
+            taken: Instant::now(),
+        });
         Ok(())
     }
 
-    fn collect(&mut self) -> Option<(u64, Vec<EvalResult>)> {
-        let (child, out, updates) = self.running.as_mut()?;
-        let status = match child.try_wait() {
+    fn collect(&mut self) -> Option<Played> {
+        let status = match self.running.as_mut()?.child.try_wait() {
             Ok(None) => return None,
             Ok(Some(status)) => status,
             Err(e) => {
@@ -278,8 +299,12 @@ impl Evaluator {
                 return None;
             }
         };
-        let (out, updates) = (out.clone(), *updates);
-        self.running = None;
+        let Running {
+            out,
+            updates,
+            taken,
+            ..
+        } = self.running.take()?;
         if !status.success() {
             // A signal is Ctrl-C or SIGTERM reaching the child with the learner: not a failure.
             if std::os::unix::process::ExitStatusExt::signal(&status).is_some() {
@@ -292,7 +317,11 @@ impl Evaluator {
         match read_results(&out.join("results.csv")) {
             Ok(results) => {
                 tracing::debug!(updates, results = results.len(), "evaluation done");
-                Some((updates, results))
+                Some(Played {
+                    updates,
+                    taken,
+                    results,
+                })
             }
             Err(e) => {
                 tracing::warn!(error = %e, "evaluation unreadable");
@@ -303,7 +332,7 @@ impl Evaluator {
 
     /// Stops a running evaluation (the learner is shutting down).
     pub fn stop(&mut self) {
-        if let Some((mut child, _, _)) = self.running.take() {
+        if let Some(Running { mut child, .. }) = self.running.take() {
             let _ = child.kill();
             let _ = child.wait();
         }
@@ -341,6 +370,56 @@ mod tests {
         let line = record(&r[0], 1200, 5.0);
         assert_eq!(line["event"], "evaluation");
         assert_eq!(line["percent_of_oracle"], 67.8);
+    }
+
+    #[test]
+    fn a_finished_evaluation_is_dated_when_its_weights_were_taken() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        // A stand-in for `deploy eval`: writes the fixture into --out a second after it starts.
+        let deploy = dir.path().join("deploy");
+        let script = format!(
+            "#!/bin/sh\nfor a; do case $a in --out=*) out=${{a#--out=}};; esac; done\nsleep 1\ncat > \"$out/results.csv\" <<'END'\n{RESULTS}END\n"
+        );
+        std::fs::write(&deploy, script).unwrap();
+        std::fs::set_permissions(&deploy, std::fs::Permissions::from_mode(0o755)).unwrap();
+        let due = Instant::now()
+            .checked_sub(Duration::from_secs(61))
+            .unwrap_or_else(Instant::now);
+        let mut evaluator = Evaluator {
+            config: EvaluationConfig {
+                every_s: 60,
+                ..Default::default()
+            },
+            calibration: "closed-v2".into(),
+            resolution: 84,
+            deploy,
+            dir: dir.path().join("evaluations"),
+            last: due,
+            running: None,
+        };
+        let before = Instant::now();
+        assert!(evaluator.poll(1200, || Some(vec![0; 4])).is_none());
+        let started = Instant::now();
+        let played = loop {
+            if let Some(played) = evaluator.poll(1300, || Some(vec![0; 4])) {
+                break played;
+            }
+            assert!(
+                before.elapsed() < Duration::from_secs(30),
+                "the evaluation never ended"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        assert_eq!((played.updates, played.results.len()), (1200, 3));
+        assert!(
+            before <= played.taken && played.taken <= started,
+            "taken at the start"
+        );
+        assert!(
+            played.taken.elapsed() >= Duration::from_secs(1),
+            "not at the end"
+        );
     }
 
     #[test]

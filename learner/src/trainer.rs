@@ -165,14 +165,17 @@ impl Trainer {
             return Ok(());
         };
         let board = self.board.clone();
-        let Some((updates, results)) = evaluator.poll(self.dqn.updates(), || {
+        let Some(played) = evaluator.poll(self.dqn.updates(), || {
             board
                 .current(WeightsKind::WeightsMain)
                 .map(|p| p.blob.clone())
         }) else {
             return Ok(());
         };
-        let minutes = self.minutes_before + self.started.elapsed().as_secs_f64() / 60.0;
+        let (updates, results) = (played.updates, played.results);
+        // The policy's age is when its weights were taken, not when their evaluation finished.
+        let trained = played.taken.saturating_duration_since(self.started);
+        let minutes = self.minutes_before + trained.as_secs_f64() / 60.0;
         if let Some(lines) = lines {
             for r in &results {
                 lines.write(&crate::evaluation::record(r, updates, minutes))?;

@@ -124,6 +124,8 @@ pub(crate) struct World {
     stencil: Vec<[u32; 3]>,
     /// The step's neighbour pairs (see `PairBuf`).
     pairs: PairBuf,
+    /// The instructions of the pair and wall passes (every kernel gives the same bits).
+    kernel: Kernel,
     /// Grid cell → bit set of the walls whose reach can touch a point of the cell (every wall in
     /// the grid's border cells, where clamped positions land).
     wall_cells: Vec<u32>,
@@ -319,11 +321,8 @@ impl World {
             compact,
             fwd,
             stencil,
-            pairs: {
-                let mut pairs = PairBuf::default();
-                pairs.set_kernel(Kernel::fastest());
-                pairs
-            },
+            pairs: PairBuf::default(),
+            kernel: Kernel::fastest(),
             wall_cells,
             sorted: vec![0; cap],
             sorted_x: vec![0.0; cap],
@@ -473,6 +472,7 @@ impl World {
             sorted_x,
             sorted_y,
             sorted_r,
+            kernel,
             ..
         } = &mut *self;
         let cols = &cols[..n];
@@ -489,15 +489,21 @@ impl World {
             y: &sorted_y[..n],
             r: &sorted_r[..n],
         };
-        pairs.collect(&cells, cutoff);
-        pairs.compute(cols, law);
+        pairs.collect(*kernel, &cells, cutoff);
+        pairs.compute(*kernel, law);
         pairs.scatter(cols, &mut acc[..n]);
         self.counters.pairs += self.pairs.len() as u64;
     }
 
-    /// Selects the pair kernel (every kernel gives the same bits; `Kernel::fastest` by default).
+    /// Selects the kernel of the pair and wall passes (every kernel gives the same bits;
+    /// `Kernel::fastest` by default).
     pub fn set_kernel(&mut self, kernel: Kernel) {
-        self.pairs.set_kernel(kernel);
+        assert!(
+            kernel.available(),
+            "{} kernel on a CPU without it",
+            kernel.name()
+        );
+        self.kernel = kernel;
     }
 
     /// Walls (static) and the robot (moving, passive): their terms and the near-wall flags.

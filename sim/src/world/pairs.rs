@@ -73,7 +73,6 @@ pub(crate) fn fast_exp(x: f32) -> f32 {
 #[derive(Debug, Clone, Default)]
 pub(super) struct PairBuf {
     len: usize,
-    kernel: Kernel,
     /// The agents i and j of each kept pair; a pair's i is the agent whose cell-list turn found
     /// it, so the pairs of one i are consecutive.
     pi: Vec<u32>,
@@ -122,16 +121,6 @@ impl PairBuf {
         self.len
     }
 
-    /// Selects the kernel; the caller has checked that the CPU runs it.
-    pub(super) fn set_kernel(&mut self, kernel: Kernel) {
-        assert!(
-            kernel.available(),
-            "{} kernel on a CPU without it",
-            kernel.name()
-        );
-        self.kernel = kernel;
-    }
-
     /// Room for `more` candidates beyond the kept ones, plus the vector store's slack.
     #[inline(always)]
     fn reserve(&mut self, more: usize) {
@@ -155,14 +144,14 @@ impl PairBuf {
     /// Replaces the pairs with those of the cell list inside the interaction range, in the order
     /// of a walk over the cells, their agents, and each agent's half stencil.
     #[inline(never)]
-    pub(super) fn collect(&mut self, cells: &CellList<'_>, cutoff: f32) {
-        match self.kernel {
+    pub(super) fn collect(&mut self, kernel: Kernel, cells: &CellList<'_>, cutoff: f32) {
+        match kernel {
             Kernel::Scalar => self.collect_with::<false>(cells, cutoff),
-            // SAFETY: `set_kernel` admits Avx2 only where the CPU has it.
+            // SAFETY: `World::set_kernel` admits Avx2 only where the CPU has it.
             #[cfg(target_arch = "x86_64")]
             Kernel::Avx2 => unsafe { self.collect_avx2(cells, cutoff) },
             #[cfg(not(target_arch = "x86_64"))]
-            Kernel::Avx2 => unreachable!("set_kernel admits Avx2 on x86-64 only"),
+            Kernel::Avx2 => unreachable!("World::set_kernel admits Avx2 on x86-64 only"),
         }
     }
 
@@ -214,14 +203,20 @@ impl PairBuf {
         );
         let js = &cells.sorted[run];
         let (pi, pj) = (&mut self.pi[base..], &mut self.pj[base..]);
+        let (gx, gy, gr) = (
+            &mut self.fx[base..],
+            &mut self.fy[base..],
+            &mut self.p11[base..],
+        );
         let mut kept = 0;
         for k in 0..xs.len() {
             let dx = me[0] - xs[k];
             let dy = me[1] - ys[k];
-            let reach = me[2] + rs[k] + cutoff;
+            let rij = me[2] + rs[k];
+            let reach = rij + cutoff;
             let d2 = dx * dx + dy * dy;
-            pi[kept] = i;
-            pj[kept] = js[k];
+            (pi[kept], pj[kept]) = (i, js[k]);
+            (gx[kept], gy[kept], gr[kept]) = (dx, dy, rij);
             kept += usize::from(d2 < reach * reach);
         }
         self.len = base + kept;
@@ -264,7 +259,8 @@ impl PairBuf {
                 let js = _mm256_maskload_epi32(cells.sorted.as_ptr().add(k).cast(), mask);
                 let dx = _mm256_sub_ps(xi, xs);
                 let dy = _mm256_sub_ps(yi, ys);
-                let reach = _mm256_add_ps(_mm256_add_ps(ri, rs), cut);
+                let rij = _mm256_add_ps(ri, rs);
+                let reach = _mm256_add_ps(rij, cut);
                 let d2 = _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy));
                 let inside = _mm256_cmp_ps::<_CMP_LT_OQ>(d2, _mm256_mul_ps(reach, reach));
                 let lanes = (_mm256_movemask_ps(inside) as usize) & ((1 << left.min(8)) - 1);
@@ -272,6 +268,10 @@ impl PairBuf {
                 let packed = _mm256_permutevar8x32_epi32(js, order);
                 _mm256_storeu_si256(self.pj.as_mut_ptr().add(kept).cast(), packed);
                 _mm256_storeu_si256(self.pi.as_mut_ptr().add(kept).cast(), vi);
+                for (out, v) in [(&mut self.fx, dx), (&mut self.fy, dy), (&mut self.p11, rij)] {
+                    let packed = _mm256_permutevar8x32_ps(v, order);
+                    _mm256_storeu_ps(out.as_mut_ptr().add(kept), packed);
+                }
                 kept += lanes.count_ones() as usize;
             }
             k += 8;
@@ -279,16 +279,17 @@ impl PairBuf {
         self.len = kept;
     }
 
-    /// Force terms of every kept pair: P = c (I − n nᵀ) + kn n nᵀ and f n.
+    /// Force terms of every kept pair: P = c (I − n nᵀ) + kn n nᵀ and f n, from the dx, dy and
+    /// r_i + r_j that `collect` left in fx, fy and p11.
     #[inline(never)]
-    pub(super) fn compute(&mut self, cols: &[[f32; 5]], law: PairLaw) {
-        match self.kernel {
-            Kernel::Scalar => self.compute_with(cols, law),
-            // SAFETY: `set_kernel` admits Avx2 only where the CPU has it.
+    pub(super) fn compute(&mut self, kernel: Kernel, law: PairLaw) {
+        match kernel {
+            Kernel::Scalar => self.compute_with(law),
+            // SAFETY: `World::set_kernel` admits Avx2 only where the CPU has it.
             #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 => unsafe { self.compute_avx2(cols, law) },
+            Kernel::Avx2 => unsafe { self.compute_avx2(law) },
             #[cfg(not(target_arch = "x86_64"))]
-            Kernel::Avx2 => unreachable!("set_kernel admits Avx2 on x86-64 only"),
+            Kernel::Avx2 => unreachable!("World::set_kernel admits Avx2 on x86-64 only"),
         }
     }
 
@@ -296,23 +297,15 @@ impl PairBuf {
     /// no rounding changes).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn compute_avx2(&mut self, cols: &[[f32; 5]], law: PairLaw) {
-        self.compute_with(cols, law);
+    fn compute_avx2(&mut self, law: PairLaw) {
+        self.compute_with(law);
     }
 
     #[inline(always)]
-    fn compute_with(&mut self, cols: &[[f32; 5]], law: PairLaw) {
+    fn compute_with(&mut self, law: PairLaw) {
         let n = self.len;
         let (p11, p12, p22) = (&mut self.p11[..n], &mut self.p12[..n], &mut self.p22[..n]);
         let (fx, fy) = (&mut self.fx[..n], &mut self.fy[..n]);
-        // Gather dx, dy (into fx, fy) and r_i + r_j (into p11) first, so that the arithmetic
-        // below runs over plain arrays and vectorises.
-        for (q, (&i, &j)) in self.pi[..n].iter().zip(&self.pj[..n]).enumerate() {
-            let (ci, cj) = (&cols[i as usize], &cols[j as usize]);
-            fx[q] = ci[0] - cj[0];
-            fy[q] = ci[1] - cj[1];
-            p11[q] = ci[4] + cj[4];
-        }
         for q in 0..n {
             let (dx, dy, rij) = (fx[q], fy[q], p11[q]);
             let d = (dx * dx + dy * dy).sqrt();
