@@ -211,12 +211,11 @@ fn bench(a: BenchArgs) -> Result<()> {
         }
         let dt = t0.elapsed().as_secs_f64();
         let agent_steps = env.counters().agent_steps - c0.agent_steps;
-        let rate = agent_steps as f64 / dt / 1e6;
-        steady.push(rate);
+        steady.push((present as f64 / 100.0, agent_steps, dt));
         println!(
-            "{} kernel, steady state: mean present {:.1}, {rate:.2} M agent-steps/s on one core ({agent_steps} agent-steps in {dt:.3} s, incl. 100 rendered frames)",
+            "{} kernel, 100 s at the cap: {:.2} M agent-steps/s",
             kernel.name(),
-            present as f64 / 100.0,
+            agent_steps as f64 / dt / 1e6
         );
     }
     // Whole episodes, the kernels in turn on each seed, so that a noisy machine slows them alike.
@@ -243,22 +242,48 @@ fn bench(a: BenchArgs) -> Result<()> {
             anyhow::bail!("the kernels gave different results on seed {s}: {outflows:?}");
         }
     }
-    println!(
-        "kernel  M agent-steps/s (steady)  s per {} s episode  speed vs the first",
-        scenario.seconds
-    );
     let mean = |t: &[f64]| t.iter().sum::<f64>() / t.len().max(1) as f64;
-    for (k, kernel) in kernels.iter().enumerate() {
+    let rate = |k: usize| steady[k].1 as f64 / steady[k].2 / 1e6;
+    if kernels.len() > 1 {
         println!(
-            "{:7} {:>24.2}  {:>20.3}  {:>17.2}x",
-            kernel.name(),
-            steady[k],
-            mean(&times[k]),
-            if times[k].is_empty() {
-                steady[k] / steady[0]
+            "kernel  M agent-steps/s (at the cap)  s per {} s episode  speed vs {}",
+            scenario.seconds,
+            kernels[0].name()
+        );
+        for (k, kernel) in kernels.iter().enumerate() {
+            let speed = if times[k].is_empty() {
+                rate(k) / rate(0)
             } else {
                 mean(&times[0]) / mean(&times[k])
-            }
+            };
+            let episode = if times[k].is_empty() {
+                "-".to_string()
+            } else {
+                format!("{:.3}", mean(&times[k]))
+            };
+            println!(
+                "{:7} {:>26.2}  {episode:>20}  {speed:>9.2}x",
+                kernel.name(),
+                rate(k)
+            );
+        }
+    }
+    // The headline figures (what ../shared/checks read): the simulator's default kernel.
+    let main = kernels
+        .iter()
+        .position(|&k| k == Kernel::fastest())
+        .unwrap_or(0);
+    let (present, agent_steps, dt) = steady[main];
+    let name = kernels[main].name();
+    println!(
+        "steady state: mean present {present:.1}, {:.2} M agent-steps/s on one core ({agent_steps} agent-steps in {dt:.3} s, incl. 100 rendered frames, {name} kernel)",
+        rate(main)
+    );
+    if !times[main].is_empty() {
+        println!(
+            "mean seconds per {} s episode (one core, one rendered frame per decision, {name} kernel): {:.3}",
+            scenario.seconds,
+            mean(&times[main])
         );
     }
     if a.convergence_seeds > 0 {
