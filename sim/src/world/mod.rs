@@ -124,7 +124,7 @@ pub(crate) struct World {
     stencil: Vec<[u32; 3]>,
     /// The step's neighbour pairs (see `PairBuf`).
     pairs: PairBuf,
-    /// The instructions of the pair and wall passes (every kernel gives the same bits).
+    /// The instructions of the pair passes (every kernel gives the same bits).
     kernel: Kernel,
     /// Grid cell → bit set of the walls whose reach can touch a point of the cell (every wall in
     /// the grid's border cells, where clamped positions land).
@@ -495,7 +495,7 @@ impl World {
         self.counters.pairs += self.pairs.len() as u64;
     }
 
-    /// Selects the kernel of the pair and wall passes (every kernel gives the same bits;
+    /// Selects the kernel of the pair passes (every kernel gives the same bits;
     /// `Kernel::fastest` by default).
     pub fn set_kernel(&mut self, kernel: Kernel) {
         assert!(
