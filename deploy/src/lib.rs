@@ -58,8 +58,8 @@ pub use planner::{ACTION_NAMES, Decision, Planner};
 pub use pure::PureNet;
 pub use remote::RemotePlanner;
 pub use report::{
-    OracleShare, ResultLine, Row, episodes_csv, oracle_shares, read_results_csv, summarize,
-    table_csv, table_markdown,
+    OracleShare, ResultLine, Row, episodes_csv, oracle_shares, oracle_shares_against,
+    read_results_csv, summarize, table_csv, table_markdown,
 };
 pub use run::{Brain, ImageSource, RunConfig, SimSource, run};
 #[cfg(feature = "tch")]

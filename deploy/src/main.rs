@@ -146,6 +146,10 @@ struct EvalArgs {
         default_value = "none,random,oracle"
     )]
     baselines: Vec<Baseline>,
+    /// No baselines at all, only the policies (the learner's evaluation during training, which
+    /// plays the unchanging baselines once and keeps them).
+    #[arg(long, conflicts_with = "baselines")]
+    no_baselines: bool,
     /// A robot fixed at `x,y` (repeatable).
     #[arg(long = "fixed", value_parser = parse_xy)]
     fixed: Vec<(f32, f32)>,
@@ -323,7 +327,11 @@ fn run(a: RunArgs) -> Result<()> {
 fn eval(a: EvalArgs) -> Result<()> {
     let config = EvalConfig {
         cases: a.cases,
-        baselines: a.baselines,
+        baselines: if a.no_baselines {
+            Vec::new()
+        } else {
+            a.baselines
+        },
         fixed: a.fixed,
         hri_maps: a.hri_maps,
         policies: a.policies,

@@ -243,6 +243,42 @@ pub fn oracle_shares(path: &std::path::Path) -> Result<Vec<OracleShare>, crate::
         .collect()
 }
 
+/// `oracle_shares` for the network rows of `network` (a results.csv played without baselines)
+/// against the no-robot and oracle rows of `baselines`, an earlier results.csv on the same crowds
+/// (the same seed, runs and episode length): the crowd of (case, run) is the same for every policy.
+pub fn oracle_shares_against(
+    baselines: &std::path::Path,
+    network: &std::path::Path,
+) -> Result<Vec<OracleShare>, crate::DeployError> {
+    let base = read_results_csv(baselines)?;
+    let find = |case: u8, policy: &dyn Fn(&str) -> bool| {
+        base.iter().find(|r| r.case == case && policy(&r.policy))
+    };
+    read_results_csv(network)?
+        .iter()
+        .filter(|r| r.policy.starts_with("network"))
+        .map(|r| {
+            let none = find(r.case, &|p| p == "no robot");
+            let oracle = find(r.case, &|p| p.starts_with("oracle")).and_then(|o| o.gain_percent);
+            match (none, oracle) {
+                (Some(none), Some(oracle_gain)) => Ok(OracleShare {
+                    case: u32::from(r.case),
+                    start: r.start.clone(),
+                    gain: 100.0
+                        * (r.mean_accumulated_outflow / none.mean_accumulated_outflow - 1.0),
+                    oracle_gain,
+                }),
+                _ => Err(crate::DeployError::Eval(format!(
+                    "{}: case {} has no no-robot or oracle row to compare {} with",
+                    baselines.display(),
+                    r.case,
+                    network.display()
+                ))),
+            }
+        })
+        .collect()
+}
+
 fn to_csv<T: serde::Serialize>(records: impl IntoIterator<Item = T>) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
     for record in records {
@@ -300,6 +336,38 @@ mod tests {
     fn summary_statistics_and_gain() {
         assert_eq!(mean_std(&[1.0, 3.0]), (2.0, 2.0f64.sqrt()));
         assert_eq!(mean_std(&[5.0]), (5.0, 0.0));
+    }
+
+    #[test]
+    fn network_rows_are_compared_with_an_earlier_evaluations_baselines() {
+        let dir = tempfile::tempdir().unwrap();
+        let head = "case,policy,start,episodes,mean_accumulated_outflow,std_accumulated_outflow,mean_raw_exits,gain_percent\n";
+        let baselines = dir.path().join("first.csv");
+        std::fs::write(
+            &baselines,
+            format!("{head}1,no robot,—,2,5000.0,1.0,5000.0,0.0\n1,\"oracle: fixed [2.4, 3.4]\",—,2,5500.0,1.0,5500.0,10.0\n1,network main,\"[0.4, 2]\",2,5100.0,1.0,5100.0,2.0\n"),
+        )
+        .unwrap();
+        let network = dir.path().join("later.csv");
+        std::fs::write(
+            &network,
+            format!("{head}1,network main,\"[0.4, 2]\",2,5250.0,1.0,5250.0,\n2,network main,\"[0.4, 2]\",2,5250.0,1.0,5250.0,\n"),
+        )
+        .unwrap();
+        let e = oracle_shares_against(&baselines, &network)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("case 2 has no no-robot or oracle row"), "{e}");
+        std::fs::write(
+            &network,
+            format!("{head}1,network main,\"[0.4, 2]\",2,5250.0,1.0,5250.0,\n"),
+        )
+        .unwrap();
+        let shares = oracle_shares_against(&baselines, &network).unwrap();
+        assert_eq!(shares.len(), 1);
+        assert!((shares[0].gain - 5.0).abs() < 1e-9, "{:?}", shares[0]);
+        let percent = shares[0].percent_of_oracle().unwrap();
+        assert!((percent - 50.0).abs() < 1e-9, "{percent}");
     }
 
     #[test]

@@ -3,7 +3,8 @@
 //! (the robot's own evaluation code, at nice 10 so that training keeps the cores): greedy episodes
 //! at fixed seeds, for each case and the paper's two starts, beside no robot and the oracle (the
 //! HRI maps' best fixed position) on the same crowds. Each result is then reported as a
-//! percentage of the oracle's gain.
+//! percentage of the oracle's gain. The baselines do not change, so only the first evaluation of
+//! a run plays them; the later ones play the network alone (half the episodes).
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -142,6 +143,9 @@ pub struct Evaluator {
     dir: PathBuf,
     last: Instant,
     running: Option<Running>,
+    /// The results.csv of this run's first complete evaluation: its no-robot and oracle rows
+    /// are the same for every later one (same crowds), which then plays the network only.
+    baselines: Option<PathBuf>,
 }
 
 /// The evaluation in progress.
@@ -207,6 +211,7 @@ impl Evaluator {
             dir: run_dir.join("evaluations"),
             last: Instant::now(),
             running: None,
+            baselines: None,
         }))
     }
 
@@ -252,7 +257,10 @@ impl Evaluator {
             .arg("--quiet")
             .arg("eval")
             .arg(format!("--policy=checkpoint:{}", weights.display()))
-            .arg("--baselines=none,oracle")
+            .arg(match self.baselines {
+                Some(_) => "--no-baselines",
+                None => "--baselines=none,oracle",
+            })
             .arg(format!("--cases={}", cases.join(",")))
             .arg(format!("--runs={}", self.config.runs))
             .arg("--boundary-starts=0")
@@ -314,8 +322,15 @@ impl Evaluator {
             }
             return None;
         }
-        match read_results(&out.join("results.csv")) {
+        let results_csv = out.join("results.csv");
+        let read = match &self.baselines {
+            Some(baselines) => pedreg_deploy::oracle_shares_against(baselines, &results_csv)
+                .map_err(|e| LearnerError::Config(format!("evaluation: {e}"))),
+            None => read_results(&results_csv),
+        };
+        match read {
             Ok(results) => {
+                self.baselines.get_or_insert(results_csv);
                 tracing::debug!(updates, results = results.len(), "evaluation done");
                 Some(Played {
                     updates,
@@ -378,8 +393,13 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         // A stand-in for `deploy eval`: writes the fixture into --out a second after it starts.
         let deploy = dir.path().join("deploy");
+        let network_only: String = RESULTS
+            .lines()
+            .filter(|l| !l.contains("no robot") && !l.contains("oracle"))
+            .map(|l| format!("{l}\n"))
+            .collect();
         let script = format!(
-            "#!/bin/sh\nfor a; do case $a in --out=*) out=${{a#--out=}};; esac; done\nsleep 1\ncat > \"$out/results.csv\" <<'END'\n{RESULTS}END\n"
+            "#!/bin/sh\nrows=all\nfor a; do case $a in --out=*) out=${{a#--out=}};; --no-baselines) rows=network;; esac; done\nsleep 1\nif [ $rows = all ]; then cat > \"$out/results.csv\" <<'END'\n{RESULTS}END\nelse cat > \"$out/results.csv\" <<'END'\n{network_only}END\nfi\n"
         );
         std::fs::write(&deploy, script).unwrap();
         std::fs::set_permissions(&deploy, std::fs::Permissions::from_mode(0o755)).unwrap();
@@ -397,6 +417,7 @@ mod tests {
             dir: dir.path().join("evaluations"),
             last: due,
             running: None,
+            baselines: None,
         };
         let before = Instant::now();
         assert!(evaluator.poll(1200, || Some(vec![0; 4])).is_none());
@@ -420,6 +441,38 @@ mod tests {
             played.taken.elapsed() >= Duration::from_secs(1),
             "not at the end"
         );
+        // The next one plays the network alone and is read against the first one's baselines.
+        evaluator.last = due;
+        assert!(evaluator.poll(2400, || Some(vec![0; 4])).is_none());
+        let later = loop {
+            if let Some(played) = evaluator.poll(2500, || Some(vec![0; 4])) {
+                break played;
+            }
+            assert!(
+                before.elapsed() < Duration::from_secs(60),
+                "the second evaluation never ended"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        let second = evaluator
+            .dir
+            .join(format!("{:012}", 2400))
+            .join("results.csv");
+        let text = std::fs::read_to_string(second).unwrap();
+        assert!(
+            !text.contains("no robot"),
+            "played without baselines: {text}"
+        );
+        assert_eq!(later.updates, 2400);
+        // The same gains, to the 3 decimals deploy writes them with.
+        assert_eq!(later.results.len(), played.results.len());
+        for (a, b) in later.results.iter().zip(&played.results) {
+            assert_eq!(
+                (a.case, &a.start, a.oracle_gain),
+                (b.case, &b.start, b.oracle_gain)
+            );
+            assert!((a.gain - b.gain).abs() < 1e-3, "{a:?} against {b:?}");
+        }
     }
 
     #[test]
