@@ -387,6 +387,21 @@ mod tests {
         assert_eq!(line["percent_of_oracle"], 67.8);
     }
 
+    /// Polls (at `updates`) until an evaluation comes back; 30 s at most.
+    fn wait_for_one(evaluator: &mut Evaluator, updates: u64) -> Played {
+        let start = Instant::now();
+        loop {
+            if let Some(played) = evaluator.poll(updates, || Some(vec![0; 4])) {
+                return played;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(30),
+                "no evaluation ended"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
     #[test]
     fn a_finished_evaluation_is_dated_when_its_weights_were_taken() {
         use std::os::unix::fs::PermissionsExt;
@@ -422,16 +437,7 @@ mod tests {
         let before = Instant::now();
         assert!(evaluator.poll(1200, || Some(vec![0; 4])).is_none());
         let started = Instant::now();
-        let played = loop {
-            if let Some(played) = evaluator.poll(1300, || Some(vec![0; 4])) {
-                break played;
-            }
-            assert!(
-                before.elapsed() < Duration::from_secs(30),
-                "the evaluation never ended"
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        };
+        let played = wait_for_one(&mut evaluator, 1300);
         assert_eq!((played.updates, played.results.len()), (1200, 3));
         assert!(
             before <= played.taken && played.taken <= started,
@@ -444,16 +450,7 @@ mod tests {
         // The next one plays the network alone and is read against the first one's baselines.
         evaluator.last = due;
         assert!(evaluator.poll(2400, || Some(vec![0; 4])).is_none());
-        let later = loop {
-            if let Some(played) = evaluator.poll(2500, || Some(vec![0; 4])) {
-                break played;
-            }
-            assert!(
-                before.elapsed() < Duration::from_secs(60),
-                "the second evaluation never ended"
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        };
+        let later = wait_for_one(&mut evaluator, 2500);
         let second = evaluator
             .dir
             .join(format!("{:012}", 2400))
