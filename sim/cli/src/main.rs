@@ -175,21 +175,17 @@ fn run(a: RunArgs) -> Result<()> {
 }
 
 fn parse_kernel(s: &str) -> Result<Kernel, String> {
-    match s {
-        "scalar" => Ok(Kernel::Scalar),
-        "avx2" => Ok(Kernel::Avx2),
-        _ => Err(format!("unknown kernel {s:?}: expected scalar or avx2")),
-    }
+    Kernel::from_name(s).ok_or_else(|| {
+        let names: Vec<&str> = Kernel::ALL.iter().map(|k| k.name()).collect();
+        format!("unknown kernel {s:?}: expected one of {}", names.join(", "))
+    })
 }
 
 fn bench(a: BenchArgs) -> Result<()> {
     let config = a.physics.config()?;
     let scenario = opts::parse_scenario(&a.ratio)?;
     let kernels = if a.kernels.is_empty() {
-        [Kernel::Scalar, Kernel::Avx2]
-            .into_iter()
-            .filter(|k| k.available())
-            .collect()
+        Kernel::ALL.into_iter().filter(|k| k.available()).collect()
     } else {
         a.kernels.clone()
     };

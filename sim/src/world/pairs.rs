@@ -15,6 +15,14 @@ pub enum Kernel {
 }
 
 impl Kernel {
+    /// Every kernel, whether this CPU runs it or not.
+    pub const ALL: [Kernel; 2] = [Kernel::Scalar, Kernel::Avx2];
+
+    /// The kernel of this name (`name`), if there is one.
+    pub fn from_name(name: &str) -> Option<Kernel> {
+        Kernel::ALL.into_iter().find(|k| k.name() == name)
+    }
+
     /// The fastest kernel this CPU runs.
     pub fn fastest() -> Kernel {
         #[cfg(target_arch = "x86_64")]
@@ -77,7 +85,8 @@ pub(super) struct PairBuf {
     /// it, so the pairs of one i are consecutive.
     pi: Vec<u32>,
     pj: Vec<u32>,
-    // Outputs of `compute`: the implicit matrix P and the force f·n of each pair.
+    // Outputs of `compute`: the implicit matrix P and the force f·n of each pair (before it,
+    // `collect` leaves each pair's dx, dy and r_i + r_j in fx, fy and p11).
     p11: Vec<f32>,
     p12: Vec<f32>,
     p22: Vec<f32>,
@@ -477,7 +486,7 @@ mod tests {
             let start = w.acc[..n].to_vec();
             let mut expected = start.clone();
             single_loop_pairs(&w, law, &mut expected);
-            for kernel in [Kernel::Scalar, Kernel::Avx2].into_iter().filter(|k| k.available()) {
+            for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
                 w.acc[..n].copy_from_slice(&start);
                 w.set_kernel(kernel);
                 w.pair_forces(law);
@@ -497,6 +506,15 @@ mod tests {
         assert_eq!(COMPRESS[0b1010_0110][..4], [1, 2, 5, 7]);
         assert_eq!(COMPRESS[0xFF], [0, 1, 2, 3, 4, 5, 6, 7]);
         assert_eq!(TAIL_MASK[3], [-1, -1, -1, 0, 0, 0, 0, 0]);
+    }
+
+    #[test]
+    fn kernels_are_found_by_name() {
+        for kernel in Kernel::ALL {
+            assert_eq!(Kernel::from_name(kernel.name()), Some(kernel));
+        }
+        assert_eq!(Kernel::from_name("avx512"), None);
+        assert!(Kernel::fastest().available() && Kernel::Scalar.available());
     }
 
     #[test]
