@@ -2,7 +2,7 @@
 """Summary of an HRI map (map.csv of `sim hri-map`), optionally of its every-STRIDE-th-cell subset
 only (the complete coarser map inside a map cut off part-way): the no-robot baseline, the best
 cells with their gain, the worst, and how many cells gain.
-    python3 scripts/map-summary.py docs/hri/closed-v2/2-1/map.csv [--stride 4]"""
+    python3 scripts/map-summary.py docs/hri/2-1/map.csv [--stride 4]"""
 import argparse
 import csv
 import statistics

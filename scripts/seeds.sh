@@ -9,7 +9,7 @@
 #   scripts/seeds.sh baseline 3 30
 #   scripts/seeds.sh advantage 3 30 --set train.advantage_learning=0.9
 # Environment: PEDREG_EVAL_RUNS (10), PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10),
-# PEDREG_MAPS (the default calibration's maps: docs/hri/closed-v2), PEDREG_ACTORS (2),
+# PEDREG_MAPS (the default calibration's maps: docs/hri), PEDREG_ACTORS (2),
 # PEDREG_EVAL_RESOLUTION (84: the cpu preset's input).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,7 +17,7 @@ cd "$(dirname "$0")/.."
 name=$1 k=$2 minutes=$3
 shift 3
 case "$k$minutes" in *[!0-9]*) echo "seeds: K and MINUTES must be whole numbers (got $k, $minutes)"; exit 2;; esac
-maps=${PEDREG_MAPS:-docs/hri/closed-v2}
+maps=${PEDREG_MAPS:-docs/hri}
 runs=${PEDREG_EVAL_RUNS:-10}
 cases=${PEDREG_EVAL_CASES:-1,2,3}
 starts=${PEDREG_BOUNDARY_STARTS:-10}

@@ -303,7 +303,7 @@ impl LearnerConfig {
     /// 250 updates: with the raw outflow and γ = 0.99 a 24-minute run stayed flat, with these
     /// (centred on geodesic-v3's 20 persons/s) a 68-minute one improved steadily
     /// (docs/training/). The centre follows the default calibration: closed-v2's no-robot
-    /// outflow is 14.0-14.6 persons/s at the training ratios (docs/hri/closed-v2/*/map.csv).
+    /// outflow is 14.0-14.6 persons/s at the training ratios (docs/hri/*/map.csv).
     pub fn cpu() -> Self {
         let mut config = Self::paper();
         config.network = NetConfig::paper(84);

@@ -37,7 +37,7 @@ pub struct EvaluationConfig {
 
 impl Default for EvaluationConfig {
     fn default() -> Self {
-        let map = |ratio: &str, dir: &str| format!("{ratio}=docs/hri/closed-v2/{dir}/map.csv");
+        let map = |ratio: &str, dir: &str| format!("{ratio}=docs/hri/{dir}/map.csv");
         Self {
             every_s: 0,
             hri_maps: vec![
@@ -81,7 +81,7 @@ impl EvaluationConfig {
                 return bad(
                     "evaluation.hri_maps",
                     format!("{spec:?}"),
-                    "RATIO=FILE or case3=FILE, e.g. 2:1=docs/hri/closed-v2/2-1/map.csv",
+                    "RATIO=FILE or case3=FILE, e.g. 2:1=docs/hri/2-1/map.csv",
                 );
             }
         }
@@ -489,13 +489,13 @@ mod tests {
             hri_maps: vec![spec.into()],
             ..Default::default()
         };
-        for good in ["2:1=docs/hri/closed-v2/2-1/map.csv", "case3=maps/case3.txt"] {
+        for good in ["2:1=docs/hri/2-1/map.csv", "case3=maps/case3.txt"] {
             with(good)
                 .validate()
                 .unwrap_or_else(|e| panic!("{good}: {e}"));
         }
         for bad in [
-            "docs/hri/closed-v2/2-1/map.csv",
+            "docs/hri/2-1/map.csv",
             "2:1=",
             "x:y=m.csv",
             "case4=m.csv",

@@ -329,10 +329,10 @@ fn bad_rule_values_are_refused_with_the_range() {
 }
 
 /// The calibration of every map before the fidelity study reproduces the published 2:1 map
-/// (`docs/hri/2-1/map.csv`, seed 1000, 400 s) to the digits it records.
+/// (`docs/hri/geodesic-v3/2-1/map.csv`, seed 1000, 400 s) to the digits it records.
 #[test]
 fn geodesic_v3_reproduces_the_published_map() {
-    let map = include_str!("../../docs/hri/2-1/map.csv");
+    let map = include_str!("../../docs/hri/geodesic-v3/2-1/map.csv");
     let first_value = |x: &str, y: &str| -> String {
         let line = map
             .lines()

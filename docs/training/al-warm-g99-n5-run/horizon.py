@@ -5,12 +5,12 @@ reacted at once to where the robot stands (it does not: the flow takes seconds t
 this only shows what the discount alone does). Value iteration on the 0.2 m grid for each γ,
 then the greedy path from the paper's two starts, 400 decisions.
 
-    python3 docs/training/al-warm-g99-n5-run/horizon.py [docs/hri/2-1/map.csv]
+    python3 docs/training/al-warm-g99-n5-run/horizon.py [docs/hri/geodesic-v3/2-1/map.csv]
 """
 import csv
 import sys
 
-path = sys.argv[1] if len(sys.argv) > 1 else "docs/hri/2-1/map.csv"
+path = sys.argv[1] if len(sys.argv) > 1 else "docs/hri/geodesic-v3/2-1/map.csv"
 rows = list(csv.DictReader(open(path)))
 baseline = float(rows[0]["mean"])  # the map's first row is the no-robot baseline
 gain = {
