@@ -318,12 +318,15 @@ mod tests {
         assert!(rows.contains_key(&None));
     }
 
-    /// Every line of a committed map (docs/hri/geodesic-v3/1-3: the baseline and 800 positions), read as a
-    /// row and written again, is the same line byte for byte, and the header is the same. (A
-    /// resumed run recomputes mean and sd from the rounded values, as it always has.)
+    /// Every line of a committed map (docs/hri/geodesic-v3/1-3: the baseline and 800 positions),
+    /// read as a row and written again, is the same line byte for byte, and the header is the
+    /// same. (A resumed run recomputes mean and sd from the rounded values, as it always has.)
     #[test]
     fn a_committed_map_is_written_back_byte_identically() {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/hri/geodesic-v3/1-3/map.csv");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../docs/hri/geodesic-v3/1-3/map.csv"
+        );
         let text = fs::read_to_string(path).unwrap();
         let rows: Vec<HriRow> = csv::Reader::from_reader(text.as_bytes())
             .deserialize()
