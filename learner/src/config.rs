@@ -69,6 +69,17 @@ pub struct TrainConfig {
     /// lowered by α times its gap to the best action under θ̄. 0 is plain double DQN (the
     /// paper). In [0, 1).
     pub advantage_learning: f64,
+    /// α of the Munchausen target (Vieillard et al. 2020): the policy is softmax(Q(·; θ̄)/τ), the
+    /// target adds α · clip(τ log π(u|x), munchausen_clip, 0) to the reward and bootstraps from
+    /// the soft value Σ_b π(b|x') (Q(x', b; θ̄) − τ log π(b|x')) instead of double DQN's. It
+    /// widens the gaps between actions, as advantage learning does; the two are exclusive.
+    /// 0 turns it off (the paper); the paper's value is 0.9. In [0, 1].
+    pub munchausen: f64,
+    /// τ of the Munchausen policy, in Q's units (the paper: 0.03 with rewards in [−1, 1]). > 0.
+    pub munchausen_tau: f64,
+    /// The lower clip l0 of the Munchausen term τ log π, so that actions the policy all but
+    /// excludes do not drive the target to −∞ (the paper: −1). < 0.
+    pub munchausen_clip: f64,
     /// Adam learning rate (paper: 1e-4). > 0.
     pub learning_rate: f64,
     /// Adam β1, β2 in [0, 1), ε > 0.
@@ -115,6 +126,9 @@ impl Default for TrainConfig {
             reward_scale: 1.0,
             return_steps: 1,
             advantage_learning: 0.0,
+            munchausen: 0.0,
+            munchausen_tau: 0.03,
+            munchausen_clip: -1.0,
             learning_rate: 1e-4,
             adam_beta1: 0.9,
             adam_beta2: 0.999,
@@ -483,6 +497,26 @@ impl TrainConfig {
                 "in [0, 1) (0 turns it off)",
             );
         }
+        if !(0.0..=1.0).contains(&t.munchausen) {
+            return bad(
+                "train.munchausen",
+                t.munchausen,
+                "in [0, 1] (0 turns it off)",
+            );
+        }
+        if !(t.munchausen_tau > 0.0 && t.munchausen_tau.is_finite()) {
+            return bad("train.munchausen_tau", t.munchausen_tau, "> 0 and finite");
+        }
+        if !(t.munchausen_clip < 0.0 && t.munchausen_clip.is_finite()) {
+            return bad("train.munchausen_clip", t.munchausen_clip, "< 0 and finite");
+        }
+        if t.munchausen > 0.0 && t.advantage_learning > 0.0 {
+            return bad(
+                "train.munchausen",
+                t.munchausen,
+                "0 while train.advantage_learning > 0 (both widen the action gaps: choose one)",
+            );
+        }
         if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
             return bad("train.learning_rate", t.learning_rate, "> 0");
         }
@@ -689,6 +723,9 @@ mod tests {
             ("train.gamma=1.5", "train.gamma = 1.5"),
             ("train.reward_scale=0", "train.reward_scale = 0"),
             ("train.advantage_learning=1", "train.advantage_learning = 1"),
+            ("train.munchausen=1.5", "train.munchausen = 1.5"),
+            ("train.munchausen_tau=0", "train.munchausen_tau = 0"),
+            ("train.munchausen_clip=0", "train.munchausen_clip = 0"),
             ("train.return_steps=0", "train.return_steps = 0"),
             ("train.reward_offset=nan", "train.reward_offset"),
             ("train.batch_size=0", "train.batch_size"),
@@ -704,6 +741,9 @@ mod tests {
                 .unwrap_err();
             assert!(err.to_string().contains(message), "{key}: {err}");
         }
+        let both = ["train.munchausen=0.9", "train.advantage_learning=0.9"].map(String::from);
+        let err = dev().with_overrides(&both).unwrap().validate().unwrap_err();
+        assert!(err.to_string().contains("choose one"), "{err}");
         let mut open = dev();
         open.server.listen = "0.0.0.0:50051".into();
         assert!(

@@ -427,7 +427,11 @@ impl DoubleDqn {
     /// `advantage_learning` α > 0 it is Bellemare et al.'s (2016) advantage-learning target,
     /// y − α (max_b Q(x, b; θ̄) − Q(x, u; θ̄)): every action but the best one loses α times its
     /// gap to the best, which widens the gaps between actions without changing which is best.
+    /// With `munchausen` α > 0 it is the Munchausen target ([`Self::munchausen_target`]).
     pub fn td_target(&self, batch: &DeviceBatch) -> Tensor {
+        if self.config.munchausen > 0.0 {
+            return self.munchausen_target(batch);
+        }
         tch::no_grad(|| {
             let next = &batch.next_observations;
             let best = self.main.forward(next).argmax(1, true);
@@ -436,11 +440,7 @@ impl DoubleDqn {
                 .forward(next)
                 .gather(1, &best, false)
                 .squeeze_dim(1);
-            let discount = self.discounts.index_select(0, &batch.steps);
-            let offset =
-                self.offset_weights.index_select(0, &batch.steps) * self.config.reward_offset;
-            let y = (&batch.rewards - offset) * self.config.reward_scale
-                + evaluated * &batch.not_done * discount;
+            let y = self.centred_reward(batch) + evaluated * &batch.not_done * self.discount(batch);
             let alpha = self.config.advantage_learning;
             if alpha == 0.0 {
                 return y;
@@ -452,6 +452,43 @@ impl DoubleDqn {
             let gap = q.amax(1, false) - taken;
             y - gap * alpha
         })
+    }
+
+    /// Vieillard et al.'s (2020) Munchausen target, with π = softmax(Q(·; θ̄) / τ):
+    /// y = R' + α · clip(τ log π(u|x), l0, 0)
+    ///     + γ^k (1 − done) Σ_b π(b|x') (Q(x', b; θ̄) − τ log π(b|x')),
+    /// R' the centred and scaled reward of [`Self::td_target`]. The log-policy term is ≤ 0 and 0
+    /// only for an action π is sure of, so every other action's target is lowered: the gaps widen,
+    /// as with advantage learning, and the soft bootstrap replaces double DQN's argmax. (With
+    /// n-step returns the term is the first decision's only, as in Ape-X's corrections-free n-step.)
+    pub fn munchausen_target(&self, batch: &DeviceBatch) -> Tensor {
+        tch::no_grad(|| {
+            let (tau, alpha) = (self.config.munchausen_tau, self.config.munchausen);
+            let q_next = self.target.forward(&batch.next_observations);
+            let log_pi_next = (&q_next / tau).log_softmax(1, Kind::Float);
+            let soft_next = (log_pi_next.exp() * (q_next - &log_pi_next * tau)).sum_dim_intlist(
+                1,
+                false,
+                Kind::Float,
+            );
+            let log_pi = (self.target.forward(&batch.observations) / tau)
+                .log_softmax(1, Kind::Float)
+                .gather(1, &batch.actions.unsqueeze(1), false)
+                .squeeze_dim(1);
+            let bonus = (log_pi * tau).clamp(self.config.munchausen_clip, 0.0) * alpha;
+            self.centred_reward(batch) + bonus + soft_next * &batch.not_done * self.discount(batch)
+        })
+    }
+
+    /// (R − offset Σ_{j<k} γ^j) · scale: each decision's outflow centred, then scaled.
+    fn centred_reward(&self, batch: &DeviceBatch) -> Tensor {
+        let offset = self.offset_weights.index_select(0, &batch.steps) * self.config.reward_offset;
+        (&batch.rewards - offset) * self.config.reward_scale
+    }
+
+    /// γ^k of each transition's k decisions.
+    fn discount(&self, batch: &DeviceBatch) -> Tensor {
+        self.discounts.index_select(0, &batch.steps)
     }
 
     /// One gradient step on a batch (Algorithm 1, lines 15–18).
@@ -649,6 +686,54 @@ mod tests {
         // The plain targets 11, 8 and 0.5 (the test above) less 0.5 · (40 − Q(x, u; θ̄)) for
         // u = 0, 1, 3: gaps 30, 20 and 0 (the best action keeps its target).
         assert_eq!(y, vec![-4.0, -2.0, 0.5]);
+    }
+
+    /// The Munchausen target by hand, in f64, for `distinct_target_and_batch` (θ̄ outputs
+    /// [10, 20, 30, 40] everywhere; rewards 1, −2, 0.5; actions 0, 1, 3; the last terminal).
+    fn munchausen_by_hand(gamma: f64, alpha: f64, tau: f64, clip: f64) -> Vec<f64> {
+        let q = [10.0, 20.0, 30.0, 40.0];
+        let top = 40.0 / tau; // log-sum-exp about the largest term, so that τ 0.03 does not overflow
+        let lse = top + q.iter().map(|v| (v / tau - top).exp()).sum::<f64>().ln();
+        let log_pi = q.map(|v| v / tau - lse);
+        let soft: f64 = (0..4)
+            .map(|b| log_pi[b].exp() * (q[b] - tau * log_pi[b]))
+            .sum();
+        [(1.0, 0, 1.0), (-2.0, 1, 1.0), (0.5, 3, 0.0)]
+            .iter()
+            .map(|&(r, u, not_done)| {
+                r + alpha * (tau * log_pi[u]).clamp(clip, 0.0) + gamma * not_done * soft
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_munchausen_target_equals_a_hand_computed_one() {
+        // τ 10 makes π spread over the actions (log π = −3.44, −2.44, −1.44, −0.44), and a clip
+        // of −100 leaves τ log π unclipped; the default clip −1 then cuts all but the best.
+        for (clip, tau) in [(-100.0, 10.0), (-1.0, 10.0), (-1.0, 0.03)] {
+            let config = TrainConfig {
+                gamma: 0.5,
+                munchausen: 0.9,
+                munchausen_tau: tau,
+                munchausen_clip: clip,
+                ..TrainConfig::default()
+            };
+            let (dqn, b) = distinct_target_and_batch(&config);
+            let y = tensor_to_vec(&dqn.td_target(&b)).unwrap();
+            let want = munchausen_by_hand(0.5, 0.9, tau, clip);
+            for (got, want) in y.iter().zip(&want) {
+                assert!(
+                    (*got as f64 - want).abs() < 1e-4,
+                    "clip {clip}, τ {tau}: {y:?} vs {want:?}"
+                );
+            }
+        }
+        // As τ → 0 the soft value is max_b Q(x', b; θ̄) = 40 and every action but the best gets
+        // the clip: 1 − 0.9 + 0.5 · 40, −2 − 0.9 + 20, and the best action (3) keeps 0.5.
+        let want = munchausen_by_hand(0.5, 0.9, 0.03, -1.0);
+        for (w, exact) in want.iter().zip([20.1, 17.1, 0.5]) {
+            assert!((w - exact).abs() < 1e-6, "{want:?}");
+        }
     }
 
     #[test]

@@ -494,12 +494,7 @@ mod tests {
                 .validate()
                 .unwrap_or_else(|e| panic!("{good}: {e}"));
         }
-        for bad in [
-            "docs/hri/2-1/map.csv",
-            "2:1=",
-            "x:y=m.csv",
-            "case4=m.csv",
-        ] {
+        for bad in ["docs/hri/2-1/map.csv", "2:1=", "x:y=m.csv", "case4=m.csv"] {
             let e = with(bad).validate().expect_err(bad).to_string();
             assert!(e.contains("evaluation.hri_maps"), "{bad}: {e}");
         }
