@@ -89,12 +89,17 @@ impl Replay for ForwardReplay {
         let remote = self.remote.clone();
         // Items flow as the replay takes them, so its backpressure reaches the actor. An actor
         // that goes away mid-stream ends the onward stream too.
+        // The stream's session (its first item) tells a report resent after a broken stream
+        // from a new one.
+        let mut session = None;
         let items = request.into_inner().map_while(move |item| {
             let item = item.ok()?;
-            if let Some(Item::Episode(report)) = &item.item
-                && report.accumulated_outflow.is_finite()
-            {
-                remote.record_episode(*report);
+            match &item.item {
+                Some(Item::Session(s)) if s.id != 0 => session = Some(s.id),
+                Some(Item::Episode(report)) if report.accumulated_outflow.is_finite() => {
+                    remote.record_episode(*report, session)
+                }
+                _ => {}
             }
             Some(item)
         });

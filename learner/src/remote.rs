@@ -1,7 +1,7 @@
 //! An external `replay serve` as a [`BatchSource`]: a background runtime keeps the `Sample`
 //! stream open, sends priorities back and polls the replay's counts, reconnecting with backoff.
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 use std::sync::Mutex;
 use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, atomic::AtomicBool, atomic::Ordering};
@@ -94,6 +94,34 @@ fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     mutex.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// Episode reports seen in forwarded inserts, waiting for the trainer.
+#[derive(Default)]
+struct Episodes {
+    queue: VecDeque<EpisodeReport>,
+    /// The insert session and newest episode reported of each (actor, environment), the replay
+    /// store's rule for telling a resent report from a new one.
+    latest: HashMap<(u32, u32), (u64, u64)>,
+}
+
+impl Episodes {
+    fn record(&mut self, report: EpisodeReport, session: Option<u64>) {
+        if let Some(session) = session {
+            if self.latest.len() >= EPISODE_QUEUE {
+                self.latest.clear(); // far more environments than any run has: start over
+            }
+            let env = (report.actor_id, report.env_id);
+            match self.latest.get(&env) {
+                Some(&(s, newest)) if s == session && report.episode <= newest => return,
+                _ => self.latest.insert(env, (session, report.episode)),
+            };
+        }
+        if self.queue.len() == EPISODE_QUEUE {
+            self.queue.pop_front();
+        }
+        self.queue.push_back(report);
+    }
+}
+
 /// What the background tasks and the sampling side share.
 struct Shared {
     uri: String,
@@ -103,7 +131,7 @@ struct Shared {
     /// Set when the replay refuses the learner for good (wrong token, bad request): sampling
     /// stops with this message instead of retrying forever.
     fatal: Mutex<Option<Refusal>>,
-    episodes: Mutex<VecDeque<EpisodeReport>>,
+    episodes: Mutex<Episodes>,
     priorities_applied: AtomicU64,
     priorities_dropped: AtomicU64,
     priorities_failed: AtomicU64,
@@ -205,7 +233,7 @@ impl RemoteReplay {
             stats: Mutex::new(None),
             prioritized: AtomicBool::new(false),
             fatal: Mutex::new(None),
-            episodes: Mutex::new(VecDeque::new()),
+            episodes: Mutex::new(Episodes::default()),
             priorities_applied: AtomicU64::new(0),
             priorities_dropped: AtomicU64::new(0),
             priorities_failed: AtomicU64::new(0),
@@ -257,13 +285,10 @@ impl RemoteReplay {
     }
 
     /// Keeps an episode report for [`BatchSource::drain_episode_reports`] (the learner sees
-    /// reports when it forwards actors' inserts to this replay).
-    pub fn record_episode(&self, report: EpisodeReport) {
-        let mut episodes = lock(&self.shared.episodes);
-        if episodes.len() == EPISODE_QUEUE {
-            episodes.pop_front();
-        }
-        episodes.push_back(report);
+    /// reports when it forwards actors' inserts to this replay), once: a report an actor resends
+    /// in the same insert `session` after a broken stream is dropped, as the replay drops it.
+    pub fn record_episode(&self, report: EpisodeReport, session: Option<u64>) {
+        lock(&self.shared.episodes).record(report, session);
     }
 
     /// Priorities the replay applied (keys it still held), dropped because the queue was full,
@@ -360,7 +385,7 @@ impl BatchSource for RemoteReplay {
     }
 
     fn drain_episode_reports(&self) -> Vec<EpisodeReport> {
-        lock(&self.shared.episodes).drain(..).collect()
+        lock(&self.shared.episodes).queue.drain(..).collect()
     }
 
     /// The counts of the last status poll (the last known ones while the replay is away).
@@ -701,5 +726,51 @@ async fn stats_loop(
             tracing::warn!(replay = %shared.uri, priorities_dropped = dropped, "priority updates dropped: the external replay takes them slower than the learner makes them");
             dropped_logged = dropped;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report(actor_id: u32, env_id: u32, episode: u64) -> EpisodeReport {
+        EpisodeReport {
+            actor_id,
+            env_id,
+            episode,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_report_resent_in_its_session_is_kept_once() {
+        let mut episodes = Episodes::default();
+        let mut keep = |actor, env, episode, session| {
+            episodes.record(report(actor, env, episode), session);
+        };
+        keep(1, 0, 0, Some(7));
+        keep(1, 0, 1, Some(7));
+        keep(1, 0, 1, Some(7)); // resent after a broken stream
+        keep(1, 0, 0, Some(7)); // older than the newest: resent too
+        keep(1, 1, 1, Some(7)); // another environment of the same actor
+        keep(1, 0, 0, Some(8)); // a restarted actor: a new session counts from 0 again
+        keep(1, 0, 0, None); // a stream without a session is not deduplicated
+        keep(1, 0, 0, None);
+        let kept: Vec<_> = episodes
+            .queue
+            .iter()
+            .map(|r| (r.actor_id, r.env_id, r.episode))
+            .collect();
+        assert_eq!(
+            kept,
+            [
+                (1, 0, 0),
+                (1, 0, 1),
+                (1, 1, 1),
+                (1, 0, 0),
+                (1, 0, 0),
+                (1, 0, 0)
+            ]
+        );
     }
 }
