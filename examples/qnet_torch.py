@@ -23,13 +23,19 @@ class QNet(nn.Module):
         side1 = (c["input_size"] - c["conv1_kernel"]) // c["conv1_stride"] + 1
         side2 = (side1 - c["conv2_kernel"]) // c["conv2_stride"] + 1
         self.fc1 = nn.Linear(c["conv2_filters"] * side2 * side2, c["hidden"])
-        self.fc2 = nn.Linear(c["hidden"], c["actions"])
+        # A dueling head's last layer gives the advantages and then the state value.
+        self.actions, self.dueling = c["actions"], c.get("dueling", False)
+        self.fc2 = nn.Linear(c["hidden"], c["actions"] + int(self.dueling))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = torch.relu(self.conv1(x))
         x = torch.relu(self.conv2(x))
         x = torch.relu(self.fc1(x.flatten(1)))
-        return self.fc2(x)
+        head = self.fc2(x)
+        if not self.dueling:
+            return head
+        advantages, value = head[:, : self.actions], head[:, self.actions :]
+        return value + advantages - advantages.mean(1, keepdim=True)
 
 
 def paper_config(size: int) -> dict:

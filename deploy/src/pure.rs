@@ -22,6 +22,8 @@ pub struct PureNet {
     cols2: Vec<f32>,
     map2: Vec<f32>,
     hidden: Vec<f32>,
+    /// The last layer's outputs (the advantages and the value of a dueling head).
+    head: Vec<f32>,
 }
 
 /// u8 → f32 / 255, as `qnet` scales images (a table gives exactly the division's values).
@@ -53,6 +55,7 @@ impl PureNet {
             cols2: vec![0.0; k2 * p2],
             map2: vec![0.0; flat],
             hidden: vec![0.0; c.hidden as usize],
+            head: vec![0.0; c.outputs() as usize],
             weights,
         }
     }
@@ -134,7 +137,12 @@ impl PureNet {
         for h in &mut self.hidden {
             *h = h.max(0.0);
         }
-        dense(w.tensor(6), w.tensor(7), &self.hidden, out);
+        if c.dueling {
+            dense(w.tensor(6), w.tensor(7), &self.hidden, &mut self.head);
+            pedreg_proto::dueling_q(&self.head, out);
+        } else {
+            dense(w.tensor(6), w.tensor(7), &self.hidden, out);
+        }
         Ok(())
     }
 }

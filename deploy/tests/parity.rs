@@ -14,14 +14,18 @@ mod common;
 #[test]
 fn pure_backend_matches_qnet_within_1e_4() {
     tch::manual_seed(11);
-    for size in [200u32, 84] {
-        let qnet = QNet::new(NetConfig::paper(size), tch::Device::Cpu).unwrap();
+    let dueling = |size| NetConfig {
+        dueling: true,
+        ..NetConfig::paper(size)
+    };
+    for config in [NetConfig::paper(200), NetConfig::paper(84), dueling(84)] {
+        let size = config.input_size;
+        let qnet = QNet::new(config, tch::Device::Cpu).unwrap();
         let blob = qnet.to_safetensors();
         let weights = read_weights(&blob, None).unwrap();
-        assert_eq!(*weights.config(), NetConfig::paper(size));
+        assert_eq!(*weights.config(), config);
         let mut pure = PureNet::new(Arc::new(weights));
-        let mut tch_net =
-            TchNet::from_safetensors(&blob, Some(&NetConfig::paper(size).into())).unwrap();
+        let mut tch_net = TchNet::from_safetensors(&blob, Some(&config.into())).unwrap();
         let frames = common::frames(size, 6);
         let mut worst = 0.0f32;
         for frame in &frames {
@@ -37,10 +41,10 @@ fn pure_backend_matches_qnet_within_1e_4() {
             }
             assert!(
                 got.iter().zip(&want).all(|(g, w)| (g - w).abs() <= 1e-4),
-                "{size} px: pure {got:?} vs qnet {want:?}"
+                "{config:?}: pure {got:?} vs qnet {want:?}"
             );
         }
-        eprintln!("{size} px: largest |pure - qnet| = {worst:e}");
+        eprintln!("{config:?}: largest |pure - qnet| = {worst:e}");
     }
 }
 

@@ -712,6 +712,11 @@ mod tests {
         assert_eq!(c.train.gamma, 0.5);
         assert_eq!(c.network.input_size, 100);
         assert_eq!(c.output.dir, PathBuf::from("/tmp/x"));
+        let dueling = dev()
+            .with_overrides(&["network.dueling=true".into()])
+            .unwrap();
+        assert!(dueling.network.dueling);
+        dueling.validate().unwrap();
         let typo = dev().with_overrides(&["train.nope=1".into()]).unwrap_err();
         assert!(typo.to_string().contains("nope"), "{typo}");
         // An optional key that is unset can be set.

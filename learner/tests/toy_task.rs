@@ -48,6 +48,32 @@ fn states() -> Vec<(i32, i32)> {
 
 #[test]
 fn loss_falls_and_the_greedy_policy_reaches_the_optimum() {
+    learns(TrainConfig::default(), NetConfig::paper(36));
+}
+
+#[test]
+fn a_dueling_network_reaches_the_optimum_too() {
+    let dueling = NetConfig {
+        dueling: true,
+        ..NetConfig::paper(36)
+    };
+    learns(TrainConfig::default(), dueling);
+}
+
+/// τ 0.03 is small against this task's action gaps (0.1 and more), so the soft optimum of the
+/// Munchausen target is the hard one within the test's tolerance.
+#[test]
+fn the_munchausen_target_reaches_the_optimum_too() {
+    let munchausen = TrainConfig {
+        munchausen: 0.9,
+        ..TrainConfig::default()
+    };
+    learns(munchausen, NetConfig::paper(36));
+}
+
+/// Trains `network` with `train` (its γ, learning rate and target sync set here) on every
+/// transition of the grid world, then checks the greedy policy and its values.
+fn learns(train: TrainConfig, network: NetConfig) {
     tch::manual_seed(5);
     let mut transitions = Vec::new();
     for s in states() {
@@ -68,11 +94,11 @@ fn loss_falls_and_the_greedy_policy_reaches_the_optimum() {
         learning_rate: 1e-3,
         target_sync_every: 50,
         device: pedreg_learner::DeviceChoice::Cpu,
-        ..TrainConfig::default()
+        ..train
     };
-    let net = QNet::new(NetConfig::paper(36), Device::Cpu).unwrap();
+    let net = QNet::new(network, Device::Cpu).unwrap();
     let dqn = DoubleDqn::new(net, &config).unwrap();
-    let board = Board::new(NetConfig::paper(36));
+    let board = Board::new(network);
     let options = LoopOptions {
         batch_size: 32,
         prefetch: 4,

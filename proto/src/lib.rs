@@ -23,7 +23,7 @@ mod weights;
 
 pub use net::{
     ConfigError, MAX_INPUT_SIZE, NETWORK_METADATA_KEY, NamedTensor, NetConfig, NetError,
-    TENSOR_NAMES, TensorRef, Weights, tensors_from_safetensors, tensors_to_safetensors,
+    TENSOR_NAMES, TensorRef, Weights, dueling_q, tensors_from_safetensors, tensors_to_safetensors,
 };
 pub use weights::{WEIGHTS_CHUNK_BYTES, WeightsAssembler, WeightsError, chunk_weights};
 

@@ -49,6 +49,21 @@ pub struct NetConfig {
     pub conv2_stride: u32,
     pub hidden: u32,
     pub actions: u32,
+    /// A dueling head (Wang et al. 2016): the output layer gives `actions` advantages and one
+    /// state value, combined by [`dueling_q`]. Absent from the metadata of a plain network, so
+    /// its blobs are the same as before the option existed.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub dueling: bool,
+}
+
+/// Q-values from a dueling head's outputs `[A_1 .. A_n, V]`: Q_a = V + A_a − mean(A), which
+/// keeps V and A identifiable (Wang et al. 2016, eq. 9).
+pub fn dueling_q(head: &[f32], q: &mut [f32]) {
+    let (advantages, value) = head.split_at(q.len());
+    let mean = advantages.iter().sum::<f32>() / advantages.len() as f32;
+    for (q, a) in q.iter_mut().zip(advantages) {
+        *q = value[0] + a - mean;
+    }
 }
 
 /// A network shape that cannot be built.
@@ -133,7 +148,13 @@ impl NetConfig {
             conv2_stride: 2,
             hidden: 256,
             actions: 4,
+            dueling: false,
         }
+    }
+
+    /// Outputs of the last layer: one per action, and the state value of a dueling head.
+    pub fn outputs(&self) -> u32 {
+        self.actions + u32::from(self.dueling)
     }
 
     /// Names and values of every field, in proto order.
@@ -202,7 +223,7 @@ impl NetConfig {
     pub fn tensor_dims(&self) -> [Vec<usize>; 8] {
         let u = |v: u32| v as usize;
         let (filters1, filters2) = (u(self.conv1_filters), u(self.conv2_filters));
-        let (hidden, actions) = (u(self.hidden), u(self.actions));
+        let (hidden, outputs) = (u(self.hidden), u(self.outputs()));
         let (k1, k2) = (u(self.conv1_kernel), u(self.conv2_kernel));
         [
             vec![filters1, u(self.input_channels), k1, k1],
@@ -211,8 +232,8 @@ impl NetConfig {
             vec![filters2],
             vec![hidden, u(self.flat_features())],
             vec![hidden],
-            vec![actions, hidden],
-            vec![actions],
+            vec![outputs, hidden],
+            vec![outputs],
         ]
     }
 
@@ -247,7 +268,7 @@ impl NetConfig {
 
     /// The metadata a weights blob carries: this config as JSON under [`NETWORK_METADATA_KEY`].
     pub fn to_metadata(&self) -> HashMap<String, String> {
-        let json = serde_json::to_string(self).expect("a struct of integers serialises");
+        let json = serde_json::to_string(self).expect("a struct of integers and a flag serialises");
         HashMap::from([(NETWORK_METADATA_KEY.to_owned(), json)])
     }
 }
@@ -265,6 +286,7 @@ impl From<NetConfig> for v1::NetworkConfig {
             conv2_stride: c.conv2_stride,
             hidden: c.hidden,
             actions: c.actions,
+            dueling: c.dueling,
         }
     }
 }
@@ -285,6 +307,7 @@ impl TryFrom<v1::NetworkConfig> for NetConfig {
             conv2_stride: wire.conv2_stride,
             hidden: wire.hidden,
             actions: wire.actions,
+            dueling: wire.dueling,
         };
         config.validate()?;
         Ok(config)
@@ -559,6 +582,30 @@ mod tests {
             NetConfig::paper(2000).validate(),
             Err(ConfigError::InputTooLarge { input_size: 2000 })
         );
+    }
+
+    #[test]
+    fn a_dueling_head_adds_the_value_and_centres_the_advantages() {
+        let mut q = [0.0; 4];
+        dueling_q(&[1.0, 2.0, 3.0, 6.0, 10.0], &mut q);
+        assert_eq!(q, [8.0, 9.0, 10.0, 13.0]); // 10 + A − 3
+        let mut dueling = NetConfig::paper(36);
+        dueling.dueling = true;
+        assert_eq!(dueling.outputs(), 5);
+        assert_eq!(dueling.tensor_dims()[6], [5, 256]);
+        assert_eq!(dueling.tensor_dims()[7], [5]);
+        // A plain network's metadata is what it was before the flag; a dueling one says so.
+        let plain = NetConfig::paper(36).to_metadata()[NETWORK_METADATA_KEY].clone();
+        assert!(!plain.contains("dueling"), "{plain}");
+        let blob = counting(dueling).to_safetensors();
+        let back = Weights::from_safetensors(&blob, None).unwrap();
+        assert_eq!(*back.config(), dueling);
+        let wire = v1::NetworkConfig::from(dueling);
+        assert!(wire.dueling);
+        assert_eq!(NetConfig::try_from(wire).unwrap(), dueling);
+        // Announcing the other head with the blob is a disagreement, not a silent reshape.
+        let announced = NetConfig::paper(36);
+        assert!(Weights::from_safetensors(&blob, Some(&announced)).is_err());
     }
 
     #[test]

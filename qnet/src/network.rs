@@ -100,7 +100,7 @@ impl QNet {
         let fc2 = nn::linear(
             &root / "fc2",
             config.hidden as i64,
-            config.actions as i64,
+            config.outputs() as i64,
             Default::default(),
         );
         Ok(Self {
@@ -166,7 +166,7 @@ impl QNet {
 
     /// Q-values `[batch, actions]` for float images `[batch, C, H, W]` (already scaled).
     pub fn forward(&self, images: &Tensor) -> Tensor {
-        images
+        let head = images
             .apply(&self.conv1)
             .relu()
             .apply(&self.conv2)
@@ -174,7 +174,15 @@ impl QNet {
             .flat_view()
             .apply(&self.fc1)
             .relu()
-            .apply(&self.fc2)
+            .apply(&self.fc2);
+        if !self.config.dueling {
+            return head;
+        }
+        // Q = V + A − mean(A), as pedreg_proto::dueling_q.
+        let actions = self.config.actions as i64;
+        let advantages = head.narrow(1, 0, actions);
+        let value = head.narrow(1, actions, 1);
+        &value + &advantages - advantages.mean_dim(1, true, tch::Kind::Float)
     }
 
     /// The intermediate shapes for one input, in order: conv 1, conv 2, flattened, hidden, output.
@@ -237,6 +245,38 @@ mod tests {
             u8_bytes_to_input(&bytes[1..], shape, Device::Cpu),
             Err(QNetError::ImageBytes { batch: 2, .. })
         ));
+    }
+
+    #[test]
+    fn a_dueling_network_is_its_value_plus_centred_advantages() {
+        tch::manual_seed(5);
+        let mut config = NetConfig::paper(36);
+        config.dueling = true;
+        let net = QNet::new(config, Device::Cpu).unwrap();
+        let images = Tensor::rand([3, 3, 36, 36], (Kind::Float, Device::Cpu));
+        let q = Vec::<f32>::try_from(net.forward(&images).flatten(0, -1)).unwrap();
+        let hidden = images
+            .apply(&net.conv1)
+            .relu()
+            .apply(&net.conv2)
+            .relu()
+            .flat_view()
+            .apply(&net.fc1)
+            .relu();
+        let head = Vec::<f32>::try_from(hidden.apply(&net.fc2).flatten(0, -1)).unwrap();
+        for (q, head) in q.chunks(4).zip(head.chunks(5)) {
+            let mut want = [0.0; 4];
+            pedreg_proto::dueling_q(head, &mut want);
+            assert!(
+                q.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
+                "{q:?} vs {want:?}"
+            );
+        }
+        let blob = net.to_safetensors();
+        assert_eq!(
+            *QNet::from_safetensors(&blob, Device::Cpu).unwrap().config(),
+            config
+        );
     }
 
     #[test]
