@@ -144,9 +144,14 @@ pub struct Evaluator {
     last: Instant,
     running: Option<Running>,
     /// The results.csv of this run's first complete evaluation: its no-robot and oracle rows
-    /// are the same for every later one (same crowds), which then plays the network only.
+    /// are the same for every later one (same crowds), which then plays the network only. A
+    /// resumed run takes it from the run folder when it was played with the same settings.
     baselines: Option<PathBuf>,
 }
+
+/// Written beside the results of an evaluation that played the baselines: the settings they
+/// were played with ([`Evaluator::settings`], one per line).
+const BASELINES_SETTINGS: &str = "baselines-settings.txt";
 
 /// The evaluation in progress.
 struct Running {
@@ -203,7 +208,7 @@ impl Evaluator {
             );
             return Ok(None);
         }
-        Ok(Some(Self {
+        let mut evaluator = Self {
             config: config.clone(),
             calibration: calibration.to_string(),
             resolution,
@@ -212,7 +217,49 @@ impl Evaluator {
             last: Instant::now(),
             running: None,
             baselines: None,
-        }))
+        };
+        evaluator.baselines = evaluator.earlier_baselines();
+        Ok(Some(evaluator))
+    }
+
+    /// `deploy eval`'s arguments that decide the baselines' rows: all but the policy, the output
+    /// folder and whether the baselines are played.
+    fn settings(&self) -> Vec<String> {
+        let cases: Vec<String> = self.config.cases.iter().map(u32::to_string).collect();
+        let mut args = vec![
+            format!("--cases={}", cases.join(",")),
+            format!("--runs={}", self.config.runs),
+            "--boundary-starts=0".into(),
+            format!("--resolution={}", self.resolution),
+            format!("--calibration={}", self.calibration),
+        ];
+        if self.config.seconds > 0 {
+            args.push(format!("--seconds={}", self.config.seconds));
+        }
+        args.extend(
+            self.config
+                .hri_maps
+                .iter()
+                .map(|m| format!("--hri-map={m}")),
+        );
+        args
+    }
+
+    /// The oldest results.csv under this run's evaluations whose baselines were played with
+    /// today's settings (a resumed run), if any.
+    fn earlier_baselines(&self) -> Option<PathBuf> {
+        let settings = self.settings().join("\n");
+        let mut dirs: Vec<PathBuf> = std::fs::read_dir(&self.dir)
+            .ok()?
+            .filter_map(|e| Some(e.ok()?.path()))
+            .collect();
+        dirs.sort();
+        let found = dirs.into_iter().find(|d| {
+            std::fs::read_to_string(d.join(BASELINES_SETTINGS)).is_ok_and(|s| s == settings)
+                && read_results(&d.join("results.csv")).is_ok()
+        })?;
+        tracing::info!(from = %found.display(), "evaluation baselines from the run's first evaluation");
+        Some(found.join("results.csv"))
     }
 
     /// Starts an evaluation of `weights` (a safetensors blob at `updates`) if one is due and none
@@ -243,7 +290,11 @@ impl Evaluator {
         let weights = out.join("main.safetensors");
         std::fs::write(&weights, blob)
             .map_err(LearnerError::io(format!("writing {}", weights.display())))?;
-        let cases: Vec<String> = self.config.cases.iter().map(u32::to_string).collect();
+        if self.baselines.is_none() {
+            let settings = out.join(BASELINES_SETTINGS);
+            std::fs::write(&settings, self.settings().join("\n"))
+                .map_err(LearnerError::io(format!("writing {}", settings.display())))?;
+        }
         // At low priority where `nice` exists (not in the from-scratch image).
         let nice = Path::new("/usr/bin/nice");
         let mut command = if nice.is_file() {
@@ -261,20 +312,10 @@ impl Evaluator {
                 Some(_) => "--no-baselines",
                 None => "--baselines=none,oracle",
             })
-            .arg(format!("--cases={}", cases.join(",")))
-            .arg(format!("--runs={}", self.config.runs))
-            .arg("--boundary-starts=0")
-            .arg(format!("--resolution={}", self.resolution))
-            .arg(format!("--calibration={}", self.calibration))
+            .args(self.settings())
             .arg("--threads=1")
             .arg("--no-plots")
             .arg(format!("--out={}", out.display()));
-        if self.config.seconds > 0 {
-            command.arg(format!("--seconds={}", self.config.seconds));
-        }
-        for spec in &self.config.hri_maps {
-            command.arg(format!("--hri-map={spec}"));
-        }
         let log = std::fs::File::create(out.join("eval.log")).map_err(LearnerError::io(
             format!("creating {}", out.join("eval.log").display()),
         ))?;
@@ -470,6 +511,15 @@ mod tests {
             );
             assert!((a.gain - b.gain).abs() < 1e-3, "{a:?} against {b:?}");
         }
+        // A resumed run with the same settings takes the first evaluation's baselines, and one
+        // with other settings plays its own.
+        let first = evaluator.dir.join(format!("{:012}", 1200));
+        assert_eq!(
+            evaluator.earlier_baselines(),
+            Some(first.join("results.csv"))
+        );
+        evaluator.config.runs += 1;
+        assert_eq!(evaluator.earlier_baselines(), None);
     }
 
     #[test]
