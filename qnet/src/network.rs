@@ -164,9 +164,10 @@ impl QNet {
         u8_bytes_to_input(images_u8, shape, self.device())
     }
 
-    /// Q-values `[batch, actions]` for float images `[batch, C, H, W]` (already scaled).
-    pub fn forward(&self, images: &Tensor) -> Tensor {
-        let head = images
+    /// The last layer's outputs `[batch, outputs]`: the Q-values, or a dueling head's advantages
+    /// and value.
+    fn head(&self, images: &Tensor) -> Tensor {
+        images
             .apply(&self.conv1)
             .relu()
             .apply(&self.conv2)
@@ -174,7 +175,12 @@ impl QNet {
             .flat_view()
             .apply(&self.fc1)
             .relu()
-            .apply(&self.fc2);
+            .apply(&self.fc2)
+    }
+
+    /// Q-values `[batch, actions]` for float images `[batch, C, H, W]` (already scaled).
+    pub fn forward(&self, images: &Tensor) -> Tensor {
+        let head = self.head(images);
         if !self.config.dueling {
             return head;
         }
@@ -255,15 +261,7 @@ mod tests {
         let net = QNet::new(config, Device::Cpu).unwrap();
         let images = Tensor::rand([3, 3, 36, 36], (Kind::Float, Device::Cpu));
         let q = Vec::<f32>::try_from(net.forward(&images).flatten(0, -1)).unwrap();
-        let hidden = images
-            .apply(&net.conv1)
-            .relu()
-            .apply(&net.conv2)
-            .relu()
-            .flat_view()
-            .apply(&net.fc1)
-            .relu();
-        let head = Vec::<f32>::try_from(hidden.apply(&net.fc2).flatten(0, -1)).unwrap();
+        let head = Vec::<f32>::try_from(net.head(&images).flatten(0, -1)).unwrap();
         for (q, head) in q.chunks(4).zip(head.chunks(5)) {
             let mut want = [0.0; 4];
             pedreg_proto::dueling_q(head, &mut want);
