@@ -21,6 +21,7 @@
 //! ```
 
 mod backend;
+pub mod compare;
 mod error;
 mod eval;
 mod evaluate;

@@ -43,6 +43,50 @@ enum Command {
     /// mean of the seeds' % of the oracle's gain with its 95% stratified bootstrap interval, and
     /// each seed's minutes to 90% of the oracle during training.
     SeedsReport(SeedsReportArgs),
+    /// Two configurations' seeds side by side: per case and start each one's IQM, the
+    /// difference with its 95% bootstrap interval and the probability of improvement, and the
+    /// same over every case and start together.
+    SeedsCompare(SeedsCompareArgs),
+}
+
+#[derive(Args, Debug)]
+struct SeedsCompareArgs {
+    /// The baseline's seeds: seed folders (with eval/results.csv) or `deploy eval` results.csv
+    /// files (as the reports keep them: seed-N-results.csv).
+    #[arg(long, num_args = 1.., required = true)]
+    baseline: Vec<PathBuf>,
+    /// The candidate's seeds, as --baseline.
+    #[arg(long, num_args = 1.., required = true)]
+    candidate: Vec<PathBuf>,
+    /// Names for the two in the tables and the plot.
+    #[arg(long, default_value = "baseline")]
+    baseline_name: String,
+    #[arg(long, default_value = "candidate")]
+    candidate_name: String,
+    /// Where comparison.md, comparison.csv and comparison.png go.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn seeds_compare(a: SeedsCompareArgs) -> Result<()> {
+    use pedreg_deploy::{compare, seeds};
+    let read = |paths: &[PathBuf]| -> Result<Vec<seeds::SeedScore>> {
+        let mut scores = Vec::new();
+        for path in paths {
+            seeds::scores_of(path, &mut scores)?;
+        }
+        Ok(scores)
+    };
+    let rows = compare::compare(&read(&a.baseline)?, &read(&a.candidate)?);
+    anyhow::ensure!(
+        !rows.is_empty(),
+        "the two configurations share no case and start: were they evaluated on the same cases?"
+    );
+    let names = (a.baseline_name.as_str(), a.candidate_name.as_str());
+    compare::write_comparison(&a.out, &rows, names)?;
+    print!("{}", compare::markdown(&rows, names));
+    eprintln!("comparison in {}", a.out.display());
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -247,6 +291,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(a) => bench(a),
         Command::Frames(a) => frames(a),
         Command::SeedsReport(a) => seeds_report(a),
+        Command::SeedsCompare(a) => seeds_compare(a),
     })
 }
 

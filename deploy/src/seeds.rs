@@ -143,22 +143,35 @@ pub fn read_seeds(dirs: &[PathBuf]) -> Result<Seeds, DeployError> {
     let mut scores = Vec::new();
     let mut curves = Vec::new();
     for dir in dirs {
-        let seed = dir.file_name().map_or_else(
-            || dir.display().to_string(),
-            |n| n.to_string_lossy().into_owned(),
-        );
-        for share in crate::oracle_shares(&dir.join("eval").join("results.csv"))? {
-            scores.push(SeedScore {
-                seed: seed.clone(),
-                case: share.case,
-                start: share.start,
-                gain: share.gain,
-                oracle_gain: share.oracle_gain,
-            });
-        }
+        let seed = scores_of(dir, &mut scores)?;
         curves.push((seed, read_curve(&dir.join("metrics.jsonl"))));
     }
     Ok((scores, curves))
+}
+
+/// Adds the scores of one seed to `scores`, and returns the seed's name: `path` is a seed
+/// folder (its `eval/results.csv`, named after the folder) or a `deploy eval` results.csv
+/// itself (named after the file, as the reports keep them: `seed-0-results.csv`).
+pub fn scores_of(path: &Path, scores: &mut Vec<SeedScore>) -> Result<String, DeployError> {
+    let (csv, name) = if path.is_file() {
+        (path.to_owned(), path.file_stem())
+    } else {
+        (path.join("eval").join("results.csv"), path.file_name())
+    };
+    let seed = name.map_or_else(
+        || path.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    for share in crate::oracle_shares(&csv)? {
+        scores.push(SeedScore {
+            seed: seed.clone(),
+            case: share.case,
+            start: share.start,
+            gain: share.gain,
+            oracle_gain: share.oracle_gain,
+        });
+    }
+    Ok(seed)
 }
 
 /// One in-training evaluation event of a learner's metrics.jsonl as (minutes, case, % of the
@@ -277,7 +290,7 @@ pub fn write_report(
     plot_curves(&out.join("time-to-90.png"), curves, &cases)
 }
 
-fn plot_error(path: &Path) -> impl Fn(String) -> DeployError + '_ {
+pub(crate) fn plot_error(path: &Path) -> impl Fn(String) -> DeployError + '_ {
     move |message| DeployError::Plot {
         path: path.to_owned(),
         message,

@@ -50,28 +50,92 @@ pub fn stratified_iqm(strata: &[Vec<f64>], replicates: usize, seed: u64) -> Opti
     let mut boot = Vec::with_capacity(replicates);
     let mut sample = Vec::with_capacity(all.len());
     for _ in 0..replicates {
-        sample.clear();
-        for stratum in strata.iter().filter(|s| !s.is_empty()) {
-            for _ in 0..stratum.len() {
-                sample.push(stratum[rng.random_range(0..stratum.len())]);
-            }
-        }
+        resample(strata, &mut rng, &mut sample);
         boot.push(iqm(&sample).expect("non-empty"));
     }
     boot.sort_by(f64::total_cmp);
-    let pick = |q: f64| -> f64 {
-        if boot.is_empty() {
-            return point;
-        }
-        let at = (q * (boot.len() - 1) as f64).round() as usize;
-        boot[at]
-    };
+    let (low, high) = percentiles(&boot, point);
     Some(Estimate {
         iqm: point,
-        low: pick(0.025),
-        high: pick(0.975),
+        low,
+        high,
         n: all.len(),
     })
+}
+
+/// One bootstrap replicate of `strata`: each stratum's seeds drawn again with replacement, all
+/// strata together.
+fn resample(strata: &[Vec<f64>], rng: &mut ChaCha8Rng, sample: &mut Vec<f64>) {
+    sample.clear();
+    for stratum in strata.iter().filter(|s| !s.is_empty()) {
+        for _ in 0..stratum.len() {
+            sample.push(stratum[rng.random_range(0..stratum.len())]);
+        }
+    }
+}
+
+/// The difference of two configurations' IQMs, `b − a`, with the 95% interval of the
+/// difference when each configuration's seeds are resampled independently within each stratum
+/// (the two may have different seeds; strata are matched by position). `None` when either
+/// has no scores.
+pub fn iqm_difference(
+    a: &[Vec<f64>],
+    b: &[Vec<f64>],
+    replicates: usize,
+    seed: u64,
+) -> Option<Estimate> {
+    let pooled = |s: &[Vec<f64>]| iqm(&s.iter().flatten().copied().collect::<Vec<_>>());
+    let point = pooled(b)? - pooled(a)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut sa, mut sb) = (Vec::new(), Vec::new());
+    let mut boot: Vec<f64> = (0..replicates)
+        .map(|_| {
+            resample(a, &mut rng, &mut sa);
+            resample(b, &mut rng, &mut sb);
+            iqm(&sb).expect("non-empty") - iqm(&sa).expect("non-empty")
+        })
+        .collect();
+    boot.sort_by(f64::total_cmp);
+    let (low, high) = percentiles(&boot, point);
+    Some(Estimate {
+        iqm: point,
+        low,
+        high,
+        n: a.iter().chain(b).map(Vec::len).sum(),
+    })
+}
+
+/// The 2.5th and 97.5th percentiles of sorted replicates (`point` twice when there are none).
+fn percentiles(sorted: &[f64], point: f64) -> (f64, f64) {
+    let pick = |q: f64| -> f64 {
+        if sorted.is_empty() {
+            return point;
+        }
+        sorted[(q * (sorted.len() - 1) as f64).round() as usize]
+    };
+    (pick(0.025), pick(0.975))
+}
+
+/// Agarwal et al.'s probability of improvement: the chance that a seed of `b` scores above a seed
+/// of `a` on the same stratum (ties count half), averaged over the strata both have scores in.
+/// `None` when they share none.
+pub fn probability_of_improvement(a: &[Vec<f64>], b: &[Vec<f64>]) -> Option<f64> {
+    let per_stratum: Vec<f64> = a
+        .iter()
+        .zip(b)
+        .filter(|(x, y)| !x.is_empty() && !y.is_empty())
+        .map(|(x, y)| {
+            let wins: f64 = x
+                .iter()
+                .flat_map(|u| {
+                    y.iter()
+                        .map(move |v| f64::from(u8::from(v > u)) + if v == u { 0.5 } else { 0.0 })
+                })
+                .sum();
+            wins / (x.len() * y.len()) as f64
+        })
+        .collect();
+    (!per_stratum.is_empty()).then(|| per_stratum.iter().sum::<f64>() / per_stratum.len() as f64)
 }
 
 #[cfg(test)]
@@ -110,6 +174,29 @@ mod tests {
         let strata = vec![vec![0.0; 3], vec![10.0; 3]];
         let e = stratified_iqm(&strata, 500, 3).unwrap();
         assert_eq!((e.iqm, e.low, e.high, e.n), (5.0, 5.0, 5.0, 6));
+    }
+
+    #[test]
+    fn a_difference_has_an_interval_that_excludes_zero_only_when_the_seeds_separate() {
+        let a = vec![vec![50.0, 55.0, 60.0], vec![40.0, 45.0, 50.0]];
+        let apart = vec![vec![80.0, 85.0, 90.0], vec![70.0, 75.0, 80.0]];
+        let mixed = vec![vec![45.0, 58.0, 62.0], vec![38.0, 47.0, 52.0]];
+        let d = iqm_difference(&a, &apart, 2000, 1).unwrap();
+        assert!((d.iqm - 30.0).abs() < 1e-9 && d.low > 0.0, "{d:?}");
+        let m = iqm_difference(&a, &mixed, 2000, 1).unwrap();
+        assert!(m.low < 0.0 && m.high > 0.0, "{m:?}");
+        assert_eq!(iqm_difference(&a, &[vec![]], 100, 1), None);
+        assert_eq!(probability_of_improvement(&a, &apart), Some(1.0));
+        assert_eq!(probability_of_improvement(&apart, &a), Some(0.0));
+        // Each stratum: 58 and 62 beat two and three of a's seeds, 45 (38) none: 5 of 9 pairs.
+        let p = probability_of_improvement(&a, &mixed).unwrap();
+        assert!((p - 5.0 / 9.0).abs() < 1e-12, "{p}");
+        assert_eq!(
+            probability_of_improvement(&[vec![1.0]], &[vec![1.0]]),
+            Some(0.5),
+            "a tie counts half"
+        );
+        assert_eq!(probability_of_improvement(&a, &[]), None);
     }
 
     proptest! {
