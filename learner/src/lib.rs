@@ -20,6 +20,7 @@
 //! assert!(stats.loss.is_finite());
 //! ```
 
+mod adam;
 mod board;
 mod checkpoint;
 mod config;
