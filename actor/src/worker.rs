@@ -68,6 +68,8 @@ pub struct StageTimes {
 /// One step in this many has its rendering timed; the cost of the extra render is 1/16 of
 /// rendering, itself a small share of a step.
 pub const RENDER_SAMPLE_EVERY: u64 = 16;
+/// How often a send blocked on a full queue looks at the stop flag.
+const STOP_POLL: Duration = Duration::from_millis(100);
 
 impl StageTimes {
     /// Shares of (simulation, rendering, inference, sending) in the time of these four.
@@ -264,8 +266,8 @@ impl Worker {
             for env_id in 0..self.envs.len() {
                 episode.acted[env_id] = episode.acted[env_id].max(self.version);
                 let q = &q[env_id * 4..env_id * 4 + 4];
-                if !self.step_env(&episode, env_id, step, q)? {
-                    return Ok(EpisodeEnd::ReplayLost);
+                if let Some(end) = self.step_env(&episode, env_id, step, q)? {
+                    return Ok(end);
                 }
             }
             if self.last_beat.elapsed() >= Duration::from_millis(200) {
@@ -326,14 +328,14 @@ impl Worker {
     }
 
     /// One decision of environment `env_id`: acts, steps, sends the transition (and the episode
-    /// report if it ended). False when the replay was lost.
+    /// report if it ended). `Some` when the episode ends here: the replay lost, or stopped.
     fn step_env(
         &mut self,
         episode: &Episode,
         env_id: usize,
         step: u32,
         q: &[f32],
-    ) -> Result<bool, ActorError> {
+    ) -> Result<Option<EpisodeEnd>, ActorError> {
         let Episode {
             number: episode_number,
             epsilon,
@@ -369,15 +371,16 @@ impl Worker {
             epsilon,
         };
         let started = Instant::now();
-        let sent = self.runtime.block_on(self.sink.send_transition(
+        let send = self.sink.send_transition(
             &transition,
             first.as_deref(),
             self.frames.of(env_id),
             self.resolution,
-        ));
+        );
+        let sent = unless_stopped(&self.runtime, &self.stop, send);
         self.times.send += started.elapsed();
-        if !self.delivered(sent) {
-            return Ok(false);
+        if let Some(end) = self.undelivered(sent) {
+            return Ok(Some(end));
         }
         self.times.steps += 1;
         self.sent += 1;
@@ -408,19 +411,21 @@ impl Worker {
             let request = InsertRequest {
                 item: Some(Item::Episode(report)),
             };
-            let sent = self.runtime.block_on(self.sink.send(request));
-            return Ok(self.delivered(sent));
+            let sent = unless_stopped(&self.runtime, &self.stop, self.sink.send(request));
+            return Ok(self.undelivered(sent));
         }
-        Ok(true)
+        Ok(None)
     }
 
-    /// Whether a send went through; a warning when the replay is gone.
-    fn delivered(&self, sent: Result<(), ReplayError>) -> bool {
+    /// How the episode ends when a send did not go through (`None`: it did): stopped while
+    /// waiting, or the replay gone, with a warning.
+    fn undelivered(&self, sent: Option<Result<(), ReplayError>>) -> Option<EpisodeEnd> {
         match sent {
-            Ok(()) => true,
-            Err(error) => {
+            None => Some(EpisodeEnd::Stopped),
+            Some(Ok(())) => None,
+            Some(Err(error)) => {
                 tracing::warn!(actor = self.config.index, %error, "lost the replay; reconnecting");
-                false
+                Some(EpisodeEnd::ReplayLost)
             }
         }
     }
@@ -438,6 +443,26 @@ impl Worker {
         self.runtime.block_on(self.sink.finish());
         self.times
     }
+}
+
+/// Runs a send on `runtime` unless `stop` is set first (`None`): a send waits while the sink's
+/// queue is full, and it stays full while the replay is unreachable, so a worker stopped then
+/// (its supervisor gone, say) would otherwise wait for a replay that may never come back.
+fn unless_stopped(
+    runtime: &tokio::runtime::Runtime,
+    stop: &AtomicBool,
+    send: impl std::future::Future<Output = Result<(), ReplayError>>,
+) -> Option<Result<(), ReplayError>> {
+    runtime.block_on(async {
+        tokio::select! {
+            sent = send => Some(sent),
+            () = async {
+                while !stop.load(Ordering::Relaxed) {
+                    tokio::time::sleep(STOP_POLL).await;
+                }
+            } => None,
+        }
+    })
 }
 
 /// ε-greedy on one environment's Q-values. The actor draws an f32 and then the action, not

@@ -460,7 +460,11 @@ impl Delivery {
                 .backoff
                 .outage()
                 .map_or(Duration::ZERO, |o| o.since.elapsed());
-            if self.closed && outage >= SINK_FLUSH_LIMIT {
+            // Finished: nothing more will be queued. `closed` says so once `stream` has read the
+            // queue to its end; a sink finished while the replay is away never gets that far, so
+            // the dropped sender is asked too (or `finish` would wait for the replay forever).
+            let finished = self.closed || self.queued.is_closed();
+            if finished && outage >= SINK_FLUSH_LIMIT {
                 return Err(ReplayError::Transport(format!(
                     "{} items were never acknowledged: the replay at {} has been unreachable for {outage:.0?} ({error})",
                     self.unacked.len() + self.queued.len(),

@@ -137,13 +137,12 @@ fn actors_feed_the_learner_over_grpc() {
     both_actors_train("grpc");
 }
 
-/// Pids of the supervisor's worker processes for actor `index`.
-fn worker_pids(supervisor: u32, index: u32) -> Vec<u32> {
-    let needle = format!("--index={index}");
+/// Every process: its pid, its parent's pid and its command line (arguments joined by spaces).
+fn processes() -> Vec<(u32, Option<u32>, String)> {
     std::fs::read_dir("/proc")
         .unwrap()
         .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
-        .filter(|pid| {
+        .map(|pid| {
             let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
             let parent = stat
                 .rsplit(')')
@@ -151,9 +150,35 @@ fn worker_pids(supervisor: u32, index: u32) -> Vec<u32> {
                 .and_then(|r| r.split_whitespace().nth(1))
                 .and_then(|p| p.parse::<u32>().ok());
             let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-            let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
-            parent == Some(supervisor) && cmdline.contains(" worker ") && cmdline.contains(&needle)
+            (
+                pid,
+                parent,
+                String::from_utf8_lossy(&cmdline).replace('\0', " "),
+            )
         })
+        .collect()
+}
+
+/// Pids of the supervisor's worker processes for actor `index`.
+fn worker_pids(supervisor: u32, index: u32) -> Vec<u32> {
+    let needle = format!("--index={index}");
+    processes()
+        .into_iter()
+        .filter(|(_, parent, cmdline)| {
+            *parent == Some(supervisor) && cmdline.contains(" worker ") && cmdline.contains(&needle)
+        })
+        .map(|(pid, _, _)| pid)
+        .collect()
+}
+
+/// Worker processes still running with `shm_service` on their command line, whoever their
+/// parent is now.
+fn workers_of(shm_service: &str) -> Vec<u32> {
+    let needle = format!("--shm-service={shm_service}");
+    processes()
+        .into_iter()
+        .filter(|(_, _, cmdline)| cmdline.contains(" worker ") && cmdline.contains(&needle))
+        .map(|(pid, _, _)| pid)
         .collect()
 }
 
@@ -215,5 +240,24 @@ fn killed_and_restarted(transport: &str) {
             (per_actor(&s).iter().filter(|a| a.1 > 0).count() == 2).then_some(())
         },
     );
+
+    // With the learner gone for good and the supervisor killed, no worker outlives them: the
+    // kernel's SIGTERM reaches workers that wait for the lost replay, and their last flush
+    // gives up after pedreg_replay::SINK_FLUSH_LIMIT (30 s).
     drop(learner);
+    drop(actors);
+    let limit = Duration::from_secs(45);
+    let started = std::time::Instant::now();
+    while !workers_of(&shm).is_empty() && started.elapsed() < limit {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let left = workers_of(&shm);
+    for pid in &left {
+        // SAFETY: kill(2) on a worker this test started, so that a failure leaks nothing.
+        unsafe { libc::kill(*pid as libc::pid_t, libc::SIGKILL) };
+    }
+    assert!(
+        left.is_empty(),
+        "workers {left:?} outlived their supervisor by {limit:?}"
+    );
 }
