@@ -12,13 +12,11 @@ pub enum Kernel {
     Scalar,
     /// x86-64 AVX2, eight lanes (only where the CPU has it).
     Avx2,
-    /// x86-64 AVX-512F for the force terms, sixteen lanes; the collection as AVX2.
-    Avx512,
 }
 
 impl Kernel {
     /// Every kernel, whether this CPU runs it or not.
-    pub const ALL: [Kernel; 3] = [Kernel::Scalar, Kernel::Avx2, Kernel::Avx512];
+    pub const ALL: [Kernel; 2] = [Kernel::Scalar, Kernel::Avx2];
 
     /// The kernel of this name (`name`), if there is one.
     pub fn from_name(name: &str) -> Option<Kernel> {
@@ -39,12 +37,6 @@ impl Kernel {
         match self {
             Kernel::Scalar => true,
             Kernel::Avx2 => Kernel::fastest() == Kernel::Avx2,
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx512 => {
-                Kernel::Avx2.available() && std::arch::is_x86_feature_detected!("avx512f")
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            Kernel::Avx512 => false,
         }
     }
 
@@ -53,7 +45,6 @@ impl Kernel {
         match self {
             Kernel::Scalar => "scalar",
             Kernel::Avx2 => "avx2",
-            Kernel::Avx512 => "avx512",
         }
     }
 }
@@ -165,13 +156,11 @@ impl PairBuf {
     pub(super) fn collect(&mut self, kernel: Kernel, cells: &CellList<'_>, cutoff: f32) {
         match kernel {
             Kernel::Scalar => self.collect_with::<false>(cells, cutoff),
-            // SAFETY: `World::set_kernel` admits Avx2 and Avx512 only where the CPU has them.
+            // SAFETY: `World::set_kernel` admits Avx2 only where the CPU has it.
             #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 | Kernel::Avx512 => unsafe { self.collect_avx2(cells, cutoff) },
+            Kernel::Avx2 => unsafe { self.collect_avx2(cells, cutoff) },
             #[cfg(not(target_arch = "x86_64"))]
-            Kernel::Avx2 | Kernel::Avx512 => {
-                unreachable!("World::set_kernel admits Avx2 and Avx512 on x86-64 only")
-            }
+            Kernel::Avx2 => unreachable!("World::set_kernel admits Avx2 on x86-64 only"),
         }
     }
 
@@ -305,15 +294,11 @@ impl PairBuf {
     pub(super) fn compute(&mut self, kernel: Kernel, law: PairLaw) {
         match kernel {
             Kernel::Scalar => self.compute_with(law),
-            // SAFETY: `World::set_kernel` admits Avx2 and Avx512 only where the CPU has them.
+            // SAFETY: `World::set_kernel` admits Avx2 only where the CPU has it.
             #[cfg(target_arch = "x86_64")]
             Kernel::Avx2 => unsafe { self.compute_avx2(law) },
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx512 => unsafe { self.compute_avx512(law) },
             #[cfg(not(target_arch = "x86_64"))]
-            Kernel::Avx2 | Kernel::Avx512 => {
-                unreachable!("World::set_kernel admits Avx2 and Avx512 on x86-64 only")
-            }
+            Kernel::Avx2 => unreachable!("World::set_kernel admits Avx2 on x86-64 only"),
         }
     }
 
@@ -322,13 +307,6 @@ impl PairBuf {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn compute_avx2(&mut self, law: PairLaw) {
-        self.compute_with(law);
-    }
-
-    /// The same loop for AVX-512F: sixteen lanes, still no FMA.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx2")]
-    fn compute_avx512(&mut self, law: PairLaw) {
         self.compute_with(law);
     }
 
