@@ -128,7 +128,7 @@ pub fn write_comparison(
         std::fs::write(&path, text).map_err(|e| DeployError::io(&path, e))
     };
     let md = format!(
-        "# {} against {}\n\nInterquartile mean over each configuration's seeds with its 95% stratified bootstrap interval; the difference ({1} − {0}) with the interval of the difference when both configurations' seeds are resampled; the probability that a seed of {1} beats a seed of {0} (Agarwal et al. 2021). The last row pools every case and start where a position regulates, each a stratum.\n\n{}",
+        "# {} against {}\n\nInterquartile mean over each configuration's seeds with its 95% stratified bootstrap interval; the difference ({0} − {1}) with the interval of the difference when both configurations' seeds are resampled; the probability that a seed of {0} beats a seed of {1} (Agarwal et al. 2021). The last row pools every case and start where a position regulates, each a stratum.\n\n{}",
         names.1,
         names.0,
         markdown(rows, names)
