@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 from=runs/seeds/$1 to=docs/training/$1
 [ -d "$from/report" ] || { echo "publish-seeds: no report in $from (has scripts/seeds.sh $1 finished?)"; exit 1; }
 mkdir -p "$to"
-cp "$from"/report/* "$to"/
+cp -r "$from"/report/* "$to"/
 cp "$from/README.txt" "$to/configuration.txt"
 for seed in "$from"/seed-*; do
   s=$(basename "$seed")

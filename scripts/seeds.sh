@@ -10,10 +10,12 @@
 #   scripts/seeds.sh advantage 3 30 --set train.advantage_learning=0.9
 # Environment: PEDREG_EVAL_RUNS (10), PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10),
 # PEDREG_MAPS (the default calibration's maps: docs/hri), PEDREG_ACTORS (2),
-# PEDREG_EVAL_RESOLUTION (84: the cpu preset's input).
+# PEDREG_EVAL_RESOLUTION (84: the cpu preset's input), PEDREG_BASELINE (a published study, e.g.
+# docs/training/cpu-closed-v2-30min: the report is then also compared with its seeds).
+# scripts/publish-seeds.sh NAME copies what the study keeps into docs/training/NAME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -ge 3 ] || { sed -n 2,14p "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n 2,15p "$0"; exit 2; }
 name=$1 k=$2 minutes=$3
 shift 3
 case "$k$minutes" in *[!0-9]*) echo "seeds: K and MINUTES must be whole numbers (got $k, $minutes)"; exit 2;; esac
@@ -24,7 +26,13 @@ starts=${PEDREG_BOUNDARY_STARTS:-10}
 actors=${PEDREG_ACTORS:-2}
 out=runs/seeds/$name
 mkdir -p "$out"
-printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $maps" > "$out/README.txt"
+# A study resumes only with the settings it was started with (they are its record).
+info=$(printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $maps")
+if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then
+  echo "seeds: $out was started with other settings:"; cat "$out/README.txt"
+  echo "(now: $*, $minutes min, $maps); give this study another NAME"; exit 2
+fi
+echo "$info" > "$out/README.txt"
 cargo build --release -p pedreg-learner -p pedreg-actor -p pedreg-deploy
 map_args=(--hri-map "1:3=$maps/1-3/map.csv" --hri-map "2:1=$maps/2-1/map.csv"
   --hri-map "5:1=$maps/5-1/map.csv" --hri-map "1:11=$maps/1-11-stride2/map.csv"
@@ -52,3 +60,8 @@ for s in $(seq 0 $((k - 1))); do
   mv "$dir/eval.partial" "$dir/eval"
 done
 target/release/deploy seeds-report --out "$out/report" "$out"/seed-*
+if [ -n "${PEDREG_BASELINE:-}" ]; then
+  target/release/deploy seeds-compare --baseline "$PEDREG_BASELINE"/seed-*-results.csv \
+    --candidate "$out"/seed-* --baseline-name "$(basename "$PEDREG_BASELINE")" --candidate-name "$name" \
+    --out "$out/report/against-$(basename "$PEDREG_BASELINE")"
+fi
