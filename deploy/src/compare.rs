@@ -285,6 +285,11 @@ mod tests {
             md.contains("| every case and start (% of the oracle) |"),
             "{md}"
         );
+        assert!(md.contains("the difference (candidate − baseline)"), "{md}");
+        assert!(
+            md.contains("a seed of candidate beats a seed of baseline"),
+            "{md}"
+        );
         assert!(dir.path().join("comparison.png").is_file());
         assert_eq!(
             std::fs::read_to_string(dir.path().join("comparison.csv"))
