@@ -4,7 +4,7 @@
 //! over every case and start where a position regulates, the cells as strata.
 
 use crate::DeployError;
-use crate::seeds::{Measure, ReportRow, SeedScore, plot_error, report};
+use crate::seeds::{Measure, ReportRow, SeedScore, column_label, plot_error, report, row_chart};
 use crate::stats::{Estimate, iqm_difference, probability_of_improvement, stratified_iqm};
 use plotters::prelude::*;
 use std::fmt::Write as _;
@@ -162,49 +162,27 @@ fn plot(path: &Path, rows: &[ComparisonRow], names: (&str, &str)) -> Result<(), 
     let err = plot_error(path);
     let root = BitMapBackend::new(path, (1100, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let (lo, hi) = rows
-        .iter()
-        .flat_map(|r| {
-            [
-                r.baseline.low,
-                r.candidate.low,
-                r.baseline.high,
-                r.candidate.high,
-            ]
-        })
-        .fold((0.0f64, 100.0f64), |(a, b), v| (a.min(v), b.max(v)));
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!(
-                "{} (blue) against {} (red): IQM and 95% interval",
-                names.1, names.0
-            ),
-            ("sans-serif", 18),
-        )
-        .margin(12)
-        .x_label_area_size(60)
-        .y_label_area_size(60)
-        .build_cartesian_2d(-0.5f64..rows.len() as f64 - 0.5, (lo - 5.0)..(hi + 5.0))
-        .map_err(|e| err(e.to_string()))?;
-    // Short labels, so that ten rows fit under the axis.
     let labels: Vec<String> = rows
         .iter()
         .map(|r| match r.case {
             0 => "all".into(),
-            case => format!(
-                "{case}: {}",
-                r.start.replace(" boundary starts", " boundary")
-            ),
+            case => column_label(case, &r.start),
         })
         .collect();
-    chart
-        .configure_mesh()
-        .x_labels(rows.len().max(1))
-        .x_label_formatter(&|x| labels.get(x.round() as usize).cloned().unwrap_or_default())
-        .x_desc("case: start")
-        .y_desc("% of the oracle's gain")
-        .draw()
-        .map_err(|e| err(e.to_string()))?;
+    let values = rows.iter().flat_map(|r| {
+        [
+            r.baseline.low,
+            r.candidate.low,
+            r.baseline.high,
+            r.candidate.high,
+        ]
+    });
+    let caption = format!(
+        "{} (blue) against {} (red): IQM and 95% interval",
+        names.1, names.0
+    );
+    let mut chart =
+        row_chart(&root, &caption, &labels, values, "% of the oracle's gain").map_err(&err)?;
     for (i, r) in rows.iter().enumerate() {
         for (offset, e, color) in [(-0.12, &r.baseline, RED), (0.12, &r.candidate, BLUE)] {
             let x = i as f64 + offset;

@@ -297,6 +297,48 @@ pub(crate) fn plot_error(path: &Path) -> impl Fn(String) -> DeployError + '_ {
     }
 }
 
+/// A report row's name under a plot's axis, short so that ten fit: `2: [0.4, 2]`,
+/// `2: 10 boundary`.
+pub(crate) fn column_label(case: u32, start: &str) -> String {
+    format!("{case}: {}", start.replace(" boundary starts", " boundary"))
+}
+
+/// A chart with one column per row of a report (`labels` under the axis), its y range covering
+/// `values` and 0–100%, the mesh drawn.
+pub(crate) fn row_chart<'a, 'b>(
+    root: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    caption: &str,
+    labels: &[String],
+    values: impl Iterator<Item = f64>,
+    y_desc: &str,
+) -> Result<
+    ChartContext<
+        'a,
+        BitMapBackend<'b>,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    String,
+> {
+    let (lo, hi) = values.fold((0.0f64, 100.0f64), |(a, b), v| (a.min(v), b.max(v)));
+    let columns = labels.len() as f64;
+    let mut chart = ChartBuilder::on(root)
+        .caption(caption, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(60)
+        .y_label_area_size(60)
+        .build_cartesian_2d(-0.5f64..columns - 0.5, (lo - 5.0)..(hi + 5.0))
+        .map_err(|e| e.to_string())?;
+    chart
+        .configure_mesh()
+        .x_labels(labels.len().max(1))
+        .x_label_formatter(&|x| labels.get(x.round() as usize).cloned().unwrap_or_default())
+        .x_desc("case: start")
+        .y_desc(y_desc)
+        .draw()
+        .map_err(|e| e.to_string())?;
+    Ok(chart)
+}
+
 /// The IQM of each row as a point with its interval, every seed as a small dot.
 fn plot_rows(path: &Path, rows: &[ReportRow]) -> Result<(), DeployError> {
     let err = plot_error(path);
@@ -307,28 +349,18 @@ fn plot_rows(path: &Path, rows: &[ReportRow]) -> Result<(), DeployError> {
             .into_iter()
             .chain(r.per_seed.iter().map(|p| p.1))
     });
-    let (lo, hi) = values.fold((0.0f64, 100.0f64), |(a, b), v| (a.min(v), b.max(v)));
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            "Each case and start: IQM over seeds, 95% interval, seeds",
-            ("sans-serif", 18),
-        )
-        .margin(12)
-        .x_label_area_size(60)
-        .y_label_area_size(60)
-        .build_cartesian_2d(-0.5f64..rows.len() as f64 - 0.5, (lo - 5.0)..(hi + 5.0))
-        .map_err(|e| err(e.to_string()))?;
     let labels: Vec<String> = rows
         .iter()
-        .map(|r| format!("case {} {}", r.case, r.start))
+        .map(|r| column_label(r.case, &r.start))
         .collect();
-    chart
-        .configure_mesh()
-        .x_labels(rows.len().max(1))
-        .x_label_formatter(&|x| labels.get(x.round() as usize).cloned().unwrap_or_default())
-        .y_desc("% of the oracle's gain (or gain %, where none regulates)")
-        .draw()
-        .map_err(|e| err(e.to_string()))?;
+    let mut chart = row_chart(
+        &root,
+        "Each case and start: IQM over seeds, 95% interval, seeds",
+        &labels,
+        values,
+        "% of the oracle's gain (or gain %, where none regulates)",
+    )
+    .map_err(&err)?;
     for (i, r) in rows.iter().enumerate() {
         let x = i as f64;
         chart

@@ -53,14 +53,7 @@ pub fn stratified_iqm(strata: &[Vec<f64>], replicates: usize, seed: u64) -> Opti
         resample(strata, &mut rng, &mut sample);
         boot.push(iqm(&sample).expect("non-empty"));
     }
-    boot.sort_by(f64::total_cmp);
-    let (low, high) = percentiles(&boot, point);
-    Some(Estimate {
-        iqm: point,
-        low,
-        high,
-        n: all.len(),
-    })
+    Some(estimate(point, boot, all.len()))
 }
 
 /// One bootstrap replicate of `strata`: each stratum's seeds drawn again with replacement, all
@@ -88,32 +81,32 @@ pub fn iqm_difference(
     let point = pooled(b)? - pooled(a)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (mut sa, mut sb) = (Vec::new(), Vec::new());
-    let mut boot: Vec<f64> = (0..replicates)
+    let boot: Vec<f64> = (0..replicates)
         .map(|_| {
             resample(a, &mut rng, &mut sa);
             resample(b, &mut rng, &mut sb);
             iqm(&sb).expect("non-empty") - iqm(&sa).expect("non-empty")
         })
         .collect();
-    boot.sort_by(f64::total_cmp);
-    let (low, high) = percentiles(&boot, point);
-    Some(Estimate {
-        iqm: point,
-        low,
-        high,
-        n: a.iter().chain(b).map(Vec::len).sum(),
-    })
+    Some(estimate(point, boot, a.iter().chain(b).map(Vec::len).sum()))
 }
 
-/// The 2.5th and 97.5th percentiles of sorted replicates (`point` twice when there are none).
-fn percentiles(sorted: &[f64], point: f64) -> (f64, f64) {
+/// `point` with the 2.5th and 97.5th percentiles of its bootstrap replicates as its interval
+/// (`point` itself when there are none), from `n` scores.
+fn estimate(point: f64, mut replicates: Vec<f64>, n: usize) -> Estimate {
+    replicates.sort_by(f64::total_cmp);
     let pick = |q: f64| -> f64 {
-        if sorted.is_empty() {
+        if replicates.is_empty() {
             return point;
         }
-        sorted[(q * (sorted.len() - 1) as f64).round() as usize]
+        replicates[(q * (replicates.len() - 1) as f64).round() as usize]
     };
-    (pick(0.025), pick(0.975))
+    Estimate {
+        iqm: point,
+        low: pick(0.025),
+        high: pick(0.975),
+        n,
+    }
 }
 
 /// Agarwal et al.'s probability of improvement: the chance that a seed of `b` scores above a seed
