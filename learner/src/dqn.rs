@@ -1,9 +1,9 @@
 //! The double-DQN update (paper Algorithm 1, lines 14–18) with Adam, written against `tch`.
 //!
 //! y = q + γ (1 − done) Q(x', argmax_u Q(x', u; θ); θ̄), computed under `no_grad` (optionally
-//! over n-step returns and with the advantage-learning correction, see
-//! [`DoubleDqn::td_target`]); the loss is
-//! the importance-weighted mean of the squared (or Huber) TD error; θ̄ ← θ every S updates.
+//! over n-step returns, with the advantage-learning correction, or replaced by the Munchausen
+//! target: see [`DoubleDqn::td_target`]); the loss is the importance-weighted mean of the squared
+//! (or Huber) TD error; θ̄ ← θ every S updates.
 //! Adam is pedreg's own ([`crate::adam`]), so that its moments can be checkpointed and restored
 //! bit-exactly.
 
