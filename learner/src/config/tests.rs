@@ -1,0 +1,136 @@
+use super::*;
+
+fn dev() -> LearnerConfig {
+    let mut c = LearnerConfig::cpu();
+    c.server.insecure_no_auth = true;
+    c
+}
+
+#[test]
+fn presets_validate_and_the_file_overlays_them() {
+    dev().validate().unwrap();
+    let c = LearnerConfig::from_toml(
+        "cpu",
+        "[train]\ngamma = 1.0\nloss = \"huber\"\n[server]\ninsecure_no_auth = true\n",
+    )
+    .unwrap();
+    assert_eq!(c.network.input_size, 84);
+    assert_eq!(c.train.gamma, 1.0);
+    assert_eq!(c.train.loss, Loss::Huber);
+    assert_eq!(c.train.batch_size, 32);
+    c.clone().validate().unwrap();
+    let round = LearnerConfig::from_toml("paper", &c.to_toml()).unwrap();
+    assert_eq!(round, c);
+    assert!(LearnerConfig::from_toml("cpu", "[train]\ngama = 1.0").is_err());
+    assert!(LearnerConfig::preset("gpu").is_err());
+    let open = "[server]\ninsecure_no_auth = true\n";
+    let old =
+        LearnerConfig::from_toml("cpu", &format!("calibration = \"geodesic-v3\"\n{open}")).unwrap();
+    assert_eq!(old.calibration, "geodesic-v3");
+    old.clone().validate().unwrap();
+    let e = LearnerConfig::from_toml("cpu", &format!("calibration = \"v9\"\n{open}"))
+        .unwrap()
+        .validate()
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("v9") && e.contains("geodesic-v3"), "{e}");
+}
+
+#[test]
+fn overrides_set_keys_and_bad_values_are_refused_by_name() {
+    let c = dev()
+        .with_overrides(&[
+            "train.gamma=0.5".into(),
+            "network.input_size=100".into(),
+            "replay.frame.size=100".into(),
+            "output.dir=/tmp/x".into(),
+        ])
+        .unwrap();
+    assert_eq!(c.train.gamma, 0.5);
+    assert_eq!(c.network.input_size, 100);
+    assert_eq!(c.output.dir, PathBuf::from("/tmp/x"));
+    let dueling = dev()
+        .with_overrides(&["network.dueling=true".into()])
+        .unwrap();
+    assert!(dueling.network.dueling);
+    dueling.validate().unwrap();
+    let typo = dev().with_overrides(&["train.nope=1".into()]).unwrap_err();
+    assert!(typo.to_string().contains("nope"), "{typo}");
+    // An optional key that is unset can be set.
+    let limited = dev()
+        .with_overrides(&["replay.samples_per_insert=8.0".into()])
+        .unwrap();
+    assert_eq!(limited.replay.samples_per_insert, Some(8.0));
+    for (key, message) in [
+        ("train.gamma=1.5", "train.gamma = 1.5"),
+        ("train.reward_scale=0", "train.reward_scale = 0"),
+        ("train.advantage_learning=1", "train.advantage_learning = 1"),
+        ("train.munchausen=1.5", "train.munchausen = 1.5"),
+        ("train.munchausen_tau=0", "train.munchausen_tau = 0"),
+        ("train.munchausen_clip=0", "train.munchausen_clip = 0"),
+        ("train.return_steps=0", "train.return_steps = 0"),
+        ("train.reward_offset=nan", "train.reward_offset"),
+        ("train.batch_size=0", "train.batch_size"),
+        ("train.target_sync_every=0", "target_sync_every"),
+        ("network.input_size=10", "network"),
+        ("network.input_size=100", "replay.frame"),
+        ("train.min_replay=4", "train.min_replay"),
+    ] {
+        let err = dev()
+            .with_overrides(&[key.into()])
+            .unwrap()
+            .validate()
+            .unwrap_err();
+        assert!(err.to_string().contains(message), "{key}: {err}");
+    }
+    let both = ["train.munchausen=0.9", "train.advantage_learning=0.9"].map(String::from);
+    let err = dev().with_overrides(&both).unwrap().validate().unwrap_err();
+    assert!(err.to_string().contains("choose one"), "{err}");
+    let mut open = dev();
+    open.server.listen = "0.0.0.0:50051".into();
+    assert!(
+        open.clone()
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("loopback")
+    );
+    for (external, message) in [
+        ("https://10.0.0.2:50052", "external_ca is empty"),
+        ("10.0.0.2", "host and a port"),
+        ("ftp://10.0.0.2:50052", "scheme"),
+        ("10.0.0.2:50052/x", "path"),
+    ] {
+        let mut c = dev();
+        c.replay_source.external = external.into();
+        let err = c.clone().validate().unwrap_err().to_string();
+        assert!(err.contains(message), "{external}: {err}");
+    }
+    let mut c = dev();
+    c.replay_source.external = "10.0.0.2:50052".into();
+    c.clone().validate().unwrap();
+    assert_eq!(
+        crate::remote::replay_uri(&c.replay_source.external, false).unwrap(),
+        "http://10.0.0.2:50052"
+    );
+    // With the replay's CA, a bare address means TLS and https is accepted.
+    c.replay_source.external_ca = "ca.pem".into();
+    c.clone().validate().unwrap();
+    assert_eq!(
+        crate::remote::replay_uri(&c.replay_source.external, true).unwrap(),
+        "https://10.0.0.2:50052"
+    );
+    c.replay_source.external = String::new();
+    let err = c.clone().validate().unwrap_err().to_string();
+    assert!(err.contains("replay_source.external is empty"), "{err}");
+    c.replay_source.external = "10.0.0.2:50052".into();
+    c.replay_source.external_ca = String::new();
+    c.replay_source.external_token = "a b".into();
+    assert!(c.clone().validate().is_err());
+    let mut no_tokens = LearnerConfig::cpu();
+    no_tokens.server.insecure_no_auth = false;
+    assert!(no_tokens.clone().validate().is_err());
+    no_tokens.server.actor_token = "a-token".into();
+    no_tokens.server.robot_token = "r-token".into();
+    no_tokens.clone().validate().unwrap();
+}
