@@ -4,7 +4,9 @@
 //! over every case and start where a position regulates, the cells as strata.
 
 use crate::DeployError;
-use crate::seeds::{Measure, ReportRow, SeedScore, column_label, plot_error, report, row_chart};
+use crate::seeds::{
+    Measure, ReportRow, SeedScore, column_label, plot_error, report, row_chart, write_text,
+};
 use crate::stats::{Estimate, iqm_difference, probability_of_improvement, stratified_iqm};
 use plotters::prelude::*;
 use std::fmt::Write as _;
@@ -123,10 +125,7 @@ pub fn write_comparison(
     names: (&str, &str),
 ) -> Result<(), DeployError> {
     std::fs::create_dir_all(out).map_err(|e| DeployError::io(out, e))?;
-    let write = |name: &str, text: &str| {
-        let path = out.join(name);
-        std::fs::write(&path, text).map_err(|e| DeployError::io(&path, e))
-    };
+    let write = |name: &str, text: &str| write_text(out, name, text);
     let md = format!(
         "# {} against {}\n\nInterquartile mean over each configuration's seeds with its 95% stratified bootstrap interval; the difference ({0} − {1}) with the interval of the difference when both configurations' seeds are resampled; the probability that a seed of {0} beats a seed of {1} (Agarwal et al. 2021). The last row pools every case and start where a position regulates, each a stratum.\n\n{}",
         names.1,
@@ -138,15 +137,12 @@ pub fn write_comparison(
         "case,start,measure,baseline_iqm,baseline_low,baseline_high,candidate_iqm,candidate_low,candidate_high,difference,difference_low,difference_high,probability_of_improvement\n",
     );
     for r in rows {
-        let measure = match r.measure {
-            Measure::PercentOfOracle => "percent_of_oracle",
-            Measure::Gain => "gain_percent",
-        };
         let _ = write!(
             csv,
-            "{},\"{}\",{measure}",
+            "{},\"{}\",{}",
             r.case,
-            r.start.replace('"', "\"\"")
+            r.start.replace('"', "\"\""),
+            r.measure.csv_name()
         );
         for e in [&r.baseline, &r.candidate, &r.difference] {
             let _ = write!(csv, ",{:.3},{:.3},{:.3}", e.iqm, e.low, e.high);

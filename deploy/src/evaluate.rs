@@ -204,10 +204,7 @@ impl EvalConfig {
     ) -> Result<String, DeployError> {
         let out = &self.out;
         std::fs::create_dir_all(out).map_err(|e| DeployError::io(out, e))?;
-        let write = |name: &str, text: &str| {
-            let path = out.join(name);
-            std::fs::write(&path, text).map_err(|e| DeployError::io(path, e))
-        };
+        let write = |name: &str, text: &str| crate::seeds::write_text(out, name, text);
         let rows = summarize(plan, episodes);
         let md = format!(
             "Simulator calibration: {}\n\n{}",

@@ -40,6 +40,22 @@ pub enum Measure {
     Gain,
 }
 
+impl Measure {
+    /// Its name in the CSV files.
+    pub fn csv_name(self) -> &'static str {
+        match self {
+            Measure::PercentOfOracle => "percent_of_oracle",
+            Measure::Gain => "gain_percent",
+        }
+    }
+}
+
+/// Writes `text` to `dir/name`, an error naming the file if it cannot.
+pub(crate) fn write_text(dir: &Path, name: &str, text: &str) -> Result<(), DeployError> {
+    let path = dir.join(name);
+    std::fs::write(&path, text).map_err(|e| DeployError::io(&path, e))
+}
+
 /// One row of the report.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReportRow {
@@ -262,22 +278,16 @@ pub fn write_report(
         }
         md.push('\n');
     }
-    let write = |name: &str, text: &str| {
-        let path = out.join(name);
-        std::fs::write(&path, text).map_err(|e| DeployError::io(&path, e))
-    };
+    let write = |name: &str, text: &str| write_text(out, name, text);
     write("report.md", &md)?;
     let mut csv = String::from("case,start,measure,iqm,low,high,seeds,oracle_gain_percent\n");
     for r in rows {
-        let measure = match r.measure {
-            Measure::PercentOfOracle => "percent_of_oracle",
-            Measure::Gain => "gain_percent",
-        };
         let _ = writeln!(
             csv,
-            "{},\"{}\",{measure},{:.3},{:.3},{:.3},{},{:.3}",
+            "{},\"{}\",{},{:.3},{:.3},{:.3},{},{:.3}",
             r.case,
             r.start.replace('"', "\"\""),
+            r.measure.csv_name(),
             r.estimate.iqm,
             r.estimate.low,
             r.estimate.high,
