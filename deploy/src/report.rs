@@ -220,27 +220,12 @@ impl OracleShare {
 /// and the report over seeds read. Refused when a case lacks its no-robot or oracle row.
 pub fn oracle_shares(path: &std::path::Path) -> Result<Vec<OracleShare>, crate::DeployError> {
     let rows = read_results_csv(path)?;
-    let oracle = |case: u8| {
-        rows.iter()
-            .find(|r| r.case == case && r.policy.starts_with("oracle"))
-            .and_then(|r| r.gain_percent)
-    };
-    rows.iter()
-        .filter(|r| r.policy.starts_with("network"))
-        .map(|r| match (r.gain_percent, oracle(r.case)) {
-            (Some(gain), Some(oracle_gain)) => Ok(OracleShare {
-                case: u32::from(r.case),
-                start: r.start.clone(),
-                gain,
-                oracle_gain,
-            }),
-            _ => Err(crate::DeployError::Eval(format!(
-                "{}: case {} has no no-robot or oracle row; evaluate with --baselines none,oracle and --hri-map",
-                path.display(),
-                r.case
-            ))),
-        })
-        .collect()
+    shares(&rows, &rows, |case| {
+        format!(
+            "{}: case {case} has no no-robot or oracle row; evaluate with --baselines none,oracle and --hri-map",
+            path.display()
+        )
+    })
 }
 
 /// `oracle_shares` for the network rows of `network` (a results.csv played without baselines)
@@ -250,11 +235,32 @@ pub fn oracle_shares_against(
     baselines: &std::path::Path,
     network: &std::path::Path,
 ) -> Result<Vec<OracleShare>, crate::DeployError> {
-    let base = read_results_csv(baselines)?;
+    shares(
+        &read_results_csv(baselines)?,
+        &read_results_csv(network)?,
+        |case| {
+            format!(
+                "{}: case {case} has no no-robot or oracle row to compare {} with",
+                baselines.display(),
+                network.display()
+            )
+        },
+    )
+}
+
+/// The network rows of `network`, each with its gain over the no-robot row of `baselines` and
+/// the oracle's gain there; `missing` says what is wrong when a case lacks either row.
+fn shares(
+    baselines: &[ResultLine],
+    network: &[ResultLine],
+    missing: impl Fn(u8) -> String,
+) -> Result<Vec<OracleShare>, crate::DeployError> {
     let find = |case: u8, policy: &dyn Fn(&str) -> bool| {
-        base.iter().find(|r| r.case == case && policy(&r.policy))
+        baselines
+            .iter()
+            .find(|r| r.case == case && policy(&r.policy))
     };
-    read_results_csv(network)?
+    network
         .iter()
         .filter(|r| r.policy.starts_with("network"))
         .map(|r| {
@@ -264,16 +270,12 @@ pub fn oracle_shares_against(
                 (Some(none), Some(oracle_gain)) => Ok(OracleShare {
                     case: u32::from(r.case),
                     start: r.start.clone(),
-                    gain: 100.0
-                        * (r.mean_accumulated_outflow / none.mean_accumulated_outflow - 1.0),
+                    // The formula of the table's gain column (`(mean / b - 1.0) * 100.0`).
+                    gain: (r.mean_accumulated_outflow / none.mean_accumulated_outflow - 1.0)
+                        * 100.0,
                     oracle_gain,
                 }),
-                _ => Err(crate::DeployError::Eval(format!(
-                    "{}: case {} has no no-robot or oracle row to compare {} with",
-                    baselines.display(),
-                    r.case,
-                    network.display()
-                ))),
+                _ => Err(crate::DeployError::Eval(missing(r.case))),
             }
         })
         .collect()

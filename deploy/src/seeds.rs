@@ -513,7 +513,8 @@ mod tests {
                     "case,policy,start,episodes,mean_accumulated_outflow,std_accumulated_outflow,mean_raw_exits,gain_percent\n\
                      2,no robot,—,10,5734.0,50.0,5760.0,0.000\n\
                      2,\"oracle: fixed [2.4, 3.2]\",—,10,6300.0,40.0,6320.0,10.000\n\
-                     2,network main,\"[0.4, 2]\",10,6200.0,40.0,6220.0,{gain}\n"
+                     2,network main,\"[0.4, 2]\",10,{mean},40.0,6220.0,{gain}\n",
+                    mean = 5734.0 * (1.0 + gain / 100.0)
                 ),
             )
             .unwrap();

@@ -417,7 +417,8 @@ mod tests {
         let r = read_results(&path).unwrap();
         assert_eq!(r.len(), 3);
         assert_eq!((r[0].case, r[0].start.as_str()), (1, "[0.4, 2]"));
-        assert!((r[0].percent_of_oracle().unwrap() - 67.75).abs() < 0.01);
+        // 6000 / 5732 - 1 = 4.6755% of the oracle's 6.9%.
+        assert!((r[0].percent_of_oracle().unwrap() - 67.761).abs() < 0.001);
         assert_eq!(r[2].percent_of_oracle(), None, "an oracle without gain");
         assert_eq!(
             summary(&r, 1200),
