@@ -1,7 +1,7 @@
 //! An external `replay serve` as a [`BatchSource`]: a background runtime keeps the `Sample`
 //! stream open, sends priorities back and polls the replay's counts, reconnecting with backoff.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 use std::sync::Mutex;
 use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, atomic::AtomicBool, atomic::Ordering};
@@ -15,7 +15,7 @@ use pedreg_proto::v1::{
     StatusRequest, UpdatePrioritiesRequest,
 };
 use pedreg_qnet::NetConfig;
-use pedreg_replay::{Batch, FrameShape, Returns};
+use pedreg_replay::{Batch, FrameShape, Resends, Returns};
 use tokio::sync::mpsc as async_mpsc;
 use tokio_util::sync::CancellationToken;
 use tonic::transport::{Channel, Endpoint};
@@ -98,22 +98,20 @@ fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 #[derive(Default)]
 struct Episodes {
     queue: VecDeque<EpisodeReport>,
-    /// The insert session and newest episode reported of each (actor, environment), the replay
-    /// store's rule for telling a resent report from a new one.
-    latest: HashMap<(u32, u32), (u64, u64)>,
+    /// The replay store's rule for telling a resent report from a new one.
+    resends: Resends,
 }
 
 impl Episodes {
     fn record(&mut self, report: EpisodeReport, session: Option<u64>) {
         if let Some(session) = session {
-            if self.latest.len() >= EPISODE_QUEUE {
-                self.latest.clear(); // far more environments than any run has: start over
+            if self.resends.environments() >= EPISODE_QUEUE {
+                self.resends.clear(); // far more environments than any run has: start over
             }
             let env = (report.actor_id, report.env_id);
-            match self.latest.get(&env) {
-                Some(&(s, newest)) if s == session && report.episode <= newest => return,
-                _ => self.latest.insert(env, (session, report.episode)),
-            };
+            if !self.resends.new_report(session, env, report.episode) {
+                return;
+            }
         }
         if self.queue.len() == EPISODE_QUEUE {
             self.queue.pop_front();

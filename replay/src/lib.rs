@@ -42,6 +42,7 @@ pub mod codec;
 mod config;
 mod error;
 pub mod grpc;
+mod resends;
 pub mod shm;
 mod snapshot;
 mod store;
@@ -51,6 +52,7 @@ pub use config::{FrameShape, Prioritized, ReplayConfig};
 pub use error::ReplayError;
 pub use grpc::{GrpcSink, ReplayService, grpc_service};
 pub use pedreg_proto::v1::InsertSummary;
+pub use resends::Resends;
 pub use shm::{DEFAULT_SHM_SERVICE, ShmIngest, ShmSink};
 pub use snapshot::{OnMismatch, SnapshotInfo};
 pub use store::{

@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use super::limiter::Limiter;
 use super::{MAX_EPISODE_REPORTS, Prepared};
 use crate::sumtree::SumTree;
-use crate::{Prioritized, ReplayConfig, ReplayError};
+use crate::{Prioritized, ReplayConfig, ReplayError, Resends};
 
 /// Bookkeeping bytes charged per stored frame (map entry, reference count, `Arc` header).
 const FRAME_OVERHEAD: u64 = 64;
@@ -56,18 +56,6 @@ pub(crate) struct Cursor {
 pub enum Inserted {
     Stored,
     Duplicate,
-}
-
-/// The newest items one sending session stored for one environment: a resent item at or before
-/// them is a duplicate. Not in snapshots (a restored store accepts the first resends again, or
-/// refuses them as orphans when their episode's frames were not saved).
-#[derive(Debug, Clone, Copy)]
-struct Latest {
-    session: u64,
-    /// (episode, step) of the newest transition.
-    transition: Option<(u64, u32)>,
-    /// Episode of the newest report.
-    report: Option<u64>,
 }
 
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -123,8 +111,10 @@ pub(crate) struct Inner {
     /// Key the next inserted transition gets; the oldest stored key is `next_key - slots.len()`.
     next_key: u64,
     cursors: HashMap<(u32, u32), Cursor>,
-    /// Per (actor, env), what its sending session stored last (duplicate detection).
-    latest: HashMap<(u32, u32), Latest>,
+    /// Per (actor, env), what its sending session stored last (duplicate detection). Not in
+    /// snapshots: a restored store accepts the first resends again, or refuses them as orphans
+    /// when their episode's frames were not saved.
+    resends: Resends,
     /// Resent items dropped as duplicates since start.
     duplicates: u64,
     /// Compressed bytes of all stored frames.
@@ -149,7 +139,7 @@ impl Inner {
             slots: VecDeque::new(),
             next_key: 0,
             cursors: HashMap::new(),
-            latest: HashMap::new(),
+            resends: Resends::default(),
             duplicates: 0,
             frame_bytes: 0,
             tree,
@@ -341,11 +331,7 @@ impl Inner {
         let env = (t.actor_id, t.env_id);
         if let Some(session) = p.session {
             let key = (t.episode, t.step);
-            if self
-                .latest_of(session, env)
-                .transition
-                .is_some_and(|last| key <= last)
-            {
+            if self.resends.is_resent_transition(session, env, key) {
                 self.duplicates += 1;
                 return Ok(Inserted::Duplicate);
             }
@@ -455,24 +441,10 @@ impl Inner {
         a.transitions += 1;
         a.last_weights_version = a.last_weights_version.max(t.weights_version);
         if let Some(session) = p.session {
-            self.latest_of(session, env).transition = Some((t.episode, t.step));
+            self.resends
+                .stored_transition(session, env, (t.episode, t.step));
         }
         Ok(Inserted::Stored)
-    }
-
-    /// `env`'s newest items from `session`; a new session of the environment (a restarted
-    /// sender) starts from nothing.
-    fn latest_of(&mut self, session: u64, env: (u32, u32)) -> &mut Latest {
-        let fresh = Latest {
-            session,
-            transition: None,
-            report: None,
-        };
-        let latest = self.latest.entry(env).or_insert(fresh);
-        if latest.session != session {
-            *latest = fresh;
-        }
-        latest
     }
 
     fn actor(&mut self, actor_id: u32) -> &mut ActorStats {
@@ -485,13 +457,13 @@ impl Inner {
     /// Counts a validated episode report into its actor's statistics and keeps it for
     /// [`Inner::drain_reports`], dropping the oldest beyond [`MAX_EPISODE_REPORTS`].
     pub(super) fn record_episode(&mut self, e: EpisodeReport, session: Option<u64>) -> Inserted {
-        if let Some(session) = session {
-            let latest = self.latest_of(session, (e.actor_id, e.env_id));
-            if latest.report.is_some_and(|last| e.episode <= last) {
-                self.duplicates += 1;
-                return Inserted::Duplicate;
-            }
-            latest.report = Some(e.episode);
+        if let Some(session) = session
+            && !self
+                .resends
+                .new_report(session, (e.actor_id, e.env_id), e.episode)
+        {
+            self.duplicates += 1;
+            return Inserted::Duplicate;
         }
         self.counters.episodes_total += 1;
         let a = self.actor(e.actor_id);
