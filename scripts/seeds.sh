@@ -11,7 +11,9 @@
 # Environment: PEDREG_EVAL_RUNS (10), PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10),
 # PEDREG_MAPS (the default calibration's maps: docs/hri), PEDREG_ACTORS (2),
 # PEDREG_EVAL_RESOLUTION (84: the cpu preset's input), PEDREG_BASELINE (a published study, e.g.
-# docs/training/cpu-closed-v2-30min: the report is then also compared with its seeds).
+# docs/training/cpu-closed-v2-30min: the report is then also compared with its seeds),
+# PEDREG_SELECT (last: the final checkpoint; best: the weights of the best in-training
+# evaluation, which the learner records in the seed's best.json).
 # scripts/publish-seeds.sh NAME copies what the study keeps into docs/training/NAME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -27,7 +29,10 @@ actors=${PEDREG_ACTORS:-2}
 out=runs/seeds/$name
 mkdir -p "$out"
 # A study resumes only with the settings it was started with (they are its record).
+select=${PEDREG_SELECT:-last}
+case "$select" in last|best) ;; *) echo "seeds: PEDREG_SELECT is last or best (got $select)"; exit 2;; esac
 info=$(printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $maps")
+[ "$select" = last ] || info=$(printf '%s\n' "$info" "evaluated: $select")
 if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then
   echo "seeds: $out was started with other settings:"; cat "$out/README.txt"
   echo "(now: $*, $minutes min, $maps); give this study another NAME"; exit 2
@@ -52,9 +57,13 @@ for s in $(seq 0 $((k - 1))); do
       --resume --set train.seed="$s" "$@" || [ $? -eq 124 ]
     echo $((used + $(date +%s) - t0)) > "$dir/seconds-trained"
   fi
-  ckpt=$(ls -d "$dir"/checkpoints/ckpt-* | sort | tail -1)
-  echo "seeds: seed $s, evaluating $ckpt"
-  target/release/deploy eval --policy "checkpoint:$ckpt/main.safetensors" --baselines none,oracle \
+  weights=$(ls -d "$dir"/checkpoints/ckpt-* | sort | tail -1)/main.safetensors
+  if [ "$select" = best ]; then
+    weights=$(sed -n 's/.*"weights":"\([^"]*\)".*/\1/p' "$dir/best.json" 2>/dev/null || true)
+    [ -n "$weights" ] || { echo "seeds: seed $s has no best.json (no evaluation finished?)"; exit 1; }
+  fi
+  echo "seeds: seed $s, evaluating $weights"
+  target/release/deploy eval --policy "checkpoint:$weights" --baselines none,oracle \
     --resolution "${PEDREG_EVAL_RESOLUTION:-84}" \
     "${map_args[@]}" --cases "$cases" --runs "$runs" --boundary-starts "$starts" --out "$dir/eval.partial"
   mv "$dir/eval.partial" "$dir/eval"

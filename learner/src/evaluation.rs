@@ -33,6 +33,10 @@ pub struct EvaluationConfig {
     pub runs: u32,
     /// Episode length, s (0: the paper's 400 s, 600 s for case 3).
     pub seconds: u32,
+    /// The evaluation seed (`deploy eval --seed`): it sets the crowds. Not `deploy eval`'s default
+    /// 0, so that a final evaluation at its default plays other crowds than the ones the best
+    /// weights were chosen on (`<run>/best.json`).
+    pub seed: u64,
 }
 
 impl Default for EvaluationConfig {
@@ -50,6 +54,7 @@ impl Default for EvaluationConfig {
             cases: vec![1, 2, 3],
             runs: 2,
             seconds: 0,
+            seed: 1,
         }
     }
 }
@@ -147,6 +152,34 @@ pub struct Evaluator {
     /// are the same for every later one (same crowds), which then plays the network only. A
     /// resumed run takes it from the run folder when it was played with the same settings.
     baselines: Option<PathBuf>,
+    /// The score of the best evaluation so far ([`selection_score`]), as `best.json` holds it.
+    best: Option<f64>,
+}
+
+/// The run's best evaluation so far, beside `evaluations/`.
+const BEST: &str = "best.json";
+
+/// What `best.json` holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Best {
+    /// Updates of the weights played.
+    updates: u64,
+    /// Their file (the evaluation's copy): `deploy eval --policy checkpoint:FILE` plays it.
+    weights: String,
+    /// [`selection_score`] of the evaluation.
+    score: f64,
+    /// The evaluation seed it was played with: evaluate the chosen weights at another one.
+    seed: u64,
+}
+
+/// What evaluations are ranked by when the best weights are chosen: the mean % of the oracle's
+/// gain over their cases and starts (those where the oracle gains anything).
+pub fn selection_score(results: &[EvalResult]) -> Option<f64> {
+    let shares: Vec<f64> = results
+        .iter()
+        .filter_map(EvalResult::percent_of_oracle)
+        .collect();
+    (!shares.is_empty()).then(|| shares.iter().sum::<f64>() / shares.len() as f64)
 }
 
 /// Written beside the results of an evaluation that played the baselines: the settings they
@@ -217,8 +250,10 @@ impl Evaluator {
             last: Instant::now(),
             running: None,
             baselines: None,
+            best: None,
         };
         evaluator.baselines = evaluator.earlier_baselines();
+        evaluator.best = evaluator.earlier_best();
         Ok(Some(evaluator))
     }
 
@@ -229,6 +264,7 @@ impl Evaluator {
         let mut args = vec![
             format!("--cases={}", cases.join(",")),
             format!("--runs={}", self.config.runs),
+            format!("--seed={}", self.config.seed),
             "--boundary-starts=0".into(),
             format!("--resolution={}", self.resolution),
             format!("--calibration={}", self.calibration),
@@ -372,6 +408,9 @@ impl Evaluator {
         match read {
             Ok(results) => {
                 self.baselines.get_or_insert(results_csv);
+                if let Err(e) = self.keep_if_best(updates, &results) {
+                    tracing::warn!(error = %e, "best evaluation not recorded");
+                }
                 tracing::debug!(updates, results = results.len(), "evaluation done");
                 Some(Played {
                     updates,
@@ -384,6 +423,54 @@ impl Evaluator {
                 None
             }
         }
+    }
+
+    /// `<run>/best.json`: which evaluation's weights scored best so far.
+    fn best_json(&self) -> PathBuf {
+        self.dir.with_file_name(BEST)
+    }
+
+    /// The score `best.json` holds (a resumed run), if any.
+    fn earlier_best(&self) -> Option<f64> {
+        let text = std::fs::read_to_string(self.best_json()).ok()?;
+        serde_json::from_str::<Best>(&text).ok().map(|b| b.score)
+    }
+
+    /// Records the evaluation of the weights of `updates` in `best.json` when it scores higher
+    /// than every earlier one: its weights stay in its evaluation folder. Written to a temporary
+    /// name and renamed, so an interrupted write leaves the previous record whole.
+    fn keep_if_best(&mut self, updates: u64, results: &[EvalResult]) -> Result<(), LearnerError> {
+        let Some(score) = selection_score(results) else {
+            return Ok(());
+        };
+        if self.best.is_some_and(|best| best >= score) {
+            return Ok(());
+        }
+        let best = Best {
+            updates,
+            weights: self
+                .dir
+                .join(format!("{updates:012}"))
+                .join("main.safetensors")
+                .display()
+                .to_string(),
+            score,
+            seed: self.config.seed,
+        };
+        let path = self.best_json();
+        let partial = path.with_extension("json.partial");
+        let text = serde_json::json!(best).to_string(); // numbers and text: cannot fail
+        std::fs::write(&partial, text + "\n")
+            .and_then(|()| std::fs::rename(&partial, &path))
+            .map_err(LearnerError::io(format!("writing {}", path.display())))?;
+        tracing::info!(
+            updates,
+            score = format!("{score:.1}"),
+            "best evaluation so far (mean % of the oracle); recorded in {}",
+            path.display()
+        );
+        self.best = Some(score);
+        Ok(())
     }
 
     /// Stops a running evaluation (the learner is shutting down).
@@ -475,6 +562,7 @@ mod tests {
             last: due,
             running: None,
             baselines: None,
+            best: None,
         };
         let before = Instant::now();
         assert!(evaluator.poll(1200, || Some(vec![0; 4])).is_none());
@@ -521,6 +609,62 @@ mod tests {
         );
         evaluator.config.runs += 1;
         assert_eq!(evaluator.earlier_baselines(), None);
+    }
+
+    #[test]
+    fn the_best_evaluation_is_recorded_and_survives_a_resume() {
+        let dir = tempfile::tempdir().unwrap();
+        let evaluator = || Evaluator {
+            config: EvaluationConfig {
+                every_s: 60,
+                ..Default::default()
+            },
+            calibration: "closed-v2".into(),
+            resolution: 84,
+            deploy: dir.path().join("deploy"),
+            dir: dir.path().join("evaluations"),
+            last: Instant::now(),
+            running: None,
+            baselines: None,
+            best: None,
+        };
+        let share = |case, gain| EvalResult {
+            case,
+            start: "[0.4, 2]".into(),
+            gain,
+            oracle_gain: 8.0,
+        };
+        // Two cells at 50% and 100% of the oracle: 75 on average.
+        let results = |a, b| vec![share(1, a), share(2, b)];
+        assert_eq!(selection_score(&results(4.0, 8.0)), Some(75.0));
+        let no_oracle_gain = EvalResult {
+            oracle_gain: 0.0,
+            ..share(1, 1.0)
+        };
+        assert_eq!(selection_score(&[no_oracle_gain]), None);
+        let mut e = evaluator();
+        let best = || -> Best {
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join("best.json")).unwrap())
+                .unwrap()
+        };
+        e.keep_if_best(1200, &results(4.0, 8.0)).unwrap();
+        assert_eq!((best().updates, best().score, best().seed), (1200, 75.0, 1));
+        assert!(
+            best()
+                .weights
+                .ends_with("evaluations/000000001200/main.safetensors")
+        );
+        e.keep_if_best(2400, &results(2.0, 8.0)).unwrap();
+        assert_eq!(best().updates, 1200, "a worse evaluation leaves the record");
+        e.keep_if_best(3600, &results(8.0, 8.0)).unwrap();
+        assert_eq!((best().updates, best().score), (3600, 100.0));
+        // A resumed run ranks against the record, not from nothing.
+        let mut resumed = evaluator();
+        assert_eq!(resumed.earlier_best(), Some(100.0));
+        resumed.best = resumed.earlier_best();
+        resumed.keep_if_best(4800, &results(4.0, 8.0)).unwrap();
+        assert_eq!(best().updates, 3600);
+        assert!(!dir.path().join("best.json.partial").exists());
     }
 
     #[test]
