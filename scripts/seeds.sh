@@ -7,7 +7,7 @@
 #
 #   scripts/seeds.sh NAME K MINUTES [learner serve flags...]
 #   scripts/seeds.sh baseline 3 30
-#   scripts/seeds.sh advantage 3 30 --set train.advantage_learning=0.9
+#   scripts/seeds.sh advantage 3 30 --set train.munchausen=0 --set train.advantage_learning=0.9
 # Environment: PEDREG_EVAL_RUNS (10), PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10),
 # PEDREG_MAPS (the default calibration's maps: docs/hri), PEDREG_ACTORS (2),
 # PEDREG_EVAL_RESOLUTION (84: the cpu preset's input), PEDREG_BASELINE (a published study, e.g.

@@ -313,11 +313,14 @@ impl LearnerConfig {
     /// The same network at 84 px, for training on a few CPU cores. One libtorch thread: the
     /// actors share these cores, and two OpenMP threads under load spend most of their time
     /// waiting for each other (BENCHMARKS.md, "Learner": 4-20x slower than one thread).
-    /// Rewards centred on a typical outflow and scaled by 0.2, γ = 0.95 and a target copy every
-    /// 250 updates: with the raw outflow and γ = 0.99 a 24-minute run stayed flat, with these
-    /// (centred on geodesic-v3's 20 persons/s) a 68-minute one improved steadily
-    /// (docs/training/). The centre follows the default calibration: closed-v2's no-robot
-    /// outflow is 14.0-14.6 persons/s at the training ratios (docs/hri/*/map.csv).
+    /// Rewards centred on a typical outflow and scaled by 0.2 (with the raw outflow a 24-minute
+    /// run stayed flat: docs/training/short-run); the centre follows the default calibration:
+    /// closed-v2's no-robot outflow is 14.0-14.6 persons/s at the training ratios
+    /// (docs/hri/*/map.csv). γ 0.99 with 5-step returns, the Munchausen target (α 0.9) and a
+    /// target copy every 1000 updates: over 3 seeds x 30 minutes this got 75.3% of the oracle's
+    /// gain pooled over the cases and starts, against 65.1% for γ 0.95, one-step returns and a
+    /// copy every 250 updates, the difference's 95% interval [+0.7, +19.0]
+    /// (docs/training/cpu-m09-g99-n5-t1000-30min).
     pub fn cpu() -> Self {
         let mut config = Self::paper();
         config.network = NetConfig::paper(84);
@@ -325,8 +328,10 @@ impl LearnerConfig {
         config.train.threads = 1;
         config.train.reward_offset = 14.0;
         config.train.reward_scale = 0.2;
-        config.train.gamma = 0.95;
-        config.train.target_sync_every = 250;
+        config.train.gamma = 0.99;
+        config.train.return_steps = 5;
+        config.train.munchausen = 0.9;
+        config.train.target_sync_every = 1000;
         config.evaluation.every_s = 300;
         config
     }
@@ -514,7 +519,7 @@ impl TrainConfig {
             return bad(
                 "train.munchausen",
                 t.munchausen,
-                "0 while train.advantage_learning > 0 (both widen the action gaps: choose one)",
+                "0 while train.advantage_learning > 0 (both widen the action gaps: choose one; the cpu preset has Munchausen on, --set train.munchausen=0 turns it off)",
             );
         }
         if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
