@@ -21,10 +21,7 @@ cd "$(dirname "$0")/.."
 name=$1 k=$2 minutes=$3
 shift 3
 case "$k$minutes" in *[!0-9]*) echo "seeds: K and MINUTES must be whole numbers (got $k, $minutes)"; exit 2;; esac
-maps=${PEDREG_MAPS:-docs/hri}
-runs=${PEDREG_EVAL_RUNS:-10}
-cases=${PEDREG_EVAL_CASES:-1,2,3}
-starts=${PEDREG_BOUNDARY_STARTS:-10}
+source scripts/seeds-lib.sh
 actors=${PEDREG_ACTORS:-2}
 out=runs/seeds/$name
 mkdir -p "$out"
@@ -39,9 +36,6 @@ if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then
 fi
 echo "$info" > "$out/README.txt"
 cargo build --release -p pedreg-learner -p pedreg-actor -p pedreg-deploy
-map_args=(--hri-map "1:3=$maps/1-3/map.csv" --hri-map "2:1=$maps/2-1/map.csv"
-  --hri-map "5:1=$maps/5-1/map.csv" --hri-map "1:11=$maps/1-11-stride2/map.csv"
-  --hri-map "case3=$maps/case3-stride2/map.csv")
 for s in $(seq 0 $((k - 1))); do
   dir=$out/seed-$s
   if [ -e "$dir/eval/results.csv" ]; then echo "seeds: seed $s already evaluated"; continue; fi
@@ -63,14 +57,6 @@ for s in $(seq 0 $((k - 1))); do
     [ -n "$weights" ] || { echo "seeds: seed $s has no best.json (no evaluation finished?)"; exit 1; }
   fi
   echo "seeds: seed $s, evaluating $weights"
-  target/release/deploy eval --policy "checkpoint:$weights" --baselines none,oracle \
-    --resolution "${PEDREG_EVAL_RESOLUTION:-84}" \
-    "${map_args[@]}" --cases "$cases" --runs "$runs" --boundary-starts "$starts" --out "$dir/eval.partial"
-  mv "$dir/eval.partial" "$dir/eval"
+  evaluate "$weights" "$dir"
 done
-target/release/deploy seeds-report --out "$out/report" "$out"/seed-*
-if [ -n "${PEDREG_BASELINE:-}" ]; then
-  target/release/deploy seeds-compare --baseline "$PEDREG_BASELINE"/seed-*-results.csv \
-    --candidate "$out"/seed-* --baseline-name "$(basename "$PEDREG_BASELINE")" --candidate-name "$name" \
-    --out "$out/report/against-$(basename "$PEDREG_BASELINE")"
-fi
+report "$out" "$name"

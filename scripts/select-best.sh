@@ -15,10 +15,7 @@ cd "$(dirname "$0")/.."
 [ $# -eq 1 ] || { sed -n 2,12p "$0"; exit 2; }
 from=runs/seeds/$1 out=runs/seeds/$1-best
 [ -d "$from/seed-0" ] || { echo "select-best: no study in $from"; exit 1; }
-maps=${PEDREG_MAPS:-docs/hri}
-map_args=(--hri-map "1:3=$maps/1-3/map.csv" --hri-map "2:1=$maps/2-1/map.csv"
-  --hri-map "5:1=$maps/5-1/map.csv" --hri-map "1:11=$maps/1-11-stride2/map.csv"
-  --hri-map "case3=$maps/case3-stride2/map.csv")
+source scripts/seeds-lib.sh
 mkdir -p "$out"
 printf '%s\n' "$(cat "$from/README.txt")" "evaluated: the best in-training evaluation's weights (scripts/select-best.sh)" > "$out/README.txt"
 for seed in "$from"/seed-*; do
@@ -52,14 +49,6 @@ PY
   printf 'updates %s\nscore %s (mean %% of the oracle, evaluation seed %s)\nweights %s\nheld-out seed %s\n' \
     "$updates" "$score" "$played" "$weights" "$heldout" > "$dir/selected.txt"
   echo "select-best: $s, the evaluation at $updates updates ($score%), evaluated at seed $heldout"
-  target/release/deploy eval --policy "checkpoint:$weights" --baselines none,oracle --seed "$heldout" \
-    --resolution "${PEDREG_EVAL_RESOLUTION:-84}" "${map_args[@]}" --cases 1,2,3 \
-    --runs "${PEDREG_EVAL_RUNS:-10}" --boundary-starts "${PEDREG_BOUNDARY_STARTS:-10}" --out "$dir/eval.partial"
-  mv "$dir/eval.partial" "$dir/eval"
+  evaluate "$weights" "$dir" --seed "$heldout"
 done
-target/release/deploy seeds-report --out "$out/report" "$out"/seed-*
-if [ -n "${PEDREG_BASELINE:-}" ]; then
-  target/release/deploy seeds-compare --baseline "$PEDREG_BASELINE"/seed-*-results.csv \
-    --candidate "$out"/seed-* --baseline-name "$(basename "$PEDREG_BASELINE")" --candidate-name "$1-best" \
-    --out "$out/report/against-$(basename "$PEDREG_BASELINE")"
-fi
+report "$out" "$1-best"

@@ -1,0 +1,33 @@
+# Sourced by scripts/seeds.sh and scripts/select-best.sh: one seed's final evaluation and the
+# report over a study's seeds. Environment: PEDREG_MAPS (docs/hri), PEDREG_EVAL_RUNS (10),
+# PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10), PEDREG_EVAL_RESOLUTION (84),
+# PEDREG_BASELINE (a published study to compare with).
+maps=${PEDREG_MAPS:-docs/hri}
+
+# evaluate WEIGHTS DIR [deploy eval flags...]: WEIGHTS against no robot and the maps' oracle,
+# into DIR/eval (DIR/eval.partial until it is complete).
+evaluate() {
+  local weights=$1 dir=$2
+  shift 2
+  target/release/deploy eval --policy "checkpoint:$weights" --baselines none,oracle \
+    --resolution "${PEDREG_EVAL_RESOLUTION:-84}" \
+    --hri-map "1:3=$maps/1-3/map.csv" --hri-map "2:1=$maps/2-1/map.csv" \
+    --hri-map "5:1=$maps/5-1/map.csv" --hri-map "1:11=$maps/1-11-stride2/map.csv" \
+    --hri-map "case3=$maps/case3-stride2/map.csv" --cases "${PEDREG_EVAL_CASES:-1,2,3}" \
+    --runs "${PEDREG_EVAL_RUNS:-10}" --boundary-starts "${PEDREG_BOUNDARY_STARTS:-10}" "$@" \
+    --out "$dir/eval.partial"
+  mv "$dir/eval.partial" "$dir/eval"
+}
+
+# report OUT NAME: the report over OUT's seeds, and with PEDREG_BASELINE its comparison.
+report() {
+  local out=$1 name=$2
+  target/release/deploy seeds-report --out "$out/report" "$out"/seed-*
+  if [ -n "${PEDREG_BASELINE:-}" ]; then
+    local base
+    base=$(basename "$PEDREG_BASELINE")
+    target/release/deploy seeds-compare --baseline "$PEDREG_BASELINE"/seed-*-results.csv \
+      --candidate "$out"/seed-* --baseline-name "$base" --candidate-name "$name" \
+      --out "$out/report/against-$base"
+  fi
+}
