@@ -12,8 +12,10 @@
 # PEDREG_MAPS (the default calibration's maps: docs/hri), PEDREG_ACTORS (2),
 # PEDREG_EVAL_RESOLUTION (84: the cpu preset's input), PEDREG_BASELINE (a published study, e.g.
 # docs/training/cpu-closed-v2-30min: the report is then also compared with its seeds),
-# PEDREG_SELECT (last: the final checkpoint; best: the weights of the best in-training
-# evaluation, which the learner records in the seed's best.json).
+# PEDREG_SELECT (best: the weights of the best in-training evaluation, which the learner records
+# in the seed's best.json, about 10 points ahead of the last checkpoint on held-out crowds:
+# docs/training/cpu-m09-g99-n5-t1000-30min; last: the final checkpoint, as studies before
+# 2026-12-17 were scored).
 # scripts/publish-seeds.sh NAME copies what the study keeps into docs/training/NAME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -26,7 +28,7 @@ actors=${PEDREG_ACTORS:-2}
 out=runs/seeds/$name
 mkdir -p "$out"
 # A study resumes only with the settings it was started with (they are its record).
-select=${PEDREG_SELECT:-last}
+select=${PEDREG_SELECT:-best}
 case "$select" in last|best) ;; *) echo "seeds: PEDREG_SELECT is last or best (got $select)"; exit 2;; esac
 info=$(printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $maps")
 [ "$select" = last ] || info=$(printf '%s\n' "$info" "evaluated: $select")
