@@ -34,7 +34,8 @@ info=$(printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $ma
 [ "$select" = last ] || info=$(printf '%s\n' "$info" "evaluated: $select")
 if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then
   echo "seeds: $out was started with other settings:"; cat "$out/README.txt"
-  echo "(now: $*, $minutes min, $maps); give this study another NAME"; exit 2
+  echo "(now: $*, $minutes min, $maps, evaluated: $select); give this study another NAME, or"
+  echo "PEDREG_SELECT=last for a study scored by its last checkpoint (those before 2026-12-17)"; exit 2
 fi
 echo "$info" > "$out/README.txt"
 cargo build --release -p pedreg-learner -p pedreg-actor -p pedreg-deploy
