@@ -516,6 +516,24 @@ mod tests {
         assert_eq!(line["percent_of_oracle"], 67.8);
     }
 
+    /// An evaluator every 60 s of `deploy` into `run/evaluations`, last started at `last`.
+    fn test_evaluator(run: &Path, deploy: PathBuf, last: Instant) -> Evaluator {
+        Evaluator {
+            config: EvaluationConfig {
+                every_s: 60,
+                ..Default::default()
+            },
+            calibration: "closed-v2".into(),
+            resolution: 84,
+            deploy,
+            dir: run.join("evaluations"),
+            last,
+            running: None,
+            baselines: None,
+            best: None,
+        }
+    }
+
     /// Polls (at `updates`) until an evaluation comes back; 30 s at most.
     fn wait_for_one(evaluator: &mut Evaluator, updates: u64) -> Played {
         let start = Instant::now();
@@ -550,20 +568,7 @@ mod tests {
         let due = Instant::now()
             .checked_sub(Duration::from_secs(61))
             .unwrap_or_else(Instant::now);
-        let mut evaluator = Evaluator {
-            config: EvaluationConfig {
-                every_s: 60,
-                ..Default::default()
-            },
-            calibration: "closed-v2".into(),
-            resolution: 84,
-            deploy,
-            dir: dir.path().join("evaluations"),
-            last: due,
-            running: None,
-            baselines: None,
-            best: None,
-        };
+        let mut evaluator = test_evaluator(dir.path(), deploy, due);
         let before = Instant::now();
         assert!(evaluator.poll(1200, || Some(vec![0; 4])).is_none());
         let started = Instant::now();
@@ -614,20 +619,7 @@ mod tests {
     #[test]
     fn the_best_evaluation_is_recorded_and_survives_a_resume() {
         let dir = tempfile::tempdir().unwrap();
-        let evaluator = || Evaluator {
-            config: EvaluationConfig {
-                every_s: 60,
-                ..Default::default()
-            },
-            calibration: "closed-v2".into(),
-            resolution: 84,
-            deploy: dir.path().join("deploy"),
-            dir: dir.path().join("evaluations"),
-            last: Instant::now(),
-            running: None,
-            baselines: None,
-            best: None,
-        };
+        let evaluator = || test_evaluator(dir.path(), dir.path().join("deploy"), Instant::now());
         let share = |case, gain| EvalResult {
             case,
             start: "[0.4, 2]".into(),
