@@ -1,11 +1,12 @@
 # Sourced by scripts/seeds.sh and scripts/select-best.sh: one seed's final evaluation and the
 # report over a study's seeds. Environment: PEDREG_MAPS (docs/hri), PEDREG_EVAL_RUNS (10),
 # PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10), PEDREG_EVAL_RESOLUTION (84),
-# PEDREG_BASELINE (a published study to compare with).
+# PEDREG_BASELINE (a published study to compare with), PEDREG_EVAL_SEED (0: the crowds and
+# boundary starts of the final evaluation; set it to compare studies on crowds neither chose on).
 maps=${PEDREG_MAPS:-docs/hri}
 
 # evaluate WEIGHTS DIR [deploy eval flags...]: WEIGHTS against no robot and the maps' oracle,
-# into DIR/eval (DIR/eval.partial until it is complete).
+# at seed PEDREG_EVAL_SEED (0), into DIR/eval (DIR/eval.partial until it is complete).
 evaluate() {
   local weights=$1 dir=$2
   shift 2
@@ -14,7 +15,8 @@ evaluate() {
     --hri-map "1:3=$maps/1-3/map.csv" --hri-map "2:1=$maps/2-1/map.csv" \
     --hri-map "5:1=$maps/5-1/map.csv" --hri-map "1:11=$maps/1-11-stride2/map.csv" \
     --hri-map "case3=$maps/case3-stride2/map.csv" --cases "${PEDREG_EVAL_CASES:-1,2,3}" \
-    --runs "${PEDREG_EVAL_RUNS:-10}" --boundary-starts "${PEDREG_BOUNDARY_STARTS:-10}" "$@" \
+    --runs "${PEDREG_EVAL_RUNS:-10}" --boundary-starts "${PEDREG_BOUNDARY_STARTS:-10}" \
+    --seed "${PEDREG_EVAL_SEED:-0}" "$@" \
     --out "$dir/eval.partial"
   mv "$dir/eval.partial" "$dir/eval"
 }

@@ -15,11 +15,12 @@
 # PEDREG_SELECT (best: the weights of the best in-training evaluation, which the learner records
 # in the seed's best.json, about 10 points ahead of the last checkpoint on held-out crowds:
 # docs/training/cpu-m09-g99-n5-t1000-30min; last: the final checkpoint, as studies before
-# 2026-12-17 were scored).
+# 2026-12-17 were scored), PEDREG_EVAL_SEED (0: the final evaluation's crowds; the in-training
+# evaluation chooses on evaluation.seed, 1).
 # scripts/publish-seeds.sh NAME copies what the study keeps into docs/training/NAME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -ge 3 ] || { sed -n 2,15p "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n 2,20p "$0"; exit 2; }
 name=$1 k=$2 minutes=$3
 shift 3
 case "$k$minutes" in *[!0-9]*) echo "seeds: K and MINUTES must be whole numbers (got $k, $minutes)"; exit 2;; esac
@@ -32,6 +33,7 @@ select=${PEDREG_SELECT:-best}
 case "$select" in last|best) ;; *) echo "seeds: PEDREG_SELECT is last or best (got $select)"; exit 2;; esac
 info=$(printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $maps")
 [ "$select" = last ] || info=$(printf '%s\n' "$info" "evaluated: $select")
+[ -z "${PEDREG_EVAL_SEED:-}" ] || info=$(printf '%s\n' "$info" "evaluation seed: $PEDREG_EVAL_SEED")
 if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then
   echo "seeds: $out was started with other settings:"; cat "$out/README.txt"
   echo "(now: $*, $minutes min, $maps, evaluated: $select); give this study another NAME, or"

@@ -4,16 +4,17 @@
 # The learner records the best evaluation in the seed's best.json; for runs made before it did,
 # the best is taken from metrics.jsonl by the same score (the mean % of the oracle over the
 # evaluation's cases and starts). The chosen weights play `deploy eval` as seeds.sh does, at the
-# first evaluation seed of 0, 1 that the in-training evaluation did not play, into
-# runs/seeds/NAME-best/seed-N/ (with the seed's metrics.jsonl, for the time-to-90 curves), then
-# the report over the seeds. Resumable: an evaluated seed is skipped.
+# first evaluation seed of 0, 1 that the in-training evaluation did not play (or at
+# PEDREG_EVAL_SEED, which must not be that one), into runs/seeds/NAME-best/seed-N/
+# (NAME-best-seedS/ with PEDREG_EVAL_SEED=S; with the seed's metrics.jsonl, for the time-to-90
+# curves), then the report over the seeds. Resumable: an evaluated seed is skipped.
 #   scripts/select-best.sh NAME
 # Environment: as scripts/seeds.sh (PEDREG_EVAL_RUNS, PEDREG_BOUNDARY_STARTS, PEDREG_MAPS,
-# PEDREG_BASELINE, PEDREG_EVAL_RESOLUTION).
+# PEDREG_BASELINE, PEDREG_EVAL_RESOLUTION, PEDREG_EVAL_SEED).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -eq 1 ] || { sed -n 2,12p "$0"; exit 2; }
-from=runs/seeds/$1 out=runs/seeds/$1-best
+[ $# -eq 1 ] || { sed -n 2,13p "$0"; exit 2; }
+from=runs/seeds/$1 out=runs/seeds/$1-best${PEDREG_EVAL_SEED:+-seed$PEDREG_EVAL_SEED}
 [ -d "$from/seed-0" ] || { echo "select-best: no study in $from"; exit 1; }
 source scripts/seeds-lib.sh
 mkdir -p "$out"
@@ -44,11 +45,15 @@ except FileNotFoundError:
 PY
   )
   heldout=0; [ "$played" = 0 ] && heldout=1
+  heldout=${PEDREG_EVAL_SEED:-$heldout}
+  if [ "$heldout" = "$played" ]; then
+    echo "select-best: $s was chosen on seed $played; PEDREG_EVAL_SEED must be another seed"; exit 2
+  fi
   weights=$seed/evaluations/$(printf '%012d' "$updates")/main.safetensors
   [ -e "$weights" ] || { echo "select-best: $weights is missing"; exit 1; }
   printf 'updates %s\nscore %s (mean %% of the oracle, evaluation seed %s)\nweights %s\nheld-out seed %s\n' \
     "$updates" "$score" "$played" "$weights" "$heldout" > "$dir/selected.txt"
   echo "select-best: $s, the evaluation at $updates updates ($score%), evaluated at seed $heldout"
-  evaluate "$weights" "$dir" --seed "$heldout"
+  PEDREG_EVAL_SEED=$heldout evaluate "$weights" "$dir"
 done
 report "$out" "$1-best"
