@@ -1,12 +1,14 @@
 //! The paper's evaluation (Section V-D/E) on our simulator: cases 1–3, the paper's two start
 //! positions and ten random boundary starts, a number of runs with distinct seeds, for any
-//! policy and the baselines (no robot, a random robot, a fixed robot, the HRI-map oracle).
+//! policy and the baselines (no robot, a random robot, a fixed robot, the HRI-map oracle and
+//! pilot).
 //!
 //! Every episode is reproducible from its seed: the crowd's seed depends on the evaluation seed,
 //! the case and the run only, so all policies face the same crowds (common random numbers); the
 //! random robot's own generator is seeded from the episode seed and its start.
 
 use crate::DeployError;
+use crate::pilot::Pilot;
 use crate::planner::Planner;
 use crate::pure::PureNet;
 use pedreg_proto::Weights;
@@ -101,6 +103,10 @@ pub enum Policy {
     Fixed { x: f32, y: f32 },
     /// A robot fixed at the best position of the HRI map of the case's ratio.
     Oracle,
+    /// A robot that drives to the map's best pair of neighbouring cells and moves between them
+    /// ([`Pilot`]), in case 3 to its second ratio's pair after the switch: what a moving robot
+    /// can get.
+    Pilot,
     /// The network planner (Algorithm 2) with these weights.
     Network { name: String, weights: Arc<Weights> },
 }
@@ -112,13 +118,17 @@ impl Policy {
             Policy::Random => "random robot".into(),
             Policy::Fixed { x, y } => format!("fixed [{x}, {y}]"),
             Policy::Oracle => "oracle (best fixed, HRI map)".into(),
+            Policy::Pilot => "pilot (HRI map route)".into(),
             Policy::Network { name, .. } => name.clone(),
         }
     }
 
     /// Whether the result depends on the start position (moving robots).
     pub fn moves(&self) -> bool {
-        matches!(self, Policy::Random | Policy::Network { .. })
+        matches!(
+            self,
+            Policy::Random | Policy::Pilot | Policy::Network { .. }
+        )
     }
 }
 
@@ -177,7 +187,7 @@ pub fn boundary_starts(count: usize, seed: u64) -> Vec<Start> {
     out
 }
 
-fn grid_metres(index: i32) -> f32 {
+pub(crate) fn grid_metres(index: i32) -> f32 {
     // Rounded to 0.1 mm so that labels print as 0.4, 3.4, … rather than 0.40000004.
     ((index as f32 * GRID) * 10_000.0).round() / 10_000.0
 }
@@ -194,6 +204,8 @@ pub struct EvalPlan {
     pub sim: SimConfig,
     /// Oracle positions per case (required when `policies` has `Oracle`).
     pub oracle: HashMap<Case, (f32, f32)>,
+    /// The pilot of each case, one per phase (required when `policies` has `Pilot`).
+    pub pilot: HashMap<Case, Vec<Pilot>>,
 }
 
 /// One episode to run.
@@ -253,6 +265,13 @@ impl EvalPlan {
             {
                 return Err(DeployError::Eval(format!(
                     "the oracle has no position for {case}"
+                )));
+            }
+            if self.policies.iter().any(|p| matches!(p, Policy::Pilot))
+                && self.pilot.get(case).is_none_or(Vec::is_empty)
+            {
+                return Err(DeployError::Eval(format!(
+                    "the pilot has no map for {case}"
                 )));
             }
         }
@@ -330,6 +349,10 @@ impl EvalPlan {
             Policy::Network { weights, .. } => Some(PureNet::new(weights.clone())),
             _ => None,
         };
+        let pilots = match policy {
+            Policy::Pilot => self.pilot.get(&job.case).map_or(&[][..], Vec::as_slice),
+            _ => &[],
+        };
         env.reset(job.seed, &scenario)?;
         let n = scenario.seconds as usize;
         let mut out = Episode {
@@ -347,6 +370,16 @@ impl EvalPlan {
                     Action::from_index(crate::backend::argmax(&q) as u32).unwrap_or(Action::Up)
                 }
                 (None, Policy::Random) => Action::ALL[rng.random_range(0..Action::ALL.len())],
+                (None, Policy::Pilot) => {
+                    let here = out.track.last().copied().or(start.map(|s| (s.x, s.y)));
+                    let (x, y) = here.unwrap_or((0.0, 0.0));
+                    let phase = match scenario.switch {
+                        Some((at, _)) if out.outflow.len() >= at as usize => 1,
+                        _ => 0,
+                    };
+                    let pilot = pilots.get(phase).or(pilots.first());
+                    pilot.map_or(Action::Up, |p| p.action(x, y))
+                }
                 _ => Action::Up, // ignored by fixed and absent robots
             };
             let step = env.step(action);
@@ -397,6 +430,7 @@ pub fn sim_action(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use pedreg_sim::grid_cell;
 
     #[test]
     fn boundary_starts_are_distinct_on_the_boundary_and_reproducible() {
@@ -415,6 +449,58 @@ mod tests {
         labels.sort();
         labels.dedup();
         assert_eq!(labels.len(), 10);
+    }
+
+    #[test]
+    fn the_pilot_changes_pairs_at_case_3s_switch() {
+        let cells = |score: &dyn Fn(i32, i32) -> f64| {
+            let mut scores = Vec::new();
+            for gx in 0..=GRID_MAX_X {
+                for gy in 0..=GRID_MAX_Y {
+                    scores.push((grid_metres(gx), grid_metres(gy), score(gx, gy)));
+                }
+            }
+            Pilot::new(&scores).unwrap()
+        };
+        let near = |tx: i32, ty: i32| {
+            move |gx: i32, gy: i32| -f64::from((gx - tx).abs() + (gy - ty).abs())
+        };
+        let before = cells(&near(2, 2));
+        let after = cells(&near(2, 38));
+        let plan = EvalPlan {
+            cases: vec![Case::Three],
+            policies: vec![Policy::Pilot],
+            starts: vec![Start {
+                x: 0.0,
+                y: 0.0,
+                named: true,
+            }],
+            runs: 1,
+            seconds: Some(20),
+            seed: 0,
+            sim: SimConfig {
+                params: pedreg_sim::Calibration::default().params(),
+                resolution: 84,
+            },
+            oracle: HashMap::new(),
+            pilot: HashMap::from([(Case::Three, vec![before.clone(), after])]),
+        };
+        let job = plan.jobs()[0];
+        let episode = plan.run_job(&mut Env::new(plan.sim).unwrap(), job).unwrap();
+        // 30 s with the switch at 15 s: on the first pair by then, then up (at most one of the
+        // 15 moves goes sideways, onto the second pair's column).
+        let cell = |t: usize| grid_cell(episode.track[t].0, episode.track[t].1).unwrap();
+        let pair: Vec<(i32, i32)> = before
+            .pair
+            .iter()
+            .map(|&(x, y)| grid_cell(x, y).unwrap())
+            .collect();
+        assert!(
+            (8..15).all(|t| pair.contains(&cell(t))),
+            "{:?}",
+            episode.track
+        );
+        assert!(cell(29).1 - cell(14).1 >= 14, "{:?}", episode.track);
     }
 
     #[test]

@@ -2,9 +2,9 @@
 //! (results.md, results.csv, episodes.csv) and plots.
 
 use crate::{
-    Case, DeployError, EvalPlan, FeedConfig, MapScope, Policy, WeightsFeed, boundary_starts,
-    oracle_position, paper_starts, plots, random_weights, read_hri_map, read_weights, summarize,
-    table_csv, table_markdown,
+    Case, DeployError, EvalPlan, FeedConfig, MapScope, Pilot, Policy, WeightsFeed, boundary_starts,
+    oracle_position, paper_starts, phase_scores, pilot_route, plots, random_weights, read_hri_map,
+    read_weights, summarize, table_csv, table_markdown,
 };
 use pedreg_proto::NetConfig;
 use pedreg_sim::{Calibration, SimConfig};
@@ -23,6 +23,9 @@ pub enum Baseline {
     Random,
     /// The best fixed position of the HRI map (needs a map).
     Oracle,
+    /// A robot driving to the HRI map's best pair of neighbouring cells by the path the map
+    /// says costs least, then moving between them (needs a map): what a moving robot can get.
+    Pilot,
 }
 
 /// Where a network policy's weights come from: `checkpoint:FILE`, `learner:ADDR` or
@@ -112,12 +115,14 @@ impl EvalConfig {
             match baseline {
                 Baseline::None => policies.push(Policy::NoRobot),
                 Baseline::Random => policies.push(Policy::Random),
-                Baseline::Oracle => {}
+                Baseline::Oracle | Baseline::Pilot => {}
             }
         }
         policies.extend(self.fixed.iter().map(|&(x, y)| Policy::Fixed { x, y }));
         let mut oracle = HashMap::new();
-        if self.baselines.contains(&Baseline::Oracle) {
+        let mut pilot = HashMap::new();
+        let wants = |b: Baseline| self.baselines.contains(&b);
+        if wants(Baseline::Oracle) || wants(Baseline::Pilot) {
             let mut points = Vec::new();
             for map in &self.hri_maps {
                 check_map_calibration(&map.path, self.calibration)?;
@@ -126,24 +131,48 @@ impl EvalConfig {
             if points.is_empty() {
                 note(
                     notes,
-                    format_args!("no --hri-map given: the oracle baseline is left out"),
+                    format_args!("no --hri-map given: the oracle and pilot baselines are left out"),
                 )?;
             } else {
                 let case3_map = points.iter().any(|p| p.scope == MapScope::Case3);
                 for &case in &self.cases {
-                    let pos = oracle_position(&points, case)?;
-                    let from = match case {
-                        Case::Three if case3_map => " (the case-3 map's best)",
-                        Case::Three => " (the 5:1 and 1:11 maps weighted by time; no case3= map)",
-                        _ => "",
-                    };
-                    note(
-                        notes,
-                        format_args!("oracle for {case}: fixed at [{}, {}]{from}", pos.0, pos.1),
-                    )?;
-                    oracle.insert(case, pos);
+                    if wants(Baseline::Oracle) {
+                        let pos = oracle_position(&points, case)?;
+                        let from = match case {
+                            Case::Three if case3_map => " (the case-3 map's best)",
+                            Case::Three => {
+                                " (the 5:1 and 1:11 maps weighted by time; no case3= map)"
+                            }
+                            _ => "",
+                        };
+                        note(
+                            notes,
+                            format_args!(
+                                "oracle for {case}: fixed at [{}, {}]{from}",
+                                pos.0, pos.1
+                            ),
+                        )?;
+                        oracle.insert(case, pos);
+                    }
+                    if wants(Baseline::Pilot) {
+                        let phases = phase_scores(&points, case)?;
+                        let pilots = phases
+                            .iter()
+                            .map(|scores| Pilot::new(scores))
+                            .collect::<Result<Vec<_>, _>>()?;
+                        note(
+                            notes,
+                            format_args!("pilot for {case}: {}", pilot_route(&pilots)),
+                        )?;
+                        pilot.insert(case, pilots);
+                    }
                 }
-                policies.push(Policy::Oracle);
+                if wants(Baseline::Oracle) {
+                    policies.push(Policy::Oracle);
+                }
+                if wants(Baseline::Pilot) {
+                    policies.push(Policy::Pilot);
+                }
             }
         }
         for source in &self.policies {
@@ -163,6 +192,7 @@ impl EvalConfig {
                 resolution: self.resolution,
             },
             oracle,
+            pilot,
         };
         plan.validate()?;
         Ok(plan)

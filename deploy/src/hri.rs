@@ -1,6 +1,7 @@
 //! HRI maps from `sim hri-map` (the paper's HRI characteristics): reading them, and the oracle
 //! baseline's position, the best fixed position of the map of each case's ratio (case 3: of its
-//! own map, or of its two ratios' maps weighted by how long each holds).
+//! own map, or of its two ratios' maps weighted by how long each holds), and the maps the pilot
+//! baseline routes by.
 
 use crate::{Case, DeployError};
 use pedreg_sim::{HriRow, Ratio};
@@ -75,10 +76,52 @@ pub fn read_hri_map(path: &Path, scope: MapScope) -> Result<Vec<HriPoint>, Deplo
 /// outflow in the HRI map of its ratio. For case 3, of case 3's own map if there is one, else of
 /// its two ratios' maps weighted by how long each holds (positions must be in both).
 pub fn oracle_position(points: &[HriPoint], case: Case) -> Result<(f32, f32), DeployError> {
+    let scores = case_scores(points, case)?;
+    best_position(scores.into_iter()).ok_or_else(|| no_map(case))
+}
+
+/// A map's positions with their scores: (x, y, mean accumulated outflow).
+pub type Scores = Vec<(f32, f32, f64)>;
+
+/// The maps the pilot routes by, one per phase of the case (x, y, mean accumulated outflow):
+/// each ratio's map, or for case 3 without both of its ratios' maps, case 3's own as one phase.
+pub fn phase_scores(points: &[HriPoint], case: Case) -> Result<Vec<Scores>, DeployError> {
+    let phases: Vec<Scores> = case
+        .ratios()
+        .iter()
+        .map(|(ratio, _)| {
+            points
+                .iter()
+                .filter(|p| matches!(p.scope, MapScope::Any) || p.scope == MapScope::Ratio(*ratio))
+                .map(|p| (p.x, p.y, p.mean))
+                .collect()
+        })
+        .collect();
+    if phases.iter().all(|p| !p.is_empty()) {
+        return Ok(phases);
+    }
+    let own: Vec<_> = points
+        .iter()
+        .filter(|p| case == Case::Three && p.scope == MapScope::Case3)
+        .map(|p| (p.x, p.y, p.mean))
+        .collect();
+    if own.is_empty() {
+        return Err(no_map(case));
+    }
+    Ok(vec![own])
+}
+
+/// The positions the oracle ranks for a case, each with its score (x, y, mean accumulated
+/// outflow, or for case 3 without its own map the time-weighted mean of its two ratios' maps).
+fn case_scores(points: &[HriPoint], case: Case) -> Result<Scores, DeployError> {
     if case == Case::Three {
-        let own = points.iter().filter(|p| p.scope == MapScope::Case3);
-        if let Some(best) = best_position(own.map(|p| (p.x, p.y, p.mean))) {
-            return Ok(best);
+        let own: Vec<_> = points
+            .iter()
+            .filter(|p| p.scope == MapScope::Case3)
+            .map(|p| (p.x, p.y, p.mean))
+            .collect();
+        if !own.is_empty() {
+            return Ok(own);
         }
     }
     let mut score: HashMap<(i64, i64), (f32, f32, f64, usize)> = HashMap::new();
@@ -96,17 +139,23 @@ pub fn oracle_position(points: &[HriPoint], case: Case) -> Result<(f32, f32), De
             entry.3 += 1;
         }
     }
-    let covered = score
+    let covered: Vec<_> = score
         .values()
         .filter(|(_, _, _, n)| *n >= ratios.len())
-        .map(|&(x, y, mean, _)| (x, y, mean));
-    best_position(covered).ok_or_else(|| {
-        let names: Vec<String> = ratios.iter().map(|(r, _)| r.to_string()).collect();
-        DeployError::Eval(format!(
-            "no HRI map covers {case} (ratio {}); pass `--hri-map RATIO=FILE` from `sim hri-map`",
-            names.join(" and ")
-        ))
-    })
+        .map(|&(x, y, mean, _)| (x, y, mean))
+        .collect();
+    if covered.is_empty() {
+        return Err(no_map(case));
+    }
+    Ok(covered)
+}
+
+fn no_map(case: Case) -> DeployError {
+    let names: Vec<String> = case.ratios().iter().map(|(r, _)| r.to_string()).collect();
+    DeployError::Eval(format!(
+        "no HRI map covers {case} (ratio {}); pass `--hri-map RATIO=FILE` from `sim hri-map`",
+        names.join(" and ")
+    ))
 }
 
 /// The (x, y) of the highest score; ties go to the smaller x, then the smaller y.
@@ -160,6 +209,27 @@ mod tests {
         ));
         assert_eq!(oracle_position(&points, Case::Three).unwrap(), (2.0, 4.0));
         assert_eq!(oracle_position(&points, Case::Two).unwrap(), (1.0, 5.0));
+        // The pilot routes case 3 by its two ratios' maps, one phase each, else by its own.
+        let phases = phase_scores(&points, Case::Three).unwrap();
+        assert_eq!(phases.len(), 2);
+        assert_eq!(phases[0], vec![(1.0, 5.0, 80.0), (2.0, 5.0, 85.0)]);
+        assert_eq!(phases[1], vec![(1.0, 5.0, 80.0)]);
+        let own: Vec<_> = points
+            .iter()
+            .copied()
+            .filter(|p| p.scope != "1:11".parse().unwrap())
+            .collect();
+        assert_eq!(
+            phase_scores(&own, Case::Three).unwrap(),
+            vec![vec![(1.0, 5.0, 70.0), (2.0, 4.0, 95.0)]]
+        );
+        assert_eq!(phase_scores(&points, Case::One).unwrap().len(), 1);
+        assert!(
+            phase_scores(&own[..2], Case::Two)
+                .unwrap_err()
+                .to_string()
+                .contains("2:1")
+        );
         assert_eq!("case3".parse(), Ok(MapScope::Case3));
         assert!("case4".parse::<MapScope>().unwrap_err().contains("case3"));
         let one = map("one.csv", "1:3", "0.2,0.4,2,5.000,0.000,5.00,5.00;5.00\n");

@@ -28,6 +28,7 @@ mod evaluate;
 mod feed;
 mod frames;
 mod hri;
+mod pilot;
 mod planner;
 mod plots;
 mod pure;
@@ -52,9 +53,10 @@ pub use frames::{
     CameraFrame, FRAME_CHANNELS, FrameSource, MAX_PNG_BYTES, PngDir, PngStream, decode_png,
     encode_png,
 };
-pub use hri::{HriPoint, MapScope, oracle_position, read_hri_map};
+pub use hri::{HriPoint, MapScope, oracle_position, phase_scores, read_hri_map};
 /// The network's shape and weights codec, shared with the learner (`pedreg_proto`).
 pub use pedreg_proto::{MAX_INPUT_SIZE, NETWORK_METADATA_KEY, NetConfig, TENSOR_NAMES, Weights};
+pub use pilot::{Pilot, pilot_route};
 pub use planner::{ACTION_NAMES, Decision, Planner};
 pub use pure::PureNet;
 pub use remote::RemotePlanner;

@@ -1,7 +1,7 @@
 //! The evaluation's results: one row per (case, policy, start) with the mean ± std accumulated
 //! outflow and the gain over no robot, as Markdown and CSV, and every episode as CSV.
 
-use crate::{Case, Episode, EvalPlan, Job, Policy};
+use crate::{Case, Episode, EvalPlan, Job, Policy, pilot_route};
 
 /// One line of the results table.
 #[derive(Debug, Clone, PartialEq)]
@@ -60,8 +60,9 @@ pub fn summarize(plan: &EvalPlan, episodes: &[Episode]) -> Vec<Row> {
             let (mean, std) = mean_std(&values);
             rows.push(Row {
                 case,
-                policy: match (policy, plan.oracle.get(&case)) {
-                    (Policy::Oracle, Some((x, y))) => format!("oracle: fixed [{x}, {y}]"),
+                policy: match (policy, plan.oracle.get(&case), plan.pilot.get(&case)) {
+                    (Policy::Oracle, Some((x, y)), _) => format!("oracle: fixed [{x}, {y}]"),
+                    (Policy::Pilot, _, Some(pilots)) => format!("pilot: {}", pilot_route(pilots)),
                     _ => policy.label(),
                 },
                 start,

@@ -1,0 +1,246 @@
+//! The pilot baseline: a robot that knows the HRI map. It drives from its start to the map's
+//! best pair of neighbouring cells along the path that loses the least outflow by the map, then
+//! moves back and forth between the two. A controlled robot moves every second (the paper's
+//! four moves have no "stay"), so a fixed robot's gain is out of its reach; the pilot measures
+//! what a moving robot can get from each start: the ceiling of a learned policy.
+
+use crate::DeployError;
+use crate::eval::grid_metres;
+use pedreg_sim::{Action, GRID_MAX_X, GRID_MAX_Y, grid_cell};
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+const WIDTH: i32 = GRID_MAX_X + 1;
+const HEIGHT: i32 = GRID_MAX_Y + 1;
+
+/// The pilot's move from every grid cell, computed once per map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pilot {
+    /// The two neighbouring cells it moves between, in metres.
+    pub pair: [(f32, f32); 2],
+    /// The move from each cell (index `gx * HEIGHT + gy`).
+    moves: Vec<Action>,
+}
+
+impl Pilot {
+    /// The pilot for a map given as scores (higher is better) at grid positions in metres. A
+    /// cell the map leaves out (a coarse map, or the workspace's last row and column) takes the
+    /// score of the nearest mapped cell.
+    pub fn new(scores: &[(f32, f32, f64)]) -> Result<Self, DeployError> {
+        let mapped: Vec<((i32, i32), f64)> = scores
+            .iter()
+            .filter_map(|&(x, y, s)| grid_cell(x, y).ok().map(|c| (c, s)))
+            .collect();
+        if mapped.is_empty() {
+            return Err(DeployError::Eval(
+                "the pilot needs an HRI map with at least one grid position".into(),
+            ));
+        }
+        let score: Vec<f64> = cells()
+            .map(|(gx, gy)| {
+                let nearest = mapped
+                    .iter()
+                    .min_by_key(|((mx, my), _)| (mx - gx).pow(2) + (my - gy).pow(2));
+                nearest.map_or(0.0, |(_, s)| *s)
+            })
+            .collect();
+        // The best pair of neighbours by their mean score; ties go to the first found.
+        let mut pair = ((0, 0), (0, 1));
+        let mut best = f64::NEG_INFINITY;
+        for (gx, gy) in cells() {
+            for (nx, ny) in [(gx + 1, gy), (gx, gy + 1)] {
+                if nx < WIDTH && ny < HEIGHT {
+                    let mean = (score[index(gx, gy)] + score[index(nx, ny)]) / 2.0;
+                    if mean > best {
+                        best = mean;
+                        pair = ((gx, gy), (nx, ny));
+                    }
+                }
+            }
+        }
+        let top = score.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        // Entering a cell costs its regret against the map's best (one second there), plus a
+        // little per move so that among equal paths the shortest wins.
+        let step_cost = |c: usize| top - score[c] + 1e-9 * (top.abs() + 1.0);
+        let moves = route_to(&[pair.0, pair.1], step_cost);
+        let mut pilot = Self {
+            pair: [metres(pair.0), metres(pair.1)],
+            moves,
+        };
+        // On the pair: over to the other cell.
+        pilot.moves[index(pair.0.0, pair.0.1)] = toward(pair.0, pair.1);
+        pilot.moves[index(pair.1.0, pair.1.1)] = toward(pair.1, pair.0);
+        Ok(pilot)
+    }
+
+    /// The move from the grid position (x, y) in metres.
+    pub fn action(&self, x: f32, y: f32) -> Action {
+        let (gx, gy) = grid_cell(x, y).unwrap_or((0, 0));
+        self.moves[index(gx.clamp(0, GRID_MAX_X), gy.clamp(0, GRID_MAX_Y))]
+    }
+}
+
+/// The pairs a phase-by-phase pilot moves between, as tables and notes print them: "between
+/// [x, y] and [x, y]", then ", then [x, y] and [x, y]" per later phase.
+pub fn pilot_route(pilots: &[Pilot]) -> String {
+    let pairs: Vec<String> = pilots
+        .iter()
+        .map(|p| {
+            let [(ax, ay), (bx, by)] = p.pair;
+            format!("[{ax}, {ay}] and [{bx}, {by}]")
+        })
+        .collect();
+    format!("between {}", pairs.join(", then "))
+}
+
+fn cells() -> impl Iterator<Item = (i32, i32)> {
+    (0..WIDTH).flat_map(|gx| (0..HEIGHT).map(move |gy| (gx, gy)))
+}
+
+fn index(gx: i32, gy: i32) -> usize {
+    (gx * HEIGHT + gy) as usize
+}
+
+fn metres((gx, gy): (i32, i32)) -> (f32, f32) {
+    (grid_metres(gx), grid_metres(gy))
+}
+
+/// The move from `from` to its neighbour `to`.
+fn toward(from: (i32, i32), to: (i32, i32)) -> Action {
+    let delta = (to.0 - from.0, to.1 - from.1);
+    Action::ALL
+        .into_iter()
+        .find(|a| a.delta() == delta)
+        .unwrap_or(Action::Up)
+}
+
+/// Dijkstra from the goals backwards: for each cell, the first move of a cheapest path to a
+/// goal, where a path costs the sum of `step_cost` over the cells it enters.
+fn route_to(goals: &[(i32, i32)], step_cost: impl Fn(usize) -> f64) -> Vec<Action> {
+    #[derive(PartialEq)]
+    struct Entry(f64, (i32, i32));
+    impl Eq for Entry {}
+    impl Ord for Entry {
+        fn cmp(&self, other: &Self) -> Ordering {
+            other
+                .0
+                .total_cmp(&self.0)
+                .then_with(|| other.1.cmp(&self.1))
+        }
+    }
+    impl PartialOrd for Entry {
+        fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+            Some(self.cmp(other))
+        }
+    }
+    let n = (WIDTH * HEIGHT) as usize;
+    let mut cost = vec![f64::INFINITY; n];
+    let mut moves = vec![Action::Up; n];
+    let mut heap = BinaryHeap::new();
+    for &g in goals {
+        cost[index(g.0, g.1)] = 0.0;
+        heap.push(Entry(0.0, g));
+    }
+    while let Some(Entry(c, (gx, gy))) = heap.pop() {
+        if c > cost[index(gx, gy)] {
+            continue;
+        }
+        // A neighbour that moves here pays for entering this cell.
+        let enter = step_cost(index(gx, gy));
+        for a in Action::ALL {
+            let (dx, dy) = a.delta();
+            let (px, py) = (gx - dx, gy - dy);
+            if !(0..WIDTH).contains(&px) || !(0..HEIGHT).contains(&py) {
+                continue;
+            }
+            let through = c + enter;
+            if through < cost[index(px, py)] {
+                cost[index(px, py)] = through;
+                moves[index(px, py)] = a;
+                heap.push(Entry(through, (px, py)));
+            }
+        }
+    }
+    moves
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pedreg_sim::grid_pos;
+
+    /// Follows the pilot from (x, y) for `steps` moves; the cells visited, in grid units.
+    fn drive(pilot: &Pilot, (mut gx, mut gy): (i32, i32), steps: usize) -> Vec<(i32, i32)> {
+        let mut seen = Vec::new();
+        for _ in 0..steps {
+            let (dx, dy) = pilot.action(grid_pos(gx), grid_pos(gy)).delta();
+            gx = (gx + dx).clamp(0, GRID_MAX_X);
+            gy = (gy + dy).clamp(0, GRID_MAX_Y);
+            seen.push((gx, gy));
+        }
+        seen
+    }
+
+    fn grid(score: impl Fn(i32, i32) -> f64) -> Vec<(f32, f32, f64)> {
+        cells()
+            .map(|(gx, gy)| (grid_pos(gx), grid_pos(gy), score(gx, gy)))
+            .collect()
+    }
+
+    #[test]
+    fn the_pilot_reaches_the_best_pair_and_moves_between_its_cells() {
+        // A peak at (10, 20) with its best neighbour (11, 20).
+        let scores = grid(|gx, gy| {
+            -f64::from((gx - 10).pow(2) + (gy - 20).pow(2))
+                + if gx == 11 && gy == 20 { 50.0 } else { 0.0 }
+        });
+        let pilot = Pilot::new(&scores).unwrap();
+        assert_eq!(pilot.pair, [(2.0, 4.0), (2.2, 4.0)]);
+        for start in [(0, 0), (20, 40), (0, 40), (17, 3)] {
+            let path = drive(&pilot, start, 100);
+            let shortest = (start.0 - 10).abs().min((start.0 - 11).abs()) + (start.1 - 20).abs();
+            let arrived = path
+                .iter()
+                .position(|&c| c == (10, 20) || c == (11, 20))
+                .unwrap();
+            assert_eq!(arrived + 1, shortest as usize, "from {start:?}: {path:?}");
+            // Then back and forth between the pair, nowhere else.
+            for w in path[arrived..].windows(2) {
+                assert!(
+                    matches!(w, [(10, 20), (11, 20)] | [(11, 20), (10, 20)]),
+                    "{w:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_pilot_goes_round_a_costly_region() {
+        // Best pair at the bottom; a wall of very low scores across the middle, open at x = 0.
+        let scores = grid(|gx, gy| match (gx, gy) {
+            (10, 2) | (11, 2) => 10.0,
+            (1.., 20) => -1000.0,
+            _ => 0.0,
+        });
+        let pilot = Pilot::new(&scores).unwrap();
+        let path = drive(&pilot, (10, 38), 200);
+        assert!(path.iter().all(|&(gx, gy)| gy != 20 || gx == 0), "{path:?}");
+        assert!(path.contains(&(10, 2)) || path.contains(&(11, 2)));
+    }
+
+    #[test]
+    fn cells_a_coarse_map_leaves_out_take_the_nearest_mapped_score() {
+        // A 0.4 m map (even cells only) whose best cell is (4, 6): the pair is it and a
+        // neighbour that inherits its score.
+        let scores: Vec<_> = grid(|gx, gy| if (gx, gy) == (4, 6) { 5.0 } else { 0.0 })
+            .into_iter()
+            .filter(|&(x, y, _)| {
+                let (gx, gy) = grid_cell(x, y).unwrap();
+                gx % 2 == 0 && gy % 2 == 0
+            })
+            .collect();
+        let pilot = Pilot::new(&scores).unwrap();
+        assert!(pilot.pair.contains(&(0.8, 1.2)), "{:?}", pilot.pair);
+        assert!(Pilot::new(&[]).is_err());
+    }
+}
