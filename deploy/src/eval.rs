@@ -8,13 +8,12 @@
 //! random robot's own generator is seeded from the episode seed and its start.
 
 use crate::DeployError;
-use crate::pilot::Pilot;
 use crate::planner::Planner;
 use crate::pure::PureNet;
 use pedreg_proto::Weights;
 use pedreg_sim::splitmix64 as mix;
 use pedreg_sim::{
-    Action, Env, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, SimConfig,
+    Action, Env, GRID, GRID_MAX_X, GRID_MAX_Y, Pilot, Ratio, RobotMode, Scenario, SimConfig,
 };
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
@@ -187,7 +186,7 @@ pub fn boundary_starts(count: usize, seed: u64) -> Vec<Start> {
     out
 }
 
-pub(crate) fn grid_metres(index: i32) -> f32 {
+fn grid_metres(index: i32) -> f32 {
     // Rounded to 0.1 mm so that labels print as 0.4, 3.4, … rather than 0.40000004.
     ((index as f32 * GRID) * 10_000.0).round() / 10_000.0
 }

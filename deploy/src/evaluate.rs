@@ -2,12 +2,12 @@
 //! (results.md, results.csv, episodes.csv) and plots.
 
 use crate::{
-    Case, DeployError, EvalPlan, FeedConfig, MapScope, Pilot, Policy, WeightsFeed, boundary_starts,
+    Case, DeployError, EvalPlan, FeedConfig, MapScope, Policy, WeightsFeed, boundary_starts,
     oracle_position, paper_starts, phase_scores, pilot_route, plots, random_weights, read_hri_map,
     read_weights, summarize, table_csv, table_markdown,
 };
 use pedreg_proto::NetConfig;
-use pedreg_sim::{Calibration, SimConfig};
+use pedreg_sim::{Calibration, Pilot, SimConfig};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -159,7 +159,12 @@ impl EvalConfig {
                         let pilots = phases
                             .iter()
                             .map(|scores| Pilot::new(scores))
-                            .collect::<Result<Vec<_>, _>>()?;
+                            .collect::<Option<Vec<_>>>()
+                            .ok_or_else(|| {
+                                DeployError::Eval(format!(
+                                    "the pilot for {case}: its map has no robot grid position"
+                                ))
+                            })?;
                         note(
                             notes,
                             format_args!("pilot for {case}: {}", pilot_route(&pilots)),

@@ -41,31 +41,21 @@ pub struct HriPoint {
 /// Reads an HRI map written by `sim hri-map` (rows of [`HriRow`]); the no-robot baseline row is
 /// left out. `scope` says what the file was made for.
 pub fn read_hri_map(path: &Path, scope: MapScope) -> Result<Vec<HriPoint>, DeployError> {
-    let file = std::fs::File::open(path).map_err(|e| DeployError::io(path, e))?;
+    let text = std::fs::read_to_string(path).map_err(|e| DeployError::io(path, e))?;
     let bad = |why: String| DeployError::Eval(format!("HRI map {}: {why}", path.display()));
-    let mut reader = csv::ReaderBuilder::new()
-        .comment(Some(b'#'))
-        .from_reader(file);
-    let header = reader.headers().map_err(|e| bad(e.to_string()))?.clone();
-    if header.iter().ne(HriRow::HEADER) {
-        return Err(bad(format!(
-            "the header is {:?}, not `sim hri-map`'s {:?}",
-            header.iter().collect::<Vec<_>>(),
-            HriRow::HEADER.join(",")
-        )));
-    }
-    let mut points = Vec::new();
-    for (n, row) in reader.deserialize::<HriRow>().enumerate() {
-        let row = row.map_err(|e| bad(format!("row {}: {e}", n + 2)))?;
-        if let Some((x, y)) = row.position() {
-            points.push(HriPoint {
+    let points: Vec<HriPoint> = HriRow::parse_map(&text)
+        .map_err(bad)?
+        .into_iter()
+        .filter_map(|row| {
+            let (x, y) = row.position()?;
+            Some(HriPoint {
                 scope,
                 x,
                 y,
                 mean: row.mean,
-            });
-        }
-    }
+            })
+        })
+        .collect();
     if points.is_empty() {
         return Err(bad("has a header but no rows".into()));
     }

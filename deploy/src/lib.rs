@@ -28,7 +28,6 @@ mod evaluate;
 mod feed;
 mod frames;
 mod hri;
-mod pilot;
 mod planner;
 mod plots;
 mod pure;
@@ -56,12 +55,11 @@ pub use frames::{
 pub use hri::{HriPoint, MapScope, oracle_position, phase_scores, read_hri_map};
 /// The network's shape and weights codec, shared with the learner (`pedreg_proto`).
 pub use pedreg_proto::{MAX_INPUT_SIZE, NETWORK_METADATA_KEY, NetConfig, TENSOR_NAMES, Weights};
-pub use pilot::{Pilot, pilot_route};
 pub use planner::{ACTION_NAMES, Decision, Planner};
 pub use pure::PureNet;
 pub use remote::RemotePlanner;
 pub use report::{
-    OracleShare, ResultLine, Row, episodes_csv, oracle_shares, oracle_shares_against,
+    OracleShare, ResultLine, Row, episodes_csv, oracle_shares, oracle_shares_against, pilot_route,
     read_results_csv, summarize, table_csv, table_markdown,
 };
 pub use run::{Brain, ImageSource, RunConfig, SimSource, run};

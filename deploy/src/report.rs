@@ -1,7 +1,8 @@
 //! The evaluation's results: one row per (case, policy, start) with the mean ± std accumulated
 //! outflow and the gain over no robot, as Markdown and CSV, and every episode as CSV.
 
-use crate::{Case, Episode, EvalPlan, Job, Policy, pilot_route};
+use crate::{Case, Episode, EvalPlan, Job, Policy};
+use pedreg_sim::Pilot;
 
 /// One line of the results table.
 #[derive(Debug, Clone, PartialEq)]
@@ -329,6 +330,19 @@ pub fn table_csv(rows: &[Row]) -> String {
         mean_raw_exits: r.raw_exits_mean,
         gain_percent: r.gain_percent,
     }))
+}
+
+/// The pairs a phase-by-phase pilot moves between, as tables and notes print them: "between
+/// [x, y] and [x, y]", then ", then [x, y] and [x, y]" per later phase.
+pub fn pilot_route(pilots: &[Pilot]) -> String {
+    let pairs: Vec<String> = pilots
+        .iter()
+        .map(|p| {
+            let [(ax, ay), (bx, by)] = p.pair;
+            format!("[{ax}, {ay}] and [{bx}, {by}]")
+        })
+        .collect();
+    format!("between {}", pairs.join(", then "))
 }
 
 #[cfg(test)]

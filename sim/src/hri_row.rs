@@ -53,6 +53,27 @@ impl HriRow {
     pub fn position(&self) -> Option<(f32, f32)> {
         self.x.zip(self.y)
     }
+
+    /// The rows of a whole map as `sim hri-map` writes it: [`Self::HEADER`], then one row per
+    /// line (`#` lines are comments). The error says which line is wrong.
+    pub fn parse_map(text: &str) -> Result<Vec<HriRow>, String> {
+        let mut reader = csv::ReaderBuilder::new()
+            .comment(Some(b'#'))
+            .from_reader(text.as_bytes());
+        let header = reader.headers().map_err(|e| e.to_string())?.clone();
+        if header.iter().ne(Self::HEADER) {
+            return Err(format!(
+                "the header is {:?}, not `sim hri-map`'s {:?}",
+                header.iter().collect::<Vec<_>>(),
+                Self::HEADER.join(",")
+            ));
+        }
+        reader
+            .deserialize::<HriRow>()
+            .enumerate()
+            .map(|(n, row)| row.map_err(|e| format!("row {}: {e}", n + 2)))
+            .collect()
+    }
 }
 
 fn coordinate<S: Serializer>(v: &Option<f32>, s: S) -> Result<S::Ok, S::Error> {

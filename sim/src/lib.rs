@@ -25,6 +25,7 @@ mod error;
 mod geometry;
 mod hri_row;
 mod params;
+mod pilot;
 mod render;
 mod scenario;
 mod seed;
@@ -35,6 +36,7 @@ pub use error::SimError;
 pub use geometry::{EXIT_X, GUARD_DEPTH, Geometry, Layout, Wall};
 pub use hri_row::HriRow;
 pub use params::{Calibration, Injection, Navigation, SimConfig, SimParams};
+pub use pilot::Pilot;
 pub use render::{ROBOT_HALF_SIDE, RgbImage, Scene, VIEW, render_into, render_rgb};
 pub use scenario::{
     Action, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, grid_cell, grid_pos,

@@ -1,12 +1,10 @@
-//! The pilot baseline: a robot that knows the HRI map. It drives from its start to the map's
-//! best pair of neighbouring cells along the path that loses the least outflow by the map, then
-//! moves back and forth between the two. A controlled robot moves every second (the paper's
-//! four moves have no "stay"), so a fixed robot's gain is out of its reach; the pilot measures
-//! what a moving robot can get from each start: the ceiling of a learned policy.
+//! The pilot: a robot that knows the HRI map. It drives from where it is to the map's best pair
+//! of neighbouring cells along the path that loses the least outflow by the map, then moves back
+//! and forth between the two. A controlled robot moves every second (the paper's four moves have
+//! no "stay"), so a fixed robot's gain is out of its reach; the pilot is what a moving robot can
+//! get (`deploy eval --baselines pilot`) and a teacher whose episodes actors can demonstrate.
 
-use crate::DeployError;
-use crate::eval::grid_metres;
-use pedreg_sim::{Action, GRID_MAX_X, GRID_MAX_Y, grid_cell};
+use crate::{Action, GRID_MAX_X, GRID_MAX_Y, grid_cell, grid_pos};
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
@@ -23,18 +21,17 @@ pub struct Pilot {
 }
 
 impl Pilot {
-    /// The pilot for a map given as scores (higher is better) at grid positions in metres. A
+    /// The pilot for a map given as scores (higher is better) at grid positions in metres, such
+    /// as an HRI map's mean accumulated outflows; `None` without a grid position among them. A
     /// cell the map leaves out (a coarse map, or the workspace's last row and column) takes the
     /// score of the nearest mapped cell.
-    pub fn new(scores: &[(f32, f32, f64)]) -> Result<Self, DeployError> {
+    pub fn new(scores: &[(f32, f32, f64)]) -> Option<Self> {
         let mapped: Vec<((i32, i32), f64)> = scores
             .iter()
             .filter_map(|&(x, y, s)| grid_cell(x, y).ok().map(|c| (c, s)))
             .collect();
         if mapped.is_empty() {
-            return Err(DeployError::Eval(
-                "the pilot needs an HRI map with at least one grid position".into(),
-            ));
+            return None;
         }
         let score: Vec<f64> = cells()
             .map(|(gx, gy)| {
@@ -70,7 +67,7 @@ impl Pilot {
         // On the pair: over to the other cell.
         pilot.moves[index(pair.0.0, pair.0.1)] = toward(pair.0, pair.1);
         pilot.moves[index(pair.1.0, pair.1.1)] = toward(pair.1, pair.0);
-        Ok(pilot)
+        Some(pilot)
     }
 
     /// The move from the grid position (x, y) in metres.
@@ -78,19 +75,6 @@ impl Pilot {
         let (gx, gy) = grid_cell(x, y).unwrap_or((0, 0));
         self.moves[index(gx.clamp(0, GRID_MAX_X), gy.clamp(0, GRID_MAX_Y))]
     }
-}
-
-/// The pairs a phase-by-phase pilot moves between, as tables and notes print them: "between
-/// [x, y] and [x, y]", then ", then [x, y] and [x, y]" per later phase.
-pub fn pilot_route(pilots: &[Pilot]) -> String {
-    let pairs: Vec<String> = pilots
-        .iter()
-        .map(|p| {
-            let [(ax, ay), (bx, by)] = p.pair;
-            format!("[{ax}, {ay}] and [{bx}, {by}]")
-        })
-        .collect();
-    format!("between {}", pairs.join(", then "))
 }
 
 fn cells() -> impl Iterator<Item = (i32, i32)> {
@@ -102,7 +86,7 @@ fn index(gx: i32, gy: i32) -> usize {
 }
 
 fn metres((gx, gy): (i32, i32)) -> (f32, f32) {
-    (grid_metres(gx), grid_metres(gy))
+    (grid_pos(gx), grid_pos(gy))
 }
 
 /// The move from `from` to its neighbour `to`.
@@ -167,7 +151,6 @@ fn route_to(goals: &[(i32, i32)], step_cost: impl Fn(usize) -> f64) -> Vec<Actio
 #[cfg(test)]
 mod tests {
     use super::*;
-    use pedreg_sim::grid_pos;
 
     /// Follows the pilot from (x, y) for `steps` moves; the cells visited, in grid units.
     fn drive(pilot: &Pilot, (mut gx, mut gy): (i32, i32), steps: usize) -> Vec<(i32, i32)> {
@@ -241,6 +224,6 @@ mod tests {
             .collect();
         let pilot = Pilot::new(&scores).unwrap();
         assert!(pilot.pair.contains(&(0.8, 1.2)), "{:?}", pilot.pair);
-        assert!(Pilot::new(&[]).is_err());
+        assert!(Pilot::new(&[]).is_none());
     }
 }
