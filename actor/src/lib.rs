@@ -5,7 +5,9 @@
 //! - [`supervisor`]: starts, watches and restarts worker processes.
 //! - [`worker`]: one actor process's loop.
 //! - [`schedule`]: exploration schedules (the paper's, Ape-X's) and seed derivation.
+//! - [`demonstrations`]: episodes the HRI map's pilot drives.
 
+pub mod demonstrations;
 mod error;
 pub mod schedule;
 pub mod supervisor;

@@ -2,6 +2,7 @@
 
 use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
+use pedreg_actor::demonstrations::Demonstrations;
 use pedreg_actor::schedule::EpsilonSchedule;
 use pedreg_actor::supervisor::{SUPERVISOR_PID_ENV, SupervisorConfig, SupervisorStats, supervise};
 use pedreg_actor::worker::{self, Transport, WorkerConfig};
@@ -94,6 +95,14 @@ struct Common {
     /// Kubernetes, the StatefulSet pod index).
     #[arg(long, env = "PEDREG_HOST_INDEX", conflicts_with = "first_index")]
     host_index: Option<u32>,
+    /// Share of the episodes (0..=1) that the pilot drives instead of the network: it follows
+    /// the HRI map of the episode's ratio (--pilot-map) to the map's best cells, with the actor's
+    /// ε of random moves. Episodes of ratios without a map are the network's.
+    #[arg(long, default_value_t = 0.0, env = "PEDREG_PILOT_SHARE")]
+    pilot_share: f64,
+    /// An HRI map for the pilot, as RATIO=FILE from `sim hri-map` (repeatable).
+    #[arg(long = "pilot-map", value_name = "RATIO=FILE")]
+    pilot_maps: Vec<String>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -132,6 +141,13 @@ impl Common {
         } else {
             Transport::Grpc
         });
+        let demonstrations = if self.pilot_share > 0.0 || !self.pilot_maps.is_empty() {
+            let demos = Demonstrations::load(self.pilot_share, &self.pilot_maps)
+                .map_err(anyhow::Error::msg)?;
+            Some(Arc::new(demos))
+        } else {
+            None
+        };
         let schedule = match self.exploration {
             Exploration::Paper => EpsilonSchedule::PAPER,
             Exploration::ApeX => EpsilonSchedule::APE_X,
@@ -151,6 +167,7 @@ impl Common {
             calibration: self.calibration,
             schedule,
             max_episodes: self.max_episodes,
+            demonstrations,
         })
     }
 
@@ -176,6 +193,8 @@ impl Common {
         if let Some(ca) = &self.tls_ca {
             args.push(format!("--tls-ca={}", ca.display()));
         }
+        args.push(format!("--pilot-share={}", self.pilot_share));
+        args.extend(self.pilot_maps.iter().map(|m| format!("--pilot-map={m}")));
         if let Some(transport) = self.transport {
             args.push(format!(
                 "--transport={}",

@@ -6,6 +6,7 @@
 //! decision.
 
 use crate::ActorError;
+use crate::demonstrations::Demonstrations;
 use crate::schedule::{EpsilonSchedule, episode_seed};
 use crate::supervisor::{HEARTBEAT, Heartbeat};
 use pedreg_proto::v1::{EpisodeReport, Frame, InsertRequest, WeightsKind, insert_request::Item};
@@ -50,6 +51,8 @@ pub struct WorkerConfig {
     pub schedule: EpsilonSchedule,
     /// Stop after this many episodes per environment (0: run until stopped).
     pub max_episodes: u64,
+    /// Episodes the HRI map's pilot drives instead of the network (`--pilot-share`).
+    pub demonstrations: Option<Arc<Demonstrations>>,
 }
 
 /// Where the time of a worker goes, summed since start.
@@ -203,6 +206,8 @@ struct Episode {
 struct EpisodeStart {
     ratio: Ratio,
     seed: u64,
+    /// The pilot drives this episode.
+    piloted: bool,
 }
 
 impl Worker {
@@ -295,6 +300,11 @@ impl Worker {
             let ratio = Ratio::TRAINING[scenario_rng.random_range(0..Ratio::TRAINING.len())];
             let x = scenario_rng.random_range(0..=20u32) as f32 * 0.2;
             let y = scenario_rng.random_range(0..=40u32) as f32 * 0.2;
+            let piloted = self
+                .config
+                .demonstrations
+                .as_ref()
+                .is_some_and(|d| d.draw(ratio, &mut scenario_rng));
             let scenario = Scenario::with_ratio(ratio)
                 .robot(RobotMode::Controlled { x, y })
                 .seconds(self.config.seconds);
@@ -305,6 +315,7 @@ impl Worker {
             starts.push(EpisodeStart {
                 ratio,
                 seed: env_seed,
+                piloted,
             });
         }
         Ok(starts)
@@ -342,10 +353,16 @@ impl Worker {
             ..
         } = *episode;
         let (start, acted) = (episode.starts[env_id], episode.acted[env_id]);
-        let action = select_action(q, epsilon, &mut self.rng);
+        let env = &mut self.envs[env_id];
+        let action = match &self.config.demonstrations {
+            Some(demos) if start.piloted => {
+                let at = env.info().robot.unwrap_or_default();
+                demos.action(start.ratio, at, epsilon, &mut self.rng)
+            }
+            _ => select_action(q, epsilon, &mut self.rng),
+        };
         // x_0 is kept aside at step 0: from here on the buffer holds x_{t+1}.
         let first = (step == 0).then(|| self.frames.of(env_id).to_vec());
-        let env = &mut self.envs[env_id];
         let started = Instant::now();
         let outcome = env.step(action);
         self.times.step += started.elapsed();
@@ -397,6 +414,7 @@ impl Worker {
                 epsilon,
                 weights_version: acted,
                 seed: start.seed,
+                piloted: start.piloted,
             };
             tracing::debug!(
                 actor = self.config.index,

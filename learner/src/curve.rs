@@ -40,7 +40,8 @@ pub fn read_history(path: &Path) -> Result<(Vec<EpisodePoint>, Vec<EvalPoint>), 
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
     {
-        if v["event"] == "episode" {
+        // Episodes the pilot drove say nothing of the network: the curve leaves them out.
+        if v["event"] == "episode" && v["piloted"] != true {
             let ratio = v["ratio"]
                 .as_str()
                 .and_then(|r| r.split_once(':'))

@@ -98,6 +98,7 @@ pub fn episode_record(e: &EpisodeReport) -> serde_json::Value {
         "epsilon": e.epsilon,
         "weights_version": e.weights_version,
         "seed": e.seed,
+        "piloted": e.piloted,
     })
 }
 

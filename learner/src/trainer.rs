@@ -286,13 +286,19 @@ impl Trainer {
                 raw_exits = report.raw_exits,
                 weights_version = report.weights_version,
                 epsilon = format!("{:.2e}", report.epsilon),
+                piloted = report.piloted,
                 "episode reported"
             );
-            if let Some(watch) = self.watch.as_mut() {
-                watch.episode(report);
-            }
             if let Some(lines) = lines {
                 lines.write(&episode_record(report))?;
+            }
+            if report.piloted {
+                // A demonstration, tagged in metrics.jsonl: the live view and the curve show the
+                // network's own episodes.
+                continue;
+            }
+            if let Some(watch) = self.watch.as_mut() {
+                watch.episode(report);
             }
             self.episodes.push(EpisodePoint {
                 ratio: (report.ratio_a, report.ratio_b),
@@ -302,7 +308,7 @@ impl Trainer {
         }
         self.progress.episodes += reports.len() as u64;
         let recent = &self.episodes[self.episodes.len().saturating_sub(20)..];
-        let mean = recent.iter().map(|e| e.outflow).sum::<f64>() / recent.len() as f64;
+        let mean = recent.iter().map(|e| e.outflow).sum::<f64>() / recent.len().max(1) as f64;
         let episodes = self.progress.episodes;
         self.board.update_metrics(|m| {
             m.episodes = episodes;

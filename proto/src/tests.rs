@@ -63,6 +63,7 @@ fn replay_messages_round_trip() {
             epsilon: 0.4,
             weights_version: 77,
             seed: u64::MAX,
+            piloted: true,
         })),
     });
     round_trip(&InsertSummary {

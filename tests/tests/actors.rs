@@ -1,7 +1,8 @@
 //! `learner serve` and `actor --count 2` on loopback, over shared memory and over gRPC: the
 //! learner sees transitions from both actors, makes updates, publishes rising weights versions,
 //! and the actors act with newer ones. Then the failure cases: an actor killed with SIGKILL is
-//! replaced, and a restarted learner gets its actors back.
+//! replaced, and a restarted learner gets its actors back. And the pilot's demonstrations reach
+//! the learner tagged.
 
 use pedreg_proto::v1::LearnerStatus;
 use pedreg_tests::{
@@ -42,11 +43,12 @@ fn start_actors(
     transport: &str,
     shm_service: &str,
     log_dir: &Path,
+    extra: &[&str],
 ) -> Process {
     let learner = format!("127.0.0.1:{port}");
     let transport = format!("--transport={transport}");
     let shm = format!("--shm-service={shm_service}");
-    let args = [
+    let mut args = vec![
         "--count",
         "2",
         "--learner",
@@ -58,6 +60,7 @@ fn start_actors(
         "--hang-timeout-s",
         "30",
     ];
+    args.extend(extra);
     Process::start(
         name,
         &binary("pedreg-actor", "actor"),
@@ -88,7 +91,7 @@ fn both_actors_train(transport: &str) {
     let port = free_port();
     let shm = format!("pedreg-test-{}-{transport}", std::process::id());
     let _learner = start_learner("learner", port, dir.path(), &shm, &[]);
-    let _actors = start_actors("actors", port, transport, &shm, dir.path());
+    let _actors = start_actors("actors", port, transport, &shm, dir.path(), &[]);
     let context = || {
         format!(
             "{}\n---\n{}",
@@ -138,6 +141,38 @@ fn actors_feed_the_learner_over_grpc() {
 }
 
 /// Every process: its pid, its parent's pid and its command line (arguments joined by spaces).
+/// Demonstrations: with every episode of a mapped ratio the pilot's (`--pilot-share 1`) and a map
+/// for 2:1 only, the 2:1 episodes reach the learner's metrics tagged `piloted`, and the others
+/// untagged.
+#[test]
+fn the_pilots_episodes_reach_the_learner_tagged() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let shm = format!("pedreg-test-{}-pilot", std::process::id());
+    let _learner = start_learner("learner", port, dir.path(), &shm, &[]);
+    let map = format!(
+        "--pilot-map=2:1={}/../docs/hri/2-1/map.csv",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let pilot = ["--pilot-share=1", map.as_str()];
+    let _actors = start_actors("actors", port, "shm", &shm, dir.path(), &pilot);
+    let metrics = dir.path().join("metrics.jsonl");
+    let episodes = wait_for(DEADLINE, "a piloted and a network episode reported", || {
+        let text = std::fs::read_to_string(&metrics).ok()?;
+        let episodes: Vec<serde_json::Value> = text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|v| v["event"] == "episode")
+            .collect();
+        let piloted = |v: &&serde_json::Value| v["piloted"] == true;
+        let both = episodes.iter().any(|v| piloted(&v)) && !episodes.iter().all(|v| piloted(&v));
+        both.then_some(episodes)
+    });
+    for e in &episodes {
+        assert_eq!(e["piloted"] == true, e["ratio"] == "2:1", "{e}");
+    }
+}
+
 fn processes() -> Vec<(u32, Option<u32>, String)> {
     std::fs::read_dir("/proc")
         .unwrap()
@@ -204,7 +239,7 @@ fn killed_and_restarted(transport: &str) {
     let port = free_port();
     let shm = format!("pedreg-test-{}-restart-{transport}", std::process::id());
     let mut learner = start_learner("learner", port, dir.path(), &shm, &[]);
-    let actors = start_actors("actors", port, transport, &shm, dir.path());
+    let actors = start_actors("actors", port, transport, &shm, dir.path(), &[]);
     wait_for(DEADLINE, "both actors streaming", || {
         let s = learner_status(port)?;
         (per_actor(&s).iter().filter(|a| a.1 > 0).count() == 2).then_some(())

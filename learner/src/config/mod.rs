@@ -272,6 +272,64 @@ pub struct LearnerConfig {
     /// `pedreg_sim::Calibration`; actors started by hand take `actor --calibration`).
     pub calibration: String,
     pub evaluation: EvaluationConfig,
+    pub pilot: PilotConfig,
+}
+
+/// Demonstrations in the actors `learner serve` starts: a share of their episodes is driven by
+/// the pilot, which follows the HRI map of the episode's ratio to its best cells (`actor
+/// --pilot-share`, `--pilot-map`; `docs/learner.md`). Off at share 0.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PilotConfig {
+    /// Share of the episodes the pilot drives (0..=1).
+    pub share: f64,
+    /// The pilot's maps, `RATIO=FILE` (`sim hri-map`'s map.csv): the training ratios'.
+    pub maps: Vec<String>,
+}
+
+impl Default for PilotConfig {
+    fn default() -> Self {
+        let map = |ratio: &str, dir: &str| format!("{ratio}=docs/hri/{dir}/map.csv");
+        Self {
+            share: 0.0,
+            maps: vec![
+                map("5:1", "5-1"),
+                map("2:1", "2-1"),
+                map("1:1", "1-1-stride4"),
+                map("1:2", "1-2-stride4"),
+                map("1:3", "1-3"),
+                map("1:11", "1-11-stride2"),
+            ],
+        }
+    }
+}
+
+impl PilotConfig {
+    fn validate(&self) -> Result<(), LearnerError> {
+        if !(0.0..=1.0).contains(&self.share) {
+            return bad("pilot.share", self.share, "in 0..=1");
+        }
+        for spec in &self.maps {
+            let ratio = spec
+                .split_once('=')
+                .map(|(r, _)| r.parse::<pedreg_sim::Ratio>());
+            if !matches!(ratio, Some(Ok(_))) {
+                return bad(
+                    "pilot.maps",
+                    format!("{spec:?}"),
+                    "RATIO=FILE, e.g. 2:1=docs/hri/2-1/map.csv",
+                );
+            }
+        }
+        if self.share > 0.0 && self.maps.is_empty() {
+            return bad(
+                "pilot.maps",
+                "[]",
+                "at least one RATIO=FILE when pilot.share > 0",
+            );
+        }
+        Ok(())
+    }
 }
 
 impl Default for LearnerConfig {
@@ -307,6 +365,7 @@ impl LearnerConfig {
             spawn_actors: 0,
             calibration: pedreg_sim::Calibration::default().name().to_string(),
             evaluation: EvaluationConfig::default(),
+            pilot: PilotConfig::default(),
         }
     }
 
@@ -443,6 +502,7 @@ impl LearnerConfig {
         self.replay.validate().map_err(LearnerError::ReplayConfig)?;
         self.output.validate()?;
         self.evaluation.validate()?;
+        self.pilot.validate()?;
         Ok(ValidConfig(self))
     }
 }

@@ -54,6 +54,16 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
         .unwrap();
     assert!(dueling.network.dueling);
     dueling.validate().unwrap();
+    let piloted = dev().with_overrides(&["pilot.share=0.25".into()]).unwrap();
+    assert_eq!(piloted.pilot.maps.len(), 6, "the training ratios' maps");
+    piloted.validate().unwrap();
+    let mapless = ["pilot.share=0.25", "pilot.maps=[]"].map(String::from);
+    let err = dev()
+        .with_overrides(&mapless)
+        .unwrap()
+        .validate()
+        .unwrap_err();
+    assert!(err.to_string().contains("pilot.maps"), "{err}");
     let typo = dev().with_overrides(&["train.nope=1".into()]).unwrap_err();
     assert!(typo.to_string().contains("nope"), "{typo}");
     // An optional key that is unset can be set.
@@ -75,6 +85,8 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
         ("network.input_size=10", "network"),
         ("network.input_size=100", "replay.frame"),
         ("train.min_replay=4", "train.min_replay"),
+        ("pilot.share=1.5", "pilot.share = 1.5"),
+        (r#"pilot.maps=["2:1"]"#, "pilot.maps"),
     ] {
         let err = dev()
             .with_overrides(&[key.into()])

@@ -1,0 +1,139 @@
+//! Demonstrations: a share of the episodes is driven by the pilot ([`pedreg_sim::Pilot`]), which
+//! follows the HRI map of the episode's ratio to its best cells, so that the replay holds the
+//! detours a greedy policy would rarely find (`actor --pilot-share F --pilot-map RATIO=FILE`).
+//! The actor's ε still applies: with its probability a move is random, so the demonstrations
+//! stray and recover. Their transitions are ordinary off-policy data; their reports say
+//! `piloted`.
+
+use pedreg_sim::{Action, HriRow, Pilot, Ratio};
+use rand::Rng;
+use std::collections::HashMap;
+
+/// The pilots of the ratios that have a map, and how often an episode is theirs.
+#[derive(Debug, Clone)]
+pub struct Demonstrations {
+    share: f64,
+    pilots: HashMap<Ratio, Pilot>,
+}
+
+impl Demonstrations {
+    /// `share` of the episodes (0..=1) of each ratio in `maps` (`RATIO=FILE` of `sim hri-map`)
+    /// are the pilot's.
+    pub fn load(share: f64, maps: &[String]) -> Result<Self, String> {
+        if !(0.0..=1.0).contains(&share) {
+            return Err(format!("--pilot-share {share} is out of range: use 0..=1"));
+        }
+        let mut pilots = HashMap::new();
+        for spec in maps {
+            let (ratio, path) = spec
+                .split_once('=')
+                .ok_or_else(|| format!("--pilot-map {spec:?}: use RATIO=FILE, e.g. 2:1=map.csv"))?;
+            let ratio: Ratio = ratio
+                .parse()
+                .map_err(|e| format!("--pilot-map {spec:?}: {e}"))?;
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| format!("--pilot-map {spec:?}: cannot read {path}: {e}"))?;
+            let pilot = pilot_of(&text).map_err(|e| format!("--pilot-map {spec:?}: {e}"))?;
+            pilots.insert(ratio, pilot);
+        }
+        if share > 0.0 && pilots.is_empty() {
+            return Err("--pilot-share needs at least one --pilot-map RATIO=FILE".into());
+        }
+        Ok(Self { share, pilots })
+    }
+
+    /// Whether an episode of `ratio` is the pilot's, drawn from the episode's own stream.
+    pub fn draw(&self, ratio: Ratio, rng: &mut impl Rng) -> bool {
+        self.share > 0.0 && self.pilots.contains_key(&ratio) && rng.random_bool(self.share)
+    }
+
+    /// The move of a piloted episode of `ratio` with the robot at (x, y): the pilot's, or with
+    /// probability `epsilon` a random one.
+    pub fn action(
+        &self,
+        ratio: Ratio,
+        (x, y): (f32, f32),
+        epsilon: f32,
+        rng: &mut impl Rng,
+    ) -> Action {
+        match self.pilots.get(&ratio) {
+            Some(pilot) if rng.random::<f32>() >= epsilon => pilot.action(x, y),
+            _ => Action::ALL[rng.random_range(0..Action::ALL.len())],
+        }
+    }
+}
+
+/// The pilot of a map's text.
+fn pilot_of(text: &str) -> Result<Pilot, String> {
+    let scores: Vec<(f32, f32, f64)> = HriRow::parse_map(text)?
+        .iter()
+        .filter_map(|row| row.position().map(|(x, y)| (x, y, row.mean)))
+        .collect();
+    Pilot::new(&scores).ok_or_else(|| "the map has no robot position".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn map_file(dir: &std::path::Path) -> String {
+        // The best pair is (2, 3.2)-(2, 3.4); every other cell is worse.
+        let mut text = String::from(
+            "x,y,runs,mean,sd,raw_mean,values\nnone,none,1,90.000,0.000,90.00,90.00\n",
+        );
+        for gx in 0..20 {
+            for gy in 0..40 {
+                let (x, y) = (gx as f32 / 5.0, gy as f32 / 5.0);
+                let mean = if gx == 10 && (gy == 16 || gy == 17) {
+                    120.0
+                } else {
+                    100.0
+                };
+                text.push_str(&format!("{x},{y},1,{mean:.3},0.000,{mean:.2},{mean:.2}\n"));
+            }
+        }
+        let path = dir.join("2-1.csv");
+        std::fs::write(&path, text).unwrap();
+        format!("2:1={}", path.display())
+    }
+
+    #[test]
+    fn a_share_of_the_mapped_ratios_episodes_is_piloted_toward_the_best_cells() {
+        let dir = tempfile::tempdir().unwrap();
+        let demos = Demonstrations::load(0.25, &[map_file(dir.path())]).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let two_one: Ratio = "2:1".parse().unwrap();
+        let piloted = (0..4000).filter(|_| demos.draw(two_one, &mut rng)).count();
+        assert!((900..1100).contains(&piloted), "{piloted} of 4000");
+        assert!(!(0..100).any(|_| demos.draw("1:3".parse().unwrap(), &mut rng)));
+        // Greedy, it heads for the pair: from (0, 0) right first or up, never away.
+        let first = demos.action(two_one, (0.0, 0.0), 0.0, &mut rng);
+        assert!(matches!(first, Action::Right | Action::Up), "{first:?}");
+        assert_eq!(demos.action(two_one, (2.0, 3.2), 0.0, &mut rng), Action::Up);
+        assert_eq!(
+            demos.action(two_one, (2.0, 3.4), 0.0, &mut rng),
+            Action::Down
+        );
+        // With ε = 1 every move is random.
+        let moves: std::collections::HashSet<u32> = (0..200)
+            .map(|_| demos.action(two_one, (2.0, 3.2), 1.0, &mut rng).index())
+            .collect();
+        assert_eq!(moves.len(), 4);
+    }
+
+    #[test]
+    fn bad_pilot_settings_are_refused_with_what_to_do() {
+        let dir = tempfile::tempdir().unwrap();
+        let err = |share: f64, maps: &[String]| Demonstrations::load(share, maps).unwrap_err();
+        assert!(err(1.5, &[]).contains("0..=1"));
+        assert!(err(0.2, &[]).contains("--pilot-map"));
+        assert!(err(0.2, &["2:1".into()]).contains("RATIO=FILE"));
+        assert!(err(0.2, &["9:x=a.csv".into()]).contains("9:x"));
+        assert!(err(0.2, &["2:1=/nonexistent/map.csv".into()]).contains("cannot read"));
+        let bad = dir.path().join("bad.csv");
+        std::fs::write(&bad, "a,b\n1,2\n").unwrap();
+        assert!(err(0.2, &[format!("2:1={}", bad.display())]).contains("header"));
+        assert!(Demonstrations::load(0.0, &[]).is_ok());
+    }
+}
