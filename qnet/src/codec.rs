@@ -183,7 +183,12 @@ mod tests {
         );
         let file = std::fs::read(path).unwrap();
         let net = QNet::from_safetensors(&file, Device::Cpu).unwrap();
-        assert_eq!(*net.config(), NetConfig::paper(84));
+        // The paper's network at 84 px, with or without a dueling head.
+        let plain = NetConfig {
+            dueling: false,
+            ..*net.config()
+        };
+        assert_eq!(plain, NetConfig::paper(84));
         assert!(net.to_safetensors() == file, "the format is unchanged");
     }
 
