@@ -17,6 +17,17 @@ pub enum MapScope {
     Case3,
 }
 
+impl MapScope {
+    /// Whether a map of this scope holds the positions' values at `ratio`.
+    fn serves(self, ratio: Ratio) -> bool {
+        match self {
+            MapScope::Any => true,
+            MapScope::Ratio(r) => r == ratio,
+            MapScope::Case3 => false,
+        }
+    }
+}
+
 impl std::str::FromStr for MapScope {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
@@ -82,7 +93,7 @@ pub fn phase_scores(points: &[HriPoint], case: Case) -> Result<Vec<Scores>, Depl
         .map(|(ratio, _)| {
             points
                 .iter()
-                .filter(|p| matches!(p.scope, MapScope::Any) || p.scope == MapScope::Ratio(*ratio))
+                .filter(|p| p.scope.serves(*ratio))
                 .map(|p| (p.x, p.y, p.mean))
                 .collect()
         })
@@ -117,12 +128,7 @@ fn case_scores(points: &[HriPoint], case: Case) -> Result<Scores, DeployError> {
     let mut score: HashMap<(i64, i64), (f32, f32, f64, usize)> = HashMap::new();
     let ratios = case.ratios();
     for (ratio, seconds) in &ratios {
-        let of_ratio = |p: &&HriPoint| match p.scope {
-            MapScope::Any => true,
-            MapScope::Ratio(r) => r == *ratio,
-            MapScope::Case3 => false,
-        };
-        for p in points.iter().filter(of_ratio) {
+        for p in points.iter().filter(|p| p.scope.serves(*ratio)) {
             let key = ((p.x * 1000.0).round() as i64, (p.y * 1000.0).round() as i64);
             let entry = score.entry(key).or_insert((p.x, p.y, 0.0, 0));
             entry.2 += p.mean * f64::from(*seconds) / 400.0;
