@@ -39,9 +39,14 @@ pub struct EvaluationConfig {
     pub seed: u64,
 }
 
+/// `SCOPE=FILE` for the map committed in `docs/hri/DIR/` (paths relative to the clone's root).
+pub(crate) fn committed_map(scope: &str, dir: &str) -> String {
+    format!("{scope}=docs/hri/{dir}/map.csv")
+}
+
 impl Default for EvaluationConfig {
     fn default() -> Self {
-        let map = |ratio: &str, dir: &str| format!("{ratio}=docs/hri/{dir}/map.csv");
+        let map = committed_map;
         Self {
             every_s: 0,
             hri_maps: vec![

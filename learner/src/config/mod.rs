@@ -289,7 +289,7 @@ pub struct PilotConfig {
 
 impl Default for PilotConfig {
     fn default() -> Self {
-        let map = |ratio: &str, dir: &str| format!("{ratio}=docs/hri/{dir}/map.csv");
+        let map = crate::evaluation::committed_map;
         Self {
             share: 0.0,
             maps: vec![
