@@ -352,6 +352,8 @@ impl EvalPlan {
             Policy::Pilot => self.pilot.get(&job.case).map_or(&[][..], Vec::as_slice),
             _ => &[],
         };
+        // Only the network reads the frames.
+        env.set_observing(net.is_some());
         env.reset(job.seed, &scenario)?;
         let n = scenario.seconds as usize;
         let mut out = Episode {

@@ -50,6 +50,7 @@ pub struct Env {
     accumulated: f64,
     robot_cell: Option<(i32, i32)>,
     controlled: bool,
+    observing: bool,
 }
 
 const _: () = {
@@ -73,6 +74,7 @@ impl Env {
             accumulated: 0.0,
             robot_cell: None,
             controlled: false,
+            observing: true,
         })
     }
 
@@ -107,7 +109,18 @@ impl Env {
         self.raw_total = 0;
         self.accumulated = 0.0;
         self.render();
-        Ok(&self.obs)
+        Ok(self.observation())
+    }
+
+    /// Whether `reset` and `step` render the observation (on by default). Off, the observation
+    /// is empty: for runs that never look at it (HRI maps, fixed-robot baselines), where
+    /// rendering costs about 2% of the step. The physics does not change.
+    pub fn set_observing(&mut self, on: bool) {
+        let was = std::mem::replace(&mut self.observing, on);
+        if on && !was {
+            // The frame is current from the next call on.
+            self.render();
+        }
     }
 
     /// Advances one decision (one simulated second). The action moves a controlled robot one
@@ -116,7 +129,7 @@ impl Env {
     pub fn step(&mut self, action: Action) -> Step<'_> {
         if self.t >= self.scenario.seconds {
             return Step {
-                observation: &self.obs,
+                observation: self.observation(),
                 reward: 0.0,
                 done: true,
                 info: StepInfo {
@@ -179,7 +192,7 @@ impl Env {
             ..self.info()
         };
         Step {
-            observation: &self.obs,
+            observation: self.observation(),
             reward,
             done,
             info,
@@ -199,9 +212,9 @@ impl Env {
         }
     }
 
-    /// The current observation.
+    /// The current observation (empty while not observing).
     pub fn observation(&self) -> &[u8] {
-        &self.obs
+        if self.observing { &self.obs } else { &[] }
     }
 
     /// The observation's side in pixels.
@@ -261,6 +274,9 @@ impl Env {
     }
 
     fn render(&mut self) {
+        if !self.observing {
+            return;
+        }
         let frame = Scene {
             x: &self.world.x,
             y: &self.world.y,

@@ -186,7 +186,12 @@ pub fn hri_map(a: HriArgs) -> Result<()> {
             todo.iter()
                 .par_bridge()
                 .map_init(
-                    || Env::new(config).expect("validated config"),
+                    || {
+                        let mut env = Env::new(config).expect("validated config");
+                        // A map reads the outflow only.
+                        env.set_observing(false);
+                        env
+                    },
                     |env, &pos| {
                         let row = run_position(env, &config, &scenario, pos, runs, a.seed_base)?;
                         write_rows(&*file.lock().expect("csv lock"), [&row])?;
