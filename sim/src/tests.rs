@@ -3,8 +3,8 @@
 use proptest::prelude::*;
 
 use crate::{
-    Action, Calibration, Env, Injection, Layout, Navigation, Ratio, RobotMode, Scenario, SimConfig,
-    SimParams, grid_pos, run_episode,
+    Action, Calibration, Env, Injection, Kernel, Layout, Navigation, Ratio, RobotMode, Scenario,
+    SimConfig, SimParams, grid_pos, run_episode,
 };
 
 fn small() -> SimConfig {
@@ -240,6 +240,25 @@ fn same_seed_is_bit_identical() {
     assert_ne!(a.outflow_per_second, d.outflow_per_second);
 }
 
+#[test]
+fn not_observing_changes_nothing_but_the_frames() {
+    let s = Scenario::case2()
+        .seconds(30)
+        .robot(RobotMode::Fixed { x: 3.0, y: 3.0 });
+    let (mut seen, mut blind) = (Env::new(small()).unwrap(), Env::new(small()).unwrap());
+    blind.set_observing(false);
+    let a = run_episode(&mut seen, 4, &s, |_, _| Action::Up).unwrap();
+    let b = run_episode(&mut blind, 4, &s, |obs, _| {
+        assert!(obs.is_empty(), "a frame was rendered while not observing");
+        Action::Up
+    })
+    .unwrap();
+    assert_eq!(a, b);
+    // Observing again renders the current state at once.
+    blind.set_observing(true);
+    assert_eq!(blind.observation(), seen.observation());
+}
+
 /// Every navigation rule and injection rule the calibrations are built from.
 fn rule_configs() -> Vec<SimConfig> {
     let mut out = Vec::new();
@@ -328,12 +347,13 @@ fn bad_rule_values_are_refused_with_the_range() {
     }
 }
 
-/// The calibration of every map before the fidelity study reproduces the published 2:1 map
-/// (`docs/hri/geodesic-v3/2-1/map.csv`, seed 1000, 400 s) to the digits it records.
+/// Both calibrations reproduce their published 2:1 maps (seed 1000, 400 s) to the digits they
+/// record, with every pair kernel this CPU runs: the maps were computed before the kernels were
+/// rewritten for speed, so this holds the rewrites to the maps' bits. The cells: no robot, a
+/// corner, and closed-v2's best cell in the crowd.
 #[test]
-fn geodesic_v3_reproduces_the_published_map() {
-    let map = include_str!("../../docs/hri/geodesic-v3/2-1/map.csv");
-    let first_value = |x: &str, y: &str| -> String {
+fn calibrations_reproduce_their_published_maps() {
+    let first_value = |map: &str, x: &str, y: &str| -> String {
         let line = map
             .lines()
             .find(|l| l.starts_with(&format!("{x},{y},")))
@@ -341,18 +361,42 @@ fn geodesic_v3_reproduces_the_published_map() {
         let values = line.rsplit(',').next().unwrap();
         values.split(';').next().unwrap().to_string()
     };
-    let mut env = Env::new(SimConfig {
-        params: Calibration::GeodesicV3.params(),
-        ..small()
-    })
-    .unwrap();
-    for (robot, x, y) in [
+    let maps = [
+        (
+            Calibration::GeodesicV3,
+            include_str!("../../docs/hri/geodesic-v3/2-1/map.csv"),
+        ),
+        (
+            Calibration::ClosedV2,
+            include_str!("../../docs/hri/2-1/map.csv"),
+        ),
+    ];
+    let cells = [
         (RobotMode::Absent, "none", "none"),
         (RobotMode::Fixed { x: 0.0, y: 0.0 }, "0", "0"),
-    ] {
-        let s = Scenario::case2().seconds(400).robot(robot);
-        let r = run_episode(&mut env, 1000, &s, |_, _| Action::Up).unwrap();
-        assert_eq!(format!("{:.2}", r.accumulated_outflow), first_value(x, y));
+        (RobotMode::Fixed { x: 2.6, y: 3.2 }, "2.6", "3.2"),
+    ];
+    for (calibration, map) in maps {
+        let mut env = Env::new(SimConfig {
+            params: calibration.params(),
+            ..small()
+        })
+        .unwrap();
+        env.set_observing(false);
+        for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+            env.set_kernel(kernel).unwrap();
+            for (robot, x, y) in cells {
+                let s = Scenario::case2().seconds(400).robot(robot);
+                let r = run_episode(&mut env, 1000, &s, |_, _| Action::Up).unwrap();
+                assert_eq!(
+                    format!("{:.2}", r.accumulated_outflow),
+                    first_value(map, x, y),
+                    "{} at ({x}, {y}), {} kernel",
+                    calibration.name(),
+                    kernel.name()
+                );
+            }
+        }
     }
 }
 
