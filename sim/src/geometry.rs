@@ -42,6 +42,9 @@ pub struct Wall {
     pub normal: (f32, f32),
     /// 1 / |b − a|².
     pub inv_len2: f32,
+    /// The bounding box's corners: (min x, min y) and (max x, max y).
+    pub lo: (f32, f32),
+    pub hi: (f32, f32),
 }
 
 impl Wall {
@@ -128,6 +131,8 @@ fn wall(a: (f32, f32), b: (f32, f32), normal: (f32, f32)) -> Wall {
         b,
         normal,
         inv_len2: 1.0 / (ex * ex + ey * ey),
+        lo: (a.0.min(b.0), a.1.min(b.1)),
+        hi: (a.0.max(b.0), a.1.max(b.1)),
     }
 }
 

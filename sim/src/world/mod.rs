@@ -28,7 +28,7 @@ mod spawn;
 
 use navigation::heading;
 pub use pairs::Kernel;
-use pairs::{CellList, PairBuf, PairLaw, fast_exp};
+use pairs::{CellList, PairBuf, PairLaw, System, fast_exp};
 
 /// Which flow a pedestrian belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -102,8 +102,8 @@ pub(crate) struct World {
     // Scratch (sized once to the cap; never reallocated in the step).
     /// Per agent: x, y, vx, vy, r, copied for the pair kernel.
     cols: Vec<[f32; 5]>,
-    /// Per agent: the implicit 2×2 matrix (m11, m12, m22) and right-hand side (bx, by).
-    acc: Vec<[f32; 5]>,
+    /// Per agent: its implicit system (see `System`).
+    acc: Vec<System>,
     cell_of: Vec<u32>,
     /// Per agent: its grid cell (not compacted) at the start of the step, for the wall lookup.
     grid_of: Vec<u32>,
@@ -111,10 +111,12 @@ pub(crate) struct World {
     cell_start: Vec<u32>,
     cursor: Vec<u32>,
     sorted: Vec<u32>,
-    /// x, y, r of the agents in `sorted` order.
+    /// x, y, r, vx, vy of the agents in `sorted` order.
     sorted_x: Vec<f32>,
     sorted_y: Vec<f32>,
     sorted_r: Vec<f32>,
+    sorted_vx: Vec<f32>,
+    sorted_vy: Vec<f32>,
     grid: Grid,
     /// Grid cell → index among the cells that touch the walkable area (u32::MAX: none).
     compact: Vec<u32>,
@@ -282,10 +284,10 @@ impl World {
                 let (ax, ay) = (x0 + cx as f32 * cs, y0 + cy as f32 * cs);
                 let border = cx == 0 || cy == 0 || cx == nx - 1 || cy == ny - 1;
                 for (k, w) in geom.walls.iter().enumerate() {
-                    let touches = ax <= w.a.0.max(w.b.0) + far
-                        && ax + cs >= w.a.0.min(w.b.0) - far
-                        && ay <= w.a.1.max(w.b.1) + far
-                        && ay + cs >= w.a.1.min(w.b.1) - far;
+                    let touches = ax <= w.hi.0 + far
+                        && ax + cs >= w.lo.0 - far
+                        && ay <= w.hi.1 + far
+                        && ay + cs >= w.lo.1 - far;
                     if border || touches {
                         wall_cells[cy * nx + cx] |= 1 << k;
                     }
@@ -312,7 +314,7 @@ impl World {
             exits_pending: 0,
             counters: Counters::default(),
             cols: vec![[0.0; 5]; cap],
-            acc: vec![[0.0; 5]; cap],
+            acc: vec![System::default(); cap],
             cell_of: vec![0; cap],
             grid_of: vec![0; cap],
             near_wall: vec![false; cap],
@@ -328,6 +330,8 @@ impl World {
             sorted_x: vec![0.0; cap],
             sorted_y: vec![0.0; cap],
             sorted_r: vec![0.0; cap],
+            sorted_vx: vec![0.0; cap],
+            sorted_vy: vec![0.0; cap],
             grid: Grid {
                 x0,
                 y0,
@@ -429,13 +433,16 @@ impl World {
         let nav = p.navigation;
         for i in 0..n {
             let (ex, ey) = heading(nav, &self.geom, self.x[i], self.y[i], self.flow[i]);
-            self.acc[i] = [
+            self.acc[i] = System([
                 diag,
                 0.0,
                 diag,
                 m_dt * self.vx[i] + m_tau * self.v0[i] * ex,
                 m_dt * self.vy[i] + m_tau * self.v0[i] * ey,
-            ];
+                0.0,
+                0.0,
+                0.0,
+            ]);
             self.cols[i] = [self.x[i], self.y[i], self.vx[i], self.vy[i], self.r[i]];
         }
         let inv_b = 1.0 / p.b;
@@ -472,14 +479,17 @@ impl World {
             sorted_x,
             sorted_y,
             sorted_r,
+            sorted_vx,
+            sorted_vy,
             kernel,
             ..
         } = &mut *self;
         let cols = &cols[..n];
-        // x, y, r in cell-sorted order, so that each cell's agents are one contiguous run.
+        // x, y, r, vx, vy in cell-sorted order, so that each cell's agents are one contiguous run.
         for (k, &i) in sorted[..n].iter().enumerate() {
             let c = &cols[i as usize];
             (sorted_x[k], sorted_y[k], sorted_r[k]) = (c[0], c[1], c[4]);
+            (sorted_vx[k], sorted_vy[k]) = (c[2], c[3]);
         }
         let cells = CellList {
             cell_start,
@@ -488,10 +498,12 @@ impl World {
             x: &sorted_x[..n],
             y: &sorted_y[..n],
             r: &sorted_r[..n],
+            vx: &sorted_vx[..n],
+            vy: &sorted_vy[..n],
         };
         pairs.collect(*kernel, &cells, cutoff);
         pairs.compute(*kernel, law);
-        pairs.scatter(cols, &mut acc[..n]);
+        pairs.scatter(*kernel, &mut acc[..n]);
         self.counters.pairs += self.pairs.len() as u64;
     }
 
@@ -531,10 +543,7 @@ impl World {
                 let w = &self.geom.walls[candidates.trailing_zeros() as usize];
                 candidates &= candidates - 1;
                 // Cheap reject by the wall's bounding box.
-                if px < w.a.0.min(w.b.0) - far
-                    || px > w.a.0.max(w.b.0) + far
-                    || py < w.a.1.min(w.b.1) - far
-                    || py > w.a.1.max(w.b.1) + far
+                if px < w.lo.0 - far || px > w.hi.0 + far || py < w.lo.1 - far || py > w.hi.1 + far
                 {
                     continue;
                 }
@@ -634,13 +643,16 @@ impl World {
             }
             let min = p.guard_fraction * self.r[i];
             // A pedestrian farther than GUARD_REACH beyond its radius from every wall at the
-            // start of the step cannot reach its guard distance in one step.
-            let walls: &[crate::Wall] = if self.near_wall[i] {
-                &self.geom.walls
+            // start of the step cannot reach its guard distance in one step, nor any wall that
+            // is not a candidate of its cell (they are farther still), in wall order as before.
+            let mut candidates = if self.near_wall[i] {
+                self.wall_cells[self.grid_of[i] as usize]
             } else {
-                &[]
+                0
             };
-            for w in walls {
+            while candidates != 0 {
+                let w = &self.geom.walls[candidates.trailing_zeros() as usize];
+                candidates &= candidates - 1;
                 let (_, _, t) = w.closest(px, py);
                 if !(0.0..=1.0).contains(&t) {
                     continue;
@@ -655,10 +667,10 @@ impl World {
                     self.counters.wall_guards += 1;
                 }
             }
-            let corners: &[(f32, f32)] = if walls.is_empty() {
-                &[]
-            } else {
+            let corners: &[(f32, f32)] = if self.near_wall[i] {
                 &self.geom.corners
+            } else {
+                &[]
             };
             for &(cx, cy) in corners {
                 let (dx, dy) = (px - cx, py - cy);
