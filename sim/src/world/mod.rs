@@ -28,7 +28,7 @@ mod spawn;
 
 use navigation::heading;
 pub use pairs::Kernel;
-use pairs::{CellList, PairBuf, PairLaw, System, fast_exp};
+use pairs::{CellList, PairBuf, PairLaw, fast_exp};
 
 /// Which flow a pedestrian belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -102,8 +102,8 @@ pub(crate) struct World {
     // Scratch (sized once to the cap; never reallocated in the step).
     /// Per agent: x, y, vx, vy, r, copied for the pair kernel.
     cols: Vec<[f32; 5]>,
-    /// Per agent: its implicit system (see `System`).
-    acc: Vec<System>,
+    /// Per agent: the implicit 2×2 matrix (m11, m12, m22) and right-hand side (bx, by).
+    acc: Vec<[f32; 5]>,
     cell_of: Vec<u32>,
     /// Per agent: its grid cell (not compacted) at the start of the step, for the wall lookup.
     grid_of: Vec<u32>,
@@ -111,12 +111,10 @@ pub(crate) struct World {
     cell_start: Vec<u32>,
     cursor: Vec<u32>,
     sorted: Vec<u32>,
-    /// x, y, r, vx, vy of the agents in `sorted` order.
+    /// x, y, r of the agents in `sorted` order.
     sorted_x: Vec<f32>,
     sorted_y: Vec<f32>,
     sorted_r: Vec<f32>,
-    sorted_vx: Vec<f32>,
-    sorted_vy: Vec<f32>,
     grid: Grid,
     /// Grid cell → index among the cells that touch the walkable area (u32::MAX: none).
     compact: Vec<u32>,
@@ -314,7 +312,7 @@ impl World {
             exits_pending: 0,
             counters: Counters::default(),
             cols: vec![[0.0; 5]; cap],
-            acc: vec![System::default(); cap],
+            acc: vec![[0.0; 5]; cap],
             cell_of: vec![0; cap],
             grid_of: vec![0; cap],
             near_wall: vec![false; cap],
@@ -330,8 +328,6 @@ impl World {
             sorted_x: vec![0.0; cap],
             sorted_y: vec![0.0; cap],
             sorted_r: vec![0.0; cap],
-            sorted_vx: vec![0.0; cap],
-            sorted_vy: vec![0.0; cap],
             grid: Grid {
                 x0,
                 y0,
@@ -433,16 +429,13 @@ impl World {
         let nav = p.navigation;
         for i in 0..n {
             let (ex, ey) = heading(nav, &self.geom, self.x[i], self.y[i], self.flow[i]);
-            self.acc[i] = System([
+            self.acc[i] = [
                 diag,
                 0.0,
                 diag,
                 m_dt * self.vx[i] + m_tau * self.v0[i] * ex,
                 m_dt * self.vy[i] + m_tau * self.v0[i] * ey,
-                0.0,
-                0.0,
-                0.0,
-            ]);
+            ];
             self.cols[i] = [self.x[i], self.y[i], self.vx[i], self.vy[i], self.r[i]];
         }
         let inv_b = 1.0 / p.b;
@@ -479,17 +472,14 @@ impl World {
             sorted_x,
             sorted_y,
             sorted_r,
-            sorted_vx,
-            sorted_vy,
             kernel,
             ..
         } = &mut *self;
         let cols = &cols[..n];
-        // x, y, r, vx, vy in cell-sorted order, so that each cell's agents are one contiguous run.
+        // x, y, r in cell-sorted order, so that each cell's agents are one contiguous run.
         for (k, &i) in sorted[..n].iter().enumerate() {
             let c = &cols[i as usize];
             (sorted_x[k], sorted_y[k], sorted_r[k]) = (c[0], c[1], c[4]);
-            (sorted_vx[k], sorted_vy[k]) = (c[2], c[3]);
         }
         let cells = CellList {
             cell_start,
@@ -498,12 +488,10 @@ impl World {
             x: &sorted_x[..n],
             y: &sorted_y[..n],
             r: &sorted_r[..n],
-            vx: &sorted_vx[..n],
-            vy: &sorted_vy[..n],
         };
         pairs.collect(*kernel, &cells, cutoff);
         pairs.compute(*kernel, law);
-        pairs.scatter(*kernel, &mut acc[..n]);
+        pairs.scatter(cols, &mut acc[..n]);
         self.counters.pairs += self.pairs.len() as u64;
     }
 

@@ -85,22 +85,17 @@ pub(super) struct PairBuf {
     /// it, so the pairs of one i are consecutive.
     pi: Vec<u32>,
     pj: Vec<u32>,
-    // Per pair, what `collect` leaves and what `compute` makes of it in the same place:
-    //   p11: r_i + r_j → P11        p12: vx_j → P12        p22: vy_j → P22
-    //   fix: dx → i's right-hand side x term, f nx + P11 vx_j + P12 vy_j;  fiy: dy → its y term
-    //   fjx: vx_i → j's x term, −f nx + P11 vx_i + P12 vy_i;               fjy: vy_i → its y term
-    // so that `scatter` only adds.
+    // Outputs of `compute`: the implicit matrix P and the force f·n of each pair (before it,
+    // `collect` leaves each pair's dx, dy and r_i + r_j in fx, fy and p11).
     p11: Vec<f32>,
     p12: Vec<f32>,
     p22: Vec<f32>,
-    fix: Vec<f32>,
-    fiy: Vec<f32>,
-    fjx: Vec<f32>,
-    fjy: Vec<f32>,
+    fx: Vec<f32>,
+    fy: Vec<f32>,
 }
 
-/// The cell list as `collect` walks it: agents sorted by cell, their x, y, r, vx, vy in that
-/// order, and per cell the two runs of the half stencil.
+/// The cell list as `collect` walks it: agents sorted by cell, their x, y, r in that order, and
+/// per cell the two runs of the half stencil.
 pub(super) struct CellList<'a> {
     /// Per cell, where its agents start in `sorted` (one more entry than cells).
     pub(super) cell_start: &'a [u32],
@@ -112,8 +107,6 @@ pub(super) struct CellList<'a> {
     pub(super) x: &'a [f32],
     pub(super) y: &'a [f32],
     pub(super) r: &'a [f32],
-    pub(super) vx: &'a [f32],
-    pub(super) vy: &'a [f32],
 }
 
 /// Lanes a vector step may write past the kept pairs (the compressed store writes all eight).
@@ -149,10 +142,8 @@ impl PairBuf {
                 &mut self.p11,
                 &mut self.p12,
                 &mut self.p22,
-                &mut self.fix,
-                &mut self.fiy,
-                &mut self.fjx,
-                &mut self.fjy,
+                &mut self.fx,
+                &mut self.fy,
             ] {
                 v.resize(size, 0.0);
             }
@@ -189,8 +180,7 @@ impl PairBuf {
             let (u0, u1) = (start(up_first), start(up_end));
             for a in s..e {
                 self.reserve(own_end - a - 1 + u1 - u0);
-                let me = [cells.x[a], cells.y[a], cells.r[a], cells.vx[a], cells.vy[a]];
-                let me = (cells.sorted[a], me);
+                let me = (cells.sorted[a], [cells.x[a], cells.y[a], cells.r[a]]);
                 for run in [a + 1..own_end, u0..u1] {
                     #[cfg(target_arch = "x86_64")]
                     if AVX2 {
@@ -209,7 +199,7 @@ impl PairBuf {
     #[inline(always)]
     fn push_run(
         &mut self,
-        (i, me): (u32, [f32; 5]),
+        (i, me): (u32, [f32; 3]),
         cells: &CellList<'_>,
         run: std::ops::Range<usize>,
         cutoff: f32,
@@ -220,16 +210,13 @@ impl PairBuf {
             &cells.y[run.clone()],
             &cells.r[run.clone()],
         );
-        let (vxs, vys) = (&cells.vx[run.clone()], &cells.vy[run.clone()]);
         let js = &cells.sorted[run];
         let (pi, pj) = (&mut self.pi[base..], &mut self.pj[base..]);
         let (gx, gy, gr) = (
-            &mut self.fix[base..],
-            &mut self.fiy[base..],
+            &mut self.fx[base..],
+            &mut self.fy[base..],
             &mut self.p11[base..],
         );
-        let (vjx, vjy) = (&mut self.p12[base..], &mut self.p22[base..]);
-        let (vix, viy) = (&mut self.fjx[base..], &mut self.fjy[base..]);
         let mut kept = 0;
         for k in 0..xs.len() {
             let dx = me[0] - xs[k];
@@ -239,7 +226,6 @@ impl PairBuf {
             let d2 = dx * dx + dy * dy;
             (pi[kept], pj[kept]) = (i, js[k]);
             (gx[kept], gy[kept], gr[kept]) = (dx, dy, rij);
-            (vjx[kept], vjy[kept], vix[kept], viy[kept]) = (vxs[k], vys[k], me[3], me[4]);
             kept += usize::from(d2 < reach * reach);
         }
         self.len = base + kept;
@@ -252,7 +238,7 @@ impl PairBuf {
     #[inline]
     fn push_run_avx2(
         &mut self,
-        (i, me): (u32, [f32; 5]),
+        (i, me): (u32, [f32; 3]),
         cells: &CellList<'_>,
         run: std::ops::Range<usize>,
         cutoff: f32,
@@ -263,13 +249,11 @@ impl PairBuf {
             _mm256_set1_ps(me[1]),
             _mm256_set1_ps(me[2]),
         );
-        let (vxi, vyi) = (_mm256_set1_ps(me[3]), _mm256_set1_ps(me[4]));
         let cut = _mm256_set1_ps(cutoff);
         let vi = _mm256_set1_epi32(i as i32);
         let mut kept = self.len;
         assert!(kept + SLACK <= self.pi.len() && run.end <= cells.x.len());
         assert!(cells.y.len() == cells.x.len() && cells.r.len() == cells.x.len());
-        assert!(cells.vx.len() == cells.x.len() && cells.vy.len() == cells.x.len());
         assert!(cells.sorted.len() == cells.x.len());
         let mut k = run.start;
         while k < run.end {
@@ -281,8 +265,6 @@ impl PairBuf {
                 let xs = _mm256_maskload_ps(cells.x.as_ptr().add(k), mask);
                 let ys = _mm256_maskload_ps(cells.y.as_ptr().add(k), mask);
                 let rs = _mm256_maskload_ps(cells.r.as_ptr().add(k), mask);
-                let vxs = _mm256_maskload_ps(cells.vx.as_ptr().add(k), mask);
-                let vys = _mm256_maskload_ps(cells.vy.as_ptr().add(k), mask);
                 let js = _mm256_maskload_epi32(cells.sorted.as_ptr().add(k).cast(), mask);
                 let dx = _mm256_sub_ps(xi, xs);
                 let dy = _mm256_sub_ps(yi, ys);
@@ -295,18 +277,10 @@ impl PairBuf {
                 let packed = _mm256_permutevar8x32_epi32(js, order);
                 _mm256_storeu_si256(self.pj.as_mut_ptr().add(kept).cast(), packed);
                 _mm256_storeu_si256(self.pi.as_mut_ptr().add(kept).cast(), vi);
-                for (out, v) in [
-                    (&mut self.fix, dx),
-                    (&mut self.fiy, dy),
-                    (&mut self.p11, rij),
-                    (&mut self.p12, vxs),
-                    (&mut self.p22, vys),
-                ] {
+                for (out, v) in [(&mut self.fx, dx), (&mut self.fy, dy), (&mut self.p11, rij)] {
                     let packed = _mm256_permutevar8x32_ps(v, order);
                     _mm256_storeu_ps(out.as_mut_ptr().add(kept), packed);
                 }
-                _mm256_storeu_ps(self.fjx.as_mut_ptr().add(kept), vxi);
-                _mm256_storeu_ps(self.fjy.as_mut_ptr().add(kept), vyi);
                 kept += lanes.count_ones() as usize;
             }
             k += 8;
@@ -314,8 +288,8 @@ impl PairBuf {
         self.len = kept;
     }
 
-    /// Force terms of every kept pair: P = c (I − n nᵀ) + kn n nᵀ and both agents' right-hand
-    /// side terms f n + P v_other, from what `collect` left (see `PairBuf`'s fields).
+    /// Force terms of every kept pair: P = c (I − n nᵀ) + kn n nᵀ and f n, from the dx, dy and
+    /// r_i + r_j that `collect` left in fx, fy and p11.
     #[inline(never)]
     pub(super) fn compute(&mut self, kernel: Kernel, law: PairLaw) {
         match kernel {
@@ -340,11 +314,9 @@ impl PairBuf {
     fn compute_with(&mut self, law: PairLaw) {
         let n = self.len;
         let (p11, p12, p22) = (&mut self.p11[..n], &mut self.p12[..n], &mut self.p22[..n]);
-        let (fix, fiy) = (&mut self.fix[..n], &mut self.fiy[..n]);
-        let (fjx, fjy) = (&mut self.fjx[..n], &mut self.fjy[..n]);
+        let (fx, fy) = (&mut self.fx[..n], &mut self.fy[..n]);
         for q in 0..n {
-            let (dx, dy, rij) = (fix[q], fiy[q], p11[q]);
-            let (vxj, vyj, vxi, vyi) = (p12[q], p22[q], fjx[q], fjy[q]);
+            let (dx, dy, rij) = (fx[q], fy[q], p11[q]);
             let d = (dx * dx + dy * dy).sqrt();
             // Coincident centres: a fixed direction keeps this deterministic.
             let apart = d > 1e-6;
@@ -359,14 +331,11 @@ impl PairBuf {
             let kn = if touching { kn + law.kn_body } else { kn };
             let c = if touching { -law.kappa * gap } else { 0.0 };
             let s = kn - c;
-            let (a, b, d) = (c + s * nx * nx, s * nx * ny, c + s * ny * ny);
-            let (fx, fy) = (f * nx, f * ny);
-            (p11[q], p12[q], p22[q]) = (a, b, d);
-            // The other body's velocity enters explicitly (the block-Jacobi step).
-            fix[q] = fx + a * vxj + b * vyj;
-            fiy[q] = fy + b * vxj + d * vyj;
-            fjx[q] = -fx + a * vxi + b * vyi;
-            fjy[q] = -fy + b * vxi + d * vyi;
+            p11[q] = c + s * nx * nx;
+            p12[q] = s * nx * ny;
+            p22[q] = c + s * ny * ny;
+            fx[q] = f * nx;
+            fy[q] = f * ny;
         }
     }
 
@@ -374,163 +343,35 @@ impl PairBuf {
     /// registers over its consecutive pairs (no pair of them touches i as its j), which is the
     /// same sequence of additions as going through memory.
     #[inline(never)]
-    pub(super) fn scatter(&self, kernel: Kernel, acc: &mut [System]) {
-        match kernel {
-            Kernel::Scalar => self.scatter_scalar(acc),
-            // SAFETY: `World::set_kernel` admits Avx2 only where the CPU has it.
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 => unsafe { self.scatter_avx2(acc) },
-            #[cfg(not(target_arch = "x86_64"))]
-            Kernel::Avx2 => unreachable!("World::set_kernel admits Avx2 on x86-64 only"),
-        }
-    }
-
-    fn scatter_scalar(&self, acc: &mut [System]) {
+    pub(super) fn scatter(&self, cols: &[[f32; 5]], acc: &mut [[f32; 5]]) {
         let n = self.len;
         let (pi, pj) = (&self.pi[..n], &self.pj[..n]);
         let (p11, p12, p22) = (&self.p11[..n], &self.p12[..n], &self.p22[..n]);
-        let (fix, fiy, fjx, fjy) = (
-            &self.fix[..n],
-            &self.fiy[..n],
-            &self.fjx[..n],
-            &self.fjy[..n],
-        );
+        let (fx, fy) = (&self.fx[..n], &self.fy[..n]);
         let mut q = 0;
         while q < n {
             let i = pi[q] as usize;
+            let ci = cols[i];
             let mut ai = acc[i];
             while q < n && pi[q] as usize == i {
-                let (p11, p12, p22) = (p11[q], p12[q], p22[q]);
+                let j = pj[q] as usize;
+                let (p11, p12, p22, fx, fy) = (p11[q], p12[q], p22[q], fx[q], fy[q]);
+                let cj = &cols[j];
                 ai[0] += p11;
                 ai[1] += p12;
                 ai[2] += p22;
-                ai[3] += fix[q];
-                ai[4] += fiy[q];
-                let aj = &mut acc[pj[q] as usize];
+                ai[3] += fx + p11 * cj[2] + p12 * cj[3];
+                ai[4] += fy + p12 * cj[2] + p22 * cj[3];
+                let aj = &mut acc[j];
                 aj[0] += p11;
                 aj[1] += p12;
                 aj[2] += p22;
-                aj[3] += fjx[q];
-                aj[4] += fjy[q];
+                aj[3] += -fx + p11 * ci[2] + p12 * ci[3];
+                aj[4] += -fy + p12 * ci[2] + p22 * ci[3];
                 q += 1;
             }
             acc[i] = ai;
         }
-    }
-
-    /// `scatter` eight pairs at a time: each pair's terms for i and for j transposed into one
-    /// row each, and each row added to its agent's system as one vector, pair by pair in pair
-    /// order: the scalar loop's additions, so its bits.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn scatter_avx2(&self, acc: &mut [System]) {
-        use std::arch::x86_64::*;
-        let n = self.len;
-        if n == 0 {
-            return;
-        }
-        // `collect` reserved SLACK lanes past the pairs it kept: every load below is in bounds.
-        assert!(n + SLACK <= self.pi.len());
-        let (pi, pj) = (&self.pi[..n], &self.pj[..n]);
-        let mut current = pi[0] as usize;
-        // SAFETY: a `System` is 32-byte aligned (and `acc[current]` is bounds-checked).
-        let mut ai = unsafe { _mm256_load_ps(acc[current].0.as_ptr()) };
-        let mut q = 0;
-        while q < n {
-            let left = (n - q).min(8);
-            // SAFETY: q + 8 ≤ n + SLACK, inside every buffer.
-            let (for_i, for_j) = unsafe {
-                let load = |v: &[f32]| _mm256_loadu_ps(v.as_ptr().add(q));
-                let (p11, p12, p22) = (load(&self.p11), load(&self.p12), load(&self.p22));
-                (
-                    rows_of(p11, p12, p22, load(&self.fix), load(&self.fiy)),
-                    rows_of(p11, p12, p22, load(&self.fjx), load(&self.fjy)),
-                )
-            };
-            let pairs = pi[q..q + left].iter().zip(&pj[q..q + left]);
-            for ((&i, &j), (row_i, row_j)) in pairs.zip(for_i.iter().zip(&for_j)) {
-                let (i, j) = (i as usize, j as usize);
-                // SAFETY: aligned, and the indexing is bounds-checked.
-                unsafe {
-                    if i != current {
-                        _mm256_store_ps(acc[current].0.as_mut_ptr(), ai);
-                        current = i;
-                        ai = _mm256_load_ps(acc[i].0.as_ptr());
-                    }
-                    ai = _mm256_add_ps(ai, *row_i);
-                    let aj = acc[j].0.as_mut_ptr();
-                    _mm256_store_ps(aj, _mm256_add_ps(_mm256_load_ps(aj), *row_j));
-                }
-            }
-            q += 8;
-        }
-        // SAFETY: as above.
-        unsafe { _mm256_store_ps(acc[current].0.as_mut_ptr(), ai) };
-    }
-}
-
-/// Eight rows (a, b, c, d, e, 0, 0, 0), one per lane of the five vectors: an 8×8 transpose with
-/// three zero vectors.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[inline]
-fn rows_of(
-    a: std::arch::x86_64::__m256,
-    b: std::arch::x86_64::__m256,
-    c: std::arch::x86_64::__m256,
-    d: std::arch::x86_64::__m256,
-    e: std::arch::x86_64::__m256,
-) -> [std::arch::x86_64::__m256; 8] {
-    use std::arch::x86_64::*;
-    let z = _mm256_setzero_ps();
-    // Per 128-bit half: lanes 0, 1 (lo) and 2, 3 (hi) of each half, interleaved.
-    let (ab_lo, ab_hi) = (_mm256_unpacklo_ps(a, b), _mm256_unpackhi_ps(a, b));
-    let (cd_lo, cd_hi) = (_mm256_unpacklo_ps(c, d), _mm256_unpackhi_ps(c, d));
-    let (e_lo, e_hi) = (_mm256_unpacklo_ps(e, z), _mm256_unpackhi_ps(e, z));
-    // (a, b, c, d) of lanes 0, 1, 2, 3 in the low halves and 4, 5, 6, 7 in the high ones.
-    let abcd = [
-        _mm256_shuffle_ps::<0x44>(ab_lo, cd_lo),
-        _mm256_shuffle_ps::<0xEE>(ab_lo, cd_lo),
-        _mm256_shuffle_ps::<0x44>(ab_hi, cd_hi),
-        _mm256_shuffle_ps::<0xEE>(ab_hi, cd_hi),
-    ];
-    let e0 = [
-        _mm256_shuffle_ps::<0x44>(e_lo, z),
-        _mm256_shuffle_ps::<0xEE>(e_lo, z),
-        _mm256_shuffle_ps::<0x44>(e_hi, z),
-        _mm256_shuffle_ps::<0xEE>(e_hi, z),
-    ];
-    let low = |m: usize| _mm256_permute2f128_ps::<0x20>(abcd[m], e0[m]);
-    let high = |m: usize| _mm256_permute2f128_ps::<0x31>(abcd[m], e0[m]);
-    [
-        low(0),
-        low(1),
-        low(2),
-        low(3),
-        high(0),
-        high(1),
-        high(2),
-        high(3),
-    ]
-}
-
-/// One agent's implicit system: the 2×2 matrix (m11, m12, m22) and the right-hand side (bx, by),
-/// padded to eight lanes and aligned so that the AVX2 scatter adds a pair's terms to it as one
-/// vector (the padding stays zero).
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-#[repr(C, align(32))]
-pub(super) struct System(pub(super) [f32; 8]);
-
-impl std::ops::Deref for System {
-    type Target = [f32; 8];
-    fn deref(&self) -> &[f32; 8] {
-        &self.0
-    }
-}
-
-impl std::ops::DerefMut for System {
-    fn deref_mut(&mut self) -> &mut [f32; 8] {
-        &mut self.0
     }
 }
 
@@ -577,7 +418,7 @@ mod tests {
 
     /// The single loop over the pairs that `PairBuf`'s three passes replaced: the reference they
     /// must match bit for bit.
-    fn single_loop_pairs(w: &World, law: PairLaw, acc: &mut [System]) {
+    fn single_loop_pairs(w: &World, law: PairLaw, acc: &mut [[f32; 5]]) {
         let cols = &w.cols;
         let mut pair = |i: usize, j: usize| {
             let dx = cols[i][0] - cols[j][0];
