@@ -360,10 +360,7 @@ fn spawn_actors(
         // One seed for the run: the network's initialisation and the actors' crowds and draws.
         .arg("--run-seed")
         .arg(config.train.seed.to_string());
-    if config.pilot.share > 0.0 {
-        command.arg(format!("--pilot-share={}", config.pilot.share));
-        command.args(config.pilot.maps.iter().map(|m| format!("--pilot-map={m}")));
-    }
+    command.args(config.pilot.actor_args());
     if !config.replay_source.external.is_empty() {
         // Through the learner, which forwards inserts to the external replay (the learner's shm
         // service does not exist then).

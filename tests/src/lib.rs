@@ -121,7 +121,7 @@ impl Drop for Process {
 
 /// `--set` overrides that make `learner serve --preset cpu` train within seconds on two cores:
 /// tiny replay, training from 32 transitions, weights published every 5 updates.
-pub const TINY_LEARNER_SETTINGS: [&str; 12] = [
+pub const TINY_LEARNER_SETTINGS: [&str; 14] = [
     "--set",
     "replay.capacity=2000",
     "--set",
@@ -132,9 +132,11 @@ pub const TINY_LEARNER_SETTINGS: [&str; 12] = [
     "server.publish_every=5",
     "--set",
     "train.target_sync_every=20",
-    // The tests' maps and crowds are not the evaluation's.
+    // The tests' maps and crowds are not the evaluation's, nor the pilot's.
     "--set",
     "evaluation.every_s=0",
+    "--set",
+    "pilot.share=0",
 ];
 
 /// `learner serve --preset cpu` at 36 px on `listen` with its run directory `run_dir`, no

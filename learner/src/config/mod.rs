@@ -305,6 +305,31 @@ impl Default for PilotConfig {
 }
 
 impl PilotConfig {
+    /// The flags that turn the pilot on in the actors `learner serve` starts. None when the share
+    /// is 0, or when a map is missing (the run goes on without demonstrations and says so once,
+    /// as the evaluation does without its maps).
+    pub(crate) fn actor_args(&self) -> Vec<String> {
+        if self.share == 0.0 {
+            return Vec::new();
+        }
+        let missing: Vec<&str> = self
+            .maps
+            .iter()
+            .filter_map(|spec| spec.split_once('=').map(|(_, f)| f))
+            .filter(|f| !std::path::Path::new(f).is_file())
+            .collect();
+        if !missing.is_empty() {
+            tracing::warn!(
+                "no pilot demonstrations: pilot.maps names no such file: {} (run from the project's root or give other maps; pilot.share = 0 silences this)",
+                missing.join(", ")
+            );
+            return Vec::new();
+        }
+        let mut args = vec![format!("--pilot-share={}", self.share)];
+        args.extend(self.maps.iter().map(|m| format!("--pilot-map={m}")));
+        args
+    }
+
     fn validate(&self) -> Result<(), LearnerError> {
         if !(0.0..=1.0).contains(&self.share) {
             return bad("pilot.share", self.share, "in 0..=1");
@@ -379,7 +404,9 @@ impl LearnerConfig {
     /// target copy every 1000 updates: over 3 seeds x 30 minutes this got 75.3% of the oracle's
     /// gain pooled over the cases and starts, against 65.1% for γ 0.95, one-step returns and a
     /// copy every 250 updates, the difference's 95% interval [+0.7, +19.0]
-    /// (docs/training/cpu-m09-g99-n5-t1000-30min).
+    /// (docs/training/cpu-m09-g99-n5-t1000-30min). The pilot drives a quarter of the spawned
+    /// actors' episodes: +3.4 points pooled on held-out crowds, interval [+0.3, +6.3], most of
+    /// it in case 2 and from the far start (docs/training/cpu-pilot25-30min).
     pub fn cpu() -> Self {
         let mut config = Self::paper();
         config.network = NetConfig::paper(84);
@@ -392,6 +419,7 @@ impl LearnerConfig {
         config.train.munchausen = 0.9;
         config.train.target_sync_every = 1000;
         config.evaluation.every_s = 300;
+        config.pilot.share = 0.25;
         config
     }
 

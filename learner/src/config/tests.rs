@@ -146,3 +146,26 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
     no_tokens.server.robot_token = "r-token".into();
     no_tokens.clone().validate().unwrap();
 }
+
+#[test]
+fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
+    assert_eq!(LearnerConfig::cpu().pilot.share, 0.25);
+    assert!(
+        LearnerConfig::paper().pilot.actor_args().is_empty(),
+        "share 0"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let map = dir.path().join("map.csv");
+    std::fs::write(&map, "x,y,runs,mean,sd,raw_mean,values\n").unwrap();
+    let mut pilot = LearnerConfig::cpu().pilot;
+    pilot.maps = vec![format!("2:1={}", map.display())];
+    assert_eq!(
+        pilot.actor_args(),
+        [
+            "--pilot-share=0.25".to_string(),
+            format!("--pilot-map=2:1={}", map.display())
+        ]
+    );
+    pilot.maps.push("5:1=no/such/map.csv".into());
+    assert!(pilot.actor_args().is_empty(), "a missing map turns it off");
+}
