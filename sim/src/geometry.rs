@@ -42,8 +42,9 @@ pub struct Wall {
     pub normal: (f32, f32),
     /// 1 / |b − a|².
     pub inv_len2: f32,
-    /// The bounding box's corners: (min x, min y) and (max x, max y).
+    /// Bounding box, lower corner (min x, min y).
     pub lo: (f32, f32),
+    /// Bounding box, upper corner (max x, max y).
     pub hi: (f32, f32),
 }
 

@@ -305,8 +305,8 @@ impl Default for PilotConfig {
 }
 
 impl PilotConfig {
-    /// The flags that turn the pilot on in the actors `learner serve` starts. None when the share
-    /// is 0, or when a map is missing (the run goes on without demonstrations and says so once,
+    /// The flags that turn the pilot on in the actors `learner serve` starts. Empty when the
+    /// share is 0, or when a map is missing (the run goes on without demonstrations and says so once,
     /// as the evaluation does without its maps).
     pub(crate) fn actor_args(&self) -> Vec<String> {
         if self.share == 0.0 {
