@@ -44,6 +44,16 @@ pub(crate) fn committed_map(scope: &str, dir: &str) -> String {
     format!("{scope}=docs/hri/{dir}/map.csv")
 }
 
+/// The files named by `SCOPE=FILE` map specs that do not exist (relative paths from the working
+/// directory): the evaluation and the pilot each run without their maps rather than fail.
+pub(crate) fn missing_maps(specs: &[String]) -> Vec<&str> {
+    specs
+        .iter()
+        .filter_map(|spec| spec.split_once('=').map(|(_, f)| f))
+        .filter(|f| !Path::new(f).is_file())
+        .collect()
+}
+
 impl Default for EvaluationConfig {
     fn default() -> Self {
         let map = committed_map;
@@ -233,12 +243,7 @@ impl Evaluator {
             );
             return Ok(None);
         };
-        let missing: Vec<&str> = config
-            .hri_maps
-            .iter()
-            .filter_map(|spec| spec.split_once('=').map(|(_, f)| f))
-            .filter(|f| !Path::new(f).is_file())
-            .collect();
+        let missing = missing_maps(&config.hri_maps);
         if !missing.is_empty() {
             tracing::warn!(
                 "no evaluation during training: evaluation.hri_maps names no such file: {} (run from the project's root or give other maps; evaluation.every_s = 0 silences this)",

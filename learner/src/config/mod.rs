@@ -312,12 +312,7 @@ impl PilotConfig {
         if self.share == 0.0 {
             return Vec::new();
         }
-        let missing: Vec<&str> = self
-            .maps
-            .iter()
-            .filter_map(|spec| spec.split_once('=').map(|(_, f)| f))
-            .filter(|f| !std::path::Path::new(f).is_file())
-            .collect();
+        let missing = crate::evaluation::missing_maps(&self.maps);
         if !missing.is_empty() {
             tracing::warn!(
                 "no pilot demonstrations: pilot.maps names no such file: {} (run from the project's root or give other maps; pilot.share = 0 silences this)",
