@@ -183,11 +183,16 @@ impl Ingest<'_> {
         let mut samples = Vec::with_capacity(INGEST_BATCH);
         while !self.stop.load(Ordering::Relaxed) {
             loop {
-                while samples.len() < INGEST_BATCH {
+                // What every publisher has queued, up to its borrow limit. A batch capped in total
+                // would be filled from the first-connected publisher alone (iceoryx2 scans its
+                // connections in order), and while the rate limiter holds the inserts back the
+                // others would wait behind it: one of two actors made a fifth of the other's
+                // episodes (docs/replay.md, "Fairness").
+                loop {
                     match subscriber.receive() {
                         Ok(Some(sample)) => samples.push(sample),
                         Ok(None) => break,
-                        // Every queue we read holds its share of the batch already.
+                        // Every queue with data has lent its share already.
                         Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => break,
                         Err(e) => {
                             tracing::warn!(error = ?e, "shared-memory receive failed");
@@ -214,11 +219,15 @@ impl Ingest<'_> {
                     }
                     _ => views.iter().map(|v| prepare(v, self.store)).collect(),
                 };
+                let order = fair_order(&views.iter().map(|v| v.publisher).collect::<Vec<_>>());
                 // The samples are released before the store may block, so their slots are free.
                 drop(views);
                 samples.clear();
-                for p in prepared {
-                    self.commit(p);
+                let mut prepared: Vec<Option<_>> = prepared.into_iter().map(Some).collect();
+                for i in order {
+                    if let Some(p) = prepared[i].take() {
+                        self.commit(p);
+                    }
                     if self.stop.load(Ordering::Relaxed) {
                         return;
                     }
@@ -272,6 +281,32 @@ impl Ingest<'_> {
             }
         }
     }
+}
+
+/// The order to commit a round's items in (indices into `publishers`, which names each item's
+/// publisher): every publisher's first item, then every publisher's second, and so on, the
+/// publishers in the order they first appear. Each publisher's own items keep their order,
+/// which the store needs (a step follows its predecessor; a sync follows what came before it).
+pub(super) fn fair_order(publishers: &[u128]) -> Vec<usize> {
+    let mut seen: Vec<(u128, usize)> = Vec::new();
+    let mut keyed: Vec<(usize, usize, usize)> = publishers
+        .iter()
+        .enumerate()
+        .map(|(i, &p)| {
+            let position = match seen.iter().position(|&(q, _)| q == p) {
+                Some(position) => position,
+                None => {
+                    seen.push((p, 0));
+                    seen.len() - 1
+                }
+            };
+            let rank = seen[position].1;
+            seen[position].1 += 1;
+            (rank, position, i)
+        })
+        .collect();
+    keyed.sort_unstable();
+    keyed.into_iter().map(|(_, _, i)| i).collect()
 }
 
 enum Prepared {

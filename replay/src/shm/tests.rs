@@ -215,3 +215,115 @@ fn a_transition_from_borrowed_frames_arrives_as_sent() {
     );
     ingest.stop();
 }
+
+/// While the rate limiter holds the inserts back, every publisher gets its turn. The ingest used
+/// to fill each batch from the first-connected publisher's full queue, so that a second
+/// flooding publisher got nothing stored until the first one paused.
+#[test]
+fn a_throttled_ingest_stores_every_publisher_in_turn() {
+    let store = Arc::new(
+        ReplayStore::new(ReplayConfig {
+            capacity: 10_000,
+            // One insert per sampled transition, once 10 are stored: the sampling below lets
+            // the inserts through one at a time.
+            samples_per_insert: Some(1.0),
+            spi_tolerance: 1.0,
+            min_size_to_sample: 10,
+            sample_timeout: Duration::from_millis(100),
+            frame: FrameShape {
+                channels: 3,
+                size: 16,
+            },
+            ..ReplayConfig::default()
+        })
+        .unwrap(),
+    );
+    let name = format!("pedreg-test/{}/fair", std::process::id());
+    let ingest = ShmIngest::start_with_threads(store.clone(), &name, 1).unwrap();
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // Both connected before either floods: a sync waits its turn behind the throttled inserts.
+    let sinks: Vec<_> = (0..2u32)
+        .map(|actor| (actor, ShmSink::connect(&name, actor).unwrap()))
+        .collect();
+    let senders: Vec<_> = sinks
+        .into_iter()
+        .map(|(actor, mut sink)| {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let mut step = 0u32;
+                while !stop.load(Ordering::Relaxed) {
+                    let meta = TransitionMeta {
+                        actor_id: actor,
+                        step,
+                        // The tag the store keeps and gives back.
+                        weights_version: u64::from(actor) + 1,
+                        ..Default::default()
+                    };
+                    let x = frame((step % 200) as u8 + 1);
+                    let x0 = (step == 0).then(|| frame(0));
+                    sink.send_transition(&meta, x0.as_ref().map(FrameRef::from), Some((&x).into()))
+                        .unwrap();
+                    step += 1;
+                }
+            })
+        })
+        .collect();
+    let start = Instant::now();
+    while store.stats().inserted_total < 400 {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "{:?}",
+            store.stats()
+        );
+        let _ = store.sample(1);
+    }
+    let mut per_actor = [0u32; 2];
+    for key in 0..400 {
+        let tag = store.get(key).unwrap().weights_versions[0];
+        per_actor[tag as usize - 1] += 1;
+    }
+    stop.store(true, Ordering::Relaxed);
+    while !senders.iter().all(|s| s.is_finished()) {
+        let _ = store.sample(1);
+    }
+    for s in senders {
+        s.join().unwrap();
+    }
+    assert!(
+        per_actor.iter().all(|&n| n >= 150),
+        "of the first 400 stored, {per_actor:?} per publisher"
+    );
+    store.check_consistency().unwrap();
+    ingest.stop();
+}
+
+#[test]
+fn the_commit_order_takes_each_publisher_in_turn() {
+    assert_eq!(
+        ingest::fair_order(&[7, 7, 7, 3, 3, 9]),
+        vec![0, 3, 5, 1, 4, 2]
+    );
+    assert!(ingest::fair_order(&[]).is_empty());
+}
+
+proptest::proptest! {
+    /// A permutation, each publisher's items in the order received, and no publisher's k-th
+    /// item before every other publisher's (k−1)-th.
+    #[test]
+    fn the_commit_order_is_fair_and_keeps_each_publishers_order(
+        publishers in proptest::collection::vec(0u128..4, 0..80)
+    ) {
+        let order = ingest::fair_order(&publishers);
+        let mut sorted = order.clone();
+        sorted.sort_unstable();
+        proptest::prop_assert_eq!(sorted, (0..publishers.len()).collect::<Vec<_>>());
+        let rank = |i: usize| publishers[..i].iter().filter(|&&p| p == publishers[i]).count();
+        for pair in order.windows(2) {
+            let (a, b) = (pair[0], pair[1]);
+            proptest::prop_assert!(rank(a) <= rank(b), "{order:?}");
+            if publishers[a] == publishers[b] {
+                proptest::prop_assert!(a < b);
+            }
+        }
+    }
+}
