@@ -10,7 +10,7 @@ use crate::config::TrainConfig;
 
 /// Adam with its state in plain tensors.
 pub(crate) struct Adam {
-    lr: f64,
+    lr: LearningRate,
     beta1: f64,
     beta2: f64,
     eps: f64,
@@ -38,7 +38,11 @@ impl Adam {
             })
             .collect();
         Self {
-            lr: config.learning_rate,
+            lr: LearningRate {
+                start: config.learning_rate,
+                end: config.learning_rate_final,
+                decay_steps: config.learning_rate_decay_updates,
+            },
             beta1: config.adam_beta1,
             beta2: config.adam_beta2,
             eps: config.adam_eps,
@@ -106,11 +110,17 @@ impl Adam {
 
     /// Counts the step; returns lr / (1 − β1ᵗ) and √(1 − β2ᵗ).
     fn advance(&mut self) -> (f64, f64) {
+        let lr = self.lr.at(self.step);
         self.step += 1;
         let t = self.step as i32;
         let bias1 = 1.0 - self.beta1.powi(t);
         let bias2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
-        (self.lr / bias1, bias2_sqrt)
+        (lr / bias1, bias2_sqrt)
+    }
+
+    /// The learning rate the next step uses.
+    pub(crate) fn learning_rate(&self) -> f64 {
+        self.lr.at(self.step)
     }
 
     fn scalars(&self, step_size: f64, bias2_sqrt: f64) -> AdamScalars {
@@ -188,6 +198,27 @@ impl Adam {
             }
             mine.into_iter().for_each(|c| adam_kernel(c, k));
         });
+    }
+}
+
+/// `train.learning_rate`, falling linearly to `train.learning_rate_final` over
+/// `train.learning_rate_decay_updates` steps (none: constant).
+#[derive(Debug, Clone, Copy)]
+struct LearningRate {
+    start: f64,
+    end: f64,
+    decay_steps: u64,
+}
+
+impl LearningRate {
+    /// The rate of the step after `done` steps; it depends on the checkpointed step count only,
+    /// so a resumed run goes on where it stopped.
+    fn at(self, done: u64) -> f64 {
+        if self.decay_steps == 0 {
+            return self.start;
+        }
+        let progress = (done as f64 / self.decay_steps as f64).min(1.0);
+        self.start + (self.end - self.start) * progress
     }
 }
 
@@ -287,5 +318,36 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_learning_rate_falls_linearly_then_holds_and_resumes_where_it_was() {
+        let net = QNet::new(NetConfig::paper(84), Device::Cpu).unwrap();
+        let config = TrainConfig {
+            learning_rate: 1e-3,
+            learning_rate_final: 1e-4,
+            learning_rate_decay_updates: 4,
+            ..TrainConfig::default()
+        };
+        let mut adam = Adam::new(&net, &config);
+        let mut rates = Vec::new();
+        for _ in 0..6 {
+            rates.push(adam.learning_rate());
+            let (step_size, _) = adam.advance();
+            let bias1 = 1.0 - config.adam_beta1.powi(adam.step as i32);
+            assert!((step_size * bias1 - rates.last().unwrap()).abs() < 1e-15);
+        }
+        let expected = [1e-3, 7.75e-4, 5.5e-4, 3.25e-4, 1e-4, 1e-4];
+        for (got, want) in rates.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-12, "{rates:?}");
+        }
+        let mut resumed = Adam::new(&net, &config);
+        resumed.step = 2;
+        assert_eq!(resumed.learning_rate(), rates[2]);
+        let constant = Adam::new(&net, &TrainConfig::default());
+        assert_eq!(
+            constant.learning_rate(),
+            TrainConfig::default().learning_rate
+        );
     }
 }

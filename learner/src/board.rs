@@ -24,6 +24,7 @@ pub struct LiveMetrics {
     pub target_version: u64,
     pub last_loss: f64,
     pub mean_q: f64,
+    pub learning_rate: f64,
     pub updates_per_second: f64,
     /// Share of the loop's time spent waiting for a batch, once data flows.
     pub data_wait_fraction: f64,

@@ -79,6 +79,8 @@ pub struct UpdateStats {
     pub target_synced: bool,
     /// Update count after this update.
     pub updates: u64,
+    /// The learning rate this update stepped with (`train.learning_rate_decay_updates`).
+    pub learning_rate: f64,
 }
 
 /// γ^k and Σ_{j<k} γ^j for k = 0 ..= [`pedreg_replay::MAX_RETURN_STEPS`], computed in f64
@@ -285,6 +287,7 @@ impl DoubleDqn {
         if self.config.grad_clip_norm > 0.0 {
             self.adam.clip_grad_norm(self.config.grad_clip_norm);
         }
+        let learning_rate = self.adam.learning_rate();
         self.adam.step()?;
         self.updates += 1;
         let target_synced = self.updates.is_multiple_of(self.config.target_sync_every);
@@ -301,6 +304,7 @@ impl DoubleDqn {
             td_abs,
             target_synced,
             updates: self.updates,
+            learning_rate,
         })
     }
 

@@ -66,6 +66,7 @@ pub fn update_record(m: &LiveMetrics, replay: Option<&ReplayStats>) -> serde_jso
         "updates": m.updates,
         "loss": m.last_loss,
         "mean_q": m.mean_q,
+        "learning_rate": m.learning_rate,
         "updates_per_second": m.updates_per_second,
         "data_wait_fraction": m.data_wait_fraction,
         "main_version": m.main_version,
@@ -142,6 +143,12 @@ pub fn prometheus_text(m: &LiveMetrics, replay: Option<&ReplayStats>) -> String 
         "learner_mean_q",
         "Mean Q(x,u) of the last batch",
         m.mean_q,
+    );
+    gauge(
+        &mut r,
+        "learner_learning_rate",
+        "Adam learning rate of the last update",
+        m.learning_rate,
     );
     gauge(
         &mut r,

@@ -461,6 +461,7 @@ impl Trainer {
                 m.updates = stats.updates;
                 m.last_loss = stats.loss;
                 m.mean_q = stats.mean_q;
+                m.learning_rate = stats.learning_rate;
                 m.updates_per_second = rate;
                 m.data_wait_fraction = wait_fraction;
                 m.data_wait_seconds += total_wait;
@@ -487,6 +488,7 @@ impl Trainer {
                 m.updates = stats.updates;
                 m.last_loss = stats.loss;
                 m.mean_q = stats.mean_q;
+                m.learning_rate = stats.learning_rate;
                 m.policy_lag_mean = lag;
             });
         }

@@ -238,7 +238,10 @@ impl Watch {
                             t.episodes
                         )
                     }
-                    _ => format!("{a}:{b} {mean:.0} ({})", t.episodes),
+                    _ => format!(
+                        "{a}:{b} accumulated outflow {mean:.0}, no baseline yet ({})",
+                        t.episodes
+                    ),
                 }
             })
             .collect()

@@ -82,6 +82,13 @@ pub struct TrainConfig {
     pub munchausen_clip: f64,
     /// Adam learning rate (paper: 1e-4). > 0.
     pub learning_rate: f64,
+    /// The learning rate falls linearly from `learning_rate` at the first update to
+    /// `learning_rate_final` at this update, and stays there: the late falls of the in-training
+    /// scores (`docs/training/cpu-dueling-30min/`) come with steps as large at the end as at the
+    /// start. 0 keeps the rate constant (the paper).
+    pub learning_rate_decay_updates: u64,
+    /// Where the decay ends. In (0, learning_rate].
+    pub learning_rate_final: f64,
     /// Adam β1, β2 in [0, 1), ε > 0.
     pub adam_beta1: f64,
     pub adam_beta2: f64,
@@ -130,6 +137,8 @@ impl Default for TrainConfig {
             munchausen_tau: 0.03,
             munchausen_clip: -1.0,
             learning_rate: 1e-4,
+            learning_rate_decay_updates: 0,
+            learning_rate_final: 1e-5,
             adam_beta1: 0.9,
             adam_beta2: 0.999,
             adam_eps: 1e-8,
@@ -607,6 +616,15 @@ impl TrainConfig {
         }
         if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
             return bad("train.learning_rate", t.learning_rate, "> 0");
+        }
+        if t.learning_rate_decay_updates > 0
+            && !(t.learning_rate_final > 0.0 && t.learning_rate_final <= t.learning_rate)
+        {
+            return bad(
+                "train.learning_rate_final",
+                t.learning_rate_final,
+                "in (0, train.learning_rate] while train.learning_rate_decay_updates > 0",
+            );
         }
         for (key, v) in [
             ("train.adam_beta1", t.adam_beta1),

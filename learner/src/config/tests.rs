@@ -95,6 +95,29 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
             .unwrap_err();
         assert!(err.to_string().contains(message), "{key}: {err}");
     }
+    let decaying = [
+        "train.learning_rate_decay_updates=100000",
+        "train.learning_rate_final=1e-5",
+    ];
+    dev()
+        .with_overrides(&decaying.map(String::from))
+        .unwrap()
+        .validate()
+        .unwrap();
+    let rising = [
+        "train.learning_rate_decay_updates=100000",
+        "train.learning_rate_final=1e-3",
+    ];
+    let err = dev()
+        .with_overrides(&rising.map(String::from))
+        .unwrap()
+        .validate()
+        .unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("train.learning_rate_final = 0.001"),
+        "{err}"
+    );
     let both = ["train.munchausen=0.9", "train.advantage_learning=0.9"].map(String::from);
     let err = dev().with_overrides(&both).unwrap().validate().unwrap_err();
     assert!(err.to_string().contains("choose one"), "{err}");
