@@ -1,7 +1,7 @@
 //! The shared-memory path end to end within one process.
 
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use pedreg_proto::v1::insert_request::Item;
@@ -218,7 +218,7 @@ fn a_transition_from_borrowed_frames_arrives_as_sent() {
 
 /// While the rate limiter holds the inserts back, every publisher gets its turn. The ingest used
 /// to fill each batch from the first-connected publisher's full queue, so that a second
-/// flooding publisher got nothing stored until the first one paused.
+/// flooding publisher got nothing stored until the first one paused ([100, 0] here).
 #[test]
 fn a_throttled_ingest_stores_every_publisher_in_turn() {
     let store = Arc::new(
@@ -241,6 +241,7 @@ fn a_throttled_ingest_stores_every_publisher_in_turn() {
     let name = format!("pedreg-test/{}/fair", std::process::id());
     let ingest = ShmIngest::start_with_threads(store.clone(), &name, 1).unwrap();
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let sent: Arc<[AtomicU64; 2]> = Arc::new([AtomicU64::new(0), AtomicU64::new(0)]);
     // Both connected before either floods: a sync waits its turn behind the throttled inserts.
     let sinks: Vec<_> = (0..2u32)
         .map(|actor| (actor, ShmSink::connect(&name, actor).unwrap()))
@@ -248,7 +249,7 @@ fn a_throttled_ingest_stores_every_publisher_in_turn() {
     let senders: Vec<_> = sinks
         .into_iter()
         .map(|(actor, mut sink)| {
-            let stop = stop.clone();
+            let (stop, sent) = (stop.clone(), sent.clone());
             std::thread::spawn(move || {
                 let mut step = 0u32;
                 while !stop.load(Ordering::Relaxed) {
@@ -263,13 +264,25 @@ fn a_throttled_ingest_stores_every_publisher_in_turn() {
                     let x0 = (step == 0).then(|| frame(0));
                     sink.send_transition(&meta, x0.as_ref().map(FrameRef::from), Some((&x).into()))
                         .unwrap();
+                    sent[actor as usize].fetch_add(1, Ordering::Relaxed);
                     step += 1;
                 }
             })
         })
         .collect();
+    // Nothing is sampled until both queues are full (the limiter stops the inserts at about a
+    // dozen), so that from here on each publisher has more queued than the next 100 inserts
+    // take from it, however the threads are scheduled.
     let start = Instant::now();
-    while store.stats().inserted_total < 400 {
+    while sent
+        .iter()
+        .any(|n| n.load(Ordering::Relaxed) < QUEUE as u64)
+    {
+        assert!(start.elapsed() < Duration::from_secs(60), "{sent:?}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let first = store.stats().inserted_total;
+    while store.stats().inserted_total < first + 100 {
         assert!(
             start.elapsed() < Duration::from_secs(60),
             "{:?}",
@@ -278,7 +291,7 @@ fn a_throttled_ingest_stores_every_publisher_in_turn() {
         let _ = store.sample(1);
     }
     let mut per_actor = [0u32; 2];
-    for key in 0..400 {
+    for key in first..first + 100 {
         let tag = store.get(key).unwrap().weights_versions[0];
         per_actor[tag as usize - 1] += 1;
     }
@@ -289,9 +302,11 @@ fn a_throttled_ingest_stores_every_publisher_in_turn() {
     for s in senders {
         s.join().unwrap();
     }
+    // The ingest may hold one round of a single publisher's items (at most 16) when sampling
+    // starts; every later round alternates.
     assert!(
-        per_actor.iter().all(|&n| n >= 150),
-        "of the first 400 stored, {per_actor:?} per publisher"
+        per_actor.iter().all(|&n| n >= 40),
+        "of 100 inserts with both queues full, {per_actor:?} per publisher"
     );
     store.check_consistency().unwrap();
     ingest.stop();
