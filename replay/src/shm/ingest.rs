@@ -1,5 +1,6 @@
 //! The replay's side: a thread that wakes on events, borrows batches of samples out of shared
-//! memory, validates and compresses them in parallel and commits them in the order received.
+//! memory, validates and compresses them in parallel and commits them one publisher's item at a
+//! time in turn, each publisher's in the order received.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -212,7 +213,7 @@ impl Ingest<'_> {
                     })
                     .collect();
                 // Validated and compressed straight from shared memory, in parallel; results in
-                // the order received.
+                // the order received, committed in `fair_order`.
                 let prepared: Vec<Result<Prepared, Rejected>> = match self.pool {
                     Some(pool) if views.len() > 1 => {
                         pool.install(|| views.par_iter().map(|v| prepare(v, self.store)).collect())
