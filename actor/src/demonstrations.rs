@@ -1,9 +1,10 @@
 //! Demonstrations: a share of the episodes is driven by the pilot ([`pedreg_sim::Pilot`]), which
 //! follows the HRI map of the episode's ratio to its best cells, so that the replay holds the
 //! detours a greedy policy would rarely find (`actor --pilot-share F --pilot-map RATIO=FILE`).
-//! The actor's ε still applies: with its probability a move is random, so the demonstrations
-//! stray and recover. Their transitions are ordinary off-policy data; their reports say
-//! `piloted`.
+//! The actor's ε still applies (or the pilot's own, `--pilot-epsilon`): with its probability a
+//! move is random, so the demonstrations stray and recover. Their transitions train as any
+//! others and are marked `demonstration` where the pilot chose the move (the learner's margin
+//! loss uses them); their reports say `piloted`.
 
 use pedreg_sim::{Action, HriRow, Pilot, Ratio};
 use rand::Rng;
@@ -14,6 +15,8 @@ use std::collections::HashMap;
 pub struct Demonstrations {
     share: f64,
     pilots: HashMap<Ratio, Pilot>,
+    /// ε of the pilot's episodes; `None`: the exploration schedule's.
+    epsilon: Option<f32>,
 }
 
 impl Demonstrations {
@@ -39,7 +42,27 @@ impl Demonstrations {
         if share > 0.0 && pilots.is_empty() {
             return Err("--pilot-share needs at least one --pilot-map RATIO=FILE".into());
         }
-        Ok(Self { share, pilots })
+        Ok(Self {
+            share,
+            pilots,
+            epsilon: None,
+        })
+    }
+
+    /// The pilot explores with its own ε (0..=1) instead of the schedule's: under the paper's
+    /// schedule every move of the fleet's first 250 episodes is random, the pilot's too.
+    pub fn with_epsilon(self, epsilon: Option<f32>) -> Result<Self, String> {
+        if let Some(e) = epsilon
+            && !(0.0..=1.0).contains(&e)
+        {
+            return Err(format!("--pilot-epsilon {e} is out of range: use 0..=1"));
+        }
+        Ok(Self { epsilon, ..self })
+    }
+
+    /// The ε a piloted episode explores with, where the schedule says `schedule`.
+    pub fn epsilon(&self, schedule: f32) -> f32 {
+        self.epsilon.unwrap_or(schedule)
     }
 
     /// Whether an episode of `ratio` is the pilot's, drawn from the episode's own stream.
@@ -48,17 +71,17 @@ impl Demonstrations {
     }
 
     /// The move of a piloted episode of `ratio` with the robot at (x, y): the pilot's, or with
-    /// probability `epsilon` a random one.
+    /// probability `epsilon` a random one; and whether it is the pilot's (a demonstration).
     pub fn action(
         &self,
         ratio: Ratio,
         (x, y): (f32, f32),
         epsilon: f32,
         rng: &mut impl Rng,
-    ) -> Action {
+    ) -> (Action, bool) {
         match self.pilots.get(&ratio) {
-            Some(pilot) if rng.random::<f32>() >= epsilon => pilot.action(x, y),
-            _ => Action::ALL[rng.random_range(0..Action::ALL.len())],
+            Some(pilot) if rng.random::<f32>() >= epsilon => (pilot.action(x, y), true),
+            _ => (Action::ALL[rng.random_range(0..Action::ALL.len())], false),
         }
     }
 }
@@ -108,18 +131,29 @@ mod tests {
         assert!((900..1100).contains(&piloted), "{piloted} of 4000");
         assert!(!(0..100).any(|_| demos.draw("1:3".parse().unwrap(), &mut rng)));
         // Greedy, it heads for the pair: from (0, 0) right first or up, never away.
-        let first = demos.action(two_one, (0.0, 0.0), 0.0, &mut rng);
+        let (first, piloted) = demos.action(two_one, (0.0, 0.0), 0.0, &mut rng);
         assert!(matches!(first, Action::Right | Action::Up), "{first:?}");
-        assert_eq!(demos.action(two_one, (2.0, 3.2), 0.0, &mut rng), Action::Up);
+        assert!(piloted);
+        assert_eq!(
+            demos.action(two_one, (2.0, 3.2), 0.0, &mut rng),
+            (Action::Up, true)
+        );
         assert_eq!(
             demos.action(two_one, (2.0, 3.4), 0.0, &mut rng),
-            Action::Down
+            (Action::Down, true)
         );
-        // With ε = 1 every move is random.
-        let moves: std::collections::HashSet<u32> = (0..200)
-            .map(|_| demos.action(two_one, (2.0, 3.2), 1.0, &mut rng).index())
+        // With ε = 1 every move is random, and none is a demonstration.
+        let moves: Vec<(Action, bool)> = (0..200)
+            .map(|_| demos.action(two_one, (2.0, 3.2), 1.0, &mut rng))
             .collect();
-        assert_eq!(moves.len(), 4);
+        let distinct: std::collections::HashSet<u32> = moves.iter().map(|m| m.0.index()).collect();
+        assert_eq!(distinct.len(), 4);
+        assert!(moves.iter().all(|&(_, piloted)| !piloted));
+        // At ε = 0.5 about half the moves are the pilot's.
+        let piloted = (0..1000)
+            .filter(|_| demos.action(two_one, (2.0, 3.2), 0.5, &mut rng).1)
+            .count();
+        assert!((400..600).contains(&piloted), "{piloted} of 1000");
     }
 
     #[test]
@@ -135,5 +169,14 @@ mod tests {
         std::fs::write(&bad, "a,b\n1,2\n").unwrap();
         assert!(err(0.2, &[format!("2:1={}", bad.display())]).contains("header"));
         assert!(Demonstrations::load(0.0, &[]).is_ok());
+        let own = |e: f32| {
+            Demonstrations::load(0.0, &[])
+                .unwrap()
+                .with_epsilon(Some(e))
+        };
+        assert!(own(1.5).unwrap_err().contains("--pilot-epsilon"));
+        assert_eq!(own(0.05).unwrap().epsilon(1.0), 0.05);
+        let scheduled = Demonstrations::load(0.0, &[]).unwrap();
+        assert_eq!(scheduled.with_epsilon(None).unwrap().epsilon(0.7), 0.7);
     }
 }

@@ -103,6 +103,10 @@ struct Common {
     /// An HRI map for the pilot, as RATIO=FILE from `sim hri-map` (repeatable).
     #[arg(long = "pilot-map", value_name = "RATIO=FILE")]
     pilot_maps: Vec<String>,
+    /// ε of the pilot's episodes (0..=1) instead of --exploration's, so that the pilot
+    /// demonstrates from the start (the paper's schedule keeps ε = 1 for 250 episodes).
+    #[arg(long, env = "PEDREG_PILOT_EPSILON")]
+    pilot_epsilon: Option<f32>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -143,6 +147,7 @@ impl Common {
         });
         let demonstrations = if self.pilot_share > 0.0 || !self.pilot_maps.is_empty() {
             let demos = Demonstrations::load(self.pilot_share, &self.pilot_maps)
+                .and_then(|d| d.with_epsilon(self.pilot_epsilon))
                 .map_err(anyhow::Error::msg)?;
             Some(Arc::new(demos))
         } else {
@@ -195,6 +200,9 @@ impl Common {
         }
         args.push(format!("--pilot-share={}", self.pilot_share));
         args.extend(self.pilot_maps.iter().map(|m| format!("--pilot-map={m}")));
+        if let Some(e) = self.pilot_epsilon {
+            args.push(format!("--pilot-epsilon={e}"));
+        }
         if let Some(transport) = self.transport {
             args.push(format!(
                 "--transport={}",

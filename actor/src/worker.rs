@@ -354,12 +354,14 @@ impl Worker {
         } = *episode;
         let (start, acted) = (episode.starts[env_id], episode.acted[env_id]);
         let env = &mut self.envs[env_id];
-        let action = match &self.config.demonstrations {
+        let (action, demonstration, epsilon) = match &self.config.demonstrations {
             Some(demos) if start.piloted => {
                 let at = env.info().robot.unwrap_or_default();
-                demos.action(start.ratio, at, epsilon, &mut self.rng)
+                let epsilon = demos.epsilon(epsilon);
+                let (action, piloted) = demos.action(start.ratio, at, epsilon, &mut self.rng);
+                (action, piloted, epsilon)
             }
-            _ => select_action(q, epsilon, &mut self.rng),
+            _ => (select_action(q, epsilon, &mut self.rng), false, epsilon),
         };
         // x_0 is kept aside at step 0: from here on the buffer holds x_{t+1}.
         let first = (step == 0).then(|| self.frames.of(env_id).to_vec());
@@ -386,6 +388,7 @@ impl Worker {
             done: outcome_done || step + 1 == self.config.seconds,
             weights_version: self.version,
             epsilon,
+            demonstration,
         };
         let started = Instant::now();
         let send = self.sink.send_transition(

@@ -25,6 +25,8 @@ pub struct LiveMetrics {
     pub last_loss: f64,
     pub mean_q: f64,
     pub learning_rate: f64,
+    /// Share of the last batch whose action the pilot chose.
+    pub demonstration_share: f64,
     pub updates_per_second: f64,
     /// Share of the loop's time spent waiting for a batch, once data flows.
     pub data_wait_fraction: f64,

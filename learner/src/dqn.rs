@@ -32,6 +32,8 @@ pub struct DeviceBatch {
     pub steps: Tensor,
     /// Importance-sampling weights, f32 `[B]`.
     pub weights: Tensor,
+    /// 1 where the pilot chose the action, else 0, f32 `[B]`.
+    pub demonstrations: Tensor,
     pub keys: Vec<u64>,
     pub weights_versions: Vec<u64>,
     pub len: usize,
@@ -52,6 +54,11 @@ impl DeviceBatch {
             .iter()
             .map(|&d| if d { 0.0 } else { 1.0 })
             .collect();
+        let demonstrations: Vec<f32> = batch
+            .demonstrations
+            .iter()
+            .map(|&d| f32::from(u8::from(d)))
+            .collect();
         Ok(Self {
             observations: images(&batch.observations)?,
             next_observations: images(&batch.next_observations)?,
@@ -60,6 +67,7 @@ impl DeviceBatch {
             not_done: Tensor::from_slice(&not_done).to_device(device),
             steps: Tensor::from_slice(&steps).to_device(device),
             weights: Tensor::from_slice(&batch.weights).to_device(device),
+            demonstrations: Tensor::from_slice(&demonstrations).to_device(device),
             keys: batch.keys.clone(),
             weights_versions: batch.weights_versions.clone(),
             len: n,
@@ -81,6 +89,8 @@ pub struct UpdateStats {
     pub updates: u64,
     /// The learning rate this update stepped with (`train.learning_rate_decay_updates`).
     pub learning_rate: f64,
+    /// Share of the batch whose action the pilot chose (`train.demonstration_loss`).
+    pub demonstration_share: f64,
 }
 
 /// γ^k and Σ_{j<k} γ^j for k = 0 ..= [`pedreg_replay::MAX_RETURN_STEPS`], computed in f64
@@ -270,17 +280,33 @@ impl DoubleDqn {
         self.discounts.index_select(0, &batch.steps)
     }
 
+    /// DQfD's large-margin term per transition, given all actions' Q(x, ·; θ) and the taken
+    /// one's: max_a [Q(x, a) + margin · 1(a ≠ u)] − Q(x, u) on demonstrations (≥ 0, and 0 once
+    /// u leads every other action by the margin), 0 elsewhere.
+    fn demonstration_margin(&self, q_all: &Tensor, q: &Tensor, batch: &DeviceBatch) -> Tensor {
+        let margins = (q_all.ones_like() * self.config.demonstration_margin).scatter_value(
+            1,
+            &batch.actions.unsqueeze(1),
+            0.0,
+        );
+        ((q_all + margins).amax(1, false) - q) * &batch.demonstrations
+    }
+
     /// One gradient step on a batch (Algorithm 1, lines 15–18).
     pub fn update(&mut self, batch: &DeviceBatch) -> Result<UpdateStats, LearnerError> {
         let y = self.td_target(batch);
-        let q = self
-            .main
-            .forward(&batch.observations)
+        let q_all = self.main.forward(&batch.observations);
+        let q = q_all
             .gather(1, &batch.actions.unsqueeze(1), false)
             .squeeze_dim(1);
-        let per_item = match self.config.loss {
+        let td = match self.config.loss {
             Loss::Mse => (&q - &y).square(),
             Loss::Huber => q.huber_loss(&y, Reduction::None, self.config.huber_delta),
+        };
+        let per_item = if self.config.demonstration_loss > 0.0 {
+            td + self.demonstration_margin(&q_all, &q, batch) * self.config.demonstration_loss
+        } else {
+            td
         };
         let loss = (per_item * &batch.weights).mean(Kind::Float);
         self.adam.backward(&loss)?;
@@ -296,7 +322,14 @@ impl DoubleDqn {
             self.target_version = self.updates;
         }
         let td_abs = tensor_to_vec(&(&y - q.detach()).abs())?;
-        let stats = Tensor::stack(&[loss.detach(), q.detach().mean(Kind::Float)], 0);
+        let stats = Tensor::stack(
+            &[
+                loss.detach(),
+                q.detach().mean(Kind::Float),
+                batch.demonstrations.mean(Kind::Float),
+            ],
+            0,
+        );
         let stats = tensor_to_vec(&stats)?;
         Ok(UpdateStats {
             loss: stats[0] as f64,
@@ -305,6 +338,7 @@ impl DoubleDqn {
             target_synced,
             updates: self.updates,
             learning_rate,
+            demonstration_share: stats[2] as f64,
         })
     }
 
@@ -383,6 +417,7 @@ mod tests {
             steps: vec![1; n],
             weights: vec![1.0; n],
             weights_versions: vec![0; n],
+            demonstrations: vec![false; n],
             shape: FrameShape {
                 channels: 3,
                 size: 36,
@@ -533,6 +568,44 @@ mod tests {
             .unwrap();
         // Huber(3) = 3 − 0.5 = 2.5; Huber(0.5) = 0.125; weighted mean (1.25 + 0.25) / 2.
         assert!((stats.loss - 0.75).abs() < 1e-6, "{}", stats.loss);
+    }
+
+    #[test]
+    fn the_demonstration_margin_equals_a_hand_computed_one() {
+        let config = TrainConfig {
+            gamma: 0.0,
+            demonstration_loss: 0.5,
+            demonstration_margin: 2.0,
+            ..TrainConfig::default()
+        };
+        // Q = [1, 5, 2, 0] everywhere, rewards equal to Q(x, u): the TD errors are 0, so the
+        // loss is the margin term alone.
+        let mut dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
+        let mut batch = host_batch(&[1.0, 5.0, 2.0], &[true; 3], &[0, 1, 2]);
+        batch.demonstrations = vec![true, true, false];
+        let b = DeviceBatch::from_host(&batch, Device::Cpu).unwrap();
+        let q_all = dqn.main.forward(&b.observations);
+        let q = q_all
+            .gather(1, &b.actions.unsqueeze(1), false)
+            .squeeze_dim(1);
+        let term = tensor_to_vec(&dqn.demonstration_margin(&q_all, &q, &b)).unwrap();
+        // u = 0: max(1, 5 + 2, 2 + 2, 0 + 2) − 1 = 6. u = 1 leads by 3 > 2: max(3, 5, 4, 2) − 5
+        // = 0. The third is not a demonstration.
+        assert_eq!(term, vec![6.0, 0.0, 0.0]);
+        let stats = dqn.update(&b).unwrap();
+        assert!(
+            (stats.loss - 0.5 * 6.0 / 3.0).abs() < 1e-6,
+            "{}",
+            stats.loss
+        );
+        assert!((stats.demonstration_share - 2.0 / 3.0).abs() < 1e-6);
+        // Off, the same batch has no loss at all.
+        let config = TrainConfig {
+            demonstration_loss: 0.0,
+            ..config
+        };
+        let mut dqn = DoubleDqn::new(constant_net([1.0, 5.0, 2.0, 0.0]), &config).unwrap();
+        assert_eq!(dqn.update(&b).unwrap().loss, 0.0);
     }
 
     #[test]

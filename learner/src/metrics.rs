@@ -67,6 +67,7 @@ pub fn update_record(m: &LiveMetrics, replay: Option<&ReplayStats>) -> serde_jso
         "loss": m.last_loss,
         "mean_q": m.mean_q,
         "learning_rate": m.learning_rate,
+        "demonstration_share": m.demonstration_share,
         "updates_per_second": m.updates_per_second,
         "data_wait_fraction": m.data_wait_fraction,
         "main_version": m.main_version,
@@ -149,6 +150,12 @@ pub fn prometheus_text(m: &LiveMetrics, replay: Option<&ReplayStats>) -> String 
         "learner_learning_rate",
         "Adam learning rate of the last update",
         m.learning_rate,
+    );
+    gauge(
+        &mut r,
+        "learner_demonstration_share",
+        "Share of the last batch whose action the pilot chose",
+        m.demonstration_share,
     );
     gauge(
         &mut r,

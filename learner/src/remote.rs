@@ -463,6 +463,7 @@ fn decode_batch(
         steps: ts.iter().map(|t| t.steps.max(1)).collect(),
         weights: ts.iter().map(|t| t.weight).collect(),
         weights_versions: ts.iter().map(|t| t.weights_version).collect(),
+        demonstrations: ts.iter().map(|t| t.demonstration).collect(),
         shape: FrameShape {
             channels: c,
             size: s,

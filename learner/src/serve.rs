@@ -173,6 +173,11 @@ pub async fn serve(
     )
     .await?;
 
+    if config.train.demonstration_loss > 0.0 && config.pilot.share == 0.0 {
+        tracing::warn!(
+            "train.demonstration_loss is on but pilot.share is 0: only actors started elsewhere with --pilot-share send demonstrations"
+        );
+    }
     let mut actors = if config.spawn_actors > 0 {
         Some(spawn_actors(config.spawn_actors, addr, &config)?)
     } else {

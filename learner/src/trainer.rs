@@ -462,6 +462,7 @@ impl Trainer {
                 m.last_loss = stats.loss;
                 m.mean_q = stats.mean_q;
                 m.learning_rate = stats.learning_rate;
+                m.demonstration_share = stats.demonstration_share;
                 m.updates_per_second = rate;
                 m.data_wait_fraction = wait_fraction;
                 m.data_wait_seconds += total_wait;
@@ -489,6 +490,7 @@ impl Trainer {
                 m.last_loss = stats.loss;
                 m.mean_q = stats.mean_q;
                 m.learning_rate = stats.learning_rate;
+                m.demonstration_share = stats.demonstration_share;
                 m.policy_lag_mean = lag;
             });
         }

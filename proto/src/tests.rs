@@ -39,6 +39,7 @@ fn transition(step: u32) -> Transition {
         done: step == 399,
         weights_version: 12_000,
         epsilon: 0.1,
+        demonstration: step % 2 == 1,
     }
 }
 
@@ -94,6 +95,7 @@ fn replay_messages_round_trip() {
                 weight: 0.7,
                 weights_version: i,
                 steps: 1 + (i % 5) as u32,
+                demonstration: i % 3 == 0,
             })
             .collect(),
     };

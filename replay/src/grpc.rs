@@ -135,6 +135,7 @@ pub fn batch_to_proto(b: &Batch) -> SampleBatch {
                 weight: b.weights[i],
                 weights_version: b.weights_versions[i],
                 steps: b.steps[i],
+                demonstration: b.demonstrations[i],
             })
             .collect(),
     }

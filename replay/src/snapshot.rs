@@ -198,7 +198,10 @@ impl Image {
             w.u32(s.env_id);
             w.u32(s.step);
             w.u32(s.reward.to_bits());
-            w.u32(u32::from(s.action) | (u32::from(s.done) << 8));
+            // Bit 9 came later; snapshots from before it hold 0 there, so format 1 still reads.
+            w.u32(
+                u32::from(s.action) | (u32::from(s.done) << 8) | (u32::from(s.demonstration) << 9),
+            );
         }
         w.u64(self.cursors.len() as u64);
         for ((a, e), c) in &self.cursors {
@@ -308,6 +311,7 @@ impl Image {
                 reward,
                 action: (ad & 0xff) as u8,
                 done: ad & 0x100 != 0,
+                demonstration: ad & 0x200 != 0,
             });
         }
         let n = r.count(limit)?;

@@ -58,6 +58,8 @@ fn tr(actor: u32, env: u32, episode: u64, step: u32, done: bool) -> Transition {
         done,
         weights_version: u64::from(step),
         epsilon: 0.1,
+        // Actor 1 stands for a piloted actor whose pilot took every second move.
+        demonstration: actor == 1 && step.is_multiple_of(2),
     }
 }
 
@@ -576,6 +578,11 @@ fn n_step_returns_sum_each_episode_and_stop_at_its_end_or_its_newest_step() {
         assert_eq!(batch.rewards[i], reward, "transition {:?}", stored[key]);
         assert_eq!(batch.dones[i], done, "transition {:?}", stored[key]);
         assert_eq!(batch.actions[i], t % 4, "u_t is the first step's");
+        assert_eq!(
+            batch.demonstrations[i],
+            a == 1 && t.is_multiple_of(2),
+            "whether the pilot chose u_t, as u_t is the first step's"
+        );
         assert_eq!(
             &batch.observations[i * FB..(i + 1) * FB],
             &frame_of(a, e, ep, t).data[..]

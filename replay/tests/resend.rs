@@ -53,6 +53,7 @@ fn items() -> Vec<InsertRequest> {
                     done: step + 1 == STEPS,
                     weights_version: number.into(),
                     epsilon: 0.1,
+                    demonstration: false,
                 };
                 number += 1;
                 items.push(InsertRequest {

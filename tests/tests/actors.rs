@@ -143,27 +143,32 @@ fn actors_feed_the_learner_over_grpc() {
 /// Every process: its pid, its parent's pid and its command line (arguments joined by spaces).
 /// Demonstrations: with every episode of a mapped ratio the pilot's (`--pilot-share 1`) and a map
 /// for 2:1 only, the 2:1 episodes reach the learner's metrics tagged `piloted`, and the others
-/// untagged.
+/// untagged; the pilot's moves reach its batches marked as demonstrations, which the margin loss
+/// (`train.demonstration_loss`) trains on. Ape-X's ε (0.4 and about 0.0007 for two actors) lets
+/// the pilot move: under the paper's schedule every early move is random.
 #[test]
 fn the_pilots_episodes_reach_the_learner_tagged() {
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     let shm = format!("pedreg-test-{}-pilot", std::process::id());
-    let _learner = start_learner("learner", port, dir.path(), &shm, &[]);
+    let margin = ["--set", "train.demonstration_loss=1.0"];
+    let _learner = start_learner("learner", port, dir.path(), &shm, &margin);
     let map = format!(
         "--pilot-map=2:1={}/../docs/hri/2-1/map.csv",
         env!("CARGO_MANIFEST_DIR")
     );
-    let pilot = ["--pilot-share=1", map.as_str()];
+    let pilot = ["--pilot-share=1", map.as_str(), "--exploration=ape-x"];
     let _actors = start_actors("actors", port, "shm", &shm, dir.path(), &pilot);
     let metrics = dir.path().join("metrics.jsonl");
-    let episodes = wait_for(DEADLINE, "a piloted and a network episode reported", || {
-        let text = std::fs::read_to_string(&metrics).ok()?;
-        let episodes: Vec<serde_json::Value> = text
-            .lines()
+    let records = |event: &str| -> Vec<serde_json::Value> {
+        let text = std::fs::read_to_string(&metrics).unwrap_or_default();
+        text.lines()
             .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter(|v| v["event"] == "episode")
-            .collect();
+            .filter(|v| v["event"] == event)
+            .collect()
+    };
+    let episodes = wait_for(DEADLINE, "a piloted and a network episode reported", || {
+        let episodes = records("episode");
         let piloted = |v: &&serde_json::Value| v["piloted"] == true;
         let both = episodes.iter().any(|v| piloted(&v)) && !episodes.iter().all(|v| piloted(&v));
         both.then_some(episodes)
@@ -171,6 +176,16 @@ fn the_pilots_episodes_reach_the_learner_tagged() {
     for e in &episodes {
         assert_eq!(e["piloted"] == true, e["ratio"] == "2:1", "{e}");
     }
+    let update = wait_for(DEADLINE, "a batch with demonstrations", || {
+        records("update")
+            .into_iter()
+            .find(|u| u["demonstration_share"].as_f64().is_some_and(|s| s > 0.0))
+    });
+    let (share, loss) = (
+        update["demonstration_share"].as_f64().unwrap(),
+        update["loss"].as_f64().unwrap(),
+    );
+    assert!(share <= 1.0 && loss.is_finite(), "{update}");
 }
 
 fn processes() -> Vec<(u32, Option<u32>, String)> {

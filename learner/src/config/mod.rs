@@ -80,6 +80,17 @@ pub struct TrainConfig {
     /// The lower clip l0 of the Munchausen term τ log π, so that actions the policy all but
     /// excludes do not drive the target to −∞ (the paper: −1). < 0.
     pub munchausen_clip: f64,
+    /// λ of DQfD's large-margin loss (Hester et al. 2018) on the pilot's demonstrations: a
+    /// transition whose action u the pilot chose adds
+    /// λ · (max_a [Q(x, a; θ) + demonstration_margin · 1(a ≠ u)] − Q(x, u; θ)) to its loss, so
+    /// the network ranks the pilot's move above every other by the margin, which the TD error
+    /// alone does not ask of it (with one-second decisions the actions' values differ little).
+    /// 0 turns it off; it needs demonstrations (`pilot.share` > 0). ≥ 0, finite.
+    pub demonstration_loss: f64,
+    /// The margin of `demonstration_loss`, in Q's units (the TD target's: centred and scaled).
+    /// 0.05 by default: with the cpu preset's Munchausen τ of 0.03, a lead of 0.05 makes its
+    /// softmax policy prefer the pilot's move e^(0.05/0.03) ≈ 5 to 1 over each other. > 0, finite.
+    pub demonstration_margin: f64,
     /// Adam learning rate (paper: 1e-4). > 0.
     pub learning_rate: f64,
     /// The learning rate falls linearly from `learning_rate` at the first update to
@@ -136,6 +147,8 @@ impl Default for TrainConfig {
             munchausen: 0.0,
             munchausen_tau: 0.03,
             munchausen_clip: -1.0,
+            demonstration_loss: 0.0,
+            demonstration_margin: 0.05,
             learning_rate: 1e-4,
             learning_rate_decay_updates: 0,
             learning_rate_final: 1e-5,
@@ -294,6 +307,9 @@ pub struct PilotConfig {
     pub share: f64,
     /// The pilot's maps, `RATIO=FILE` (`sim hri-map`'s map.csv): the training ratios'.
     pub maps: Vec<String>,
+    /// ε of the pilot's episodes (0..=1; `actor --pilot-epsilon`). Unset: the actors' schedule,
+    /// whose first 250 episodes are all random, the pilot's too.
+    pub epsilon: Option<f64>,
 }
 
 impl Default for PilotConfig {
@@ -309,6 +325,7 @@ impl Default for PilotConfig {
                 map("1:3", "1-3"),
                 map("1:11", "1-11-stride2"),
             ],
+            epsilon: None,
         }
     }
 }
@@ -331,12 +348,20 @@ impl PilotConfig {
         }
         let mut args = vec![format!("--pilot-share={}", self.share)];
         args.extend(self.maps.iter().map(|m| format!("--pilot-map={m}")));
+        if let Some(e) = self.epsilon {
+            args.push(format!("--pilot-epsilon={e}"));
+        }
         args
     }
 
     fn validate(&self) -> Result<(), LearnerError> {
         if !(0.0..=1.0).contains(&self.share) {
             return bad("pilot.share", self.share, "in 0..=1");
+        }
+        if let Some(e) = self.epsilon
+            && !(0.0..=1.0).contains(&e)
+        {
+            return bad("pilot.epsilon", e, "in 0..=1 (unset: the actors' schedule)");
         }
         for spec in &self.maps {
             let ratio = spec
@@ -612,6 +637,20 @@ impl TrainConfig {
                 "train.munchausen",
                 t.munchausen,
                 "0 while train.advantage_learning > 0 (both widen the action gaps: choose one; the cpu preset has Munchausen on, --set train.munchausen=0 turns it off)",
+            );
+        }
+        if !(t.demonstration_loss >= 0.0 && t.demonstration_loss.is_finite()) {
+            return bad(
+                "train.demonstration_loss",
+                t.demonstration_loss,
+                ">= 0 and finite (0 turns it off)",
+            );
+        }
+        if !(t.demonstration_margin > 0.0 && t.demonstration_margin.is_finite()) {
+            return bad(
+                "train.demonstration_margin",
+                t.demonstration_margin,
+                "> 0 and finite",
             );
         }
         if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {

@@ -78,6 +78,14 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
         ("train.munchausen=1.5", "train.munchausen = 1.5"),
         ("train.munchausen_tau=0", "train.munchausen_tau = 0"),
         ("train.munchausen_clip=0", "train.munchausen_clip = 0"),
+        (
+            "train.demonstration_loss=-1",
+            "train.demonstration_loss = -1",
+        ),
+        (
+            "train.demonstration_margin=0",
+            "train.demonstration_margin = 0",
+        ),
         ("train.return_steps=0", "train.return_steps = 0"),
         ("train.reward_offset=nan", "train.reward_offset"),
         ("train.batch_size=0", "train.batch_size"),
@@ -86,6 +94,7 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
         ("network.input_size=100", "replay.frame"),
         ("train.min_replay=4", "train.min_replay"),
         ("pilot.share=1.5", "pilot.share = 1.5"),
+        ("pilot.epsilon=2", "pilot.epsilon = 2"),
         (r#"pilot.maps=["2:1"]"#, "pilot.maps"),
     ] {
         let err = dev()
@@ -189,6 +198,8 @@ fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
             format!("--pilot-map=2:1={}", map.display())
         ]
     );
+    pilot.epsilon = Some(0.05);
+    assert_eq!(pilot.actor_args().last().unwrap(), "--pilot-epsilon=0.05");
     pilot.maps.push("5:1=no/such/map.csv".into());
     assert!(pilot.actor_args().is_empty(), "a missing map turns it off");
 }

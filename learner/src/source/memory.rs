@@ -79,6 +79,7 @@ impl BatchSource for MemorySource {
             steps: vec![1; batch_size],
             weights: vec![1.0; batch_size],
             weights_versions: vec![0; batch_size],
+            demonstrations: vec![false; batch_size],
             shape: self.shape,
         };
         Ok(Some(batch))

@@ -49,6 +49,7 @@ pub(crate) fn check_batch(batch: &Batch) -> Result<(), LearnerError> {
         && batch.steps.len() == n
         && batch.weights.len() == n
         && batch.weights_versions.len() == n
+        && batch.demonstrations.len() == n
         && batch.observations.len() == n * image
         && batch.next_observations.len() == n * image;
     if !ok {

@@ -117,6 +117,7 @@ fn items<'a>(a: &'a Args, frames: &'a Frames) -> impl Iterator<Item = InsertRequ
                         done: step + 1 == a.steps,
                         weights_version: ep,
                         epsilon: 1.0,
+                        demonstration: false,
                     })),
                 }
             })

@@ -52,10 +52,15 @@ const KIND_EPISODE: u32 = 2;
 /// the sender's ack service).
 const KIND_SYNC: u32 = 3;
 
+/// [`ShmHeader::flags`]: the episode ended at x_{t+1}.
+const FLAG_DONE: u32 = 1;
+/// [`ShmHeader::flags`]: the pilot chose the action.
+const FLAG_DEMONSTRATION: u32 = 2;
+
 /// The fixed-layout header of every shared-memory message.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("pedreg_ShmHeader_v1")]
+#[type_name("pedreg_ShmHeader_v2")]
 pub struct ShmHeader {
     pub kind: u32,
     pub actor_id: u32,
@@ -66,7 +71,8 @@ pub struct ShmHeader {
     pub action: u32,
     pub reward: f32,
     pub epsilon: f32,
-    pub done: u32,
+    /// `FLAG_DONE` | `FLAG_DEMONSTRATION`.
+    pub flags: u32,
     /// Shape and length of x_t in the payload (length 0: absent).
     pub obs_channels: u32,
     pub obs_height: u32,
@@ -104,7 +110,8 @@ impl ShmHeader {
             action: t.action,
             reward: t.reward,
             epsilon: t.epsilon,
-            done: u32::from(t.done),
+            flags: (u32::from(t.done) * FLAG_DONE)
+                | (u32::from(t.demonstration) * FLAG_DEMONSTRATION),
             obs_channels: o.channels,
             obs_height: o.height,
             obs_width: o.width,
@@ -125,9 +132,10 @@ impl ShmHeader {
             step: self.step,
             action: self.action,
             reward: self.reward,
-            done: self.done != 0,
+            done: self.flags & FLAG_DONE != 0,
             weights_version: self.weights_version,
             epsilon: self.epsilon,
+            demonstration: self.flags & FLAG_DEMONSTRATION != 0,
         }
     }
 }

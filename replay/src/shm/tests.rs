@@ -197,6 +197,7 @@ fn a_transition_from_borrowed_frames_arrives_as_sent() {
         reward: 0.5,
         done: true,
         weights_version: 7,
+        demonstration: true,
         ..Default::default()
     };
     sink.send_transition(&meta, Some(FrameRef::from(&x0)), Some(FrameRef::from(&x1)))
@@ -209,9 +210,10 @@ fn a_transition_from_borrowed_frames_arrives_as_sent() {
             b.actions[0],
             b.rewards[0],
             b.dones[0],
-            b.weights_versions[0]
+            b.weights_versions[0],
+            b.demonstrations[0]
         ),
-        (2, 0.5, true, 7)
+        (2, 0.5, true, 7, true)
     );
     ingest.stop();
 }
@@ -340,5 +342,35 @@ proptest::proptest! {
                 proptest::prop_assert!(a < b);
             }
         }
+    }
+}
+
+proptest::proptest! {
+    /// A transition's scalars, its two flags among them, come out of the shared-memory header as
+    /// they went in.
+    #[test]
+    fn a_transition_header_carries_every_scalar(
+        ids in proptest::prelude::any::<(u32, u32, u32, u64, u64)>(),
+        action in 0u32..4,
+        reward in -1e6f32..1e6,
+        epsilon in 0f32..=1.0,
+        flags in proptest::prelude::any::<(bool, bool)>(),
+    ) {
+        let (actor_id, env_id, step, episode, weights_version) = ids;
+        let (done, demonstration) = flags;
+        let meta = TransitionMeta {
+            actor_id,
+            env_id,
+            episode,
+            step,
+            action,
+            reward,
+            done,
+            weights_version,
+            epsilon,
+            demonstration,
+        };
+        let header = ShmHeader::transition(&meta, None, None).unwrap();
+        proptest::prop_assert_eq!(header.meta(), meta);
     }
 }

@@ -90,6 +90,8 @@ pub struct Batch {
     pub weights: Vec<f32>,
     /// Version of the weights that acted, for policy lag.
     pub weights_versions: Vec<u64>,
+    /// Whether the pilot chose x_t's action (see [`TransitionMeta::demonstration`]).
+    pub demonstrations: Vec<bool>,
     pub shape: FrameShape,
 }
 
@@ -132,6 +134,8 @@ pub struct TransitionMeta {
     pub done: bool,
     pub weights_version: u64,
     pub epsilon: f32,
+    /// The pilot chose the action (a demonstration, for the learner's margin loss).
+    pub demonstration: bool,
 }
 
 impl From<&Transition> for TransitionMeta {
@@ -146,6 +150,7 @@ impl From<&Transition> for TransitionMeta {
             done: t.done,
             weights_version: t.weights_version,
             epsilon: t.epsilon,
+            demonstration: t.demonstration,
         }
     }
 }
@@ -169,6 +174,7 @@ impl TransitionMeta {
             done: self.done,
             weights_version: self.weights_version,
             epsilon: self.epsilon,
+            demonstration: self.demonstration,
         }
     }
 }

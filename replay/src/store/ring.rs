@@ -41,6 +41,7 @@ pub(crate) struct Slot {
     pub(crate) reward: f32,
     pub(crate) action: u8,
     pub(crate) done: bool,
+    pub(crate) demonstration: bool,
 }
 
 /// Where an environment's current episode stands: the frame its next transition starts from.
@@ -434,6 +435,7 @@ impl Inner {
             reward: t.reward,
             action: t.action as u8,
             done: t.done,
+            demonstration: t.demonstration,
         });
         self.counters.inserted_total += 1;
         self.limiter.inserted();

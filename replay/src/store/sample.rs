@@ -25,6 +25,7 @@ pub(super) struct Picked {
     steps: u32,
     weight: f32,
     weights_version: u64,
+    demonstration: bool,
 }
 
 impl Inner {
@@ -52,6 +53,7 @@ impl Inner {
             steps,
             weight,
             weights_version: first.weights_version,
+            demonstration: first.demonstration,
         })
     }
 
@@ -131,6 +133,7 @@ pub(super) fn decode(picked: Vec<Picked>, shape: FrameShape) -> Result<Batch, Re
         steps: Vec::with_capacity(n),
         weights: Vec::with_capacity(n),
         weights_versions: Vec::with_capacity(n),
+        demonstrations: Vec::with_capacity(n),
         shape,
     };
     for (i, p) in picked.into_iter().enumerate() {
@@ -143,6 +146,7 @@ pub(super) fn decode(picked: Vec<Picked>, shape: FrameShape) -> Result<Batch, Re
         batch.steps.push(p.steps);
         batch.weights.push(p.weight);
         batch.weights_versions.push(p.weights_version);
+        batch.demonstrations.push(p.demonstration);
     }
     Ok(batch)
 }
