@@ -322,7 +322,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     (exe.clone(), args)
                 }),
                 hang_timeout: Duration::from_secs_f64(cli.hang_timeout_s),
-                grace: Duration::from_secs(2),
+                // A stopping worker flushes its sink (up to 5 s over shared memory) and writes its
+                // exit report; 2 s killed workers mid-flush on a loaded 2-core machine.
+                grace: Duration::from_secs(10),
                 backoff_initial: Duration::from_millis(250),
                 backoff_max: Duration::from_secs(4),
                 healthy_after: Duration::from_secs(30),
