@@ -48,7 +48,12 @@ for s in $(seq 0 $((k - 1))); do
   used=$(cat "$dir/seconds-trained" 2>/dev/null || echo 0)
   left=$((minutes * 60 - used))
   if [ "$left" -gt 0 ]; then
-    echo "seeds: seed $s, training for $left s more"
+    # The host's speed varies: a short bench before the seed trains, on the idle machine, goes
+    # in the report beside the seed's updates (deploy seeds-report reads machine.txt).
+    mkdir -p "$dir"
+    [ -e "$dir/machine.txt" ] || target/release/learner bench --sizes 84 --updates 100 \
+      --threads 1 -q | awk '$2 == "px:" {print $3}' > "$dir/machine.txt"
+    echo "seeds: seed $s, training for $left s more (machine probe: $(cat "$dir/machine.txt") updates/s)"
     t0=$(date +%s)
     # The actors it spawns get --run-seed = train.seed: their crowds differ between seeds too.
     timeout -s TERM --kill-after 60 "$left" target/release/learner serve --preset cpu \

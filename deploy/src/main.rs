@@ -102,9 +102,9 @@ struct SeedsReportArgs {
 
 fn seeds_report(a: SeedsReportArgs) -> Result<()> {
     use pedreg_deploy::seeds;
-    let (scores, curves) = seeds::read_seeds(&a.seeds)?;
+    let (scores, runs) = seeds::read_seeds(&a.seeds)?;
     let rows = seeds::report(&scores);
-    seeds::write_report(&a.out, &rows, &curves)?;
+    seeds::write_report(&a.out, &rows, &runs)?;
     print!("{}", seeds::markdown(&rows));
     eprintln!("report of {} seeds in {}", a.seeds.len(), a.out.display());
     Ok(())

@@ -150,19 +150,41 @@ pub const REACHED: f64 = 90.0;
 /// One seed's in-training evaluations: (minutes, case, % of the oracle, mean over the starts).
 pub type Curve = Vec<(f64, u32, f64)>;
 
-/// Every seed's final scores, and each seed's curve by name.
-pub type Seeds = (Vec<SeedScore>, Vec<(String, Curve)>);
+/// What one seed's training did: the figures that tell a configuration's effect from the
+/// machine's, since a study's seeds train for equal wall time on a host whose speed varies.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Training {
+    /// Updates and episodes at the last update record of `metrics.jsonl`.
+    pub updates: Option<u64>,
+    pub episodes: Option<u64>,
+    /// Wall seconds trained (`seconds-trained`, written by `scripts/seeds.sh`).
+    pub seconds: Option<f64>,
+    /// The machine's speed just before the seed trained, in updates/s of `learner bench --sizes
+    /// 84 --threads 1` (`machine.txt`, written by `scripts/seeds.sh`).
+    pub probe: Option<f64>,
+}
 
-/// Reads every seed folder: `eval/results.csv` (its final evaluation) and `metrics.jsonl` (its
-/// evaluations during training).
+/// One seed's training: its name (its folder), its in-training evaluations and what it did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeedRun {
+    pub name: String,
+    pub curve: Curve,
+    pub training: Training,
+}
+
+/// Every seed's final scores, and each seed's training.
+pub type Seeds = (Vec<SeedScore>, Vec<SeedRun>);
+
+/// Reads every seed folder: `eval/results.csv` (its final evaluation), `metrics.jsonl` (its
+/// evaluations and updates during training), `seconds-trained` and `machine.txt` if present.
 pub fn read_seeds(dirs: &[PathBuf]) -> Result<Seeds, DeployError> {
     let mut scores = Vec::new();
-    let mut curves = Vec::new();
+    let mut runs = Vec::new();
     for dir in dirs {
-        let seed = scores_of(dir, &mut scores)?;
-        curves.push((seed, read_curve(&dir.join("metrics.jsonl"))));
+        let name = scores_of(dir, &mut scores)?;
+        runs.push(read_run(dir, name));
     }
-    Ok((scores, curves))
+    Ok((scores, runs))
 }
 
 /// Adds the scores of one seed to `scores`, and returns the seed's name: `path` is a seed
@@ -220,18 +242,37 @@ pub fn mean_over_starts(points: &[(f64, u32, f64)]) -> Curve {
         .collect()
 }
 
-/// The evaluations in a learner's metrics.jsonl, averaged over the starts of each case (none
-/// when the file is missing or evaluation was off).
-fn read_curve(path: &Path) -> Curve {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Vec::new();
-    };
-    let points: Vec<(f64, u32, f64)> = text
+/// A seed folder's training: the evaluations in its metrics.jsonl averaged over the starts of
+/// each case (none when the file is missing or evaluation was off), and its last update record.
+fn read_run(dir: &Path, name: String) -> SeedRun {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap_or_default();
+    let mut points = Vec::new();
+    let mut training = Training::default();
+    for v in text
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| evaluation_point(&v))
-        .collect();
-    mean_over_starts(&points)
+    {
+        if let Some(point) = evaluation_point(&v) {
+            points.push(point);
+        } else if v["event"] == "update" {
+            training.updates = v["updates"].as_u64();
+            training.episodes = v["episodes"].as_u64();
+        }
+    }
+    let number = |file: &str| -> Option<f64> {
+        std::fs::read_to_string(dir.join(file))
+            .ok()?
+            .trim()
+            .parse()
+            .ok()
+    };
+    training.seconds = number("seconds-trained");
+    training.probe = number("machine.txt");
+    SeedRun {
+        name,
+        curve: mean_over_starts(&points),
+        training,
+    }
 }
 
 /// The first minute at which a seed's curve reaches [`REACHED`] for a case.
@@ -245,15 +286,11 @@ pub fn time_to_reach(curve: &Curve, case: u32) -> Option<f64> {
 
 /// Writes report.md, report.csv, report.png (IQM and interval per row) and
 /// time-to-90.png (each seed's evaluations during training) into `out`.
-pub fn write_report(
-    out: &Path,
-    rows: &[ReportRow],
-    curves: &[(String, Curve)],
-) -> Result<(), DeployError> {
+pub fn write_report(out: &Path, rows: &[ReportRow], runs: &[SeedRun]) -> Result<(), DeployError> {
     std::fs::create_dir_all(out).map_err(|e| DeployError::io(out, e))?;
     let mut md = format!(
         "# Report over {} seeds\n\nInterquartile mean over seeds with its 95% stratified bootstrap interval (Agarwal et al. 2021).\n\n",
-        curves.len()
+        runs.len()
     );
     md.push_str(&markdown(rows));
     let mut cases: Vec<u32> = rows.iter().map(|r| r.case).collect();
@@ -266,10 +303,10 @@ pub fn write_report(
     md.push_str("\n| --- |");
     md.push_str(&" ---: |".repeat(cases.len()));
     md.push('\n');
-    for (seed, curve) in curves {
-        let _ = write!(md, "| {seed} |");
+    for run in runs {
+        let _ = write!(md, "| {} |", run.name);
         for &c in &cases {
-            match time_to_reach(curve, c) {
+            match time_to_reach(&run.curve, c) {
                 Some(m) => {
                     let _ = write!(md, " {m:.1} |");
                 }
@@ -278,6 +315,7 @@ pub fn write_report(
         }
         md.push('\n');
     }
+    md.push_str(&training_table(runs));
     let write = |name: &str, text: &str| write_text(out, name, text);
     write("report.md", &md)?;
     let mut csv = String::from("case,start,measure,iqm,low,high,seeds,oracle_gain_percent\n");
@@ -297,7 +335,37 @@ pub fn write_report(
     }
     write("report.csv", &csv)?;
     plot_rows(&out.join("report.png"), rows)?;
-    plot_curves(&out.join("time-to-90.png"), curves, &cases)
+    plot_curves(&out.join("time-to-90.png"), runs, &cases)
+}
+
+/// What each seed's training did, beside the machine's speed before it (a dash where a figure
+/// was not recorded: studies before the probe have no `machine.txt`).
+fn training_table(runs: &[SeedRun]) -> String {
+    let mut md = String::from(
+        "\n## Training (the host's speed varies: compare seeds and studies at their updates too)\n\n\
+         | seed | minutes | updates | updates/s | episodes | machine probe, updates/s (one thread, 84 px, idle) |\n\
+         | --- | ---: | ---: | ---: | ---: | ---: |\n",
+    );
+    let or_dash = |v: Option<String>| v.unwrap_or_else(|| "–".into());
+    for run in runs {
+        let t = &run.training;
+        let rate = t
+            .updates
+            .zip(t.seconds)
+            .filter(|&(_, s)| s > 0.0)
+            .map(|(u, s)| format!("{:.1}", u as f64 / s));
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {} |",
+            run.name,
+            or_dash(t.seconds.map(|s| format!("{:.1}", s / 60.0))),
+            or_dash(t.updates.map(|u| u.to_string())),
+            or_dash(rate),
+            or_dash(t.episodes.map(|e| e.to_string())),
+            or_dash(t.probe.map(|p| format!("{p:.1}"))),
+        );
+    }
+    md
 }
 
 pub(crate) fn plot_error(path: &Path) -> impl Fn(String) -> DeployError + '_ {
@@ -400,14 +468,14 @@ fn plot_rows(path: &Path, rows: &[ReportRow]) -> Result<(), DeployError> {
 }
 
 /// Each seed's % of the oracle (mean of the starts) against wall-clock minutes, one panel per case.
-fn plot_curves(path: &Path, curves: &[(String, Curve)], cases: &[u32]) -> Result<(), DeployError> {
+fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), DeployError> {
     let err = plot_error(path);
     let root = BitMapBackend::new(path, (400 * cases.len().max(1) as u32, 400)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
     let panels = root.split_evenly((1, cases.len().max(1)));
-    let end = curves
+    let end = runs
         .iter()
-        .flat_map(|(_, c)| c.iter().map(|p| p.0))
+        .flat_map(|r| r.curve.iter().map(|p| p.0))
         .fold(1.0f64, f64::max);
     for (panel, &case) in panels.iter().zip(cases) {
         let mut chart = ChartBuilder::on(panel)
@@ -423,9 +491,10 @@ fn plot_curves(path: &Path, curves: &[(String, Curve)], cases: &[u32]) -> Result
             .y_desc("% of the oracle")
             .draw()
             .map_err(|e| err(e.to_string()))?;
-        for (i, (_, curve)) in curves.iter().enumerate() {
+        for (i, run) in runs.iter().enumerate() {
             let color = Palette99::pick(i).to_rgba();
-            let points: Vec<(f64, f64)> = curve
+            let points: Vec<(f64, f64)> = run
+                .curve
                 .iter()
                 .filter(|p| p.1 == case)
                 .map(|p| (p.0, p.2))
@@ -520,19 +589,47 @@ mod tests {
             .unwrap();
             std::fs::write(
                 seed.join("metrics.jsonl"),
-                "{\"event\":\"evaluation\",\"minutes\":5.0,\"case\":2,\"start\":\"[0.4, 2]\",\"percent_of_oracle\":95.0}\n",
+                format!(
+                    "{{\"event\":\"update\",\"updates\":100,\"episodes\":2}}\n\
+                     {{\"event\":\"evaluation\",\"minutes\":5.0,\"case\":2,\"start\":\"[0.4, 2]\",\"percent_of_oracle\":95.0}}\n\
+                     {{\"event\":\"update\",\"updates\":{},\"episodes\":{}}}\n",
+                    600 * (i + 1),
+                    10 + i
+                ),
             )
             .unwrap();
+            std::fs::write(seed.join("seconds-trained"), "60\n").unwrap();
+            if i == 0 {
+                std::fs::write(seed.join("machine.txt"), "36.74\n").unwrap();
+            }
             dirs.push(seed);
         }
-        let (scores, curves) = read_seeds(&dirs).unwrap();
+        let (scores, runs) = read_seeds(&dirs).unwrap();
+        assert_eq!(
+            runs[1].training,
+            Training {
+                updates: Some(1200),
+                episodes: Some(11),
+                seconds: Some(60.0),
+                probe: None,
+            }
+        );
         let rows = report(&scores);
         assert_eq!(rows.len(), 1);
         assert!((rows[0].estimate.iqm - 90.0).abs() < 1e-9);
         let out = dir.path().join("report");
-        write_report(&out, &rows, &curves).unwrap();
+        write_report(&out, &rows, &runs).unwrap();
         let md = std::fs::read_to_string(out.join("report.md")).unwrap();
         assert!(md.contains("| seed-0 | 5.0 |"), "{md}");
+        // The last update record counts, and the rate is per second trained.
+        assert!(
+            md.contains("| seed-0 | 1.0 | 600 | 10.0 | 10 | 36.7 |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| seed-1 | 1.0 | 1200 | 20.0 | 11 | – |"),
+            "{md}"
+        );
         for f in ["report.csv", "report.png", "time-to-90.png"] {
             assert!(out.join(f).is_file(), "{f}");
         }
