@@ -51,8 +51,11 @@ for s in $(seq 0 $((k - 1))); do
     # The host's speed varies: a short bench before the seed trains, on the idle machine, goes
     # in the report beside the seed's updates (deploy seeds-report reads machine.txt).
     mkdir -p "$dir"
-    [ -e "$dir/machine.txt" ] || target/release/learner bench --sizes 84 --updates 100 \
-      --threads 1 -q | awk '$2 == "px:" {print $3}' > "$dir/machine.txt"
+    if [ ! -s "$dir/machine.txt" ]; then
+      probe=$(target/release/learner bench --sizes 84 --updates 100 --threads 1 -q |
+        awk '$2 == "px:" {print $3}')
+      echo "$probe" > "$dir/machine.txt"
+    fi
     echo "seeds: seed $s, training for $left s more (machine probe: $(cat "$dir/machine.txt") updates/s)"
     t0=$(date +%s)
     # The actors it spawns get --run-seed = train.seed: their crowds differ between seeds too.
