@@ -46,6 +46,18 @@ for s in $(seq 0 $((k - 1))); do
   if [ -e "$dir/eval/results.csv" ]; then echo "seeds: seed $s already evaluated"; continue; fi
   # The wall-time budget counts across resumes: what the seed has used is kept in its folder.
   used=$(cat "$dir/seconds-trained" 2>/dev/null || echo 0)
+  # A run cut off without its shutdown (a machine stop) left training-started behind: what it
+  # trained up to its last checkpoint counts, and the learner resumes from that checkpoint.
+  if [ -e "$dir/training-started" ]; then
+    cut_t0=$(cat "$dir/training-started")
+    last=$(ls -d "$dir"/checkpoints/ckpt-*/state.json 2>/dev/null | sort | tail -1)
+    if [ -n "$last" ] && [ "$(stat -c %Y "$last")" -gt "$cut_t0" ]; then
+      used=$((used + $(stat -c %Y "$last") - cut_t0))
+    fi
+    echo "seeds: seed $s was cut off; $used s of its budget used up to its last checkpoint"
+    echo "$used" > "$dir/seconds-trained"
+    rm "$dir/training-started"
+  fi
   left=$((minutes * 60 - used))
   if [ "$left" -gt 0 ]; then
     # The host's speed varies: a short bench before the seed trains, on the idle machine, goes
@@ -58,11 +70,13 @@ for s in $(seq 0 $((k - 1))); do
     fi
     echo "seeds: seed $s, training for $left s more (machine probe: $(cat "$dir/machine.txt") updates/s)"
     t0=$(date +%s)
+    echo "$t0" > "$dir/training-started"
     # The actors it spawns get --run-seed = train.seed: their crowds differ between seeds too.
     timeout -s TERM --kill-after 60 "$left" target/release/learner serve --preset cpu \
       --insecure-no-auth --listen 127.0.0.1:50051 --run-dir "$dir" --spawn-actors "$actors" \
       --resume --set train.seed="$s" "$@" || [ $? -eq 124 ]
     echo $((used + $(date +%s) - t0)) > "$dir/seconds-trained"
+    rm "$dir/training-started"
   fi
   weights=$(ls -d "$dir"/checkpoints/ckpt-* | sort | tail -1)/main.safetensors
   if [ "$select" = best ]; then
