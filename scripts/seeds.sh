@@ -51,9 +51,8 @@ for s in $(seq 0 $((k - 1))); do
   if [ -e "$dir/training-started" ]; then
     cut_t0=$(cat "$dir/training-started")
     last=$(ls -d "$dir"/checkpoints/ckpt-*/state.json 2>/dev/null | sort | tail -1)
-    if [ -n "$last" ] && [ "$(stat -c %Y "$last")" -gt "$cut_t0" ]; then
-      used=$((used + $(stat -c %Y "$last") - cut_t0))
-    fi
+    saved=$([ -n "$last" ] && stat -c %Y "$last" || echo 0)
+    [ "$saved" -le "$cut_t0" ] || used=$((used + saved - cut_t0))
     echo "seeds: seed $s was cut off; $used s of its budget used up to its last checkpoint"
     echo "$used" > "$dir/seconds-trained"
     rm "$dir/training-started"

@@ -284,11 +284,9 @@ impl DoubleDqn {
     /// one's: max_a [Q(x, a) + margin · 1(a ≠ u)] − Q(x, u) on demonstrations (≥ 0, and 0 once
     /// u leads every other action by the margin), 0 elsewhere.
     fn demonstration_margin(&self, q_all: &Tensor, q: &Tensor, batch: &DeviceBatch) -> Tensor {
-        let margins = (q_all.ones_like() * self.config.demonstration_margin).scatter_value(
-            1,
-            &batch.actions.unsqueeze(1),
-            0.0,
-        );
+        let margins = q_all
+            .full_like(self.config.demonstration_margin)
+            .scatter_value(1, &batch.actions.unsqueeze(1), 0.0);
         ((q_all + margins).amax(1, false) - q) * &batch.demonstrations
     }
 

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use pedreg_proto::v1::WeightsKind;
 
-use crate::board::Board;
+use crate::board::{Board, LiveMetrics};
 use crate::checkpoint::{CheckpointState, write_checkpoint};
 use crate::curve::{EpisodePoint, EvalPoint, draw_training_curve, read_history};
 use crate::evaluation::Evaluator;
@@ -450,6 +450,15 @@ impl Trainer {
                 .sum::<f64>()
                 / acted.len() as f64
         };
+        // Every update's figures; the logged ones add the window's rates.
+        let per_update = |m: &mut LiveMetrics| {
+            m.updates = stats.updates;
+            m.last_loss = stats.loss;
+            m.mean_q = stats.mean_q;
+            m.learning_rate = stats.learning_rate;
+            m.demonstration_share = stats.demonstration_share;
+            m.policy_lag_mean = lag;
+        };
         if stats.updates.is_multiple_of(o.log_every) {
             let elapsed = window.opened.elapsed();
             let done = stats.updates - window.updates;
@@ -458,15 +467,10 @@ impl Trainer {
             let total_wait = window.waited.as_secs_f64();
             *window = LogWindow::open(stats.updates);
             self.board.update_metrics(|m| {
-                m.updates = stats.updates;
-                m.last_loss = stats.loss;
-                m.mean_q = stats.mean_q;
-                m.learning_rate = stats.learning_rate;
-                m.demonstration_share = stats.demonstration_share;
+                per_update(m);
                 m.updates_per_second = rate;
                 m.data_wait_fraction = wait_fraction;
                 m.data_wait_seconds += total_wait;
-                m.policy_lag_mean = lag;
             });
             let metrics = self.board.metrics();
             let replay = self.source.stats();
@@ -485,14 +489,7 @@ impl Trainer {
                 lines.write(&update_record(&metrics, replay.as_ref()))?;
             }
         } else {
-            self.board.update_metrics(|m| {
-                m.updates = stats.updates;
-                m.last_loss = stats.loss;
-                m.mean_q = stats.mean_q;
-                m.learning_rate = stats.learning_rate;
-                m.demonstration_share = stats.demonstration_share;
-                m.policy_lag_mean = lag;
-            });
+            self.board.update_metrics(per_update);
         }
         Ok(())
     }
