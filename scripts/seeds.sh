@@ -12,15 +12,16 @@
 # PEDREG_MAPS (the default calibration's maps: docs/hri), PEDREG_ACTORS (2),
 # PEDREG_EVAL_RESOLUTION (84: the cpu preset's input), PEDREG_BASELINE (a published study, e.g.
 # docs/training/cpu-closed-v2-30min: the report is then also compared with its seeds),
-# PEDREG_SELECT (best: the weights of the best in-training evaluation, which the learner records
-# in the seed's best.json, about 10 points ahead of the last checkpoint on held-out crowds:
+# PEDREG_SELECT (best: the weights of the best in-training evaluation, the final weights' included
+# (the learner stops itself at the budget, train.max_seconds, and evaluates them), as the seed's
+# best.json records them, about 10 points ahead of the last checkpoint on held-out crowds:
 # docs/training/cpu-m09-g99-n5-t1000-30min; last: the final checkpoint, as studies before
 # 2026-12-17 were scored), PEDREG_EVAL_SEED (0: the final evaluation's crowds; the in-training
 # evaluation chooses on evaluation.seed, 1).
 # scripts/publish-seeds.sh NAME copies what the study keeps into docs/training/NAME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -ge 3 ] || { sed -n 2,20p "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n 2,21p "$0"; exit 2; }
 name=$1 k=$2 minutes=$3
 shift 3
 case "$k$minutes" in *[!0-9]*) echo "seeds: K and MINUTES must be whole numbers (got $k, $minutes)"; exit 2;; esac
@@ -33,11 +34,14 @@ select=${PEDREG_SELECT:-best}
 case "$select" in last|best) ;; *) echo "seeds: PEDREG_SELECT is last or best (got $select)"; exit 2;; esac
 info=$(printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $maps")
 [ "$select" = last ] || info=$(printf '%s\n' "$info" "evaluated: $select")
+# Since 2026-12-17 the learner ends each seed itself and evaluates its final weights too.
+info=$(printf '%s\n' "$info" "final weights evaluated: yes")
 [ -z "${PEDREG_EVAL_SEED:-}" ] || info=$(printf '%s\n' "$info" "evaluation seed: $PEDREG_EVAL_SEED")
 if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then
   echo "seeds: $out was started with other settings:"; cat "$out/README.txt"
   echo "(now: $*, $minutes min, $maps, evaluated: $select); give this study another NAME, or"
-  echo "PEDREG_SELECT=last for a study scored by its last checkpoint (those before 2026-12-17)"; exit 2
+  echo "PEDREG_SELECT=last for a study scored by its last checkpoint (those before 2026-12-17);"
+  echo "one without 'final weights evaluated' ran under an older scripts/seeds.sh"; exit 2
 fi
 echo "$info" > "$out/README.txt"
 cargo build --release -p pedreg-learner -p pedreg-actor -p pedreg-deploy
@@ -71,10 +75,13 @@ for s in $(seq 0 $((k - 1))); do
     t0=$(date +%s)
     echo "$t0" > "$dir/training-started"
     # The actors it spawns get --run-seed = train.seed: their crowds differ between seeds too.
-    timeout -s TERM --kill-after 60 "$left" target/release/learner serve --preset cpu \
+    # The learner stops itself after `left` seconds and evaluates its final weights; the timeout
+    # only guards against a hang.
+    timeout -s TERM --kill-after 60 $((left + 1800)) target/release/learner serve --preset cpu \
       --insecure-no-auth --listen 127.0.0.1:50051 --run-dir "$dir" --spawn-actors "$actors" \
-      --resume --set train.seed="$s" "$@" || [ $? -eq 124 ]
-    echo $((used + $(date +%s) - t0)) > "$dir/seconds-trained"
+      --resume --set train.seed="$s" --set train.max_seconds="$left" "$@"
+    spent=$(($(date +%s) - t0))
+    echo $((used + (spent < left ? spent : left))) > "$dir/seconds-trained"
     rm "$dir/training-started"
   fi
   weights=$(ls -d "$dir"/checkpoints/ckpt-* | sort | tail -1)/main.safetensors

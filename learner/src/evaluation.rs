@@ -201,6 +201,15 @@ pub fn selection_score(results: &[EvalResult]) -> Option<f64> {
 /// were played with ([`Evaluator::settings`], one per line).
 const BASELINES_SETTINGS: &str = "baselines-settings.txt";
 
+/// How an evaluation shares the machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Share {
+    /// Beside training: at low priority, on one thread.
+    BesideTraining,
+    /// The final one, once the actors and the updates have stopped: on every core.
+    Alone,
+}
+
 /// The evaluation in progress.
 struct Running {
     child: Child,
@@ -321,7 +330,7 @@ impl Evaluator {
         {
             self.last = Instant::now();
             if let Some(blob) = weights()
-                && let Err(e) = self.start(updates, &blob)
+                && let Err(e) = self.start(updates, &blob, Share::BesideTraining)
             {
                 tracing::warn!(error = %e, "evaluation not started");
             }
@@ -329,8 +338,13 @@ impl Evaluator {
         done
     }
 
-    fn start(&mut self, updates: u64, blob: &[u8]) -> Result<(), LearnerError> {
-        let out = self.dir.join(format!("{updates:012}"));
+    /// The folder of the evaluation of the weights of `updates`.
+    fn folder(&self, updates: u64) -> PathBuf {
+        self.dir.join(format!("{updates:012}"))
+    }
+
+    fn start(&mut self, updates: u64, blob: &[u8], share: Share) -> Result<(), LearnerError> {
+        let out = self.folder(updates);
         std::fs::create_dir_all(&out)
             .map_err(LearnerError::io(format!("creating {}", out.display())))?;
         let weights = out.join("main.safetensors");
@@ -341,9 +355,9 @@ impl Evaluator {
             std::fs::write(&settings, self.settings().join("\n"))
                 .map_err(LearnerError::io(format!("writing {}", settings.display())))?;
         }
-        // At low priority where `nice` exists (not in the from-scratch image).
+        // Beside training: at low priority where `nice` exists (not in the from-scratch image).
         let nice = Path::new("/usr/bin/nice");
-        let mut command = if nice.is_file() {
+        let mut command = if share == Share::BesideTraining && nice.is_file() {
             let mut c = Command::new(nice);
             c.arg("-n").arg("10").arg(&self.deploy);
             c
@@ -359,7 +373,10 @@ impl Evaluator {
                 None => "--baselines=none,oracle",
             })
             .args(self.settings())
-            .arg("--threads=1")
+            .arg(match share {
+                Share::BesideTraining => "--threads=1",
+                Share::Alone => "--threads=0",
+            })
             .arg("--no-plots")
             .arg(format!("--out={}", out.display()));
         let log = std::fs::File::create(out.join("eval.log")).map_err(LearnerError::io(
@@ -459,8 +476,7 @@ impl Evaluator {
         let best = Best {
             updates,
             weights: self
-                .dir
-                .join(format!("{updates:012}"))
+                .folder(updates)
                 .join("main.safetensors")
                 .display()
                 .to_string(),
@@ -481,6 +497,32 @@ impl Evaluator {
         );
         self.best = Some(score);
         Ok(())
+    }
+
+    /// Evaluates the final weights (`blob`, at `updates`) on every core and waits for it, after
+    /// the evaluation in progress, if any, has finished: the run's last minutes then count in
+    /// `best.json`. Returns the evaluations that finished, oldest first.
+    pub(crate) fn finish(&mut self, updates: u64, blob: &[u8]) -> Vec<Played> {
+        let mut played: Vec<Played> = self.wait().into_iter().collect();
+        if self.folder(updates).join("results.csv").is_file() {
+            return played; // these weights were just played
+        }
+        match self.start(updates, blob, Share::Alone) {
+            Ok(()) => played.extend(self.wait()),
+            Err(e) => tracing::warn!(error = %e, "final evaluation not started"),
+        }
+        played
+    }
+
+    /// Waits for the evaluation in progress, if any.
+    fn wait(&mut self) -> Option<Played> {
+        while self.running.is_some() {
+            if let Some(played) = self.collect() {
+                return Some(played);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        None
     }
 
     /// Stops a running evaluation (the learner is shutting down).
@@ -559,26 +601,36 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_finished_evaluation_is_dated_when_its_weights_were_taken() {
+    /// A stand-in for `deploy eval` in `dir`: writes the fixture (the network's rows only with
+    /// --no-baselines) and its arguments into --out a second after it starts.
+    fn fake_deploy(dir: &Path) -> PathBuf {
         use std::os::unix::fs::PermissionsExt;
-        let dir = tempfile::tempdir().unwrap();
-        // A stand-in for `deploy eval`: writes the fixture into --out a second after it starts.
-        let deploy = dir.path().join("deploy");
+        let deploy = dir.join("deploy");
         let network_only: String = RESULTS
             .lines()
             .filter(|l| !l.contains("no robot") && !l.contains("oracle"))
             .map(|l| format!("{l}\n"))
             .collect();
         let script = format!(
-            "#!/bin/sh\nrows=all\nfor a; do case $a in --out=*) out=${{a#--out=}};; --no-baselines) rows=network;; esac; done\nsleep 1\nif [ $rows = all ]; then cat > \"$out/results.csv\" <<'END'\n{RESULTS}END\nelse cat > \"$out/results.csv\" <<'END'\n{network_only}END\nfi\n"
+            "#!/bin/sh\nrows=all\nfor a; do case $a in --out=*) out=${{a#--out=}};; --no-baselines) rows=network;; esac; done\necho \"$@\" > \"$out/args.txt\"\nsleep 1\nif [ $rows = all ]; then cat > \"$out/results.csv\" <<'END'\n{RESULTS}END\nelse cat > \"$out/results.csv\" <<'END'\n{network_only}END\nfi\n"
         );
         std::fs::write(&deploy, script).unwrap();
         std::fs::set_permissions(&deploy, std::fs::Permissions::from_mode(0o755)).unwrap();
-        let due = Instant::now()
+        deploy
+    }
+
+    /// An instant an evaluation every 60 s finds due.
+    fn due() -> Instant {
+        Instant::now()
             .checked_sub(Duration::from_secs(61))
-            .unwrap_or_else(Instant::now);
-        let mut evaluator = test_evaluator(dir.path(), deploy, due);
+            .unwrap_or_else(Instant::now)
+    }
+
+    #[test]
+    fn a_finished_evaluation_is_dated_when_its_weights_were_taken() {
+        let dir = tempfile::tempdir().unwrap();
+        let due = due();
+        let mut evaluator = test_evaluator(dir.path(), fake_deploy(dir.path()), due);
         let before = Instant::now();
         assert!(evaluator.poll(1200, || Some(vec![0; 4])).is_none());
         let started = Instant::now();
@@ -596,10 +648,7 @@ mod tests {
         evaluator.last = due;
         assert!(evaluator.poll(2400, || Some(vec![0; 4])).is_none());
         let later = wait_for_one(&mut evaluator, 2500);
-        let second = evaluator
-            .dir
-            .join(format!("{:012}", 2400))
-            .join("results.csv");
+        let second = evaluator.folder(2400).join("results.csv");
         let text = std::fs::read_to_string(second).unwrap();
         assert!(
             !text.contains("no robot"),
@@ -617,13 +666,35 @@ mod tests {
         }
         // A resumed run with the same settings takes the first evaluation's baselines, and one
         // with other settings plays its own.
-        let first = evaluator.dir.join(format!("{:012}", 1200));
+        let first = evaluator.folder(1200);
         assert_eq!(
             evaluator.earlier_baselines(),
             Some(first.join("results.csv"))
         );
         evaluator.config.runs += 1;
         assert_eq!(evaluator.earlier_baselines(), None);
+    }
+
+    #[test]
+    fn the_final_weights_are_played_on_every_core_after_the_running_evaluation() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut evaluator = test_evaluator(dir.path(), fake_deploy(dir.path()), due());
+        assert!(evaluator.poll(1200, || Some(vec![0; 4])).is_none());
+        let played = evaluator.finish(1500, &[1; 4]);
+        let updates: Vec<u64> = played.iter().map(|p| p.updates).collect();
+        assert_eq!(updates, [1200, 1500], "the running one, then the final one");
+        assert!(played.iter().all(|p| p.results.len() == 3));
+        let args =
+            |updates| std::fs::read_to_string(evaluator.folder(updates).join("args.txt")).unwrap();
+        assert!(args(1200).contains("--threads=1"), "{}", args(1200));
+        assert!(args(1500).contains("--threads=0"), "{}", args(1500));
+        assert!(args(1500).contains("--no-baselines"), "{}", args(1500));
+        let weights = evaluator.folder(1500).join("main.safetensors");
+        assert_eq!(std::fs::read(weights).unwrap(), [1; 4]);
+        assert!(dir.path().join("best.json").is_file());
+        // Weights already played are not played again.
+        assert!(evaluator.finish(1500, &[1; 4]).is_empty());
+        assert!(evaluator.running.is_none());
     }
 
     #[test]

@@ -82,8 +82,8 @@ fn initial_network(
     Ok(net)
 }
 
-/// Runs until `shutdown` completes (or `train.max_updates` is reached), then stops the
-/// trainer, writes the final checkpoint and drains the server.
+/// Runs until `shutdown` completes (or `train.max_updates` or `train.max_seconds` is reached),
+/// then stops the actors and the trainer, writes the final checkpoint and drains the server.
 pub async fn serve(
     config: ValidConfig,
     options: ServeOptions,
@@ -122,13 +122,17 @@ pub async fn serve(
         loop_options,
         start.progress,
     )
-    .with_watch(watch)
-    .with_evaluator(Evaluator::new(
-        &config.evaluation,
-        &config.calibration,
-        config.network.input_size,
-        &config.output.dir,
-    )?);
+    .with_watch(watch);
+    let time_spent = Arc::new(AtomicBool::new(false));
+    let trainer = trainer.with_evaluator(
+        Evaluator::new(
+            &config.evaluation,
+            &config.calibration,
+            config.network.input_size,
+            &config.output.dir,
+        )?,
+        time_spent.clone(),
+    );
     let stop = Arc::new(AtomicBool::new(false));
     let cancel = CancellationToken::new();
     let trainer_thread = spawn_trainer(trainer, stop.clone(), cancel.clone())?;
@@ -184,14 +188,25 @@ pub async fn serve(
         None
     };
 
+    let budget = async {
+        match config.train.max_seconds {
+            0 => std::future::pending().await,
+            s => tokio::time::sleep(Duration::from_secs(s)).await,
+        }
+    };
     tokio::select! {
         () = shutdown => tracing::info!("shutdown requested: stopping the trainer"),
         () = cancel.cancelled() => tracing::info!("trainer finished"),
+        () = budget => {
+            tracing::info!(seconds = config.train.max_seconds, "train.max_seconds reached: stopping the actors and the trainer");
+            time_spent.store(true, Ordering::Relaxed);
+        }
     }
     if let Some(child) = actors.as_mut() {
         stop_child(child);
     }
-    stop.store(true, Ordering::Relaxed);
+    // Release: the trainer that sees the stop also sees `time_spent`.
+    stop.store(true, Ordering::Release);
     let outcome = tokio::task::spawn_blocking(move || trainer_thread.join())
         .await?
         .map_err(|_| LearnerError::TrainerPanicked)?;

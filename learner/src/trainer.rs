@@ -11,7 +11,7 @@ use pedreg_proto::v1::WeightsKind;
 use crate::board::{Board, LiveMetrics};
 use crate::checkpoint::{CheckpointState, write_checkpoint};
 use crate::curve::{EpisodePoint, EvalPoint, draw_training_curve, read_history};
-use crate::evaluation::Evaluator;
+use crate::evaluation::{Evaluator, Played};
 use crate::metrics::{JsonLines, episode_record, update_record};
 use crate::watch::{Figures, Watch};
 use crate::{BatchSource, DoubleDqn, LearnerError, PrefetchConfig, Prefetcher, UpdateStats};
@@ -97,6 +97,9 @@ pub struct Trainer {
     watch: Option<Watch>,
     /// Evaluation during training (off in tests and benchmarks).
     evaluator: Option<Evaluator>,
+    /// Set (before the stop) when the run ends on its time budget: the final weights are then
+    /// evaluated too.
+    time_spent: Arc<AtomicBool>,
     started: Instant,
 }
 
@@ -139,6 +142,7 @@ impl Trainer {
             minutes_before: 0.0,
             watch: None,
             evaluator: None,
+            time_spent: Arc::default(),
             started: Instant::now(),
         };
         trainer.publish_main();
@@ -152,14 +156,19 @@ impl Trainer {
         self
     }
 
-    /// Evaluates the main weights against the HRI maps as the loop runs.
-    pub fn with_evaluator(mut self, evaluator: Option<Evaluator>) -> Self {
+    /// Evaluates the main weights against the HRI maps as the loop runs, and the final ones
+    /// when `time_spent` is set before the loop is stopped.
+    pub fn with_evaluator(
+        mut self,
+        evaluator: Option<Evaluator>,
+        time_spent: Arc<AtomicBool>,
+    ) -> Self {
         self.evaluator = evaluator;
+        self.time_spent = time_spent;
         self
     }
 
-    /// Starts a due evaluation of the current main weights and reports one that finished: to
-    /// `metrics.jsonl`, the live view and Prometheus.
+    /// Starts a due evaluation of the current main weights and reports one that finished.
     fn evaluate(&mut self, lines: &mut Option<JsonLines>) -> Result<(), LearnerError> {
         let Some(evaluator) = self.evaluator.as_mut() else {
             return Ok(());
@@ -172,6 +181,32 @@ impl Trainer {
         }) else {
             return Ok(());
         };
+        self.report_evaluation(played, lines)
+    }
+
+    /// The run's time budget is spent: evaluates the final weights (after the evaluation in
+    /// progress), waiting for it, and reports what finished.
+    fn evaluate_final(&mut self, lines: &mut Option<JsonLines>) -> Result<(), LearnerError> {
+        let Some(evaluator) = self.evaluator.as_mut() else {
+            return Ok(());
+        };
+        let updates = self.dqn.updates();
+        tracing::info!(
+            updates,
+            "training time spent: evaluating the final weights before the last checkpoint"
+        );
+        for played in evaluator.finish(updates, &self.dqn.main().to_safetensors()) {
+            self.report_evaluation(played, lines)?;
+        }
+        Ok(())
+    }
+
+    /// Reports a finished evaluation: to `metrics.jsonl`, the live view and Prometheus.
+    fn report_evaluation(
+        &mut self,
+        played: Played,
+        lines: &mut Option<JsonLines>,
+    ) -> Result<(), LearnerError> {
         let (updates, results) = (played.updates, played.results);
         // The policy's age is when its weights were taken, not when their evaluation finished.
         let trained = played.taken.saturating_duration_since(self.started);
@@ -346,7 +381,7 @@ impl Trainer {
         let mut last_episodes = Instant::now();
         let mut last_shown = Instant::now();
         let poll = Duration::from_millis(50);
-        while !stop.load(Ordering::Relaxed)
+        while !stop.load(Ordering::Acquire)
             && (o.max_updates == 0 || self.dqn.updates() < o.max_updates)
         {
             let asked = Instant::now();
@@ -403,7 +438,9 @@ impl Trainer {
         // The updates' time only: the final publication and checkpoint below are not updates.
         let loop_seconds = first_batch.map_or(0.0, |t| t.elapsed().as_secs_f64());
         drop(prefetch);
-        if let Some(evaluator) = self.evaluator.as_mut() {
+        if self.time_spent.load(Ordering::Relaxed) {
+            self.evaluate_final(&mut lines)?;
+        } else if let Some(evaluator) = self.evaluator.as_mut() {
             evaluator.stop();
         }
         self.take_episodes(&mut lines)?;

@@ -1,5 +1,5 @@
 //! `learner serve` in process on 127.0.0.1: auth, weights subscription, Plan, checkpoint on
-//! shutdown, a bit-identical resume, and a start from given weights.
+//! shutdown, a bit-identical resume, a start from given weights, and the end on a time budget.
 
 use std::time::Duration;
 
@@ -336,4 +336,33 @@ async fn init_weights_start_main_and_target_from_the_file_and_refuse_another_net
         err.contains("train.init_weights") && err.contains("nope.safetensors"),
         "{err}"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_time_budget_ends_the_run_with_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut budgeted = config(dir.path(), 0);
+    budgeted.train.max_seconds = 3;
+    let started = std::time::Instant::now();
+    // The shutdown sender stays alive: only the budget can end this run.
+    let (addr, _stop, handle) = start(budgeted, false).await;
+    let mut replay = ReplayClient::new(open_channel(&addr).await);
+    let inserted = with_token(
+        tonic::Request::new(tokio_stream::iter(episode(20))),
+        Some(ACTOR),
+    )
+    .unwrap();
+    let mut acks = replay.insert(inserted).await.unwrap().into_inner();
+    while acks.message().await.unwrap().is_some() {}
+    let outcome = tokio::time::timeout(Duration::from_secs(60), handle)
+        .await
+        .expect("the run ends on its budget")
+        .unwrap();
+    assert!(
+        started.elapsed() >= Duration::from_secs(3),
+        "ended before its budget"
+    );
+    assert!(outcome.updates > 0, "it trained");
+    let checkpoint = outcome.checkpoint.expect("a checkpoint at the end");
+    assert!(checkpoint.join("main.safetensors").is_file());
 }

@@ -132,6 +132,11 @@ pub struct TrainConfig {
     pub prefetch: usize,
     /// Stop after this many updates; 0 runs until shutdown.
     pub max_updates: u64,
+    /// Stop after this many seconds from the learner's start (each start: a resumed run counts
+    /// afresh); 0 runs until shutdown. The actors stop first, then the final weights are
+    /// evaluated like the in-training evaluations (`evaluation.every_s` > 0), so the last
+    /// minutes of training can be the run's best, then the last checkpoint is written.
+    pub max_seconds: u64,
     /// Added to |TD error| to make a priority (prioritized replay only). > 0.
     pub priority_eps: f64,
     /// Seed of the network initialisation (libtorch's generator), and the run seed of the
@@ -176,6 +181,7 @@ impl Default for TrainConfig {
             min_replay: 1000,
             prefetch: 4,
             max_updates: 0,
+            max_seconds: 0,
             priority_eps: 1e-6,
             seed: 0,
             init_weights: String::new(),
