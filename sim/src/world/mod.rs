@@ -25,10 +25,12 @@ use crate::{Ratio, SimParams};
 mod navigation;
 mod pairs;
 mod spawn;
+mod walls;
 
 use navigation::heading;
 pub use pairs::Kernel;
 use pairs::{CellList, PairBuf, PairLaw, fast_exp};
+use walls::{Pedestrians, WallBuf};
 
 /// Which flow a pedestrian belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -124,6 +126,8 @@ pub(crate) struct World {
     stencil: Vec<[u32; 3]>,
     /// The step's neighbour pairs (see `PairBuf`).
     pairs: PairBuf,
+    /// The step's (pedestrian, wall) pairs in force range (see `WallBuf`).
+    walls: WallBuf,
     /// The instructions of the pair passes (every kernel gives the same bits).
     kernel: Kernel,
     /// Grid cell → bit set of the walls whose reach can touch a point of the cell (every wall in
@@ -322,6 +326,7 @@ impl World {
             fwd,
             stencil,
             pairs: PairBuf::default(),
+            walls: WallBuf::default(),
             kernel: Kernel::fastest(),
             wall_cells,
             sorted: vec![0; cap],
@@ -510,80 +515,60 @@ impl World {
     #[inline(never)]
     fn boundary_forces(&mut self, law: PairLaw) {
         let n = self.len();
+        let peds = Pedestrians {
+            x: &self.x,
+            y: &self.y,
+            r: &self.r,
+            grid_of: &self.grid_of[..n],
+        };
+        let reach = (self.p.cutoff_gap, GUARD_REACH);
+        let walls = &self.geom.walls;
+        self.walls.collect(
+            &peds,
+            walls,
+            &self.wall_cells,
+            reach,
+            &mut self.near_wall[..n],
+        );
+        self.walls.compute(self.kernel, law);
+        self.walls.scatter(&mut self.acc[..n]);
+        self.robot_forces(law);
+    }
+
+    /// The robot's terms (after the walls': each pedestrian's sums in the order they had).
+    fn robot_forces(&mut self, law: PairLaw) {
+        let Some(rb) = self.robot else { return };
         let p = self.p;
-        let dt = p.dt;
-        let PairLaw {
-            inv_b,
-            e_cut,
-            kn_exp,
-            kn_body,
-            ..
-        } = law;
-        for i in 0..n {
-            let (px, py, ri) = (self.x[i], self.y[i], self.r[i]);
-            let reach = ri + p.cutoff_gap;
-            let guard_reach = ri + GUARD_REACH;
-            let mut near = false;
-            let far = reach.max(guard_reach);
-            // Only the walls that can be in reach from its cell, in wall order.
-            let mut candidates = self.wall_cells[self.grid_of[i] as usize];
-            while candidates != 0 {
-                let w = &self.geom.walls[candidates.trailing_zeros() as usize];
-                candidates &= candidates - 1;
-                // Cheap reject by the wall's bounding box.
-                if px < w.lo.0 - far || px > w.hi.0 + far || py < w.lo.1 - far || py > w.hi.1 + far
-                {
-                    continue;
-                }
-                let (cx, cy, _) = w.closest(px, py);
-                let (dx, dy) = (px - cx, py - cy);
-                let d2 = dx * dx + dy * dy;
-                near |= d2 < guard_reach * guard_reach;
-                if d2 >= reach * reach {
-                    continue;
-                }
-                let d = d2.sqrt();
-                let (nx, ny) = unit_normal(dx, dy, d, w.normal);
-                let gap = d - ri;
-                let e = fast_exp(-gap * inv_b);
-                let f = p.a * (e - e_cut);
-                let kn = kn_exp * e;
-                let (f, kn, c) = with_contact(f, kn, gap, p.k, p.kappa, kn_body);
-                let q = kn - c;
-                self.acc[i][0] += c + q * nx * nx;
-                self.acc[i][1] += q * nx * ny;
-                self.acc[i][2] += c + q * ny * ny;
-                self.acc[i][3] += f * nx;
-                self.acc[i][4] += f * ny;
+        let inv_rb = 1.0 / p.robot_b;
+        let e_cut = (-p.robot_cutoff_gap * inv_rb).exp();
+        let kn_exp = if p.implicit_contact {
+            p.dt * p.robot_a * inv_rb
+        } else {
+            0.0
+        };
+        for i in 0..self.len() {
+            let (dx, dy) = (self.x[i] - rb.x, self.y[i] - rb.y);
+            let rij = self.r[i] + p.robot_radius;
+            let reach = rij + p.robot_cutoff_gap;
+            let d2 = dx * dx + dy * dy;
+            if d2 >= reach * reach {
+                continue;
             }
-            self.near_wall[i] = near;
-            if let Some(rb) = self.robot {
-                let (dx, dy) = (px - rb.x, py - rb.y);
-                let rij = ri + p.robot_radius;
-                let reach = rij + p.robot_cutoff_gap;
-                let d2 = dx * dx + dy * dy;
-                if d2 < reach * reach {
-                    let d = d2.sqrt();
-                    let (nx, ny) = unit_normal(dx, dy, d, (1.0, 0.0));
-                    let gap = d - rij;
-                    let inv_rb = 1.0 / p.robot_b;
-                    let e = fast_exp(-gap * inv_rb);
-                    let f = p.robot_a * (e - (-p.robot_cutoff_gap * inv_rb).exp());
-                    let kn = if p.implicit_contact {
-                        dt * p.robot_a * inv_rb * e
-                    } else {
-                        0.0
-                    };
-                    let (f, kn, c) = with_contact(f, kn, gap, p.k, p.kappa, kn_body);
-                    let q = kn - c;
-                    let (p11, p12, p22) = (c + q * nx * nx, q * nx * ny, c + q * ny * ny);
-                    self.acc[i][0] += p11;
-                    self.acc[i][1] += p12;
-                    self.acc[i][2] += p22;
-                    self.acc[i][3] += f * nx + p11 * rb.vx + p12 * rb.vy;
-                    self.acc[i][4] += f * ny + p12 * rb.vx + p22 * rb.vy;
-                }
-            }
+            let d = d2.sqrt();
+            let (nx, ny) = unit_normal(dx, dy, d, (1.0, 0.0));
+            let gap = d - rij;
+            let e = fast_exp(-gap * inv_rb);
+            let f = p.robot_a * (e - e_cut);
+            let kn = kn_exp * e;
+            let (f, kn, c) = with_contact(f, kn, gap, p.k, p.kappa, law.kn_body);
+            let q = kn - c;
+            let (p11, p12, p22) = (c + q * nx * nx, q * nx * ny, c + q * ny * ny);
+            let a = &mut self.acc[i];
+            a[0] += p11;
+            a[1] += p12;
+            a[2] += p22;
+            a[3] += f * nx + p11 * rb.vx + p12 * rb.vy;
+            a[4] += f * ny + p12 * rb.vx + p22 * rb.vy;
         }
     }
 

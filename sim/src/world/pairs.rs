@@ -69,6 +69,39 @@ pub(crate) fn fast_exp(x: f32) -> f32 {
     f32::from_bits(((k + 127) as u32) << 23) * p
 }
 
+/// The social force's terms for a body at (dx, dy) from the other's centre or surface point,
+/// `rij` the radii it stands off by: P = c (I − n nᵀ) + kn n nᵀ and f n, as [P11, P12, P22, fx,
+/// fy]. Branch-free (selects), so loops over it vectorise; `coincident` is n where d ≈ 0.
+#[inline(always)]
+pub(super) fn contact_terms(
+    dx: f32,
+    dy: f32,
+    rij: f32,
+    coincident: (f32, f32),
+    law: PairLaw,
+) -> [f32; 5] {
+    let d = (dx * dx + dy * dy).sqrt();
+    let apart = d > 1e-6;
+    let nx = if apart { dx / d } else { coincident.0 };
+    let ny = if apart { dy / d } else { coincident.1 };
+    let gap = d - rij;
+    let e = fast_exp(-gap * law.inv_b);
+    let touching = gap < 0.0;
+    let f = law.a * (e - law.e_cut);
+    let f = if touching { f - law.k * gap } else { f };
+    let kn = law.kn_exp * e;
+    let kn = if touching { kn + law.kn_body } else { kn };
+    let c = if touching { -law.kappa * gap } else { 0.0 };
+    let s = kn - c;
+    [
+        c + s * nx * nx,
+        s * nx * ny,
+        c + s * ny * ny,
+        f * nx,
+        f * ny,
+    ]
+}
+
 /// The neighbour pairs of one step in three passes, struct of arrays: `collect` keeps the pairs
 /// in interaction range (branch-free), `compute` evaluates the force terms of all of them in one
 /// loop the compiler vectorises, `scatter` adds them to both agents in the original pair order.
@@ -316,26 +349,9 @@ impl PairBuf {
         let (p11, p12, p22) = (&mut self.p11[..n], &mut self.p12[..n], &mut self.p22[..n]);
         let (fx, fy) = (&mut self.fx[..n], &mut self.fy[..n]);
         for q in 0..n {
-            let (dx, dy, rij) = (fx[q], fy[q], p11[q]);
-            let d = (dx * dx + dy * dy).sqrt();
             // Coincident centres: a fixed direction keeps this deterministic.
-            let apart = d > 1e-6;
-            let nx = if apart { dx / d } else { 1.0 };
-            let ny = if apart { dy / d } else { 0.0 };
-            let gap = d - rij;
-            let e = fast_exp(-gap * law.inv_b);
-            let touching = gap < 0.0;
-            let f = law.a * (e - law.e_cut);
-            let f = if touching { f - law.k * gap } else { f };
-            let kn = law.kn_exp * e;
-            let kn = if touching { kn + law.kn_body } else { kn };
-            let c = if touching { -law.kappa * gap } else { 0.0 };
-            let s = kn - c;
-            p11[q] = c + s * nx * nx;
-            p12[q] = s * nx * ny;
-            p22[q] = c + s * ny * ny;
-            fx[q] = f * nx;
-            fy[q] = f * ny;
+            [p11[q], p12[q], p22[q], fx[q], fy[q]] =
+                contact_terms(fx[q], fy[q], p11[q], (1.0, 0.0), law);
         }
     }
 
