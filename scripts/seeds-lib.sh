@@ -2,21 +2,24 @@
 # report over a study's seeds. Environment: PEDREG_MAPS (docs/hri), PEDREG_EVAL_RUNS (10),
 # PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10), PEDREG_EVAL_RESOLUTION (84),
 # PEDREG_BASELINE (a published study to compare with), PEDREG_EVAL_SEED (0: the crowds and
-# boundary starts of the final evaluation; set it to compare studies on crowds neither chose on).
+# boundary starts of the final evaluation; set it to compare studies on crowds neither chose on),
+# PEDREG_BIN (target/release: the binaries' folder), PEDREG_EVAL_SECONDS (unset: the paper's
+# episodes; shorter ones only to check the pipeline quickly).
 maps=${PEDREG_MAPS:-docs/hri}
+bin=${PEDREG_BIN:-target/release}
 
 # evaluate WEIGHTS DIR [deploy eval flags...]: WEIGHTS against no robot and the maps' oracle,
 # at seed PEDREG_EVAL_SEED (0), into DIR/eval (DIR/eval.partial until it is complete).
 evaluate() {
   local weights=$1 dir=$2
   shift 2
-  target/release/deploy eval --policy "checkpoint:$weights" --baselines none,oracle \
+  "$bin"/deploy eval --policy "checkpoint:$weights" --baselines none,oracle \
     --resolution "${PEDREG_EVAL_RESOLUTION:-84}" \
     --hri-map "1:3=$maps/1-3/map.csv" --hri-map "2:1=$maps/2-1/map.csv" \
     --hri-map "5:1=$maps/5-1/map.csv" --hri-map "1:11=$maps/1-11-stride2/map.csv" \
     --hri-map "case3=$maps/case3-stride2/map.csv" --cases "${PEDREG_EVAL_CASES:-1,2,3}" \
     --runs "${PEDREG_EVAL_RUNS:-10}" --boundary-starts "${PEDREG_BOUNDARY_STARTS:-10}" \
-    --seed "${PEDREG_EVAL_SEED:-0}" "$@" \
+    --seed "${PEDREG_EVAL_SEED:-0}" ${PEDREG_EVAL_SECONDS:+--seconds "$PEDREG_EVAL_SECONDS"} "$@" \
     --out "$dir/eval.partial"
   mv "$dir/eval.partial" "$dir/eval"
 }
@@ -24,11 +27,11 @@ evaluate() {
 # report OUT NAME: the report over OUT's seeds, and with PEDREG_BASELINE its comparison.
 report() {
   local out=$1 name=$2
-  target/release/deploy seeds-report --out "$out/report" "$out"/seed-*
+  "$bin"/deploy seeds-report --out "$out/report" "$out"/seed-*
   if [ -n "${PEDREG_BASELINE:-}" ]; then
     local base
     base=$(basename "$PEDREG_BASELINE")
-    target/release/deploy seeds-compare --baseline "$PEDREG_BASELINE"/seed-*-results.csv \
+    "$bin"/deploy seeds-compare --baseline "$PEDREG_BASELINE"/seed-*-results.csv \
       --candidate "$out"/seed-* --baseline-name "$base" --candidate-name "$name" \
       --out "$out/report/against-$base"
   fi

@@ -17,17 +17,19 @@
 # best.json records them, about 10 points ahead of the last checkpoint on held-out crowds:
 # docs/training/cpu-m09-g99-n5-t1000-30min; last: the final checkpoint, as studies before
 # 2026-12-17 were scored), PEDREG_EVAL_SEED (0: the final evaluation's crowds; the in-training
-# evaluation chooses on evaluation.seed, 1).
+# evaluation chooses on evaluation.seed, 1), PEDREG_BIN (the binaries' folder; unset: this script
+# builds the release binaries and uses target/release), PEDREG_SEEDS_DIR (runs/seeds: where the
+# studies go), PEDREG_LISTEN (127.0.0.1:50051: the learner's address).
 # scripts/publish-seeds.sh NAME copies what the study keeps into docs/training/NAME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -ge 3 ] || { sed -n 2,21p "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n 2,23p "$0"; exit 2; }
 name=$1 k=$2 minutes=$3
 shift 3
 case "$k$minutes" in *[!0-9]*) echo "seeds: K and MINUTES must be whole numbers (got $k, $minutes)"; exit 2;; esac
 source scripts/seeds-lib.sh
 actors=${PEDREG_ACTORS:-2}
-out=runs/seeds/$name
+out=${PEDREG_SEEDS_DIR:-runs/seeds}/$name
 mkdir -p "$out"
 # A study resumes only with the settings it was started with (they are its record).
 select=${PEDREG_SELECT:-best}
@@ -44,7 +46,7 @@ if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then
   echo "one without 'final weights evaluated' ran under an older scripts/seeds.sh"; exit 2
 fi
 echo "$info" > "$out/README.txt"
-cargo build --release -p pedreg-learner -p pedreg-actor -p pedreg-deploy
+[ -n "${PEDREG_BIN:-}" ] || cargo build --release -p pedreg-learner -p pedreg-actor -p pedreg-deploy
 for s in $(seq 0 $((k - 1))); do
   dir=$out/seed-$s
   if [ -e "$dir/eval/results.csv" ]; then echo "seeds: seed $s already evaluated"; continue; fi
@@ -67,7 +69,7 @@ for s in $(seq 0 $((k - 1))); do
     # in the report beside the seed's updates (deploy seeds-report reads machine.txt).
     mkdir -p "$dir"
     if [ ! -s "$dir/machine.txt" ]; then
-      probe=$(target/release/learner bench --sizes 84 --updates 100 --threads 1 -q |
+      probe=$("$bin"/learner bench --sizes 84 --updates 100 --threads 1 -q |
         awk '$2 == "px:" {print $3}')
       echo "$probe" > "$dir/machine.txt"
     fi
@@ -77,9 +79,9 @@ for s in $(seq 0 $((k - 1))); do
     # The actors it spawns get --run-seed = train.seed: their crowds differ between seeds too.
     # The learner stops itself after `left` seconds and evaluates its final weights; the timeout
     # only guards against a hang.
-    timeout -s TERM --kill-after 60 $((left + 1800)) target/release/learner serve --preset cpu \
-      --insecure-no-auth --listen 127.0.0.1:50051 --run-dir "$dir" --spawn-actors "$actors" \
-      --resume --set train.seed="$s" --set train.max_seconds="$left" "$@"
+    timeout -s TERM --kill-after 60 $((left + 1800)) "$bin"/learner serve --preset cpu \
+      --insecure-no-auth --listen "${PEDREG_LISTEN:-127.0.0.1:50051}" --run-dir "$dir" \
+      --spawn-actors "$actors" --resume --set train.seed="$s" --set train.max_seconds="$left" "$@"
     spent=$(($(date +%s) - t0))
     echo $((used + (spent < left ? spent : left))) > "$dir/seconds-trained"
     rm "$dir/training-started"

@@ -1,0 +1,143 @@
+//! `scripts/seeds.sh` end to end, as a study runs it: one seed with a one-minute budget is
+//! trained (the learner stops itself and evaluates its final weights), evaluated by `deploy
+//! eval` and reported; run again, the study resumes without training anything; with other
+//! settings it refuses to mix them into the same study. Debug binaries, case 2 only, one run per
+//! start, 150 s episodes (the oracle gains 5% by then, against about 1% at 60 s): what is tested
+//! is the script's pipeline, not the policy.
+
+use pedreg_tests::{binary, free_port};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ is in the workspace")
+        .to_path_buf()
+}
+
+/// The learner's own evaluation: case 2, one run per start, 150 s episodes.
+const SMALL_EVALUATION: [&str; 3] = [
+    "evaluation.cases=[2]",
+    "evaluation.runs=1",
+    "evaluation.seconds=150",
+];
+
+/// `scripts/seeds.sh NAME 1 MINUTES` with small evaluations, its studies under `studies`.
+fn seeds(bin: &Path, studies: &Path, minutes: &str) -> Output {
+    let port = free_port();
+    // Part of the study's recorded configuration, so the same in every run of one test.
+    let shm = format!(
+        "replay_source.shm_service=pedreg-seeds-test-{}",
+        std::process::id()
+    );
+    Command::new("timeout")
+        // A guard only.
+        .args(["900", "scripts/seeds.sh", "study", "1", minutes])
+        .args(["--prometheus", "", "--set", &shm])
+        .args(SMALL_EVALUATION.iter().flat_map(|key| ["--set", key]))
+        .current_dir(repo())
+        .env("PEDREG_BIN", bin)
+        .env("PEDREG_SEEDS_DIR", studies)
+        .env("PEDREG_LISTEN", format!("127.0.0.1:{port}"))
+        .env("PEDREG_EVAL_CASES", "2")
+        .env("PEDREG_EVAL_RUNS", "1")
+        .env("PEDREG_BOUNDARY_STARTS", "0")
+        .env("PEDREG_EVAL_SECONDS", "150")
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("scripts/seeds.sh runs")
+}
+
+fn text(output: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    )
+}
+
+fn checkpoints(seed: &Path) -> usize {
+    std::fs::read_dir(seed.join("checkpoints"))
+        .map(|dir| dir.count())
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retraining() {
+    let learner = binary("pedreg-learner", "learner");
+    binary("pedreg-actor", "actor");
+    binary("pedreg-deploy", "deploy");
+    let bin = learner.parent().expect("binaries' folder");
+    let studies = tempfile::tempdir().expect("temp dir");
+    let study = studies.path().join("study");
+    let seed = study.join("seed-0");
+
+    let first = seeds(bin, studies.path(), "1");
+    assert!(first.status.success(), "seeds.sh failed:\n{}", text(&first));
+    // The budget is the wall time; the learner's own shutdown (final evaluation, checkpoint)
+    // does not count against it.
+    let trained = std::fs::read_to_string(seed.join("seconds-trained")).expect("seconds-trained");
+    assert_eq!(trained.trim(), "60", "{}", text(&first));
+    let probe: f64 = std::fs::read_to_string(seed.join("machine.txt"))
+        .expect("machine.txt")
+        .trim()
+        .parse()
+        .expect("the machine probe is updates/s");
+    assert!(probe > 0.0, "machine probe {probe}");
+    // No in-training evaluation falls in one minute (every 5): the final weights' evaluation
+    // is what best.json records, and those weights are what deploy eval played.
+    let best: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(seed.join("best.json")).expect("best.json"))
+            .expect("best.json is JSON");
+    let weights = best["weights"].as_str().expect("best.json names weights");
+    assert!(
+        Path::new(weights).is_file() || repo().join(weights).is_file(),
+        "{weights}"
+    );
+    assert!(best["updates"].as_u64().expect("updates") > 0, "{best}");
+    assert!(
+        text(&first).contains(&format!("evaluating {weights}")),
+        "{}",
+        text(&first)
+    );
+    let results = std::fs::read_to_string(seed.join("eval/results.csv")).expect("results.csv");
+    let policy_rows = results
+        .lines()
+        .filter(|l| l.starts_with("2,network"))
+        .count();
+    assert_eq!(
+        policy_rows, 2,
+        "case 2 from the paper's two starts:\n{results}"
+    );
+    for file in ["report.md", "report.csv", "report.png", "time-to-90.png"] {
+        assert!(study.join("report").join(file).is_file(), "report/{file}");
+    }
+    let report = std::fs::read_to_string(study.join("report/report.csv")).expect("report.csv");
+    assert!(report.lines().count() >= 3, "a row per start:\n{report}");
+
+    // Run again: the seed is done, only the report is rewritten.
+    let saved = checkpoints(&seed);
+    let again = seeds(bin, studies.path(), "1");
+    assert!(again.status.success(), "{}", text(&again));
+    assert!(
+        text(&again).contains("seed 0 already evaluated"),
+        "{}",
+        text(&again)
+    );
+    assert_eq!(checkpoints(&seed), saved, "nothing retrained");
+    assert_eq!(
+        std::fs::read_to_string(seed.join("seconds-trained")).unwrap(),
+        trained
+    );
+
+    // Other settings under the same name are refused, and the study is left as it was.
+    let other = seeds(bin, studies.path(), "2");
+    assert_eq!(other.status.code(), Some(2), "{}", text(&other));
+    assert!(
+        text(&other).contains("was started with other settings"),
+        "{}",
+        text(&other)
+    );
+    assert_eq!(checkpoints(&seed), saved);
+}
