@@ -39,6 +39,11 @@ info=$(printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $ma
 # Since 2026-12-17 the learner ends each seed itself and evaluates its final weights too.
 info=$(printf '%s\n' "$info" "final weights evaluated: yes")
 [ -z "${PEDREG_EVAL_SEED:-}" ] || info=$(printf '%s\n' "$info" "evaluation seed: $PEDREG_EVAL_SEED")
+# The final evaluation's other settings, where they are set (a study resumes only with them).
+for v in PEDREG_EVAL_RUNS PEDREG_EVAL_CASES PEDREG_BOUNDARY_STARTS PEDREG_EVAL_SECONDS \
+  PEDREG_EVAL_RESOLUTION; do
+  [ -z "${!v:-}" ] || info=$(printf '%s\n' "$info" "$v: ${!v}")
+done
 if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then
   echo "seeds: $out was started with other settings:"; cat "$out/README.txt"
   echo "(now: $*, $minutes min, $maps, evaluated: $select); give this study another NAME, or"

@@ -113,6 +113,11 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
     for file in ["report.md", "report.csv", "report.png", "time-to-90.png"] {
         assert!(study.join("report").join(file).is_file(), "report/{file}");
     }
+    let settings = std::fs::read_to_string(study.join("README.txt")).expect("README.txt");
+    assert!(
+        settings.contains("PEDREG_EVAL_SECONDS: 150") && settings.contains("minutes per seed: 1"),
+        "the study records its settings:\n{settings}"
+    );
     let report = std::fs::read_to_string(study.join("report/report.csv")).expect("report.csv");
     assert!(report.lines().count() >= 3, "a row per start:\n{report}");
 
