@@ -26,7 +26,8 @@ pub fn binary(package: &str, name: &str) -> PathBuf {
     target_dir().join("debug").join(name)
 }
 
-fn workspace_root() -> PathBuf {
+/// The workspace's root folder (where `scripts/` and `docs/` are).
+pub fn workspace_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .parent()
         .expect("tests/ is in the workspace")

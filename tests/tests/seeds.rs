@@ -5,16 +5,9 @@
 //! start, 150 s episodes (the oracle gains 5% by then, against about 1% at 60 s): what is tested
 //! is the script's pipeline, not the policy.
 
-use pedreg_tests::{binary, free_port};
-use std::path::{Path, PathBuf};
+use pedreg_tests::{binary, free_port, workspace_root};
+use std::path::Path;
 use std::process::{Command, Output};
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("tests/ is in the workspace")
-        .to_path_buf()
-}
 
 /// The learner's own evaluation: case 2, one run per start, 150 s episodes.
 const SMALL_EVALUATION: [&str; 3] = [
@@ -36,7 +29,7 @@ fn seeds(bin: &Path, studies: &Path, minutes: &str) -> Output {
         .args(["900", "scripts/seeds.sh", "study", "1", minutes])
         .args(["--prometheus", "", "--set", &shm])
         .args(SMALL_EVALUATION.iter().flat_map(|key| ["--set", key]))
-        .current_dir(repo())
+        .current_dir(workspace_root())
         .env("PEDREG_BIN", bin)
         .env("PEDREG_SEEDS_DIR", studies)
         .env("PEDREG_LISTEN", format!("127.0.0.1:{port}"))
@@ -92,7 +85,7 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
             .expect("best.json is JSON");
     let weights = best["weights"].as_str().expect("best.json names weights");
     assert!(
-        Path::new(weights).is_file() || repo().join(weights).is_file(),
+        Path::new(weights).is_file() || workspace_root().join(weights).is_file(),
         "{weights}"
     );
     assert!(best["updates"].as_u64().expect("updates") > 0, "{best}");
