@@ -1,10 +1,11 @@
 # Sourced by scripts/seeds.sh and scripts/select-best.sh: one seed's final evaluation and the
 # report over a study's seeds. Environment: PEDREG_MAPS (docs/hri), PEDREG_EVAL_RUNS (10),
-# PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10), PEDREG_EVAL_RESOLUTION (84),
-# PEDREG_BASELINE (a published study to compare with), PEDREG_EVAL_SEED (0: the crowds and
-# boundary starts of the final evaluation; set it to compare studies on crowds neither chose on),
-# PEDREG_BIN (target/release: the binaries' folder), PEDREG_EVAL_SECONDS (unset: the paper's
-# episodes; shorter ones only to check the pipeline quickly).
+# PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10), PEDREG_EVAL_RESOLUTION (unset: the
+# checkpoint's input size), PEDREG_BASELINE (a published study to compare with),
+# PEDREG_EVAL_SEED (0: the crowds and boundary starts of the final evaluation; set it to compare
+# studies on crowds neither chose on), PEDREG_BIN (target/release: the binaries' folder),
+# PEDREG_EVAL_SECONDS (unset: the paper's episodes; shorter ones only to check the pipeline
+# quickly).
 maps=${PEDREG_MAPS:-docs/hri}
 bin=${PEDREG_BIN:-target/release}
 
@@ -14,7 +15,7 @@ evaluate() {
   local weights=$1 dir=$2
   shift 2
   "$bin"/deploy eval --policy "checkpoint:$weights" --baselines none,oracle \
-    --resolution "${PEDREG_EVAL_RESOLUTION:-84}" \
+    ${PEDREG_EVAL_RESOLUTION:+--resolution "$PEDREG_EVAL_RESOLUTION"} \
     --hri-map "1:3=$maps/1-3/map.csv" --hri-map "2:1=$maps/2-1/map.csv" \
     --hri-map "5:1=$maps/5-1/map.csv" --hri-map "1:11=$maps/1-11-stride2/map.csv" \
     --hri-map "case3=$maps/case3-stride2/map.csv" --cases "${PEDREG_EVAL_CASES:-1,2,3}" \

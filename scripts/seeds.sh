@@ -10,8 +10,8 @@
 #   scripts/seeds.sh advantage 3 30 --set train.munchausen=0 --set train.advantage_learning=0.9
 # Environment: PEDREG_EVAL_RUNS (10), PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10),
 # PEDREG_MAPS (the default calibration's maps: docs/hri), PEDREG_ACTORS (2),
-# PEDREG_EVAL_RESOLUTION (84: the cpu preset's input), PEDREG_BASELINE (a published study, e.g.
-# docs/training/cpu-closed-v2-30min: the report is then also compared with its seeds),
+# PEDREG_EVAL_RESOLUTION (unset: the checkpoint's input size), PEDREG_BASELINE (a published
+# study, e.g. docs/training/cpu-closed-v2-30min: the report is then also compared with its seeds),
 # PEDREG_SELECT (best: the weights of the best in-training evaluation, the final weights' included
 # (the learner stops itself at the budget, train.max_seconds, and evaluates them), as the seed's
 # best.json records them, about 10 points ahead of the last checkpoint on held-out crowds:

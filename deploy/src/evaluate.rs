@@ -14,6 +14,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
+/// The paper's image side (its Fig. 3: 200 × 200), for an evaluation that names no size and
+/// loads no network.
+const PAPER_RESOLUTION: u32 = 200;
+
 /// A baseline policy the evaluation can run besides the networks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Baseline {
@@ -98,7 +102,9 @@ pub struct EvalConfig {
     /// Random boundary starts besides the paper's two.
     pub boundary_starts: usize,
     pub seed: u64,
-    pub resolution: u32,
+    /// The simulator's image side; `None`: the first checkpoint or learner policy's input size
+    /// (the paper's 200 px without one).
+    pub resolution: Option<u32>,
     /// Every HRI map must have been made with this calibration.
     pub calibration: Calibration,
     /// Where results.md, results.csv, episodes.csv and the plots go.
@@ -180,8 +186,34 @@ impl EvalConfig {
                 }
             }
         }
+        let mut networks = Vec::new();
         for source in &self.policies {
-            policies.push(self.network_policy(source)?);
+            networks.push(self.load_weights(source)?);
+        }
+        // Unless --resolution says it, the networks' input size: a checkpoint names its own.
+        let resolution = self
+            .resolution
+            .or_else(|| {
+                networks
+                    .iter()
+                    .flatten()
+                    .map(|(_, w)| w.config().input_size)
+                    .next()
+            })
+            .unwrap_or(PAPER_RESOLUTION);
+        for (source, loaded) in self.policies.iter().zip(networks) {
+            let (name, weights) = match (source, loaded) {
+                (_, Some(loaded)) => loaded,
+                (PolicySource::Untrained { seed }, None) => (
+                    format!("untrained network (seed {seed})"),
+                    random_weights(NetConfig::paper(resolution), *seed)?,
+                ),
+                (_, None) => unreachable!("load_weights loads every source but untrained"),
+            };
+            policies.push(Policy::Network {
+                name,
+                weights: Arc::new(weights),
+            });
         }
         let mut starts = paper_starts();
         starts.extend(boundary_starts(self.boundary_starts, self.seed));
@@ -194,7 +226,7 @@ impl EvalConfig {
             seed: self.seed,
             sim: SimConfig {
                 params: self.calibration.params(),
-                resolution: self.resolution,
+                resolution,
             },
             oracle,
             pilot,
@@ -203,30 +235,28 @@ impl EvalConfig {
         Ok(plan)
     }
 
-    fn network_policy(&self, source: &PolicySource) -> Result<Policy, DeployError> {
-        let (name, weights) = match source {
+    /// A checkpoint's or a learner's weights with the policy's name; `None` for an untrained
+    /// network, made once the resolution is known.
+    fn load_weights(
+        &self,
+        source: &PolicySource,
+    ) -> Result<Option<(String, crate::Weights)>, DeployError> {
+        Ok(match source {
             PolicySource::Checkpoint(path) => {
                 let blob = std::fs::read(path).map_err(|e| DeployError::io(path, e))?;
                 let stem = path.file_stem().map_or_else(
                     || path.display().to_string(),
                     |s| s.to_string_lossy().into_owned(),
                 );
-                (format!("network {stem}"), read_weights(&blob, None)?)
+                Some((format!("network {stem}"), read_weights(&blob, None)?))
             }
             PolicySource::Learner(addr) => {
                 let feed = FeedConfig::new(addr.clone(), self.token.clone())
                     .with_tls_ca(self.tls_ca.clone());
                 let (weights, version) = fetch_once(feed)?;
-                (format!("network learner v{version}"), weights)
+                Some((format!("network learner v{version}"), weights))
             }
-            PolicySource::Untrained { seed } => (
-                format!("untrained network (seed {seed})"),
-                random_weights(NetConfig::paper(self.resolution), *seed)?,
-            ),
-        };
-        Ok(Policy::Network {
-            name,
-            weights: Arc::new(weights),
+            PolicySource::Untrained { .. } => None,
         })
     }
 
@@ -338,6 +368,61 @@ mod tests {
         .unwrap();
         check_map_calibration(&map, Calibration::ClosedV2).unwrap();
         assert!(check_map_calibration(&map, Calibration::GeodesicV3).is_err());
+    }
+
+    /// An evaluation of only this checkpoint and an untrained network, no baselines.
+    fn config(checkpoint: &Path, resolution: Option<u32>) -> EvalConfig {
+        EvalConfig {
+            cases: vec![Case::Two],
+            baselines: Vec::new(),
+            fixed: Vec::new(),
+            hri_maps: Vec::new(),
+            policies: vec![
+                PolicySource::Checkpoint(checkpoint.to_owned()),
+                PolicySource::Untrained { seed: 1 },
+            ],
+            token: None,
+            tls_ca: None,
+            runs: 1,
+            seconds: None,
+            boundary_starts: 0,
+            seed: 0,
+            resolution,
+            calibration: Calibration::default(),
+            out: PathBuf::from("unused"),
+            plots: false,
+        }
+    }
+
+    #[test]
+    fn the_resolution_follows_the_checkpoint_unless_given() {
+        let dir = tempfile::tempdir().unwrap();
+        let ckpt = dir.path().join("net.safetensors");
+        std::fs::write(
+            &ckpt,
+            random_weights(NetConfig::paper(64), 7)
+                .unwrap()
+                .to_safetensors(),
+        )
+        .unwrap();
+        let plan = config(&ckpt, None).plan(&mut Vec::new()).unwrap();
+        assert_eq!(plan.sim.resolution, 64);
+        // The untrained network is made at the checkpoint's size, so both can play.
+        for policy in &plan.policies {
+            let Policy::Network { weights, .. } = policy else {
+                panic!("only networks were asked for")
+            };
+            assert_eq!(weights.config().input_size, 64);
+        }
+        let e = config(&ckpt, Some(84))
+            .plan(&mut Vec::new())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("64 px") && e.contains("--resolution 64"), "{e}");
+        let mut untrained = config(&ckpt, None);
+        untrained.policies.remove(0);
+        let plan = untrained.plan(&mut Vec::new()).unwrap();
+        assert_eq!(plan.sim.resolution, PAPER_RESOLUTION);
     }
 
     #[test]

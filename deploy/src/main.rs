@@ -216,9 +216,10 @@ struct EvalArgs {
     /// Seed of the crowds and the boundary starts.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Observation side in pixels.
-    #[arg(long, default_value_t = 200, env = "PEDREG_RESOLUTION")]
-    resolution: u32,
+    /// Observation side in pixels (unset: the first checkpoint's or learner's input size, else
+    /// the paper's 200).
+    #[arg(long, env = "PEDREG_RESOLUTION")]
+    resolution: Option<u32>,
     /// The simulator's named calibration (see `sim run --help`); every --hri-map must have been
     /// made with it.
     #[arg(long, default_value_t = Calibration::default(), env = "PEDREG_CALIBRATION")]
