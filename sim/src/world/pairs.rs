@@ -47,6 +47,28 @@ impl Kernel {
             Kernel::Avx2 => "avx2",
         }
     }
+
+    /// Runs a pass compiled for this kernel: under Avx2 inside a function with AVX2 enabled, so
+    /// the `#[inline(always)]` loop the pass calls is vectorised eight lanes wide, with the same
+    /// operations per lane (no FMA, so no rounding changes).
+    #[inline(always)]
+    pub(super) fn run(self, pass: impl FnOnce()) {
+        match self {
+            Kernel::Scalar => pass(),
+            // SAFETY: `World::set_kernel` admits Avx2 only where the CPU has it.
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => unsafe { with_avx2(pass) },
+            #[cfg(not(target_arch = "x86_64"))]
+            Kernel::Avx2 => unreachable!("World::set_kernel admits Avx2 on x86-64 only"),
+        }
+    }
+}
+
+/// `pass` compiled with AVX2 (it and what it inlines).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn with_avx2(pass: impl FnOnce()) {
+    pass()
 }
 
 /// e^x to about 3·10⁻⁶ relative error for x ∈ [−80, 80], deterministic and branch-free
@@ -189,18 +211,8 @@ impl PairBuf {
     pub(super) fn collect(&mut self, kernel: Kernel, cells: &CellList<'_>, cutoff: f32) {
         match kernel {
             Kernel::Scalar => self.collect_with::<false>(cells, cutoff),
-            // SAFETY: `World::set_kernel` admits Avx2 only where the CPU has it.
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 => unsafe { self.collect_avx2(cells, cutoff) },
-            #[cfg(not(target_arch = "x86_64"))]
-            Kernel::Avx2 => unreachable!("World::set_kernel admits Avx2 on x86-64 only"),
+            Kernel::Avx2 => kernel.run(|| self.collect_with::<true>(cells, cutoff)),
         }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn collect_avx2(&mut self, cells: &CellList<'_>, cutoff: f32) {
-        self.collect_with::<true>(cells, cutoff);
     }
 
     #[inline(always)]
@@ -217,7 +229,8 @@ impl PairBuf {
                 for run in [a + 1..own_end, u0..u1] {
                     #[cfg(target_arch = "x86_64")]
                     if AVX2 {
-                        // SAFETY: only reached from `collect_avx2`; `reserve` left SLACK lanes.
+                        // SAFETY: only reached under Kernel::Avx2, which `World::set_kernel`
+                        // admits only where the CPU has it; `reserve` left SLACK lanes.
                         unsafe { self.push_run_avx2(me, cells, run, cutoff) };
                         continue;
                     }
@@ -325,22 +338,7 @@ impl PairBuf {
     /// r_i + r_j that `collect` left in fx, fy and p11.
     #[inline(never)]
     pub(super) fn compute(&mut self, kernel: Kernel, law: PairLaw) {
-        match kernel {
-            Kernel::Scalar => self.compute_with(law),
-            // SAFETY: `World::set_kernel` admits Avx2 only where the CPU has it.
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 => unsafe { self.compute_avx2(law) },
-            #[cfg(not(target_arch = "x86_64"))]
-            Kernel::Avx2 => unreachable!("World::set_kernel admits Avx2 on x86-64 only"),
-        }
-    }
-
-    /// The same loop compiled for AVX2: eight lanes, the same operations per lane (no FMA, so
-    /// no rounding changes).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn compute_avx2(&mut self, law: PairLaw) {
-        self.compute_with(law);
+        kernel.run(|| self.compute_with(law));
     }
 
     #[inline(always)]

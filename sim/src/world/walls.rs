@@ -89,21 +89,7 @@ impl WallBuf {
     /// The force terms of every kept pair.
     #[inline(never)]
     pub(super) fn compute(&mut self, kernel: Kernel, law: PairLaw) {
-        match kernel {
-            Kernel::Scalar => self.compute_with(law),
-            // SAFETY: `World::set_kernel` admits Avx2 only where the CPU has it.
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 => unsafe { self.compute_avx2(law) },
-            #[cfg(not(target_arch = "x86_64"))]
-            Kernel::Avx2 => unreachable!("World::set_kernel admits Avx2 on x86-64 only"),
-        }
-    }
-
-    /// The same loop compiled for AVX2: eight lanes, the same operations per lane (no FMA).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn compute_avx2(&mut self, law: PairLaw) {
-        self.compute_with(law);
+        kernel.run(|| self.compute_with(law));
     }
 
     #[inline(always)]
