@@ -9,6 +9,16 @@
 maps=${PEDREG_MAPS:-docs/hri}
 bin=${PEDREG_BIN:-target/release}
 
+# best SEED_DIR FIELD: a field of the seed's best.json (updates, score, seed, weights: the best
+# in-training evaluation, as the learner records it); nothing when there is no best.json.
+best() {
+  python3 -c 'import json, sys
+try:
+    print(json.load(open(sys.argv[1] + "/best.json"))[sys.argv[2]])
+except FileNotFoundError:
+    pass' "$1" "$2"
+}
+
 # evaluate WEIGHTS DIR [deploy eval flags...]: WEIGHTS against no robot and the maps' oracle,
 # at seed PEDREG_EVAL_SEED (0), into DIR/eval (DIR/eval.partial until it is complete).
 evaluate() {

@@ -93,7 +93,7 @@ for s in $(seq 0 $((k - 1))); do
   fi
   weights=$(ls -d "$dir"/checkpoints/ckpt-* | sort | tail -1)/main.safetensors
   if [ "$select" = best ]; then
-    weights=$(sed -n 's/.*"weights":"\([^"]*\)".*/\1/p' "$dir/best.json" 2>/dev/null || true)
+    weights=$(best "$dir" weights)
     [ -n "$weights" ] || { echo "seeds: seed $s has no best.json (no evaluation finished?)"; exit 1; }
   fi
   echo "seeds: seed $s, evaluating $weights"

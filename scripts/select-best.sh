@@ -25,25 +25,26 @@ for seed in "$from"/seed-*; do
   mkdir -p "$dir"
   cp "$seed/metrics.jsonl" "$dir/"
   [ -e "$seed/training-curve.png" ] && cp "$seed/training-curve.png" "$dir/"
-  # One line: updates, score, the evaluation seed played (0 before best.json existed).
-  read -r updates score played < <(python3 - "$seed" <<'PY'
+  if [ -e "$seed/best.json" ]; then
+    updates=$(best "$seed" updates) score=$(best "$seed" score) played=$(best "$seed" seed)
+  else
+    # A run from before best.json: the best evaluation in metrics.jsonl by the same score (the
+    # mean % of the oracle), played on evaluation seed 0.
+    read -r updates score played < <(python3 - "$seed" <<'PY'
 import json, sys, collections
 seed = sys.argv[1]
-try:
-    best = json.load(open(f"{seed}/best.json"))
-    print(best["updates"], best["score"], best["seed"])
-except FileNotFoundError:
-    shares = collections.defaultdict(list)
-    for line in open(f"{seed}/metrics.jsonl"):
-        e = json.loads(line)
-        if e.get("event") == "evaluation" and e.get("percent_of_oracle") is not None:
-            shares[e["updates"]].append(e["percent_of_oracle"])
-    if not shares:
-        sys.exit(f"select-best: {seed} has no in-training evaluation")
-    updates = max(shares, key=lambda u: sum(shares[u]) / len(shares[u]))
-    print(updates, round(sum(shares[updates]) / len(shares[updates]), 2), 0)
+shares = collections.defaultdict(list)
+for line in open(f"{seed}/metrics.jsonl"):
+    e = json.loads(line)
+    if e.get("event") == "evaluation" and e.get("percent_of_oracle") is not None:
+        shares[e["updates"]].append(e["percent_of_oracle"])
+if not shares:
+    sys.exit(f"select-best: {seed} has no in-training evaluation")
+updates = max(shares, key=lambda u: sum(shares[u]) / len(shares[u]))
+print(updates, round(sum(shares[updates]) / len(shares[updates]), 2), 0)
 PY
-  )
+    )
+  fi
   heldout=0; [ "$played" = 0 ] && heldout=1
   heldout=${PEDREG_EVAL_SEED:-$heldout}
   if [ "$heldout" = "$played" ]; then
