@@ -158,7 +158,6 @@ pub fn read_results(path: &Path) -> Result<Vec<EvalResult>, LearnerError> {
 pub struct Evaluator {
     config: EvaluationConfig,
     calibration: String,
-    resolution: u32,
     deploy: PathBuf,
     dir: PathBuf,
     last: Instant,
@@ -231,7 +230,6 @@ impl Evaluator {
     pub fn new(
         config: &EvaluationConfig,
         calibration: &str,
-        resolution: u32,
         run_dir: &Path,
     ) -> Result<Option<Self>, LearnerError> {
         if config.every_s == 0 {
@@ -263,7 +261,6 @@ impl Evaluator {
         let mut evaluator = Self {
             config: config.clone(),
             calibration: calibration.to_string(),
-            resolution,
             deploy,
             dir: run_dir.join("evaluations"),
             last: Instant::now(),
@@ -285,7 +282,6 @@ impl Evaluator {
             format!("--runs={}", self.config.runs),
             format!("--seed={}", self.config.seed),
             "--boundary-starts=0".into(),
-            format!("--resolution={}", self.resolution),
             format!("--calibration={}", self.calibration),
         ];
         if self.config.seconds > 0 {
@@ -500,8 +496,9 @@ impl Evaluator {
     }
 
     /// Evaluates the final weights (`blob`, at `updates`) on every core and waits for it, after
-    /// the evaluation in progress, if any, has finished: the run's last minutes then count in
-    /// `best.json`. Returns the evaluations that finished, oldest first.
+    /// the evaluation in progress, if any, has finished (call [`Self::wait`] first to report that
+    /// one as soon as it ends): the run's last minutes then count in `best.json`. Returns the
+    /// evaluations that finished, oldest first.
     pub(crate) fn finish(&mut self, updates: u64, blob: &[u8]) -> Vec<Played> {
         let mut played: Vec<Played> = self.wait().into_iter().collect();
         if self.folder(updates).join("results.csv").is_file() {
@@ -515,7 +512,7 @@ impl Evaluator {
     }
 
     /// Waits for the evaluation in progress, if any.
-    fn wait(&mut self) -> Option<Played> {
+    pub(crate) fn wait(&mut self) -> Option<Played> {
         while self.running.is_some() {
             if let Some(played) = self.collect() {
                 return Some(played);
@@ -576,7 +573,6 @@ mod tests {
                 ..Default::default()
             },
             calibration: "closed-v2".into(),
-            resolution: 84,
             deploy,
             dir: run.join("evaluations"),
             last,
@@ -684,11 +680,23 @@ mod tests {
         let updates: Vec<u64> = played.iter().map(|p| p.updates).collect();
         assert_eq!(updates, [1200, 1500], "the running one, then the final one");
         assert!(played.iter().all(|p| p.results.len() == 3));
+        // Waited for first, the running one comes back alone, before the final one is played.
+        evaluator.last = due();
+        assert!(evaluator.poll(2100, || Some(vec![2; 4])).is_none());
+        assert_eq!(evaluator.wait().map(|p| p.updates), Some(2100));
+        let last: Vec<u64> = evaluator
+            .finish(2400, &[3; 4])
+            .iter()
+            .map(|p| p.updates)
+            .collect();
+        assert_eq!(last, [2400]);
         let args =
             |updates| std::fs::read_to_string(evaluator.folder(updates).join("args.txt")).unwrap();
         assert!(args(1200).contains("--threads=1"), "{}", args(1200));
         assert!(args(1500).contains("--threads=0"), "{}", args(1500));
         assert!(args(1500).contains("--no-baselines"), "{}", args(1500));
+        // deploy eval takes the image side from the checkpoint.
+        assert!(!args(1500).contains("--resolution"), "{}", args(1500));
         let weights = evaluator.folder(1500).join("main.safetensors");
         assert_eq!(std::fs::read(weights).unwrap(), [1; 4]);
         assert!(dir.path().join("best.json").is_file());

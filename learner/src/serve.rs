@@ -125,12 +125,7 @@ pub async fn serve(
     .with_watch(watch);
     let time_spent = Arc::new(AtomicBool::new(false));
     let trainer = trainer.with_evaluator(
-        Evaluator::new(
-            &config.evaluation,
-            &config.calibration,
-            config.network.input_size,
-            &config.output.dir,
-        )?,
+        Evaluator::new(&config.evaluation, &config.calibration, &config.output.dir)?,
         time_spent.clone(),
     );
     let stop = Arc::new(AtomicBool::new(false));

@@ -195,7 +195,13 @@ impl Trainer {
             updates,
             "training time spent: evaluating the final weights before the last checkpoint"
         );
-        for played in evaluator.finish(updates, &self.dqn.main().to_safetensors()) {
+        // The one in progress is reported when it ends, not together with the final one.
+        if let Some(played) = evaluator.wait() {
+            self.report_evaluation(played, lines)?;
+        }
+        let blob = self.dqn.main().to_safetensors();
+        let finished = self.evaluator.as_mut().map(|e| e.finish(updates, &blob));
+        for played in finished.into_iter().flatten() {
             self.report_evaluation(played, lines)?;
         }
         Ok(())
