@@ -15,15 +15,16 @@
 # PEDREG_SELECT (best: the weights of the best in-training evaluation, the final weights' included
 # (the learner stops itself at the budget, train.max_seconds, and evaluates them), as the seed's
 # best.json records them, about 10 points ahead of the last checkpoint on held-out crowds:
-# docs/training/cpu-m09-g99-n5-t1000-30min; last: the final checkpoint, as studies before
-# 2026-12-17 were scored), PEDREG_EVAL_SEED (0: the final evaluation's crowds; the in-training
+# docs/training/cpu-m09-g99-n5-t1000-30min; last: the final checkpoint's policy, its weight
+# average under train.average_from, else its main weights, as studies before 2026-12-17 were
+# scored), PEDREG_EVAL_SEED (0: the final evaluation's crowds; the in-training
 # evaluation chooses on evaluation.seed, 1), PEDREG_BIN (the binaries' folder; unset: this script
 # builds the release binaries and uses target/release), PEDREG_SEEDS_DIR (runs/seeds: where the
 # studies go), PEDREG_LISTEN (127.0.0.1:50051: the learner's address).
 # scripts/publish-seeds.sh NAME copies what the study keeps into docs/training/NAME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -ge 3 ] || { sed -n 2,23p "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n 2,24p "$0"; exit 2; }
 name=$1 k=$2 minutes=$3
 shift 3
 case "$k$minutes" in *[!0-9]*) echo "seeds: K and MINUTES must be whole numbers (got $k, $minutes)"; exit 2;; esac
@@ -91,7 +92,9 @@ for s in $(seq 0 $((k - 1))); do
     echo $((used + (spent < left ? spent : left))) > "$dir/seconds-trained"
     rm "$dir/training-started"
   fi
-  weights=$(ls -d "$dir"/checkpoints/ckpt-* | sort | tail -1)/main.safetensors
+  last=$(ls -d "$dir"/checkpoints/ckpt-* | sort | tail -1)
+  weights=$last/main.safetensors
+  [ ! -e "$last/average.safetensors" ] || weights=$last/average.safetensors
   if [ "$select" = best ]; then
     weights=$(best "$dir" weights)
     [ -n "$weights" ] || { echo "seeds: seed $s has no best.json (no evaluation finished?)"; exit 1; }

@@ -1,6 +1,6 @@
 //! Checkpoints: `<dir>/ckpt-<updates>/` holding main.safetensors, target.safetensors,
-//! optimizer.safetensors (Adam's moments), state.json (counters) and replay/ (the replay
-//! snapshot, when the source has one). Written into a temporary directory and renamed, so a
+//! optimizer.safetensors (Adam's moments), average.safetensors (θ's average, once it holds a
+//! sample), state.json (counters) and replay/ (the replay snapshot, when the source has one). Written into a temporary directory and renamed, so a
 //! crash never leaves a half checkpoint that `--resume` would pick.
 
 use std::collections::HashMap;
@@ -47,6 +47,9 @@ pub fn write_checkpoint(
         "optimizer.safetensors",
         &tensors_to_safetensors(&dqn.optimizer_tensors(), None)?,
     )?;
+    if let Some(average) = dqn.average() {
+        write("average.safetensors", &average.to_safetensors())?;
+    }
     if let Some(source) = source {
         source.write_snapshot(&tmp.join("replay"))?;
     }
@@ -115,10 +118,15 @@ pub fn load_checkpoint(path: &Path, dqn: &mut DoubleDqn) -> Result<CheckpointSta
         tensors_from_safetensors(&read("optimizer.safetensors")?, dqn.device())?
             .into_iter()
             .collect();
+    let average = match state.counters.average_samples {
+        0 => None,
+        _ => Some(read("average.safetensors")?),
+    };
     dqn.restore(
         &read("main.safetensors")?,
         &read("target.safetensors")?,
         &optimizer,
+        average.as_deref(),
         state.counters,
     )?;
     Ok(state)
@@ -135,6 +143,8 @@ mod tests {
     fn a_checkpoint_resumes_to_bit_identical_weights_optimizer_and_counters() {
         let config = TrainConfig {
             target_sync_every: 2,
+            average_from: 2,
+            average_every: 1,
             ..TrainConfig::default()
         };
         let source = MemorySource::random(8, 3, 36, 3);
@@ -174,6 +184,17 @@ mod tests {
         assert_eq!(resumed.target_version(), 2);
         assert!(resumed.main().to_safetensors() == dqn.main().to_safetensors());
         assert!(resumed.target().to_safetensors() == dqn.target().to_safetensors());
+        assert_eq!(
+            resumed.counters().average_samples,
+            2,
+            "θ after updates 2 and 3"
+        );
+        let average = |d: &DoubleDqn| d.average().unwrap().to_safetensors();
+        assert!(average(&resumed) == average(&dqn));
+        assert!(
+            dqn.policy().to_safetensors() == average(&dqn),
+            "the average is the policy"
+        );
         let opt = |d: &DoubleDqn| tensors_to_safetensors(&d.optimizer_tensors(), None).unwrap();
         assert!(
             opt(&resumed) == opt(&dqn),
@@ -184,6 +205,7 @@ mod tests {
         dqn.update(&next).unwrap();
         resumed.update(&next).unwrap();
         assert!(resumed.main().to_safetensors() == dqn.main().to_safetensors());
+        assert!(average(&resumed) == average(&dqn));
         // A checkpoint of another shape is refused by name.
         let mut other = DoubleDqn::new(
             QNet::new(NetConfig::paper(44), Device::Cpu).unwrap(),

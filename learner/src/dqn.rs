@@ -18,6 +18,7 @@ use pedreg_replay::Batch;
 
 use crate::LearnerError;
 use crate::adam::Adam;
+use crate::average::WeightAverage;
 use crate::source::check_batch;
 
 /// A batch on the training device: images already scaled to [0, 1].
@@ -137,11 +138,13 @@ fn keep_freed_tensor_memory() {
     }
 }
 
-/// The main network θ, the target θ̄, Adam, and the counters.
+/// The main network θ, the target θ̄, Adam, the counters, and θ's average
+/// (`train.average_from`).
 pub struct DoubleDqn {
     main: QNet,
     target: QNet,
     adam: Adam,
+    average: Option<WeightAverage>,
     config: TrainConfig,
     /// γ^k and Σ_{j<k} γ^j by k = 0 ..= MAX_RETURN_STEPS, on the training device: the
     /// bootstrap's discount and the reward offset's weight in a k-step return.
@@ -157,6 +160,9 @@ pub struct DqnCounters {
     pub updates: u64,
     pub target_version: u64,
     pub adam_step: u64,
+    /// Samples in θ's average (0: none yet, or averaging off; absent in older checkpoints).
+    #[serde(default)]
+    pub average_samples: u64,
 }
 
 impl DoubleDqn {
@@ -168,11 +174,16 @@ impl DoubleDqn {
         target.copy_from(&main)?;
         target.freeze();
         let adam = Adam::new(&main, config);
+        let average = match config.average_from {
+            0 => None,
+            from => Some(WeightAverage::new(&main, from, config.average_every)?),
+        };
         let (discounts, offset_weights) = return_tables(config.gamma, main.device());
         Ok(Self {
             main,
             target,
             adam,
+            average,
             config: config.clone(),
             discounts,
             offset_weights,
@@ -187,6 +198,16 @@ impl DoubleDqn {
 
     pub fn target(&self) -> &QNet {
         &self.target
+    }
+
+    /// The weights to evaluate and ship: θ's average once it holds a sample, else θ.
+    pub fn policy(&self) -> &QNet {
+        self.average().unwrap_or(&self.main)
+    }
+
+    /// θ's average, once it holds a sample (`train.average_from`).
+    pub fn average(&self) -> Option<&QNet> {
+        self.average.as_ref().and_then(WeightAverage::net)
     }
 
     pub fn updates(&self) -> u64 {
@@ -207,6 +228,7 @@ impl DoubleDqn {
             updates: self.updates,
             target_version: self.target_version,
             adam_step: self.adam.step,
+            average_samples: self.average.as_ref().map_or(0, WeightAverage::samples),
         }
     }
 
@@ -331,6 +353,11 @@ impl DoubleDqn {
             self.target.copy_from(&self.main)?;
             self.target_version = self.updates;
         }
+        if let Some(average) = self.average.as_mut()
+            && average.due(self.updates)
+        {
+            average.add(&self.main)?;
+        }
         let td_abs = tensor_to_vec(&(&y - q.detach()).abs())?;
         let stats = Tensor::stack(
             &[
@@ -362,16 +389,22 @@ impl DoubleDqn {
         out
     }
 
-    /// Restores weights, Adam's moments and the counters (from a checkpoint).
+    /// Restores weights, Adam's moments, θ's average (`average`: its bytes, when the
+    /// counters count samples) and the counters (from a checkpoint). An average the
+    /// configuration no longer asks for is dropped.
     pub fn restore(
         &mut self,
         main: &[u8],
         target: &[u8],
         optimizer: &HashMap<String, Tensor>,
+        average: Option<&[u8]>,
         counters: DqnCounters,
     ) -> Result<(), LearnerError> {
         self.main.load_safetensors(main)?;
         self.target.load_safetensors(target)?;
+        if let (Some(mean), Some(bytes)) = (self.average.as_mut(), average) {
+            mean.restore(bytes, counters.average_samples)?;
+        }
         for (name, (_, m, v)) in TENSOR_NAMES.iter().zip(&mut self.adam.slots) {
             for (prefix, slot) in [("m", m), ("v", v)] {
                 let key = format!("{prefix}.{name}");

@@ -21,6 +21,7 @@
 //! ```
 
 mod adam;
+mod average;
 mod board;
 mod checkpoint;
 mod config;

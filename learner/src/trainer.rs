@@ -173,11 +173,13 @@ impl Trainer {
         let Some(evaluator) = self.evaluator.as_mut() else {
             return Ok(());
         };
-        let board = self.board.clone();
-        let Some(played) = evaluator.poll(self.dqn.updates(), || {
-            board
+        let (board, dqn) = (&self.board, &self.dqn);
+        // θ's average once there is one (`train.average_from`), else the published θ.
+        let Some(played) = evaluator.poll(dqn.updates(), || match dqn.average() {
+            Some(average) => Some(average.to_safetensors()),
+            None => board
                 .current(WeightsKind::WeightsMain)
-                .map(|p| p.blob.clone())
+                .map(|p| p.blob.clone()),
         }) else {
             return Ok(());
         };
@@ -199,7 +201,7 @@ impl Trainer {
         if let Some(played) = evaluator.wait() {
             self.report_evaluation(played, lines)?;
         }
-        let blob = self.dqn.main().to_safetensors();
+        let blob = self.dqn.policy().to_safetensors();
         let finished = self.evaluator.as_mut().map(|e| e.finish(updates, &blob));
         for played in finished.into_iter().flatten() {
             self.report_evaluation(played, lines)?;

@@ -112,6 +112,13 @@ pub struct TrainConfig {
     pub learning_rate_decay_updates: u64,
     /// Where the decay ends. In (0, learning_rate].
     pub learning_rate_final: f64,
+    /// From this update on, keep a running uniform mean of θ (stochastic weight averaging,
+    /// [`crate::average`]), sampled every `average_every` updates; the evaluations play it and
+    /// the final weights are it. On the plateau θ wanders between policies ~10 points of the
+    /// oracle apart; their mean is steadier. 0 turns it off (the paper).
+    pub average_from: u64,
+    /// Updates between two samples of θ's average. >= 1.
+    pub average_every: u64,
     /// Adam β1, β2 in [0, 1), ε > 0.
     pub adam_beta1: f64,
     pub adam_beta2: f64,
@@ -170,6 +177,8 @@ impl Default for TrainConfig {
             learning_rate: 1e-4,
             learning_rate_decay_updates: 0,
             learning_rate_final: 1e-5,
+            average_from: 0,
+            average_every: 1000,
             adam_beta1: 0.9,
             adam_beta2: 0.999,
             adam_eps: 1e-8,
@@ -603,6 +612,13 @@ impl TrainConfig {
                 "train.learning_rate_final",
                 t.learning_rate_final,
                 "in (0, train.learning_rate] while train.learning_rate_decay_updates > 0",
+            );
+        }
+        if t.average_from > 0 && t.average_every == 0 {
+            return bad(
+                "train.average_every",
+                0,
+                ">= 1 while train.average_from > 0 (or train.average_from=0 to turn averaging off)",
             );
         }
         for (key, v) in [

@@ -124,6 +124,8 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
         "train.learning_rate_final=1e-3",
     ]);
     assert!(err.contains("train.learning_rate_final = 0.001"), "{err}");
+    let err = refusal(&["train.average_from=40000", "train.average_every=0"]);
+    assert!(err.contains("train.average_every = 0"), "{err}");
     let err = refusal(&["train.bootstrap_at_time_limit=true", "train.gamma=1"]);
     assert!(
         err.contains("for γ 1 also set train.bootstrap_at_time_limit=false"),
