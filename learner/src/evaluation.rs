@@ -1,5 +1,6 @@
-//! Evaluation during training. Every `evaluation.every_s` the current main weights are written
-//! to `<output.dir>/evaluations/<updates>/main.safetensors` and played by a `deploy eval` child
+//! Evaluation during training. Every `evaluation.every_s` the current main weights (their
+//! average under `train.average_from`) are written to
+//! `<output.dir>/evaluations/<updates>/main.safetensors` and played by a `deploy eval` child
 //! (the robot's own evaluation code, at nice 10 so that training keeps the cores): greedy episodes
 //! at fixed seeds, for each case and the paper's two starts, beside no robot and the oracle (the
 //! HRI maps' best fixed position) on the same crowds. Each result is then reported as a

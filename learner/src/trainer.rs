@@ -168,7 +168,8 @@ impl Trainer {
         self
     }
 
-    /// Starts a due evaluation of the current main weights and reports one that finished.
+    /// Starts a due evaluation of the current policy (θ or its average) and reports one that
+    /// finished.
     fn evaluate(&mut self, lines: &mut Option<JsonLines>) -> Result<(), LearnerError> {
         let Some(evaluator) = self.evaluator.as_mut() else {
             return Ok(());
@@ -189,21 +190,25 @@ impl Trainer {
     /// The run's time budget is spent: evaluates the final weights (after the evaluation in
     /// progress), waiting for it, and reports what finished.
     fn evaluate_final(&mut self, lines: &mut Option<JsonLines>) -> Result<(), LearnerError> {
-        let Some(evaluator) = self.evaluator.as_mut() else {
+        if self.evaluator.is_none() {
             return Ok(());
-        };
+        }
         let updates = self.dqn.updates();
         tracing::info!(
             updates,
             "training time spent: evaluating the final weights before the last checkpoint"
         );
         // The one in progress is reported when it ends, not together with the final one.
-        if let Some(played) = evaluator.wait() {
+        let running = self.evaluator.as_mut().and_then(Evaluator::wait);
+        if let Some(played) = running {
             self.report_evaluation(played, lines)?;
         }
         let blob = self.dqn.policy().to_safetensors();
-        let finished = self.evaluator.as_mut().map(|e| e.finish(updates, &blob));
-        for played in finished.into_iter().flatten() {
+        let finished = self
+            .evaluator
+            .as_mut()
+            .map_or_else(Vec::new, |e| e.finish(updates, &blob));
+        for played in finished {
             self.report_evaluation(played, lines)?;
         }
         Ok(())

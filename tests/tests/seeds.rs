@@ -9,11 +9,14 @@ use pedreg_tests::{binary, free_port, workspace_root};
 use std::path::Path;
 use std::process::{Command, Output};
 
-/// The learner's own evaluation: case 2, one run per start, 150 s episodes.
-const SMALL_EVALUATION: [&str; 3] = [
+/// The learner's own evaluation: case 2, one run per start, 150 s episodes; and weight
+/// averaging from the first update, so that the final evaluation plays θ's average.
+const SMALL_EVALUATION: [&str; 5] = [
     "evaluation.cases=[2]",
     "evaluation.runs=1",
     "evaluation.seconds=150",
+    "train.average_from=1",
+    "train.average_every=20",
 ];
 
 /// `scripts/seeds.sh NAME 1 MINUTES` with small evaluations, its studies under `studies`.
@@ -89,6 +92,23 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
         "{weights}"
     );
     assert!(best["updates"].as_u64().expect("updates") > 0, "{best}");
+    // What the final evaluation played is θ's average, as the last checkpoint keeps it.
+    let last = std::fs::read_dir(seed.join("checkpoints"))
+        .expect("checkpoints")
+        .map(|e| e.expect("entry").path())
+        .max()
+        .expect("a checkpoint");
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(last.join("state.json")).unwrap()).unwrap();
+    assert!(
+        state["counters"]["average_samples"].as_u64() > Some(0),
+        "{state}"
+    );
+    let played = std::fs::read(workspace_root().join(weights))
+        .or_else(|_| std::fs::read(weights))
+        .expect("the evaluated weights");
+    let average = std::fs::read(last.join("average.safetensors")).expect("average.safetensors");
+    assert!(played == average, "the final evaluation played the average");
     assert!(
         text(&first).contains(&format!("evaluating {weights}")),
         "{}",
