@@ -377,6 +377,9 @@ impl LearnerConfig {
     /// it in case 2 and from the far start (docs/training/cpu-pilot25-30min). The episode's end
     /// is bootstrapped (partial-episode bootstrapping): +8.9 points pooled on held-out crowds,
     /// interval [+4.8, +13.6], the TD loss a quarter of what it was (docs/training/cpu-peb-30min).
+    /// From 40 000 updates the evaluations play, and the run ships, θ's running mean (weight
+    /// averaging, sampled every 1 000 updates): 93.1% pooled on held-out crowds, the seeds'
+    /// final θ far under it on the same crowds (docs/training/cpu-swa40k-30min).
     pub fn cpu() -> Self {
         let mut config = Self::paper();
         config.network = NetConfig::paper(84);
@@ -389,6 +392,7 @@ impl LearnerConfig {
         config.train.bootstrap_at_time_limit = true;
         config.train.munchausen = 0.9;
         config.train.target_sync_every = 1000;
+        config.train.average_from = 40_000;
         config.evaluation.every_s = 300;
         config.pilot.share = 0.25;
         config

@@ -24,6 +24,10 @@ fn presets_validate_and_the_file_overlays_them() {
     // setting (γ may be 1 there) does not.
     assert!(LearnerConfig::cpu().train.bootstrap_at_time_limit);
     assert!(!LearnerConfig::paper().train.bootstrap_at_time_limit);
+    // docs/training/cpu-swa40k-30min: the cpu preset averages θ from 40 000 updates, the paper
+    // does not.
+    assert_eq!(LearnerConfig::cpu().train.average_from, 40_000);
+    assert_eq!(LearnerConfig::paper().train.average_from, 0);
     let c = LearnerConfig::from_toml(
         "cpu",
         "[train]\ngamma = 1.0\nbootstrap_at_time_limit = false\nloss = \"huber\"\n[server]\ninsecure_no_auth = true\n",
