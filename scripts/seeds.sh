@@ -12,19 +12,18 @@
 # PEDREG_MAPS (the default calibration's maps: docs/hri), PEDREG_ACTORS (2),
 # PEDREG_EVAL_RESOLUTION (unset: the checkpoint's input size), PEDREG_BASELINE (a published
 # study, e.g. docs/training/cpu-closed-v2-30min: the report is then also compared with its seeds),
-# PEDREG_SELECT (best: the weights of the best in-training evaluation, the final weights' included
-# (the learner stops itself at the budget, train.max_seconds, and evaluates them), as the seed's
-# best.json records them, about 10 points ahead of the last checkpoint on held-out crowds:
-# docs/training/cpu-m09-g99-n5-t1000-30min; last: the final checkpoint's policy, its weight
-# average under train.average_from, else its main weights, as studies before 2026-12-17 were
-# scored), PEDREG_EVAL_SEED (0: the final evaluation's crowds; the in-training
+# PEDREG_SELECT (last: the final checkpoint's policy, its weight average under
+# train.average_from (the cpu preset's), else its main weights: docs/training/cpu-swa40k-30min;
+# best: the weights of the best in-training evaluation, the final weights' included, as the
+# seed's best.json records them, how the studies of 2026-12-17 to 2026-12-22 were scored),
+# PEDREG_EVAL_SEED (0: the final evaluation's crowds; the in-training
 # evaluation chooses on evaluation.seed, 1), PEDREG_BIN (the binaries' folder; unset: this script
 # builds the release binaries and uses target/release), PEDREG_SEEDS_DIR (runs/seeds: where the
 # studies go), PEDREG_LISTEN (127.0.0.1:50051: the learner's address).
 # scripts/publish-seeds.sh NAME copies what the study keeps into docs/training/NAME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -ge 3 ] || { sed -n 2,24p "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n 2,23p "$0"; exit 2; }
 name=$1 k=$2 minutes=$3
 shift 3
 case "$k$minutes" in *[!0-9]*) echo "seeds: K and MINUTES must be whole numbers (got $k, $minutes)"; exit 2;; esac
@@ -33,7 +32,7 @@ actors=${PEDREG_ACTORS:-2}
 out=${PEDREG_SEEDS_DIR:-runs/seeds}/$name
 mkdir -p "$out"
 # A study resumes only with the settings it was started with (they are its record).
-select=${PEDREG_SELECT:-best}
+select=${PEDREG_SELECT:-last}
 case "$select" in last|best) ;; *) echo "seeds: PEDREG_SELECT is last or best (got $select)"; exit 2;; esac
 info=$(printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $maps")
 [ "$select" = last ] || info=$(printf '%s\n' "$info" "evaluated: $select")
@@ -48,7 +47,7 @@ done
 if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then
   echo "seeds: $out was started with other settings:"; cat "$out/README.txt"
   echo "(now: $*, $minutes min, $maps, evaluated: $select); give this study another NAME, or"
-  echo "PEDREG_SELECT=last for a study scored by its last checkpoint (those before 2026-12-17);"
+  echo "PEDREG_SELECT=best for a study scored by best.json (those of 2026-12-17 to 2026-12-22);"
   echo "one without 'final weights evaluated' ran under an older scripts/seeds.sh"; exit 2
 fi
 echo "$info" > "$out/README.txt"

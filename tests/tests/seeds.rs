@@ -82,7 +82,7 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
         .expect("the machine probe is updates/s");
     assert!(probe > 0.0, "machine probe {probe}");
     // No in-training evaluation falls in one minute (every 5): the final weights' evaluation
-    // is what best.json records, and those weights are what deploy eval played.
+    // is what best.json records; deploy eval played the last checkpoint's average.
     let best: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(seed.join("best.json")).expect("best.json"))
             .expect("best.json is JSON");
@@ -109,11 +109,8 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
         .expect("the evaluated weights");
     let average = std::fs::read(last.join("average.safetensors")).expect("average.safetensors");
     assert!(played == average, "the final evaluation played the average");
-    assert!(
-        text(&first).contains(&format!("evaluating {weights}")),
-        "{}",
-        text(&first)
-    );
+    let evaluated = format!("evaluating {}", last.join("average.safetensors").display());
+    assert!(text(&first).contains(&evaluated), "{}", text(&first));
     let results = std::fs::read_to_string(seed.join("eval/results.csv")).expect("results.csv");
     let policy_rows = results
         .lines()
