@@ -1,7 +1,8 @@
 //! Checkpoints: `<dir>/ckpt-<updates>/` holding main.safetensors, target.safetensors,
 //! optimizer.safetensors (Adam's moments), average.safetensors (θ's average, once it holds a
-//! sample), state.json (counters) and replay/ (the replay snapshot, when the source has one). Written into a temporary directory and renamed, so a
-//! crash never leaves a half checkpoint that `--resume` would pick.
+//! sample), state.json (counters) and replay/ (the replay snapshot, when the source has one).
+//! Written into a temporary directory and renamed, so a crash never leaves a half checkpoint
+//! that `--resume` would pick.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
