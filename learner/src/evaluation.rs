@@ -113,12 +113,13 @@ impl EvaluationConfig {
 /// One case and start of one evaluation: the network's gain beside the oracle's.
 pub use pedreg_deploy::OracleShare as EvalResult;
 
-/// One JSON line of `metrics.jsonl` for `r`, played with the weights of `updates`, taken at
-/// `minutes` of training (not when the evaluation finished, minutes later).
-pub fn record(r: &EvalResult, updates: u64, minutes: f64) -> serde_json::Value {
+/// One JSON line of `metrics.jsonl` for `r`, played with `policy`'s weights of `updates`, taken
+/// at `minutes` of training (not when the evaluation finished, minutes later).
+pub fn record(r: &EvalResult, updates: u64, policy: Policy, minutes: f64) -> serde_json::Value {
     serde_json::json!({
         "event": "evaluation",
         "updates": updates,
+        "policy": policy,
         "minutes": (minutes * 100.0).round() / 100.0,
         "case": r.case,
         "start": r.start,
@@ -174,6 +175,25 @@ pub struct Evaluator {
 /// The run's best evaluation so far, beside `evaluations/`.
 const BEST: &str = "best.json";
 
+/// Which weights an evaluation played: θ, or θ's running mean once `train.average_from` has
+/// given it a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub(crate) enum Policy {
+    Theta,
+    Average,
+}
+
+impl Policy {
+    /// As `metrics.jsonl` and the log write it.
+    pub(crate) fn name(self) -> &'static str {
+        match self {
+            Self::Theta => "theta",
+            Self::Average => "average",
+        }
+    }
+}
+
 /// What `best.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct Best {
@@ -181,6 +201,9 @@ struct Best {
     updates: u64,
     /// Their file (the evaluation's copy): `deploy eval --policy checkpoint:FILE` plays it.
     weights: String,
+    /// Which weights those are (absent from the files of runs before this was recorded).
+    #[serde(default)]
+    policy: Option<Policy>,
     /// [`selection_score`] of the evaluation.
     score: f64,
     /// The evaluation seed it was played with: evaluate the chosen weights at another one.
@@ -215,12 +238,15 @@ struct Running {
     child: Child,
     out: PathBuf,
     updates: u64,
+    policy: Policy,
     taken: Instant,
 }
 
-/// A finished evaluation: the weights of `updates`, taken from training at `taken`.
+/// A finished evaluation: the weights of `updates` (θ or its average), taken from training at
+/// `taken`.
 pub(crate) struct Played {
     pub(crate) updates: u64,
+    pub(crate) policy: Policy,
     pub(crate) taken: Instant,
     pub(crate) results: Vec<EvalResult>,
 }
@@ -314,20 +340,20 @@ impl Evaluator {
         Some(found.join("results.csv"))
     }
 
-    /// Starts an evaluation of `weights` (a safetensors blob at `updates`) if one is due and none
-    /// is running; returns one that finished, with the update count of the weights it played and
-    /// when they were taken.
+    /// Starts an evaluation of `weights` (which policy, and its safetensors blob at `updates`) if
+    /// one is due and none is running; returns one that finished, with the update count of the
+    /// weights it played and when they were taken.
     pub(crate) fn poll(
         &mut self,
         updates: u64,
-        weights: impl FnOnce() -> Option<Vec<u8>>,
+        weights: impl FnOnce() -> Option<(Policy, Vec<u8>)>,
     ) -> Option<Played> {
         let done = self.collect();
         if self.running.is_none() && self.last.elapsed() >= Duration::from_secs(self.config.every_s)
         {
             self.last = Instant::now();
-            if let Some(blob) = weights()
-                && let Err(e) = self.start(updates, &blob, Share::BesideTraining)
+            if let Some((policy, blob)) = weights()
+                && let Err(e) = self.start(updates, policy, &blob, Share::BesideTraining)
             {
                 tracing::warn!(error = %e, "evaluation not started");
             }
@@ -340,7 +366,13 @@ impl Evaluator {
         self.dir.join(format!("{updates:012}"))
     }
 
-    fn start(&mut self, updates: u64, blob: &[u8], share: Share) -> Result<(), LearnerError> {
+    fn start(
+        &mut self,
+        updates: u64,
+        policy: Policy,
+        blob: &[u8],
+        share: Share,
+    ) -> Result<(), LearnerError> {
         let out = self.folder(updates);
         std::fs::create_dir_all(&out)
             .map_err(LearnerError::io(format!("creating {}", out.display())))?;
@@ -388,11 +420,12 @@ impl Evaluator {
                 "starting {}",
                 self.deploy.display()
             )))?;
-        tracing::debug!(updates, out = %out.display(), "evaluation started");
+        tracing::debug!(updates, ?policy, out = %out.display(), "evaluation started");
         self.running = Some(Running {
             child,
             out,
             updates,
+            policy,
             taken: Instant::now(),
         });
         Ok(())
@@ -411,6 +444,7 @@ impl Evaluator {
         let Running {
             out,
             updates,
+            policy,
             taken,
             ..
         } = self.running.take()?;
@@ -432,12 +466,13 @@ impl Evaluator {
         match read {
             Ok(results) => {
                 self.baselines.get_or_insert(results_csv);
-                if let Err(e) = self.keep_if_best(updates, &results) {
+                if let Err(e) = self.keep_if_best(updates, policy, &results) {
                     tracing::warn!(error = %e, "best evaluation not recorded");
                 }
                 tracing::debug!(updates, results = results.len(), "evaluation done");
                 Some(Played {
                     updates,
+                    policy,
                     taken,
                     results,
                 })
@@ -463,7 +498,12 @@ impl Evaluator {
     /// Records the evaluation of the weights of `updates` in `best.json` when it scores higher
     /// than every earlier one: its weights stay in its evaluation folder. Written to a temporary
     /// name and renamed, so an interrupted write leaves the previous record whole.
-    fn keep_if_best(&mut self, updates: u64, results: &[EvalResult]) -> Result<(), LearnerError> {
+    fn keep_if_best(
+        &mut self,
+        updates: u64,
+        policy: Policy,
+        results: &[EvalResult],
+    ) -> Result<(), LearnerError> {
         let Some(score) = selection_score(results) else {
             return Ok(());
         };
@@ -477,6 +517,7 @@ impl Evaluator {
                 .join("main.safetensors")
                 .display()
                 .to_string(),
+            policy: Some(policy),
             score,
             seed: self.config.seed,
         };
@@ -496,16 +537,16 @@ impl Evaluator {
         Ok(())
     }
 
-    /// Evaluates the final weights (`blob`, at `updates`) on every core and waits for it, after
+    /// Evaluates the final weights (`policy`'s `blob`, at `updates`) on every core and waits for it, after
     /// the evaluation in progress, if any, has finished (call [`Self::wait`] first to report that
     /// one as soon as it ends): the run's last minutes then count in `best.json`. Returns the
     /// evaluations that finished, oldest first.
-    pub(crate) fn finish(&mut self, updates: u64, blob: &[u8]) -> Vec<Played> {
+    pub(crate) fn finish(&mut self, updates: u64, policy: Policy, blob: &[u8]) -> Vec<Played> {
         let mut played: Vec<Played> = self.wait().into_iter().collect();
         if self.folder(updates).join("results.csv").is_file() {
             return played; // these weights were just played
         }
-        match self.start(updates, blob, Share::Alone) {
+        match self.start(updates, policy, blob, Share::Alone) {
             Ok(()) => played.extend(self.wait()),
             Err(e) => tracing::warn!(error = %e, "final evaluation not started"),
         }
@@ -561,8 +602,10 @@ mod tests {
             summary(&r, 1200),
             "case 1 68% / -8%, case 2 -0.6% gain of the oracle (at 1200 updates)"
         );
-        let line = record(&r[0], 1200, 5.0);
+        let line = record(&r[0], 1200, Policy::Average, 5.0);
         assert_eq!(line["event"], "evaluation");
+        assert_eq!(line["policy"], "average");
+        assert_eq!(Policy::Theta.name(), "theta");
         assert_eq!(line["percent_of_oracle"], 67.8);
     }
 
@@ -587,7 +630,7 @@ mod tests {
     fn wait_for_one(evaluator: &mut Evaluator, updates: u64) -> Played {
         let start = Instant::now();
         loop {
-            if let Some(played) = evaluator.poll(updates, || Some(vec![0; 4])) {
+            if let Some(played) = evaluator.poll(updates, || Some((Policy::Theta, vec![0; 4]))) {
                 return played;
             }
             assert!(
@@ -629,7 +672,11 @@ mod tests {
         let due = due();
         let mut evaluator = test_evaluator(dir.path(), fake_deploy(dir.path()), due);
         let before = Instant::now();
-        assert!(evaluator.poll(1200, || Some(vec![0; 4])).is_none());
+        assert!(
+            evaluator
+                .poll(1200, || Some((Policy::Theta, vec![0; 4])))
+                .is_none()
+        );
         let started = Instant::now();
         let played = wait_for_one(&mut evaluator, 1300);
         assert_eq!((played.updates, played.results.len()), (1200, 3));
@@ -643,7 +690,11 @@ mod tests {
         );
         // The next one plays the network alone and is read against the first one's baselines.
         evaluator.last = due;
-        assert!(evaluator.poll(2400, || Some(vec![0; 4])).is_none());
+        assert!(
+            evaluator
+                .poll(2400, || Some((Policy::Theta, vec![0; 4])))
+                .is_none()
+        );
         let later = wait_for_one(&mut evaluator, 2500);
         let second = evaluator.folder(2400).join("results.csv");
         let text = std::fs::read_to_string(second).unwrap();
@@ -676,17 +727,29 @@ mod tests {
     fn the_final_weights_are_played_on_every_core_after_the_running_evaluation() {
         let dir = tempfile::tempdir().unwrap();
         let mut evaluator = test_evaluator(dir.path(), fake_deploy(dir.path()), due());
-        assert!(evaluator.poll(1200, || Some(vec![0; 4])).is_none());
-        let played = evaluator.finish(1500, &[1; 4]);
-        let updates: Vec<u64> = played.iter().map(|p| p.updates).collect();
-        assert_eq!(updates, [1200, 1500], "the running one, then the final one");
+        assert!(
+            evaluator
+                .poll(1200, || Some((Policy::Theta, vec![0; 4])))
+                .is_none()
+        );
+        let played = evaluator.finish(1500, Policy::Average, &[1; 4]);
+        let updates: Vec<(u64, Policy)> = played.iter().map(|p| (p.updates, p.policy)).collect();
+        assert_eq!(
+            updates,
+            [(1200, Policy::Theta), (1500, Policy::Average)],
+            "the running one, then the final one, each with the weights it played"
+        );
         assert!(played.iter().all(|p| p.results.len() == 3));
         // Waited for first, the running one comes back alone, before the final one is played.
         evaluator.last = due();
-        assert!(evaluator.poll(2100, || Some(vec![2; 4])).is_none());
+        assert!(
+            evaluator
+                .poll(2100, || Some((Policy::Theta, vec![2; 4])))
+                .is_none()
+        );
         assert_eq!(evaluator.wait().map(|p| p.updates), Some(2100));
         let last: Vec<u64> = evaluator
-            .finish(2400, &[3; 4])
+            .finish(2400, Policy::Average, &[3; 4])
             .iter()
             .map(|p| p.updates)
             .collect();
@@ -702,7 +765,7 @@ mod tests {
         assert_eq!(std::fs::read(weights).unwrap(), [1; 4]);
         assert!(dir.path().join("best.json").is_file());
         // Weights already played are not played again.
-        assert!(evaluator.finish(1500, &[1; 4]).is_empty());
+        assert!(evaluator.finish(1500, Policy::Average, &[1; 4]).is_empty());
         assert!(evaluator.running.is_none());
     }
 
@@ -729,24 +792,34 @@ mod tests {
             serde_json::from_str(&std::fs::read_to_string(dir.path().join("best.json")).unwrap())
                 .unwrap()
         };
-        e.keep_if_best(1200, &results(4.0, 8.0)).unwrap();
+        e.keep_if_best(1200, Policy::Theta, &results(4.0, 8.0))
+            .unwrap();
         assert_eq!((best().updates, best().score, best().seed), (1200, 75.0, 1));
+        assert_eq!(best().policy, Some(Policy::Theta));
         assert!(
             best()
                 .weights
                 .ends_with("evaluations/000000001200/main.safetensors")
         );
-        e.keep_if_best(2400, &results(2.0, 8.0)).unwrap();
+        e.keep_if_best(2400, Policy::Theta, &results(2.0, 8.0))
+            .unwrap();
         assert_eq!(best().updates, 1200, "a worse evaluation leaves the record");
-        e.keep_if_best(3600, &results(8.0, 8.0)).unwrap();
+        e.keep_if_best(3600, Policy::Average, &results(8.0, 8.0))
+            .unwrap();
         assert_eq!((best().updates, best().score), (3600, 100.0));
+        assert_eq!(best().policy, Some(Policy::Average));
         // A resumed run ranks against the record, not from nothing.
         let mut resumed = evaluator();
         assert_eq!(resumed.earlier_best(), Some(100.0));
         resumed.best = resumed.earlier_best();
-        resumed.keep_if_best(4800, &results(4.0, 8.0)).unwrap();
+        resumed
+            .keep_if_best(4800, Policy::Average, &results(4.0, 8.0))
+            .unwrap();
         assert_eq!(best().updates, 3600);
         assert!(!dir.path().join("best.json.partial").exists());
+        // A record written before the policy was recorded still reads.
+        let old = r#"{"updates":1200,"weights":"w","score":75.0,"seed":1}"#;
+        assert_eq!(serde_json::from_str::<Best>(old).unwrap().policy, None);
     }
 
     #[test]

@@ -11,7 +11,7 @@ use pedreg_proto::v1::WeightsKind;
 use crate::board::{Board, LiveMetrics};
 use crate::checkpoint::{CheckpointState, write_checkpoint};
 use crate::curve::{EpisodePoint, EvalPoint, draw_training_curve, read_history};
-use crate::evaluation::{Evaluator, Played};
+use crate::evaluation::{Evaluator, Played, Policy};
 use crate::metrics::{JsonLines, episode_record, update_record};
 use crate::watch::{Figures, Watch};
 use crate::{BatchSource, DoubleDqn, LearnerError, PrefetchConfig, Prefetcher, UpdateStats};
@@ -177,10 +177,10 @@ impl Trainer {
         let (board, dqn) = (&self.board, &self.dqn);
         // θ's average once there is one (`train.average_from`), else the published θ.
         let Some(played) = evaluator.poll(dqn.updates(), || match dqn.average() {
-            Some(average) => Some(average.to_safetensors()),
+            Some(average) => Some((Policy::Average, average.to_safetensors())),
             None => board
                 .current(WeightsKind::WeightsMain)
-                .map(|p| p.blob.clone()),
+                .map(|p| (Policy::Theta, p.blob.clone())),
         }) else {
             return Ok(());
         };
@@ -203,11 +203,15 @@ impl Trainer {
         if let Some(played) = running {
             self.report_evaluation(played, lines)?;
         }
+        let policy = match self.dqn.average() {
+            Some(_) => Policy::Average,
+            None => Policy::Theta,
+        };
         let blob = self.dqn.policy().to_safetensors();
         let finished = self
             .evaluator
             .as_mut()
-            .map_or_else(Vec::new, |e| e.finish(updates, &blob));
+            .map_or_else(Vec::new, |e| e.finish(updates, policy, &blob));
         for played in finished {
             self.report_evaluation(played, lines)?;
         }
@@ -220,13 +224,13 @@ impl Trainer {
         played: Played,
         lines: &mut Option<JsonLines>,
     ) -> Result<(), LearnerError> {
-        let (updates, results) = (played.updates, played.results);
+        let (updates, policy, results) = (played.updates, played.policy, played.results);
         // The policy's age is when its weights were taken, not when their evaluation finished.
         let trained = played.taken.saturating_duration_since(self.started);
         let minutes = self.minutes_before + trained.as_secs_f64() / 60.0;
         if let Some(lines) = lines {
             for r in &results {
-                lines.write(&crate::evaluation::record(r, updates, minutes))?;
+                lines.write(&crate::evaluation::record(r, updates, policy, minutes))?;
             }
         }
         self.evaluations.extend(
@@ -235,7 +239,7 @@ impl Trainer {
                 .filter_map(|r| Some((minutes, r.case, r.percent_of_oracle()?))),
         );
         let text = crate::evaluation::summary(&results, updates);
-        tracing::info!("evaluation: {text}");
+        tracing::info!(policy = policy.name(), "evaluation: {text}");
         if let Some(watch) = self.watch.as_mut() {
             watch.evaluation(text);
         }

@@ -109,6 +109,19 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
         .expect("the evaluated weights");
     let average = std::fs::read(last.join("average.safetensors")).expect("average.safetensors");
     assert!(played == average, "the final evaluation played the average");
+    // ... and says so, in best.json and in each of its metrics.jsonl records.
+    assert_eq!(best["policy"], "average", "{best}");
+    let metrics = std::fs::read_to_string(seed.join("metrics.jsonl")).expect("metrics.jsonl");
+    let evaluations: Vec<serde_json::Value> = metrics
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["event"] == "evaluation")
+        .collect();
+    assert!(!evaluations.is_empty(), "no evaluation record");
+    assert!(
+        evaluations.iter().all(|v| v["policy"] == "average"),
+        "{evaluations:?}"
+    );
     let evaluated = format!("evaluating {}", last.join("average.safetensors").display());
     assert!(text(&first).contains(&evaluated), "{}", text(&first));
     let results = std::fs::read_to_string(seed.join("eval/results.csv")).expect("results.csv");
