@@ -372,9 +372,12 @@ impl LearnerConfig {
     /// target copy every 1000 updates: over 3 seeds x 30 minutes this got 75.3% of the oracle's
     /// gain pooled over the cases and starts, against 65.1% for γ 0.95, one-step returns and a
     /// copy every 250 updates, the difference's 95% interval [+0.7, +19.0]
-    /// (docs/training/cpu-m09-g99-n5-t1000-30min). The pilot drives a quarter of the spawned
-    /// actors' episodes: +3.4 points pooled on held-out crowds, interval [+0.3, +6.3], most of
-    /// it in case 2 and from the far start (docs/training/cpu-pilot25-30min). The episode's end
+    /// (docs/training/cpu-m09-g99-n5-t1000-30min). The pilot drives half the spawned actors'
+    /// episodes: a quarter gained +3.4 points pooled on held-out crowds over none, interval
+    /// [+0.3, +6.3], most of it in case 2 and from the far start (docs/training/cpu-pilot25-30min);
+    /// half was level with a quarter pooled (+1.0 [-2.2, +5.4]) but put 8 of the 9 cells at 90%
+    /// or more against 5, and every seed there within 15 minutes
+    /// (docs/training/cpu-swa40k-pilot50-30min). The episode's end
     /// is bootstrapped (partial-episode bootstrapping): +8.9 points pooled on held-out crowds,
     /// interval [+4.8, +13.6], the TD loss a quarter of what it was (docs/training/cpu-peb-30min).
     /// From 40 000 updates the evaluations play, and the run ships, θ's running mean (weight
@@ -394,7 +397,7 @@ impl LearnerConfig {
         config.train.target_sync_every = 1000;
         config.train.average_from = 40_000;
         config.evaluation.every_s = 300;
-        config.pilot.share = 0.25;
+        config.pilot.share = 0.5;
         config
     }
 

@@ -188,7 +188,7 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
 
 #[test]
 fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
-    assert_eq!(LearnerConfig::cpu().pilot.share, 0.25);
+    assert_eq!(LearnerConfig::cpu().pilot.share, 0.5);
     assert!(
         LearnerConfig::paper().pilot.actor_args().is_empty(),
         "share 0"
@@ -201,7 +201,7 @@ fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
     assert_eq!(
         pilot.actor_args(),
         [
-            "--pilot-share=0.25".to_string(),
+            "--pilot-share=0.5".to_string(),
             format!("--pilot-map=2:1={}", map.display())
         ]
     );
