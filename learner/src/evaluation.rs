@@ -184,16 +184,6 @@ pub(crate) enum Policy {
     Average,
 }
 
-impl Policy {
-    /// As `metrics.jsonl` and the log write it.
-    pub(crate) fn name(self) -> &'static str {
-        match self {
-            Self::Theta => "theta",
-            Self::Average => "average",
-        }
-    }
-}
-
 /// What `best.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct Best {
@@ -537,10 +527,10 @@ impl Evaluator {
         Ok(())
     }
 
-    /// Evaluates the final weights (`policy`'s `blob`, at `updates`) on every core and waits for it, after
-    /// the evaluation in progress, if any, has finished (call [`Self::wait`] first to report that
-    /// one as soon as it ends): the run's last minutes then count in `best.json`. Returns the
-    /// evaluations that finished, oldest first.
+    /// Evaluates the final weights (`policy`'s `blob`, at `updates`) on every core and waits for
+    /// it, after the evaluation in progress, if any, has finished (call [`Self::wait`] first to
+    /// report that one as soon as it ends): the run's last minutes then count in `best.json`.
+    /// Returns the evaluations that finished, oldest first.
     pub(crate) fn finish(&mut self, updates: u64, policy: Policy, blob: &[u8]) -> Vec<Played> {
         let mut played: Vec<Played> = self.wait().into_iter().collect();
         if self.folder(updates).join("results.csv").is_file() {
@@ -605,7 +595,6 @@ mod tests {
         let line = record(&r[0], 1200, Policy::Average, 5.0);
         assert_eq!(line["event"], "evaluation");
         assert_eq!(line["policy"], "average");
-        assert_eq!(Policy::Theta.name(), "theta");
         assert_eq!(line["percent_of_oracle"], 67.8);
     }
 

@@ -239,7 +239,7 @@ impl Trainer {
                 .filter_map(|r| Some((minutes, r.case, r.percent_of_oracle()?))),
         );
         let text = crate::evaluation::summary(&results, updates);
-        tracing::info!(policy = policy.name(), "evaluation: {text}");
+        tracing::info!(?policy, "evaluation: {text}");
         if let Some(watch) = self.watch.as_mut() {
             watch.evaluation(text);
         }
