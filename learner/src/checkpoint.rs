@@ -119,15 +119,11 @@ pub fn load_checkpoint(path: &Path, dqn: &mut DoubleDqn) -> Result<CheckpointSta
         tensors_from_safetensors(&read("optimizer.safetensors")?, dqn.device())?
             .into_iter()
             .collect();
-    let average = match state.counters.average_samples {
-        0 => None,
-        _ => Some(read("average.safetensors")?),
-    };
     dqn.restore(
         &read("main.safetensors")?,
         &read("target.safetensors")?,
         &optimizer,
-        average.as_deref(),
+        || read("average.safetensors"),
         state.counters,
     )?;
     Ok(state)
@@ -215,5 +211,18 @@ mod tests {
         .unwrap();
         let err = load_checkpoint(&latest, &mut other).unwrap_err();
         assert!(err.to_string().contains("shape"), "{err}");
+        // With averaging turned off the checkpoint's average is not read: its file may be gone.
+        std::fs::remove_file(latest.join("average.safetensors")).unwrap();
+        let off = TrainConfig {
+            average_from: 0,
+            ..config.clone()
+        };
+        let mut plain =
+            DoubleDqn::new(QNet::new(NetConfig::paper(36), Device::Cpu).unwrap(), &off).unwrap();
+        load_checkpoint(&latest, &mut plain).unwrap();
+        assert!(plain.average().is_none());
+        // With it on, the missing file is an error that names it.
+        let err = load_checkpoint(&latest, &mut resumed).unwrap_err();
+        assert!(err.to_string().contains("average.safetensors"), "{err}");
     }
 }

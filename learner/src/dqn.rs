@@ -389,21 +389,23 @@ impl DoubleDqn {
         out
     }
 
-    /// Restores weights, Adam's moments, θ's average (`average`: its bytes, when the
-    /// counters count samples) and the counters (from a checkpoint). An average the
-    /// configuration no longer asks for is dropped.
+    /// Restores weights, Adam's moments, θ's average and the counters (from a checkpoint).
+    /// `average` reads the average's bytes; it is called only when the counters count samples and
+    /// the configuration averages (an average it no longer asks for is dropped unread).
     pub fn restore(
         &mut self,
         main: &[u8],
         target: &[u8],
         optimizer: &HashMap<String, Tensor>,
-        average: Option<&[u8]>,
+        average: impl FnOnce() -> Result<Vec<u8>, LearnerError>,
         counters: DqnCounters,
     ) -> Result<(), LearnerError> {
         self.main.load_safetensors(main)?;
         self.target.load_safetensors(target)?;
-        if let (Some(mean), Some(bytes)) = (self.average.as_mut(), average) {
-            mean.restore(bytes, counters.average_samples)?;
+        if let Some(mean) = self.average.as_mut()
+            && counters.average_samples > 0
+        {
+            mean.restore(&average()?, counters.average_samples)?;
         }
         for (name, (_, m, v)) in TENSOR_NAMES.iter().zip(&mut self.adam.slots) {
             for (prefix, slot) in [("m", m), ("v", v)] {
