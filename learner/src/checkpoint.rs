@@ -189,7 +189,7 @@ mod tests {
         let average = |d: &DoubleDqn| d.average().unwrap().to_safetensors();
         assert!(average(&resumed) == average(&dqn));
         assert!(
-            dqn.policy().to_safetensors() == average(&dqn),
+            dqn.policy().1.to_safetensors() == average(&dqn),
             "the average is the policy"
         );
         let opt = |d: &DoubleDqn| tensors_to_safetensors(&d.optimizer_tensors(), None).unwrap();

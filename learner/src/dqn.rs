@@ -21,6 +21,15 @@ use crate::adam::Adam;
 use crate::average::WeightAverage;
 use crate::source::check_batch;
 
+/// Which weights are the policy: θ, or θ's running mean once `train.average_from` has given it a
+/// sample (as evaluations record it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Policy {
+    Theta,
+    Average,
+}
+
 /// A batch on the training device: images already scaled to [0, 1].
 pub struct DeviceBatch {
     pub observations: Tensor,
@@ -200,9 +209,13 @@ impl DoubleDqn {
         &self.target
     }
 
-    /// The weights to evaluate and ship: θ's average once it holds a sample, else θ.
-    pub fn policy(&self) -> &QNet {
-        self.average().unwrap_or(&self.main)
+    /// The weights to evaluate and ship, and which they are: θ's average once it holds a sample,
+    /// else θ.
+    pub fn policy(&self) -> (Policy, &QNet) {
+        match self.average() {
+            Some(average) => (Policy::Average, average),
+            None => (Policy::Theta, &self.main),
+        }
     }
 
     /// θ's average, once it holds a sample (`train.average_from`).

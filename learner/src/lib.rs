@@ -47,7 +47,7 @@ pub use config::{
     TrainConfig, ValidConfig,
 };
 pub use curve::{EpisodePoint, draw_training_curve, read_history};
-pub use dqn::{DeviceBatch, DoubleDqn, DqnCounters, UpdateStats};
+pub use dqn::{DeviceBatch, DoubleDqn, DqnCounters, Policy, UpdateStats};
 pub use embedded::EmbeddedReplay;
 pub use error::LearnerError;
 pub use evaluation::{EvalResult, EvaluationConfig, Evaluator};

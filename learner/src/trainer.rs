@@ -11,10 +11,12 @@ use pedreg_proto::v1::WeightsKind;
 use crate::board::{Board, LiveMetrics};
 use crate::checkpoint::{CheckpointState, write_checkpoint};
 use crate::curve::{EpisodePoint, EvalPoint, draw_training_curve, read_history};
-use crate::evaluation::{Evaluator, Played, Policy};
+use crate::evaluation::{Evaluator, Played};
 use crate::metrics::{JsonLines, episode_record, update_record};
 use crate::watch::{Figures, Watch};
-use crate::{BatchSource, DoubleDqn, LearnerError, PrefetchConfig, Prefetcher, UpdateStats};
+use crate::{
+    BatchSource, DoubleDqn, LearnerError, Policy, PrefetchConfig, Prefetcher, UpdateStats,
+};
 
 /// How the loop publishes, logs and checkpoints.
 #[derive(Debug, Clone)]
@@ -175,10 +177,10 @@ impl Trainer {
             return Ok(());
         };
         let (board, dqn) = (&self.board, &self.dqn);
-        // θ's average once there is one (`train.average_from`), else the published θ.
-        let Some(played) = evaluator.poll(dqn.updates(), || match dqn.average() {
-            Some(average) => Some((Policy::Average, average.to_safetensors())),
-            None => board
+        // θ's average once there is one (`train.average_from`), else θ as the board published it.
+        let Some(played) = evaluator.poll(dqn.updates(), || match dqn.policy() {
+            (Policy::Average, average) => Some((Policy::Average, average.to_safetensors())),
+            (Policy::Theta, _) => board
                 .current(WeightsKind::WeightsMain)
                 .map(|p| (Policy::Theta, p.blob.clone())),
         }) else {
@@ -203,11 +205,8 @@ impl Trainer {
         if let Some(played) = running {
             self.report_evaluation(played, lines)?;
         }
-        let policy = match self.dqn.average() {
-            Some(_) => Policy::Average,
-            None => Policy::Theta,
-        };
-        let blob = self.dqn.policy().to_safetensors();
+        let (policy, net) = self.dqn.policy();
+        let blob = net.to_safetensors();
         let finished = self
             .evaluator
             .as_mut()

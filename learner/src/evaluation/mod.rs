@@ -13,8 +13,8 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use crate::LearnerError;
 use crate::config::bad;
+use crate::{LearnerError, Policy};
 
 /// Evaluation during training: every `every_s`, the current main weights play greedy episodes
 /// at fixed seeds (a `deploy eval` child process, at low priority) for each case and the paper's
@@ -174,15 +174,6 @@ pub struct Evaluator {
 
 /// The run's best evaluation so far, beside `evaluations/`.
 const BEST: &str = "best.json";
-
-/// Which weights an evaluation played: θ, or θ's running mean once `train.average_from` has
-/// given it a sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub(crate) enum Policy {
-    Theta,
-    Average,
-}
 
 /// What `best.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
