@@ -162,6 +162,10 @@ pub struct Training {
     /// The machine's speed just before the seed trained, in updates/s of `learner bench --sizes
     /// 84 --threads 1` (`machine.txt`, written by `scripts/seeds.sh`).
     pub probe: Option<f64>,
+    /// The minute of the first in-training evaluation that played θ's running mean rather than
+    /// θ (`"policy": "average"`, from `train.average_from` updates on); `None` when none did, or
+    /// the records predate the field.
+    pub average_from: Option<f64>,
 }
 
 /// One seed's training: its name (its folder), its in-training evaluations and what it did.
@@ -253,6 +257,9 @@ fn read_run(dir: &Path, name: String) -> SeedRun {
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
     {
         if let Some(point) = evaluation_point(&v) {
+            if v["policy"] == "average" && training.average_from.is_none() {
+                training.average_from = Some(point.0);
+            }
             points.push(point);
         } else if v["event"] == "update" {
             training.updates = v["updates"].as_u64();
@@ -343,8 +350,8 @@ pub fn write_report(out: &Path, rows: &[ReportRow], runs: &[SeedRun]) -> Result<
 fn training_table(runs: &[SeedRun]) -> String {
     let mut md = String::from(
         "\n## Training (the host's speed varies: compare seeds and studies at their updates too)\n\n\
-         | seed | minutes | updates | updates/s | episodes | machine probe, updates/s (one thread, 84 px, idle) |\n\
-         | --- | ---: | ---: | ---: | ---: | ---: |\n",
+         | seed | minutes | updates | updates/s | episodes | machine probe, updates/s (one thread, 84 px, idle) | evaluations play the average from minute |\n\
+         | --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     let or_dash = |v: Option<String>| v.unwrap_or_else(|| "–".into());
     for run in runs {
@@ -356,13 +363,14 @@ fn training_table(runs: &[SeedRun]) -> String {
             .map(|(u, s)| format!("{:.1}", u as f64 / s));
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} |",
             run.name,
             or_dash(t.seconds.map(|s| format!("{:.1}", s / 60.0))),
             or_dash(t.updates.map(|u| u.to_string())),
             or_dash(rate),
             or_dash(t.episodes.map(|e| e.to_string())),
             or_dash(t.probe.map(|p| format!("{p:.1}"))),
+            or_dash(t.average_from.map(|m| format!("{m:.1}"))),
         );
     }
     md
@@ -467,7 +475,8 @@ fn plot_rows(path: &Path, rows: &[ReportRow]) -> Result<(), DeployError> {
     root.present().map_err(|e| err(e.to_string()))
 }
 
-/// Each seed's % of the oracle (mean of the starts) against wall-clock minutes, one panel per case.
+/// Each seed's % of the oracle (mean of the starts) against wall-clock minutes, one panel per
+/// case; a dashed line in the seed's colour where its evaluations start playing the average.
 fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), DeployError> {
     let err = plot_error(path);
     let root = BitMapBackend::new(path, (400 * cases.len().max(1) as u32, 400)).into_drawing_area();
@@ -479,7 +488,10 @@ fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), Deplo
         .fold(1.0f64, f64::max);
     for (panel, &case) in panels.iter().zip(cases) {
         let mut chart = ChartBuilder::on(panel)
-            .caption(format!("case {case}"), ("sans-serif", 18))
+            .caption(
+                format!("case {case} (dashed: the average plays from here)"),
+                ("sans-serif", 16),
+            )
             .margin(10)
             .x_label_area_size(36)
             .y_label_area_size(44)
@@ -502,6 +514,16 @@ fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), Deplo
             chart
                 .draw_series(LineSeries::new(points, color.stroke_width(2)))
                 .map_err(|e| err(e.to_string()))?;
+            if let Some(m) = run.training.average_from {
+                chart
+                    .draw_series(DashedLineSeries::new(
+                        [(m, -50.0), (m, 120.0)],
+                        4,
+                        4,
+                        color.stroke_width(1),
+                    ))
+                    .map_err(|e| err(e.to_string()))?;
+            }
         }
         chart
             .draw_series([PathElement::new(
@@ -591,8 +613,11 @@ mod tests {
                 seed.join("metrics.jsonl"),
                 format!(
                     "{{\"event\":\"update\",\"updates\":100,\"episodes\":2}}\n\
-                     {{\"event\":\"evaluation\",\"minutes\":5.0,\"case\":2,\"start\":\"[0.4, 2]\",\"percent_of_oracle\":95.0}}\n\
+                     {{\"event\":\"evaluation\",\"minutes\":5.0,\"case\":2,\"start\":\"[0.4, 2]\",\"percent_of_oracle\":95.0,\"policy\":\"theta\"}}\n\
+                     {{\"event\":\"evaluation\",\"minutes\":10.0,\"case\":2,\"start\":\"[0.4, 2]\",\"percent_of_oracle\":93.0{}}}\n\
                      {{\"event\":\"update\",\"updates\":{},\"episodes\":{}}}\n",
+                    // Seed 1 never averaged; seed 2's records predate the field.
+                    [",\"policy\":\"average\"", ",\"policy\":\"theta\"", ""][i],
                     600 * (i + 1),
                     10 + i
                 ),
@@ -612,8 +637,11 @@ mod tests {
                 episodes: Some(11),
                 seconds: Some(60.0),
                 probe: None,
+                average_from: None,
             }
         );
+        assert_eq!(runs[0].training.average_from, Some(10.0));
+        assert_eq!(runs[2].training.average_from, None);
         let rows = report(&scores);
         assert_eq!(rows.len(), 1);
         assert!((rows[0].estimate.iqm - 90.0).abs() < 1e-9);
@@ -623,11 +651,11 @@ mod tests {
         assert!(md.contains("| seed-0 | 5.0 |"), "{md}");
         // The last update record counts, and the rate is per second trained.
         assert!(
-            md.contains("| seed-0 | 1.0 | 600 | 10.0 | 10 | 36.7 |"),
+            md.contains("| seed-0 | 1.0 | 600 | 10.0 | 10 | 36.7 | 10.0 |"),
             "{md}"
         );
         assert!(
-            md.contains("| seed-1 | 1.0 | 1200 | 20.0 | 11 | – |"),
+            md.contains("| seed-1 | 1.0 | 1200 | 20.0 | 11 | – | – |"),
             "{md}"
         );
         for f in ["report.csv", "report.png", "time-to-90.png"] {
