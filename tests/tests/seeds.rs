@@ -143,6 +143,14 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
     );
     let report = std::fs::read_to_string(study.join("report/report.csv")).expect("report.csv");
     assert!(report.lines().count() >= 3, "a row per start:\n{report}");
+    // The report's training table gives the minute the evaluations started playing the average.
+    let first_average = evaluations[0]["minutes"].as_f64().expect("minutes");
+    let md = std::fs::read_to_string(study.join("report/report.md")).expect("report.md");
+    let row = md
+        .lines()
+        .find(|l| l.starts_with("| seed-0 |") && l.matches('|').count() == 8)
+        .unwrap_or_else(|| panic!("no training row for seed-0:\n{md}"));
+    assert!(row.ends_with(&format!(" {first_average:.1} |")), "{row}");
 
     // Run again: the seed is done, only the report is rewritten.
     let saved = checkpoints(&seed);
