@@ -322,6 +322,11 @@ pub fn write_report(out: &Path, rows: &[ReportRow], runs: &[SeedRun]) -> Result<
         }
         md.push('\n');
     }
+    md.push_str(
+        "\n`time-to-90.png`: each seed's evaluations during training; a dashed line where its \
+         evaluations start playing the average, in the seed's colour, black where several seeds \
+         start at the same minute.\n",
+    );
     md.push_str(&training_table(runs));
     let write = |name: &str, text: &str| write_text(out, name, text);
     write("report.md", &md)?;
@@ -475,8 +480,27 @@ fn plot_rows(path: &Path, rows: &[ReportRow]) -> Result<(), DeployError> {
     root.present().map_err(|e| err(e.to_string()))
 }
 
+/// The minutes at which seeds' evaluations start playing the average, each once, with the one
+/// seed (its index) whose minute it is, or `None` where several seeds share it (to the tenth
+/// of a minute the report prints): their lines would coincide and show only the last colour.
+fn average_lines(runs: &[SeedRun]) -> Vec<(f64, Option<usize>)> {
+    let mut lines: Vec<(f64, Option<usize>)> = Vec::new();
+    let tenths = |m: f64| (m * 10.0).round();
+    for (i, run) in runs.iter().enumerate() {
+        let Some(m) = run.training.average_from else {
+            continue;
+        };
+        match lines.iter_mut().find(|(at, _)| tenths(*at) == tenths(m)) {
+            Some(line) => line.1 = None,
+            None => lines.push((m, Some(i))),
+        }
+    }
+    lines
+}
+
 /// Each seed's % of the oracle (mean of the starts) against wall-clock minutes, one panel per
-/// case; a dashed line in the seed's colour where its evaluations start playing the average.
+/// case; a dashed line where the evaluations start playing the average, in the seed's colour,
+/// or black where several seeds start at the same minute.
 fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), DeployError> {
     let err = plot_error(path);
     let root = BitMapBackend::new(path, (400 * cases.len().max(1) as u32, 400)).into_drawing_area();
@@ -489,7 +513,7 @@ fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), Deplo
     for (panel, &case) in panels.iter().zip(cases) {
         let mut chart = ChartBuilder::on(panel)
             .caption(
-                format!("case {case} (dashed: the average plays from here)"),
+                format!("case {case} (dashed: the average from here)"),
                 ("sans-serif", 16),
             )
             .margin(10)
@@ -514,16 +538,20 @@ fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), Deplo
             chart
                 .draw_series(LineSeries::new(points, color.stroke_width(2)))
                 .map_err(|e| err(e.to_string()))?;
-            if let Some(m) = run.training.average_from {
-                chart
-                    .draw_series(DashedLineSeries::new(
-                        [(m, -50.0), (m, 120.0)],
-                        4,
-                        4,
-                        color.stroke_width(1),
-                    ))
-                    .map_err(|e| err(e.to_string()))?;
-            }
+        }
+        for (m, shared) in average_lines(runs) {
+            let color = match shared {
+                Some(i) => Palette99::pick(i).to_rgba(),
+                None => BLACK.to_rgba(),
+            };
+            chart
+                .draw_series(DashedLineSeries::new(
+                    [(m, -50.0), (m, 120.0)],
+                    4,
+                    4,
+                    color.stroke_width(1),
+                ))
+                .map_err(|e| err(e.to_string()))?;
         }
         chart
             .draw_series([PathElement::new(
@@ -577,6 +605,27 @@ mod tests {
             "{table}"
         );
         assert!(table.contains("no position regulates"), "{table}");
+    }
+
+    #[test]
+    fn seeds_averaging_at_one_minute_share_one_black_line() {
+        let run = |m: Option<f64>| SeedRun {
+            name: String::new(),
+            curve: Vec::new(),
+            training: Training {
+                average_from: m,
+                ..Training::default()
+            },
+        };
+        // Minutes as the records give them: a few seconds apart, the same to the tenth.
+        let runs = [
+            run(Some(20.0)),
+            run(Some(25.0)),
+            run(None),
+            run(Some(20.02)),
+        ];
+        assert_eq!(average_lines(&runs), [(20.0, None), (25.0, Some(1))]);
+        assert!(average_lines(&[run(None)]).is_empty());
     }
 
     #[test]
