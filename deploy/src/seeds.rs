@@ -499,7 +499,7 @@ fn average_lines(runs: &[SeedRun]) -> Vec<(f64, Option<usize>)> {
 }
 
 /// Each seed's % of the oracle (mean of the starts) against wall-clock minutes, one panel per
-/// case; a dashed line where the evaluations start playing the average, in the seed's colour,
+/// case, the seeds named in each panel's legend; a dashed line where the evaluations start playing the average, in the seed's colour,
 /// or black where several seeds start at the same minute.
 fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), DeployError> {
     let err = plot_error(path);
@@ -537,7 +537,11 @@ fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), Deplo
                 .collect();
             chart
                 .draw_series(LineSeries::new(points, color.stroke_width(2)))
-                .map_err(|e| err(e.to_string()))?;
+                .map_err(|e| err(e.to_string()))?
+                .label(&run.name)
+                .legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2))
+                });
         }
         for (m, shared) in average_lines(runs) {
             let color = match shared {
@@ -558,6 +562,13 @@ fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), Deplo
                 [(0.0, REACHED), (end, REACHED)],
                 GREEN.stroke_width(1),
             )])
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
             .map_err(|e| err(e.to_string()))?;
     }
     root.present().map_err(|e| err(e.to_string()))
