@@ -499,8 +499,9 @@ fn average_lines(runs: &[SeedRun]) -> Vec<(f64, Option<usize>)> {
 }
 
 /// Each seed's % of the oracle (mean of the starts) against wall-clock minutes, one panel per
-/// case, the seeds named in each panel's legend; a dashed line where the evaluations start playing the average, in the seed's colour,
-/// or black where several seeds start at the same minute.
+/// case, the seeds named in each panel's legend; a dashed line where the evaluations start
+/// playing the average, in the seed's colour, or black where several seeds start at the same
+/// minute.
 fn plot_curves(path: &Path, runs: &[SeedRun], cases: &[u32]) -> Result<(), DeployError> {
     let err = plot_error(path);
     let root = BitMapBackend::new(path, (400 * cases.len().max(1) as u32, 400)).into_drawing_area();
