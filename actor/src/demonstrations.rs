@@ -14,6 +14,8 @@ use std::collections::HashMap;
 #[derive(Debug, Clone)]
 pub struct Demonstrations {
     share: f64,
+    /// Ratios whose share is not `share` (`--pilot-ratio-share`).
+    ratio_shares: HashMap<Ratio, f64>,
     pilots: HashMap<Ratio, Pilot>,
     /// ε of the pilot's episodes; `None`: the exploration schedule's.
     epsilon: Option<f32>,
@@ -44,9 +46,31 @@ impl Demonstrations {
         }
         Ok(Self {
             share,
+            ratio_shares: HashMap::new(),
             pilots,
             epsilon: None,
         })
+    }
+
+    /// Other shares for some ratios, `RATIO=SHARE` (0..=1), each ratio one with a map.
+    pub fn with_ratio_shares(mut self, specs: &[String]) -> Result<Self, String> {
+        for spec in specs {
+            let bad = |why: &str| format!("--pilot-ratio-share {spec:?}: {why}");
+            let (ratio, share) = spec
+                .split_once('=')
+                .ok_or_else(|| bad("use RATIO=SHARE, e.g. 2:1=0.75"))?;
+            let ratio: Ratio = ratio.parse().map_err(|e| bad(&format!("{e}")))?;
+            let share: f64 = share
+                .parse()
+                .ok()
+                .filter(|s| (0.0..=1.0).contains(s))
+                .ok_or_else(|| bad("the share must be a number in 0..=1"))?;
+            if !self.pilots.contains_key(&ratio) {
+                return Err(bad("that ratio has no --pilot-map: give it one"));
+            }
+            self.ratio_shares.insert(ratio, share);
+        }
+        Ok(self)
     }
 
     /// The pilot explores with its own ε (0..=1) instead of the schedule's: under the paper's
@@ -67,7 +91,8 @@ impl Demonstrations {
 
     /// Whether an episode of `ratio` is the pilot's, drawn from the episode's own stream.
     pub fn draw(&self, ratio: Ratio, rng: &mut impl Rng) -> bool {
-        self.share > 0.0 && self.pilots.contains_key(&ratio) && rng.random_bool(self.share)
+        let share = self.ratio_shares.get(&ratio).copied().unwrap_or(self.share);
+        share > 0.0 && self.pilots.contains_key(&ratio) && rng.random_bool(share)
     }
 
     /// The move of a piloted episode of `ratio` with the robot at (x, y): the pilot's, or with
@@ -154,6 +179,34 @@ mod tests {
             .filter(|_| demos.action(two_one, (2.0, 3.2), 0.5, &mut rng).1)
             .count();
         assert!((400..600).contains(&piloted), "{piloted} of 1000");
+    }
+
+    #[test]
+    fn a_ratio_share_overrides_the_share_for_its_ratio_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let two_one: Ratio = "2:1".parse().unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let count = |demos: &Demonstrations, rng: &mut rand_chacha::ChaCha8Rng| {
+            (0..4000).filter(|_| demos.draw(two_one, rng)).count()
+        };
+        let load = |share: f64, specs: &[&str]| {
+            let specs: Vec<String> = specs.iter().map(|s| s.to_string()).collect();
+            Demonstrations::load(share, &[map_file(dir.path())])
+                .unwrap()
+                .with_ratio_shares(&specs)
+        };
+        let more = load(0.25, &["2:1=0.75"]).unwrap();
+        let piloted = count(&more, &mut rng);
+        assert!((2900..3100).contains(&piloted), "{piloted} of 4000");
+        // Off for the share, on for the ratio; and off for the ratio, on for the share.
+        assert!(count(&load(0.0, &["2:1=1"]).unwrap(), &mut rng) == 4000);
+        assert_eq!(count(&load(1.0, &["2:1=0"]).unwrap(), &mut rng), 0);
+        let err = |specs: &[&str]| load(0.5, specs).unwrap_err();
+        assert!(err(&["2:1"]).contains("RATIO=SHARE"), "{}", err(&["2:1"]));
+        assert!(err(&["2:1=1.5"]).contains("0..=1"));
+        assert!(err(&["2:1=x"]).contains("0..=1"));
+        assert!(err(&["9:x=0.5"]).contains("9:x"));
+        assert!(err(&["1:3=0.5"]).contains("no --pilot-map"));
     }
 
     #[test]

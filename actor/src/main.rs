@@ -103,6 +103,9 @@ struct Common {
     /// An HRI map for the pilot, as RATIO=FILE from `sim hri-map` (repeatable).
     #[arg(long = "pilot-map", value_name = "RATIO=FILE")]
     pilot_maps: Vec<String>,
+    /// Another share for one ratio, RATIO=SHARE (repeatable; the ratio needs a --pilot-map).
+    #[arg(long = "pilot-ratio-share", value_name = "RATIO=SHARE")]
+    pilot_ratio_shares: Vec<String>,
     /// ε of the pilot's episodes (0..=1) instead of --exploration's, so that the pilot
     /// demonstrates from the start (the paper's schedule keeps ε = 1 for 250 episodes).
     #[arg(long, env = "PEDREG_PILOT_EPSILON")]
@@ -147,6 +150,7 @@ impl Common {
         });
         let demonstrations = if self.pilot_share > 0.0 || !self.pilot_maps.is_empty() {
             let demos = Demonstrations::load(self.pilot_share, &self.pilot_maps)
+                .and_then(|d| d.with_ratio_shares(&self.pilot_ratio_shares))
                 .and_then(|d| d.with_epsilon(self.pilot_epsilon))
                 .map_err(anyhow::Error::msg)?;
             Some(Arc::new(demos))
@@ -200,6 +204,11 @@ impl Common {
         }
         args.push(format!("--pilot-share={}", self.pilot_share));
         args.extend(self.pilot_maps.iter().map(|m| format!("--pilot-map={m}")));
+        args.extend(
+            self.pilot_ratio_shares
+                .iter()
+                .map(|s| format!("--pilot-ratio-share={s}")),
+        );
         if let Some(e) = self.pilot_epsilon {
             args.push(format!("--pilot-epsilon={e}"));
         }

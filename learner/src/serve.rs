@@ -172,9 +172,9 @@ pub async fn serve(
     )
     .await?;
 
-    if config.train.demonstration_loss > 0.0 && config.pilot.share == 0.0 {
+    if config.train.demonstration_loss > 0.0 && !config.pilot.is_on() {
         tracing::warn!(
-            "train.demonstration_loss is on but pilot.share is 0: only actors started elsewhere with --pilot-share send demonstrations"
+            "train.demonstration_loss is on but every pilot share is 0: only actors started elsewhere with --pilot-share send demonstrations"
         );
     }
     let mut actors = if config.spawn_actors > 0 {

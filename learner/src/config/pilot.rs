@@ -15,6 +15,9 @@ pub struct PilotConfig {
     pub share: f64,
     /// The pilot's maps, `RATIO=FILE` (`sim hri-map`'s map.csv): the training ratios'.
     pub maps: Vec<String>,
+    /// Other shares for some ratios, `RATIO=SHARE` (`actor --pilot-ratio-share`); each ratio
+    /// needs a map. Empty: `share` for every ratio.
+    pub ratio_shares: Vec<String>,
     /// ε of the pilot's episodes (0..=1; `actor --pilot-epsilon`). Unset: the actors' schedule,
     /// whose first 250 episodes are all random, the pilot's too.
     pub epsilon: Option<f64>,
@@ -33,17 +36,23 @@ impl Default for PilotConfig {
                 map("1:3", "1-3"),
                 map("1:11", "1-11-stride2"),
             ],
+            ratio_shares: Vec::new(),
             epsilon: None,
         }
     }
 }
 
 impl PilotConfig {
-    /// The flags that turn the pilot on in the actors `learner serve` starts. Empty when the
+    /// Whether the pilot drives any episode: a share above 0, for every ratio or for one.
+    pub(crate) fn is_on(&self) -> bool {
+        self.share > 0.0 || self.ratio_shares().flatten().any(|(_, share)| share > 0.0)
+    }
+
+    /// The flags that turn the pilot on in the actors `learner serve` starts. Empty when every
     /// share is 0, or when a map is missing (the run goes on without demonstrations and says so once,
     /// as the evaluation does without its maps).
     pub(crate) fn actor_args(&self) -> Vec<String> {
-        if self.share == 0.0 {
+        if !self.is_on() {
             return Vec::new();
         }
         let missing = crate::evaluation::missing_maps(&self.maps);
@@ -56,6 +65,11 @@ impl PilotConfig {
         }
         let mut args = vec![format!("--pilot-share={}", self.share)];
         args.extend(self.maps.iter().map(|m| format!("--pilot-map={m}")));
+        args.extend(
+            self.ratio_shares
+                .iter()
+                .map(|s| format!("--pilot-ratio-share={s}")),
+        );
         if let Some(e) = self.epsilon {
             args.push(format!("--pilot-epsilon={e}"));
         }
@@ -83,13 +97,42 @@ impl PilotConfig {
                 );
             }
         }
-        if self.share > 0.0 && self.maps.is_empty() {
+        let mapped: Vec<pedreg_sim::Ratio> = self
+            .maps
+            .iter()
+            .filter_map(|m| m.split_once('=')?.0.parse().ok())
+            .collect();
+        for (spec, parsed) in self.ratio_shares.iter().zip(self.ratio_shares()) {
+            let Some((ratio, _)) = parsed.filter(|(_, s)| (0.0..=1.0).contains(s)) else {
+                return bad(
+                    "pilot.ratio_shares",
+                    format!("{spec:?}"),
+                    "RATIO=SHARE with the share in 0..=1, e.g. 2:1=0.75",
+                );
+            };
+            if !mapped.contains(&ratio) {
+                return bad(
+                    "pilot.ratio_shares",
+                    format!("{spec:?}"),
+                    "a ratio that pilot.maps names (RATIO=FILE)",
+                );
+            }
+        }
+        if self.is_on() && self.maps.is_empty() {
             return bad(
                 "pilot.maps",
                 "[]",
-                "at least one RATIO=FILE when pilot.share > 0",
+                "at least one RATIO=FILE when a pilot share is above 0",
             );
         }
         Ok(())
+    }
+
+    /// `ratio_shares` read as ratio and share; `None` where unreadable.
+    fn ratio_shares(&self) -> impl Iterator<Item = Option<(pedreg_sim::Ratio, f64)>> {
+        self.ratio_shares.iter().map(|spec| {
+            let (ratio, share) = spec.split_once('=')?;
+            Some((ratio.parse().ok()?, share.parse().ok()?))
+        })
     }
 }

@@ -110,6 +110,9 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
         ("pilot.share=1.5", "pilot.share = 1.5"),
         ("pilot.epsilon=2", "pilot.epsilon = 2"),
         (r#"pilot.maps=["2:1"]"#, "pilot.maps"),
+        (r#"pilot.ratio_shares=["2:1"]"#, "pilot.ratio_shares"),
+        (r#"pilot.ratio_shares=["2:1=1.5"]"#, "in 0..=1"),
+        (r#"pilot.ratio_shares=["3:7=0.5"]"#, "pilot.maps names"),
     ] {
         let err = refusal(&[key]);
         assert!(err.contains(message), "{key}: {err}");
@@ -209,4 +212,30 @@ fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
     assert_eq!(pilot.actor_args().last().unwrap(), "--pilot-epsilon=0.05");
     pilot.maps.push("5:1=no/such/map.csv".into());
     assert!(pilot.actor_args().is_empty(), "a missing map turns it off");
+}
+
+#[test]
+fn a_ratio_share_reaches_the_actors_and_turns_the_pilot_on_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let map = dir.path().join("map.csv");
+    std::fs::write(&map, "x,y,runs,mean,sd,raw_mean,values\n").unwrap();
+    let mut pilot = LearnerConfig::paper().pilot;
+    pilot.maps = vec![format!("2:1={}", map.display())];
+    pilot.ratio_shares = vec!["2:1=0.75".into()];
+    pilot.validate().unwrap();
+    assert_eq!(
+        pilot.actor_args(),
+        [
+            "--pilot-share=0".to_string(),
+            format!("--pilot-map=2:1={}", map.display()),
+            "--pilot-ratio-share=2:1=0.75".to_string(),
+        ]
+    );
+    pilot.ratio_shares = vec!["2:1=0".into()];
+    assert!(pilot.actor_args().is_empty(), "every share 0");
+    let overridden = dev()
+        .with_overrides(&[r#"pilot.ratio_shares=["2:1=0.75", "1:3=0.75"]"#.into()])
+        .unwrap();
+    overridden.clone().validate().unwrap();
+    assert_eq!(overridden.pilot.ratio_shares.len(), 2);
 }
