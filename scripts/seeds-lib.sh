@@ -47,3 +47,15 @@ report() {
       --out "$out/report/against-$base"
   fi
 }
+
+# cpu_times: the cores' total and idle jiffies so far (/proc/stat), as "TOTAL IDLE".
+cpu_times() {
+  awk '/^cpu / {t = 0; for (i = 2; i <= 9; i++) t += $i; print t, $5 + $6}' /proc/stat
+}
+
+# other_work BEFORE AFTER: the % of the cores other work kept busy between two cpu_times, less
+# the one thread of the probe that ran between them (0 on an idle host, up to 100 - 100/cores).
+other_work() {
+  echo "$1 $2 $(nproc)" | awk '{busy = 100 * (1 - ($4 - $2) / ($3 - $1)) - 100 / $5
+    printf "%.0f\n", (busy > 0 ? busy : 0)}'
+}

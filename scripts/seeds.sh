@@ -71,14 +71,18 @@ for s in $(seq 0 $((k - 1))); do
   left=$((minutes * 60 - used))
   if [ "$left" -gt 0 ]; then
     # The host's speed varies: a short bench before the seed trains, on the idle machine, goes
-    # in the report beside the seed's updates (deploy seeds-report reads machine.txt).
+    # in the report beside the seed's updates (deploy seeds-report reads machine.txt), with the
+    # share of the cores other work kept busy meanwhile (machine-other.txt: the report flags a
+    # probe that was not alone).
     mkdir -p "$dir"
     if [ ! -s "$dir/machine.txt" ]; then
+      before=$(cpu_times)
       probe=$("$bin"/learner bench --sizes 84 --updates 100 --threads 1 -q |
         awk '$2 == "px:" {print $3}')
+      other_work "$before" "$(cpu_times)" > "$dir/machine-other.txt"
       echo "$probe" > "$dir/machine.txt"
     fi
-    echo "seeds: seed $s, training for $left s more (machine probe: $(cat "$dir/machine.txt") updates/s)"
+    echo "seeds: seed $s, training for $left s more (machine probe: $(cat "$dir/machine.txt") updates/s, other work $(cat "$dir/machine-other.txt" 2>/dev/null || echo ?)% of the cores)"
     t0=$(date +%s)
     echo "$t0" > "$dir/training-started"
     # The actors it spawns get --run-seed = train.seed: their crowds differ between seeds too.

@@ -147,6 +147,10 @@ pub fn markdown(rows: &[ReportRow]) -> String {
 /// The share of the oracle's gain that counts as reached.
 pub const REACHED: f64 = 90.0;
 
+/// Other work on the cores during the machine probe, in % of them, above which the probe is
+/// flagged: the probe's own thread is not counted, and an idle host reads 0–3%.
+pub const PROBE_DISTURBED: f64 = 10.0;
+
 /// One seed's in-training evaluations: (minutes, case, % of the oracle, mean over the starts).
 pub type Curve = Vec<(f64, u32, f64)>;
 
@@ -162,6 +166,9 @@ pub struct Training {
     /// The machine's speed just before the seed trained, in updates/s of `learner bench --sizes
     /// 84 --threads 1` (`machine.txt`, written by `scripts/seeds.sh`).
     pub probe: Option<f64>,
+    /// The share of the cores, in %, that other work kept busy during the probe
+    /// (`machine-other.txt`): above [`PROBE_DISTURBED`] the probe read the host slower than it is.
+    pub probe_other: Option<f64>,
     /// The minute of the first in-training evaluation that played θ's running mean rather than
     /// θ (`"policy": "average"`, from `train.average_from` updates on); `None` when none did, or
     /// the records predate the field.
@@ -275,6 +282,7 @@ fn read_run(dir: &Path, name: String) -> SeedRun {
     };
     training.seconds = number("seconds-trained");
     training.probe = number("machine.txt");
+    training.probe_other = number("machine-other.txt");
     SeedRun {
         name,
         curve: mean_over_starts(&points),
@@ -351,13 +359,15 @@ pub fn write_report(out: &Path, rows: &[ReportRow], runs: &[SeedRun]) -> Result<
 }
 
 /// What each seed's training did, beside the machine's speed before it (a dash where a figure
-/// was not recorded: studies before the probe have no `machine.txt`).
+/// was not recorded: studies before the probe have no `machine.txt`, those before 2026-12-23 no
+/// `machine-other.txt`).
 fn training_table(runs: &[SeedRun]) -> String {
     let mut md = String::from(
         "\n## Training (the host's speed varies: compare seeds and studies at their updates too)\n\n\
-         | seed | minutes | updates | updates/s | episodes | machine probe, updates/s (one thread, 84 px, idle) | evaluations play the average from minute |\n\
-         | --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+         | seed | minutes | updates | updates/s | episodes | machine probe, updates/s (one thread, 84 px) | other work during the probe, % of the cores | evaluations play the average from minute |\n\
+         | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
+    let disturbed = |t: &Training| t.probe_other.is_some_and(|o| o > PROBE_DISTURBED);
     let or_dash = |v: Option<String>| v.unwrap_or_else(|| "–".into());
     for run in runs {
         let t = &run.training;
@@ -366,16 +376,26 @@ fn training_table(runs: &[SeedRun]) -> String {
             .zip(t.seconds)
             .filter(|&(_, s)| s > 0.0)
             .map(|(u, s)| format!("{:.1}", u as f64 / s));
+        let flag = if disturbed(t) { " (disturbed)" } else { "" };
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {}{flag} | {} | {} |",
             run.name,
             or_dash(t.seconds.map(|s| format!("{:.1}", s / 60.0))),
             or_dash(t.updates.map(|u| u.to_string())),
             or_dash(rate),
             or_dash(t.episodes.map(|e| e.to_string())),
             or_dash(t.probe.map(|p| format!("{p:.1}"))),
+            or_dash(t.probe_other.map(|o| format!("{o:.0}"))),
             or_dash(t.average_from.map(|m| format!("{m:.1}"))),
+        );
+    }
+    if runs.iter().any(|r| disturbed(&r.training)) {
+        let _ = writeln!(
+            md,
+            "\nA probe marked disturbed ran while other work kept more than {PROBE_DISTURBED:.0}% of the \
+             cores busy: it reads the host slower than it is, so do not compare that seed's \
+             updates with it."
         );
     }
     md
@@ -687,6 +707,7 @@ mod tests {
             std::fs::write(seed.join("seconds-trained"), "60\n").unwrap();
             if i == 0 {
                 std::fs::write(seed.join("machine.txt"), "36.74\n").unwrap();
+                std::fs::write(seed.join("machine-other.txt"), "48\n").unwrap();
             }
             dirs.push(seed);
         }
@@ -698,6 +719,7 @@ mod tests {
                 episodes: Some(11),
                 seconds: Some(60.0),
                 probe: None,
+                probe_other: None,
                 average_from: None,
             }
         );
@@ -712,13 +734,14 @@ mod tests {
         assert!(md.contains("| seed-0 | 5.0 |"), "{md}");
         // The last update record counts, and the rate is per second trained.
         assert!(
-            md.contains("| seed-0 | 1.0 | 600 | 10.0 | 10 | 36.7 | 10.0 |"),
+            md.contains("| seed-0 | 1.0 | 600 | 10.0 | 10 | 36.7 (disturbed) | 48 | 10.0 |"),
             "{md}"
         );
         assert!(
-            md.contains("| seed-1 | 1.0 | 1200 | 20.0 | 11 | – | – |"),
+            md.contains("| seed-1 | 1.0 | 1200 | 20.0 | 11 | – | – | – |"),
             "{md}"
         );
+        assert!(md.contains("more than 10% of the cores busy"), "{md}");
         for f in ["report.csv", "report.png", "time-to-90.png"] {
             assert!(out.join(f).is_file(), "{f}");
         }

@@ -81,6 +81,12 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
         .parse()
         .expect("the machine probe is updates/s");
     assert!(probe > 0.0, "machine probe {probe}");
+    let other: f64 = std::fs::read_to_string(seed.join("machine-other.txt"))
+        .expect("machine-other.txt")
+        .trim()
+        .parse()
+        .expect("other work during the probe is a percentage");
+    assert!((0.0..=100.0).contains(&other), "other work {other}%");
     // No in-training evaluation falls in one minute (every 5): the final weights' evaluation
     // is what best.json records; deploy eval played the last checkpoint's average.
     let best: serde_json::Value =
