@@ -122,7 +122,7 @@ impl Drop for Process {
 
 /// `--set` overrides that make `learner serve --preset cpu` train within seconds on two cores:
 /// tiny replay, training from 32 transitions, weights published every 5 updates.
-pub const TINY_LEARNER_SETTINGS: [&str; 14] = [
+pub const TINY_LEARNER_SETTINGS: [&str; 16] = [
     "--set",
     "replay.capacity=2000",
     "--set",
@@ -138,6 +138,8 @@ pub const TINY_LEARNER_SETTINGS: [&str; 14] = [
     "evaluation.every_s=0",
     "--set",
     "pilot.share=0",
+    "--set",
+    "pilot.ratio_shares=[]",
 ];
 
 /// `learner serve --preset cpu` at 36 px on `listen` with its run directory `run_dir`, no

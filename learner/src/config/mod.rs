@@ -377,7 +377,10 @@ impl LearnerConfig {
     /// [+0.3, +6.3], most of it in case 2 and from the far start (docs/training/cpu-pilot25-30min);
     /// half was level with a quarter pooled (+1.0 [-2.2, +5.4]) but put 8 of the 9 cells at 90%
     /// or more against 5, and every seed there within 15 minutes
-    /// (docs/training/cpu-swa40k-pilot50-30min). The episode's end
+    /// (docs/training/cpu-swa40k-pilot50-30min); three quarters for 2:1 and 1:3, the ratios of
+    /// cases 2 and 1, lifted their far starts (+4.7 [+1.2, +9.3] and +6.4 [+0.9, +11.6]) where
+    /// three quarters for every ratio cost case 3, pooled level (+0.5 [-2.1, +3.0]), 8 of the 9
+    /// cells at 90% (docs/training/cpu-swa40k-pilot-case-ratios75-30min). The episode's end
     /// is bootstrapped (partial-episode bootstrapping): +8.9 points pooled on held-out crowds,
     /// interval [+4.8, +13.6], the TD loss a quarter of what it was (docs/training/cpu-peb-30min).
     /// From 40 000 updates the evaluations play, and the run ships, θ's running mean (weight
@@ -398,6 +401,7 @@ impl LearnerConfig {
         config.train.average_from = 40_000;
         config.evaluation.every_s = 300;
         config.pilot.share = 0.5;
+        config.pilot.ratio_shares = vec!["2:1=0.75".into(), "1:3=0.75".into()];
         config
     }
 

@@ -58,7 +58,7 @@ impl PilotConfig {
         let missing = crate::evaluation::missing_maps(&self.maps);
         if !missing.is_empty() {
             tracing::warn!(
-                "no pilot demonstrations: pilot.maps names no such file: {} (run from the project's root or give other maps; pilot.share = 0 silences this)",
+                "no pilot demonstrations: pilot.maps names no such file: {} (run from the project's root or give other maps; pilot.share = 0 with pilot.ratio_shares = [] silences this)",
                 missing.join(", ")
             );
             return Vec::new();

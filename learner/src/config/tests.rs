@@ -192,6 +192,10 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
 #[test]
 fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
     assert_eq!(LearnerConfig::cpu().pilot.share, 0.5);
+    assert_eq!(
+        LearnerConfig::cpu().pilot.ratio_shares,
+        ["2:1=0.75", "1:3=0.75"]
+    );
     assert!(
         LearnerConfig::paper().pilot.actor_args().is_empty(),
         "share 0"
@@ -201,11 +205,13 @@ fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
     std::fs::write(&map, "x,y,runs,mean,sd,raw_mean,values\n").unwrap();
     let mut pilot = LearnerConfig::cpu().pilot;
     pilot.maps = vec![format!("2:1={}", map.display())];
+    pilot.ratio_shares = vec!["2:1=0.75".into()];
     assert_eq!(
         pilot.actor_args(),
         [
             "--pilot-share=0.5".to_string(),
-            format!("--pilot-map=2:1={}", map.display())
+            format!("--pilot-map=2:1={}", map.display()),
+            "--pilot-ratio-share=2:1=0.75".to_string(),
         ]
     );
     pilot.epsilon = Some(0.05);
