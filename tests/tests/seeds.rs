@@ -154,7 +154,7 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
     let md = std::fs::read_to_string(study.join("report/report.md")).expect("report.md");
     let row = md
         .lines()
-        .find(|l| l.starts_with("| seed-0 |") && l.matches('|').count() == 8)
+        .find(|l| l.starts_with("| seed-0 |") && l.matches('|').count() == 9)
         .unwrap_or_else(|| panic!("no training row for seed-0:\n{md}"));
     assert!(row.ends_with(&format!(" {first_average:.1} |")), "{row}");
 

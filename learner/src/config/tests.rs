@@ -189,6 +189,15 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
     no_tokens.clone().validate().unwrap();
 }
 
+/// `pilot` with one (empty) 2:1 map written in `dir` and three quarters for 2:1; the map's flag.
+fn on_one_map(mut pilot: PilotConfig, dir: &std::path::Path) -> (PilotConfig, String) {
+    let map = dir.join("map.csv");
+    std::fs::write(&map, "x,y,runs,mean,sd,raw_mean,values\n").unwrap();
+    pilot.maps = vec![format!("2:1={}", map.display())];
+    pilot.ratio_shares = vec!["2:1=0.75".into()];
+    (pilot, format!("--pilot-map=2:1={}", map.display()))
+}
+
 #[test]
 fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
     assert_eq!(LearnerConfig::cpu().pilot.share, 0.5);
@@ -201,16 +210,12 @@ fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
         "share 0"
     );
     let dir = tempfile::tempdir().unwrap();
-    let map = dir.path().join("map.csv");
-    std::fs::write(&map, "x,y,runs,mean,sd,raw_mean,values\n").unwrap();
-    let mut pilot = LearnerConfig::cpu().pilot;
-    pilot.maps = vec![format!("2:1={}", map.display())];
-    pilot.ratio_shares = vec!["2:1=0.75".into()];
+    let (mut pilot, map_flag) = on_one_map(LearnerConfig::cpu().pilot, dir.path());
     assert_eq!(
         pilot.actor_args(),
         [
             "--pilot-share=0.5".to_string(),
-            format!("--pilot-map=2:1={}", map.display()),
+            map_flag,
             "--pilot-ratio-share=2:1=0.75".to_string(),
         ]
     );
@@ -223,17 +228,13 @@ fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
 #[test]
 fn a_ratio_share_reaches_the_actors_and_turns_the_pilot_on_alone() {
     let dir = tempfile::tempdir().unwrap();
-    let map = dir.path().join("map.csv");
-    std::fs::write(&map, "x,y,runs,mean,sd,raw_mean,values\n").unwrap();
-    let mut pilot = LearnerConfig::paper().pilot;
-    pilot.maps = vec![format!("2:1={}", map.display())];
-    pilot.ratio_shares = vec!["2:1=0.75".into()];
+    let (mut pilot, map_flag) = on_one_map(LearnerConfig::paper().pilot, dir.path());
     pilot.validate().unwrap();
     assert_eq!(
         pilot.actor_args(),
         [
             "--pilot-share=0".to_string(),
-            format!("--pilot-map=2:1={}", map.display()),
+            map_flag,
             "--pilot-ratio-share=2:1=0.75".to_string(),
         ]
     );
