@@ -199,7 +199,7 @@ mod tests {
         let piloted = count(&more, &mut rng);
         assert!((2900..3100).contains(&piloted), "{piloted} of 4000");
         // Off for the share, on for the ratio; and off for the ratio, on for the share.
-        assert!(count(&load(0.0, &["2:1=1"]).unwrap(), &mut rng) == 4000);
+        assert_eq!(count(&load(0.0, &["2:1=1"]).unwrap(), &mut rng), 4000);
         assert_eq!(count(&load(1.0, &["2:1=0"]).unwrap(), &mut rng), 0);
         let err = |specs: &[&str]| load(0.5, specs).unwrap_err();
         assert!(err(&["2:1"]).contains("RATIO=SHARE"), "{}", err(&["2:1"]));

@@ -148,7 +148,11 @@ impl Common {
         } else {
             Transport::Grpc
         });
-        let demonstrations = if self.pilot_share > 0.0 || !self.pilot_maps.is_empty() {
+        // A ratio share without its map is refused, not ignored.
+        let demonstrations = if self.pilot_share > 0.0
+            || !self.pilot_maps.is_empty()
+            || !self.pilot_ratio_shares.is_empty()
+        {
             let demos = Demonstrations::load(self.pilot_share, &self.pilot_maps)
                 .and_then(|d| d.with_ratio_shares(&self.pilot_ratio_shares))
                 .and_then(|d| d.with_epsilon(self.pilot_epsilon))
