@@ -56,15 +56,7 @@ impl Demonstrations {
     pub fn with_ratio_shares(mut self, specs: &[String]) -> Result<Self, String> {
         for spec in specs {
             let bad = |why: &str| format!("--pilot-ratio-share {spec:?}: {why}");
-            let (ratio, share) = spec
-                .split_once('=')
-                .ok_or_else(|| bad("use RATIO=SHARE, e.g. 2:1=0.75"))?;
-            let ratio: Ratio = ratio.parse().map_err(|e| bad(&format!("{e}")))?;
-            let share: f64 = share
-                .parse()
-                .ok()
-                .filter(|s| (0.0..=1.0).contains(s))
-                .ok_or_else(|| bad("the share must be a number in 0..=1"))?;
+            let (ratio, share) = Pilot::parse_share(spec).map_err(|e| bad(&e))?;
             if !self.pilots.contains_key(&ratio) {
                 return Err(bad("that ratio has no --pilot-map: give it one"));
             }

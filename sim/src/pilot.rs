@@ -4,7 +4,7 @@
 //! no "stay"), so a fixed robot's gain is out of its reach; the pilot is what a moving robot can
 //! get (`deploy eval --baselines pilot`) and a teacher whose episodes actors can demonstrate.
 
-use crate::{Action, GRID_MAX_X, GRID_MAX_Y, grid_cell, grid_pos};
+use crate::{Action, GRID_MAX_X, GRID_MAX_Y, Ratio, grid_cell, grid_pos};
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
@@ -68,6 +68,21 @@ impl Pilot {
         pilot.moves[index(pair.0.0, pair.0.1)] = toward(pair.0, pair.1);
         pilot.moves[index(pair.1.0, pair.1.1)] = toward(pair.1, pair.0);
         Some(pilot)
+    }
+
+    /// A share of one ratio's episodes for the pilot, `RATIO=SHARE` with the share in 0..=1 (`actor
+    /// --pilot-ratio-share`, the learner's `pilot.ratio_shares`); the error says what is wrong.
+    pub fn parse_share(spec: &str) -> Result<(Ratio, f64), String> {
+        let (ratio, share) = spec
+            .split_once('=')
+            .ok_or("use RATIO=SHARE, e.g. 2:1=0.75")?;
+        let ratio: Ratio = ratio.parse().map_err(|e| format!("{e}"))?;
+        let share = share
+            .parse()
+            .ok()
+            .filter(|s| (0.0..=1.0).contains(s))
+            .ok_or("the share must be a number in 0..=1")?;
+        Ok((ratio, share))
     }
 
     /// The move from the grid position (x, y) in metres.
@@ -151,6 +166,22 @@ fn route_to(goals: &[(i32, i32)], step_cost: impl Fn(usize) -> f64) -> Vec<Actio
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_share_spec_is_read_or_refused_with_why() {
+        assert_eq!(
+            Pilot::parse_share("2:1=0.75"),
+            Ok(("2:1".parse().unwrap(), 0.75))
+        );
+        assert!(
+            Pilot::parse_share("2:1")
+                .unwrap_err()
+                .contains("RATIO=SHARE")
+        );
+        assert!(Pilot::parse_share("2:1=1.5").unwrap_err().contains("0..=1"));
+        assert!(Pilot::parse_share("2:1=x").unwrap_err().contains("0..=1"));
+        assert!(Pilot::parse_share("9:x=0.5").unwrap_err().contains("9:x"));
+    }
 
     /// Follows the pilot from (x, y) for `steps` moves; the cells visited, in grid units.
     fn drive(pilot: &Pilot, (mut gx, mut gy): (i32, i32), steps: usize) -> Vec<(i32, i32)> {

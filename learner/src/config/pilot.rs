@@ -2,6 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use pedreg_sim::Pilot;
+
 use super::bad;
 use crate::LearnerError;
 
@@ -45,7 +47,12 @@ impl Default for PilotConfig {
 impl PilotConfig {
     /// Whether the pilot drives any episode: a share above 0, for every ratio or for one.
     pub(crate) fn is_on(&self) -> bool {
-        self.share > 0.0 || self.ratio_shares().flatten().any(|(_, share)| share > 0.0)
+        self.share > 0.0
+            || self
+                .ratio_shares
+                .iter()
+                .filter_map(|spec| Pilot::parse_share(spec).ok())
+                .any(|(_, share)| share > 0.0)
     }
 
     /// The flags that turn the pilot on in the actors `learner serve` starts. Empty when every
@@ -102,8 +109,8 @@ impl PilotConfig {
             .iter()
             .filter_map(|m| m.split_once('=')?.0.parse().ok())
             .collect();
-        for (spec, parsed) in self.ratio_shares.iter().zip(self.ratio_shares()) {
-            let Some((ratio, _)) = parsed.filter(|(_, s)| (0.0..=1.0).contains(s)) else {
+        for spec in &self.ratio_shares {
+            let Ok((ratio, _)) = Pilot::parse_share(spec) else {
                 return bad(
                     "pilot.ratio_shares",
                     format!("{spec:?}"),
@@ -126,13 +133,5 @@ impl PilotConfig {
             );
         }
         Ok(())
-    }
-
-    /// `ratio_shares` read as ratio and share; `None` where unreadable.
-    fn ratio_shares(&self) -> impl Iterator<Item = Option<(pedreg_sim::Ratio, f64)>> {
-        self.ratio_shares.iter().map(|spec| {
-            let (ratio, share) = spec.split_once('=')?;
-            Some((ratio.parse().ok()?, share.parse().ok()?))
-        })
     }
 }
