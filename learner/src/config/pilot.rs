@@ -92,23 +92,20 @@ impl PilotConfig {
         {
             return bad("pilot.epsilon", e, "in 0..=1 (unset: the actors' schedule)");
         }
+        let mut mapped = Vec::with_capacity(self.maps.len());
         for spec in &self.maps {
             let ratio = spec
                 .split_once('=')
-                .map(|(r, _)| r.parse::<pedreg_sim::Ratio>());
-            if !matches!(ratio, Some(Ok(_))) {
+                .and_then(|(r, _)| r.parse::<pedreg_sim::Ratio>().ok());
+            let Some(ratio) = ratio else {
                 return bad(
                     "pilot.maps",
                     format!("{spec:?}"),
                     "RATIO=FILE, e.g. 2:1=docs/hri/2-1/map.csv",
                 );
-            }
+            };
+            mapped.push(ratio);
         }
-        let mapped: Vec<pedreg_sim::Ratio> = self
-            .maps
-            .iter()
-            .filter_map(|m| m.split_once('=')?.0.parse().ok())
-            .collect();
         for spec in &self.ratio_shares {
             let Ok((ratio, _)) = Pilot::parse_share(spec) else {
                 return bad(
