@@ -30,12 +30,8 @@ impl Demonstrations {
         }
         let mut pilots = HashMap::new();
         for spec in maps {
-            let (ratio, path) = spec
-                .split_once('=')
-                .ok_or_else(|| format!("--pilot-map {spec:?}: use RATIO=FILE, e.g. 2:1=map.csv"))?;
-            let ratio: Ratio = ratio
-                .parse()
-                .map_err(|e| format!("--pilot-map {spec:?}: {e}"))?;
+            let (ratio, path) =
+                Pilot::parse_map_spec(spec).map_err(|e| format!("--pilot-map {spec:?}: {e}"))?;
             let text = std::fs::read_to_string(path)
                 .map_err(|e| format!("--pilot-map {spec:?}: cannot read {path}: {e}"))?;
             let pilot = pilot_of(&text).map_err(|e| format!("--pilot-map {spec:?}: {e}"))?;

@@ -85,6 +85,16 @@ impl Pilot {
         Ok((ratio, share))
     }
 
+    /// One ratio's map for the pilot, `RATIO=FILE` (`sim hri-map`'s map.csv; `actor --pilot-map`,
+    /// the learner's `pilot.maps`): the ratio and the file's path; the error says what is wrong.
+    pub fn parse_map_spec(spec: &str) -> Result<(Ratio, &str), String> {
+        let (ratio, path) = spec
+            .split_once('=')
+            .ok_or("use RATIO=FILE, e.g. 2:1=docs/hri/2-1/map.csv")?;
+        let ratio: Ratio = ratio.parse().map_err(|e| format!("{e}"))?;
+        Ok((ratio, path))
+    }
+
     /// The move from the grid position (x, y) in metres.
     pub fn action(&self, x: f32, y: f32) -> Action {
         let (gx, gy) = grid_cell(x, y).unwrap_or((0, 0));
@@ -181,6 +191,18 @@ mod tests {
         assert!(Pilot::parse_share("2:1=1.5").unwrap_err().contains("0..=1"));
         assert!(Pilot::parse_share("2:1=x").unwrap_err().contains("0..=1"));
         assert!(Pilot::parse_share("9:x=0.5").unwrap_err().contains("9:x"));
+    }
+
+    #[test]
+    fn a_map_spec_is_read_or_refused_with_why() {
+        assert_eq!(
+            Pilot::parse_map_spec("2:1=docs/hri/2-1/map.csv"),
+            Ok(("2:1".parse().unwrap(), "docs/hri/2-1/map.csv"))
+        );
+        let no_file = Pilot::parse_map_spec("docs/hri/2-1/map.csv").unwrap_err();
+        assert!(no_file.contains("RATIO=FILE"), "{no_file}");
+        let bad_ratio = Pilot::parse_map_spec("two=map.csv").unwrap_err();
+        assert!(bad_ratio.contains("two"), "{bad_ratio}");
     }
 
     /// Follows the pilot from (x, y) for `steps` moves; the cells visited, in grid units.

@@ -94,10 +94,7 @@ impl PilotConfig {
         }
         let mut mapped = Vec::with_capacity(self.maps.len());
         for spec in &self.maps {
-            let ratio = spec
-                .split_once('=')
-                .and_then(|(r, _)| r.parse::<pedreg_sim::Ratio>().ok());
-            let Some(ratio) = ratio else {
+            let Ok((ratio, _)) = Pilot::parse_map_spec(spec) else {
                 return bad(
                     "pilot.maps",
                     format!("{spec:?}"),
