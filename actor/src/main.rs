@@ -103,7 +103,7 @@ struct Common {
     /// An HRI map for the pilot, as RATIO=FILE from `sim hri-map` (repeatable).
     #[arg(long = "pilot-map", value_name = "RATIO=FILE")]
     pilot_maps: Vec<String>,
-    /// Another share for one ratio, RATIO=SHARE (repeatable; the ratio needs a --pilot-map).
+    /// Another share for one ratio, RATIO=SHARE (repeatable; a training ratio with a --pilot-map).
     #[arg(long = "pilot-ratio-share", value_name = "RATIO=SHARE")]
     pilot_ratio_shares: Vec<String>,
     /// ε of the pilot's episodes (0..=1) instead of --exploration's, so that the pilot

@@ -70,13 +70,22 @@ impl Pilot {
         Some(pilot)
     }
 
-    /// A share of one ratio's episodes for the pilot, `RATIO=SHARE` with the share in 0..=1 (`actor
-    /// --pilot-ratio-share`, the learner's `pilot.ratio_shares`); the error says what is wrong.
+    /// A share of one ratio's episodes for the pilot, `RATIO=SHARE` with the share in 0..=1 and the
+    /// ratio one that training draws (`actor --pilot-ratio-share`, the learner's
+    /// `pilot.ratio_shares`); the error says what is wrong.
     pub fn parse_share(spec: &str) -> Result<(Ratio, f64), String> {
         let (ratio, share) = spec
             .split_once('=')
             .ok_or("use RATIO=SHARE, e.g. 2:1=0.75")?;
         let ratio: Ratio = ratio.parse().map_err(|e| format!("{e}"))?;
+        // A share for a ratio no episode draws would be accepted and do nothing.
+        if !Ratio::TRAINING.contains(&ratio) {
+            let training: Vec<String> = Ratio::TRAINING.iter().map(Ratio::to_string).collect();
+            return Err(format!(
+                "{ratio} is not a training ratio, so no episode would use its share: use one of {}",
+                training.join(", ")
+            ));
+        }
         let share = share
             .parse()
             .ok()
@@ -191,6 +200,9 @@ mod tests {
         assert!(Pilot::parse_share("2:1=1.5").unwrap_err().contains("0..=1"));
         assert!(Pilot::parse_share("2:1=x").unwrap_err().contains("0..=1"));
         assert!(Pilot::parse_share("9:x=0.5").unwrap_err().contains("9:x"));
+        let untrained = Pilot::parse_share("3:7=0.5").unwrap_err();
+        assert!(untrained.contains("not a training ratio"), "{untrained}");
+        assert!(untrained.contains("1:11"), "{untrained}");
     }
 
     #[test]

@@ -104,12 +104,15 @@ impl PilotConfig {
             mapped.push(ratio);
         }
         for spec in &self.ratio_shares {
-            let Ok((ratio, _)) = Pilot::parse_share(spec) else {
-                return bad(
-                    "pilot.ratio_shares",
-                    format!("{spec:?}"),
-                    "RATIO=SHARE with the share in 0..=1, e.g. 2:1=0.75",
-                );
+            let (ratio, _) = match Pilot::parse_share(spec) {
+                Ok(parsed) => parsed,
+                Err(why) => {
+                    return bad(
+                        "pilot.ratio_shares",
+                        format!("{spec:?}"),
+                        &format!("RATIO=SHARE, e.g. 2:1=0.75 ({why})"),
+                    );
+                }
             };
             if !mapped.contains(&ratio) {
                 return bad(

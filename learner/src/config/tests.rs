@@ -112,11 +112,16 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
         (r#"pilot.maps=["2:1"]"#, "pilot.maps"),
         (r#"pilot.ratio_shares=["2:1"]"#, "pilot.ratio_shares"),
         (r#"pilot.ratio_shares=["2:1=1.5"]"#, "in 0..=1"),
-        (r#"pilot.ratio_shares=["3:7=0.5"]"#, "pilot.maps names"),
+        (r#"pilot.ratio_shares=["3:7=0.5"]"#, "not a training ratio"),
     ] {
         let err = refusal(&[key]);
         assert!(err.contains(message), "{key}: {err}");
     }
+    let unmapped = refusal(&[
+        r#"pilot.maps=["2:1=docs/hri/2-1/map.csv"]"#,
+        r#"pilot.ratio_shares=["1:3=0.5"]"#,
+    ]);
+    assert!(unmapped.contains("pilot.maps names"), "{unmapped}");
     let decaying = [
         "train.learning_rate_decay_updates=100000",
         "train.learning_rate_final=1e-5",
