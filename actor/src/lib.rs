@@ -11,6 +11,7 @@ pub mod demonstrations;
 mod error;
 pub mod schedule;
 pub mod supervisor;
+pub mod switching;
 pub mod worker;
 
 pub use error::ActorError;

@@ -110,6 +110,10 @@ struct Common {
     /// demonstrates from the start (the paper's schedule keeps ε = 1 for 250 episodes).
     #[arg(long, env = "PEDREG_PILOT_EPSILON")]
     pilot_epsilon: Option<f32>,
+    /// Share of the episodes (0..=1) whose ratio switches once, as in the paper's case 3: at a
+    /// second in the episode's middle half, to another training ratio (0: none switch).
+    #[arg(long, default_value_t = 0.0)]
+    switch_share: f64,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -136,6 +140,12 @@ impl Common {
         }
         if !(1..=3600).contains(&self.seconds) {
             bail!("--seconds {} is out of range: use 1..=3600", self.seconds);
+        }
+        if !(0.0..=1.0).contains(&self.switch_share) {
+            bail!(
+                "--switch-share {} is out of range: use 0..=1",
+                self.switch_share
+            );
         }
         let tls_ca = self
             .tls_ca
@@ -181,6 +191,7 @@ impl Common {
             schedule,
             max_episodes: self.max_episodes,
             demonstrations,
+            switch_share: self.switch_share,
         })
     }
 
@@ -216,6 +227,7 @@ impl Common {
         if let Some(e) = self.pilot_epsilon {
             args.push(format!("--pilot-epsilon={e}"));
         }
+        args.push(format!("--switch-share={}", self.switch_share));
         if let Some(transport) = self.transport {
             args.push(format!(
                 "--transport={}",

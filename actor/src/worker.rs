@@ -9,6 +9,7 @@ use crate::ActorError;
 use crate::demonstrations::Demonstrations;
 use crate::schedule::{EpsilonSchedule, episode_seed};
 use crate::supervisor::{HEARTBEAT, Heartbeat};
+use crate::switching::draw_switch;
 use pedreg_proto::v1::{EpisodeReport, Frame, InsertRequest, WeightsKind, insert_request::Item};
 use pedreg_qnet::QNet;
 use pedreg_replay::{FrameRef, ReplayError, TransitionMeta};
@@ -53,6 +54,8 @@ pub struct WorkerConfig {
     pub max_episodes: u64,
     /// Episodes the HRI map's pilot drives instead of the network (`--pilot-share`).
     pub demonstrations: Option<Arc<Demonstrations>>,
+    /// Share of the episodes whose ratio switches once (`--switch-share`).
+    pub switch_share: f64,
 }
 
 /// Where the time of a worker goes, summed since start.
@@ -204,7 +207,8 @@ struct Episode {
 /// Where an environment's episode started, for its report.
 #[derive(Clone, Copy)]
 struct EpisodeStart {
-    ratio: Ratio,
+    /// The episode's ratio and its switch, if any.
+    scenario: Scenario,
     seed: u64,
     /// The pilot drives this episode.
     piloted: bool,
@@ -305,15 +309,24 @@ impl Worker {
                 .demonstrations
                 .as_ref()
                 .is_some_and(|d| d.draw(ratio, &mut scenario_rng));
-            let scenario = Scenario::with_ratio(ratio)
-                .robot(RobotMode::Controlled { x, y })
-                .seconds(self.config.seconds);
+            let switch = draw_switch(
+                self.config.switch_share,
+                self.config.seconds,
+                ratio,
+                &mut scenario_rng,
+            );
+            let scenario = Scenario {
+                switch,
+                ..Scenario::with_ratio(ratio)
+                    .robot(RobotMode::Controlled { x, y })
+                    .seconds(self.config.seconds)
+            };
             let first = env
                 .reset(env_seed, &scenario)
                 .map_err(ActorError::sim("simulator reset"))?;
             self.frames.of_mut(env_id).copy_from_slice(first);
             starts.push(EpisodeStart {
-                ratio,
+                scenario,
                 seed: env_seed,
                 piloted,
             });
@@ -358,7 +371,8 @@ impl Worker {
             Some(demos) if start.piloted => {
                 let at = env.info().robot.unwrap_or_default();
                 let epsilon = demos.epsilon(epsilon);
-                let (action, piloted) = demos.action(start.ratio, at, epsilon, &mut self.rng);
+                let ratio = start.scenario.ratio_at(step);
+                let (action, piloted) = demos.action(ratio, at, epsilon, &mut self.rng);
                 (action, piloted, epsilon)
             }
             _ => (select_action(q, epsilon, &mut self.rng), false, epsilon),
@@ -405,12 +419,13 @@ impl Worker {
         self.times.steps += 1;
         self.sent += 1;
         if transition.done {
+            let switch = start.scenario.switch;
             let report = EpisodeReport {
                 actor_id: self.config.index,
                 env_id: env_id as u32,
                 episode: episode_number,
-                ratio_a: start.ratio.a,
-                ratio_b: start.ratio.b,
+                ratio_a: start.scenario.ratio.a,
+                ratio_b: start.scenario.ratio.b,
                 accumulated_outflow: info.accumulated_outflow,
                 raw_exits: info.raw_exits_total,
                 steps: step + 1,
@@ -418,12 +433,15 @@ impl Worker {
                 weights_version: acted,
                 seed: start.seed,
                 piloted: start.piloted,
+                switch_at: switch.map_or(0, |(at, _)| at),
+                switch_a: switch.map_or(0, |(_, r)| r.a),
+                switch_b: switch.map_or(0, |(_, r)| r.b),
             };
             tracing::debug!(
                 actor = self.config.index,
                 env = env_id,
                 episode = episode_number,
-                ratio = %start.ratio,
+                ratio = %start.scenario.ratio_label(),
                 accumulated_outflow = format!("{:.1}", info.accumulated_outflow),
                 raw_exits = info.raw_exits_total,
                 epsilon = format!("{epsilon:.2e}"),

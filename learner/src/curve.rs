@@ -40,8 +40,9 @@ pub fn read_history(path: &Path) -> Result<(Vec<EpisodePoint>, Vec<EvalPoint>), 
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
     {
-        // Episodes the pilot drove say nothing of the network: the curve leaves them out.
-        if v["event"] == "episode" && v["piloted"] != true {
+        // Episodes the pilot drove say nothing of the network, and one whose ratio switched has
+        // no one baseline: the curve leaves them out.
+        if v["event"] == "episode" && v["piloted"] != true && v["switch"].is_null() {
             let ratio = v["ratio"]
                 .as_str()
                 .and_then(|r| r.split_once(':'))
@@ -221,6 +222,17 @@ mod tests {
             };
             lines.write(&episode_record(&report)).unwrap();
         }
+        let switched = EpisodeReport {
+            ratio_a: 2,
+            ratio_b: 1,
+            steps: 400,
+            accumulated_outflow: 9500.0,
+            switch_at: 200,
+            switch_a: 1,
+            switch_b: 11,
+            ..Default::default()
+        };
+        lines.write(&episode_record(&switched)).unwrap();
         lines
             .write(&serde_json::json!({"event": "evaluation", "minutes": 5.0, "case": 2, "percent_of_oracle": 40.0}))
             .unwrap();

@@ -101,6 +101,9 @@ pub fn episode_record(e: &EpisodeReport) -> serde_json::Value {
         "weights_version": e.weights_version,
         "seed": e.seed,
         "piloted": e.piloted,
+        // null: one ratio throughout.
+        "switch": (e.switch_at != 0)
+            .then(|| format!("{}:{} at {} s", e.switch_a, e.switch_b, e.switch_at)),
     })
 }
 

@@ -338,6 +338,7 @@ impl Trainer {
                 weights_version = report.weights_version,
                 epsilon = format!("{:.2e}", report.epsilon),
                 piloted = report.piloted,
+                switch_at = report.switch_at,
                 "episode reported"
             );
             if let Some(lines) = lines {
@@ -350,6 +351,10 @@ impl Trainer {
             }
             if let Some(watch) = self.watch.as_mut() {
                 watch.episode(report);
+            }
+            if report.switch_at != 0 {
+                // Two ratios, so no one baseline: the curve's gain panel leaves it out.
+                continue;
             }
             self.episodes.push(EpisodePoint {
                 ratio: (report.ratio_a, report.ratio_b),

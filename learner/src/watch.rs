@@ -179,8 +179,13 @@ impl Watch {
         &self.baselines
     }
 
-    /// An episode report from an actor.
+    /// An episode report from an actor. An episode whose ratio switched (`actor --switch-share`)
+    /// has no one baseline to gain over: only its actor's ε is kept.
     pub fn episode(&mut self, e: &EpisodeReport) {
+        self.epsilon.insert(e.actor_id, e.epsilon);
+        if e.switch_at != 0 {
+            return;
+        }
         let track = self.ratios.entry((e.ratio_a, e.ratio_b)).or_default();
         track.recent.push_back(e.accumulated_outflow);
         if track.recent.len() > RECENT {
@@ -188,7 +193,6 @@ impl Watch {
         }
         track.seconds = e.steps;
         track.episodes += 1;
-        self.epsilon.insert(e.actor_id, e.epsilon);
     }
 
     /// The latest in-training evaluation, in a few words.
@@ -318,6 +322,13 @@ mod tests {
         );
         w.episode(&report(0, (2, 1), 5500.0, 0.4));
         w.episode(&report(1, (2, 1), 5300.0, 0.000_655_36));
+        // Switched to 1:11 at 200 s: not a 2:1 episode, so not in 2:1's gain.
+        w.episode(&EpisodeReport {
+            switch_at: 200,
+            switch_a: 1,
+            switch_b: 11,
+            ..report(1, (2, 1), 9000.0, 0.000_655_36)
+        });
         let lines = w.lines(&Figures {
             updates: 1200,
             updates_per_second: 31.25,

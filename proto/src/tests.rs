@@ -65,6 +65,9 @@ fn replay_messages_round_trip() {
             weights_version: 77,
             seed: u64::MAX,
             piloted: true,
+            switch_at: 300,
+            switch_a: 1,
+            switch_b: 11,
         })),
     });
     round_trip(&InsertSummary {

@@ -140,7 +140,6 @@ fn actors_feed_the_learner_over_grpc() {
     both_actors_train("grpc");
 }
 
-/// Every process: its pid, its parent's pid and its command line (arguments joined by spaces).
 /// Demonstrations: with every episode of a mapped ratio the pilot's (`--pilot-share 1`) and a map
 /// for 2:1 only, the 2:1 episodes reach the learner's metrics tagged `piloted`, and the others
 /// untagged; the pilot's moves reach its batches marked as demonstrations, which the margin loss
@@ -188,6 +187,39 @@ fn the_pilots_episodes_reach_the_learner_tagged() {
     assert!(share <= 1.0 && loss.is_finite(), "{update}");
 }
 
+/// Case-3-like episodes: with `--switch-share 1` every episode's ratio switches once, in the
+/// episode's middle half (5–15 s of 20), to another ratio, and its record in the learner's
+/// metrics says to which and when.
+#[test]
+fn switched_episodes_reach_the_learner_with_their_switch() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let shm = format!("pedreg-test-{}-switch", std::process::id());
+    let _learner = start_learner("learner", port, dir.path(), &shm, &[]);
+    let switch = ["--switch-share=1"];
+    let _actors = start_actors("actors", port, "shm", &shm, dir.path(), &switch);
+    let metrics = dir.path().join("metrics.jsonl");
+    let episodes = wait_for(DEADLINE, "two episodes reported", || {
+        let text = std::fs::read_to_string(&metrics).unwrap_or_default();
+        let episodes: Vec<serde_json::Value> = text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|v| v["event"] == "episode")
+            .collect();
+        (episodes.len() >= 2).then_some(episodes)
+    });
+    for e in &episodes {
+        let switch = e["switch"]
+            .as_str()
+            .unwrap_or_else(|| panic!("no switch: {e}"));
+        let (to, at) = switch.split_once(" at ").unwrap();
+        assert_ne!(Some(to), e["ratio"].as_str(), "{e}");
+        let at: u32 = at.trim_end_matches(" s").parse().unwrap();
+        assert!((5..=15).contains(&at), "{e}");
+    }
+}
+
+/// Every process: its pid, its parent's pid and its command line (arguments joined by spaces).
 fn processes() -> Vec<(u32, Option<u32>, String)> {
     std::fs::read_dir("/proc")
         .unwrap()

@@ -321,6 +321,9 @@ pub struct LearnerConfig {
     /// The simulator's named calibration, passed to the actors it starts (a name of
     /// `pedreg_sim::Calibration`; actors started by hand take `actor --calibration`).
     pub calibration: String,
+    /// Share of the started actors' episodes (0..=1) whose ratio switches once, case 3's way
+    /// (`actor --switch-share`); 0: every episode keeps its ratio.
+    pub switch_share: f64,
     pub evaluation: EvaluationConfig,
     pub pilot: PilotConfig,
 }
@@ -357,6 +360,7 @@ impl LearnerConfig {
             },
             spawn_actors: 0,
             calibration: pedreg_sim::Calibration::default().name().to_string(),
+            switch_share: 0.0,
             evaluation: EvaluationConfig::default(),
             pilot: PilotConfig::default(),
         }
@@ -494,6 +498,9 @@ impl LearnerConfig {
         self.calibration
             .parse::<pedreg_sim::Calibration>()
             .map_err(LearnerError::Calibration)?;
+        if !(0.0..=1.0).contains(&self.switch_share) {
+            bad("switch_share", self.switch_share, "in 0..=1")?;
+        }
         self.train.validate()?;
         self.server.validate()?;
         self.replay_source.validate()?;

@@ -108,6 +108,7 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
         ("network.input_size=100", "replay.frame"),
         ("train.min_replay=4", "train.min_replay"),
         ("pilot.share=1.5", "pilot.share = 1.5"),
+        ("switch_share=-0.1", "switch_share = -0.1"),
         ("pilot.epsilon=2", "pilot.epsilon = 2"),
         (r#"pilot.maps=["2:1"]"#, "pilot.maps"),
         (r#"pilot.ratio_shares=["2:1"]"#, "pilot.ratio_shares"),

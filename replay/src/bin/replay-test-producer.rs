@@ -135,7 +135,7 @@ fn items<'a>(a: &'a Args, frames: &'a Frames) -> impl Iterator<Item = InsertRequ
                 epsilon: 1.0,
                 weights_version: ep,
                 seed: ep,
-                piloted: false,
+                ..Default::default()
             })),
         });
         steps.chain(reports)
