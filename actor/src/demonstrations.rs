@@ -6,7 +6,7 @@
 //! others and are marked `demonstration` where the pilot chose the move (the learner's margin
 //! loss uses them); their reports say `piloted`.
 
-use pedreg_sim::{Action, HriRow, Pilot, Ratio};
+use pedreg_sim::{Action, HriRow, Pilot, Ratio, Scenario};
 use rand::Rng;
 use std::collections::HashMap;
 
@@ -83,16 +83,18 @@ impl Demonstrations {
         share > 0.0 && self.pilots.contains_key(&ratio) && rng.random_bool(share)
     }
 
-    /// The move of a piloted episode of `ratio` with the robot at (x, y): the pilot's, or with
+    /// The move at decision `step` of a piloted episode of `scenario` with the robot at (x, y):
+    /// the pilot's of the ratio at that step (after a switch, the new ratio's), or with
     /// probability `epsilon` a random one; and whether it is the pilot's (a demonstration).
     pub fn action(
         &self,
-        ratio: Ratio,
+        scenario: &Scenario,
+        step: u32,
         (x, y): (f32, f32),
         epsilon: f32,
         rng: &mut impl Rng,
     ) -> (Action, bool) {
-        match self.pilots.get(&ratio) {
+        match self.pilots.get(&scenario.ratio_at(step)) {
             Some(pilot) if rng.random::<f32>() >= epsilon => (pilot.action(x, y), true),
             _ => (Action::ALL[rng.random_range(0..Action::ALL.len())], false),
         }
@@ -115,13 +117,18 @@ mod tests {
 
     fn map_file(dir: &std::path::Path) -> String {
         // The best pair is (2, 3.2)-(2, 3.4); every other cell is worse.
+        map_file_of(dir, "2:1", 10)
+    }
+
+    /// A map of `ratio` whose best pair is (gx / 5, 3.2)-(gx / 5, 3.4).
+    fn map_file_of(dir: &std::path::Path, ratio: &str, best_gx: i32) -> String {
         let mut text = String::from(
             "x,y,runs,mean,sd,raw_mean,values\nnone,none,1,90.000,0.000,90.00,90.00\n",
         );
         for gx in 0..20 {
             for gy in 0..40 {
                 let (x, y) = (gx as f32 / 5.0, gy as f32 / 5.0);
-                let mean = if gx == 10 && (gy == 16 || gy == 17) {
+                let mean = if gx == best_gx && (gy == 16 || gy == 17) {
                     120.0
                 } else {
                     100.0
@@ -129,9 +136,9 @@ mod tests {
                 text.push_str(&format!("{x},{y},1,{mean:.3},0.000,{mean:.2},{mean:.2}\n"));
             }
         }
-        let path = dir.join("2-1.csv");
+        let path = dir.join(format!("{}.csv", ratio.replace(':', "-")));
         std::fs::write(&path, text).unwrap();
-        format!("2:1={}", path.display())
+        format!("{ratio}={}", path.display())
     }
 
     #[test]
@@ -141,30 +148,31 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let two_one: Ratio = "2:1".parse().unwrap();
         let piloted = (0..4000).filter(|_| demos.draw(two_one, &mut rng)).count();
+        let two_one_only = Scenario::with_ratio(two_one);
         assert!((900..1100).contains(&piloted), "{piloted} of 4000");
         assert!(!(0..100).any(|_| demos.draw("1:3".parse().unwrap(), &mut rng)));
         // Greedy, it heads for the pair: from (0, 0) right first or up, never away.
-        let (first, piloted) = demos.action(two_one, (0.0, 0.0), 0.0, &mut rng);
+        let (first, piloted) = demos.action(&two_one_only, 0, (0.0, 0.0), 0.0, &mut rng);
         assert!(matches!(first, Action::Right | Action::Up), "{first:?}");
         assert!(piloted);
         assert_eq!(
-            demos.action(two_one, (2.0, 3.2), 0.0, &mut rng),
+            demos.action(&two_one_only, 0, (2.0, 3.2), 0.0, &mut rng),
             (Action::Up, true)
         );
         assert_eq!(
-            demos.action(two_one, (2.0, 3.4), 0.0, &mut rng),
+            demos.action(&two_one_only, 0, (2.0, 3.4), 0.0, &mut rng),
             (Action::Down, true)
         );
         // With ε = 1 every move is random, and none is a demonstration.
         let moves: Vec<(Action, bool)> = (0..200)
-            .map(|_| demos.action(two_one, (2.0, 3.2), 1.0, &mut rng))
+            .map(|_| demos.action(&two_one_only, 0, (2.0, 3.2), 1.0, &mut rng))
             .collect();
         let distinct: std::collections::HashSet<u32> = moves.iter().map(|m| m.0.index()).collect();
         assert_eq!(distinct.len(), 4);
         assert!(moves.iter().all(|&(_, piloted)| !piloted));
         // At ε = 0.5 about half the moves are the pilot's.
         let piloted = (0..1000)
-            .filter(|_| demos.action(two_one, (2.0, 3.2), 0.5, &mut rng).1)
+            .filter(|_| demos.action(&two_one_only, 0, (2.0, 3.2), 0.5, &mut rng).1)
             .count();
         assert!((400..600).contains(&piloted), "{piloted} of 1000");
     }
@@ -195,6 +203,36 @@ mod tests {
         assert!(err(&["2:1=x"]).contains("0..=1"));
         assert!(err(&["9:x=0.5"]).contains("9:x"));
         assert!(err(&["1:3=0.5"]).contains("no --pilot-map"));
+    }
+
+    #[test]
+    fn after_a_switch_the_pilot_follows_the_new_ratios_map() {
+        let dir = tempfile::tempdir().unwrap();
+        // 5:1's best pair at x = 0.4, 1:11's at x = 3.6: from the middle, left before, right after.
+        let maps = [
+            map_file_of(dir.path(), "5:1", 2),
+            map_file_of(dir.path(), "1:11", 18),
+        ];
+        let demos = Demonstrations::load(1.0, &maps).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let switched = Scenario {
+            switch: Some((300, "1:11".parse().unwrap())),
+            ..Scenario::with_ratio("5:1".parse().unwrap())
+        };
+        let middle = (2.0, 3.2);
+        for (step, toward) in [(0, Action::Left), (299, Action::Left), (300, Action::Right)] {
+            assert_eq!(
+                demos.action(&switched, step, middle, 0.0, &mut rng),
+                (toward, true),
+                "step {step}"
+            );
+        }
+        // A ratio without a map after the switch: random moves, none a demonstration.
+        let unmapped = Scenario {
+            switch: Some((300, "2:1".parse().unwrap())),
+            ..switched
+        };
+        assert!((0..50).all(|_| !demos.action(&unmapped, 300, middle, 0.0, &mut rng).1));
     }
 
     #[test]

@@ -371,8 +371,8 @@ impl Worker {
             Some(demos) if start.piloted => {
                 let at = env.info().robot.unwrap_or_default();
                 let epsilon = demos.epsilon(epsilon);
-                let ratio = start.scenario.ratio_at(step);
-                let (action, piloted) = demos.action(ratio, at, epsilon, &mut self.rng);
+                let (action, piloted) =
+                    demos.action(&start.scenario, step, at, epsilon, &mut self.rng);
                 (action, piloted, epsilon)
             }
             _ => (select_action(q, epsilon, &mut self.rng), false, epsilon),
