@@ -84,7 +84,7 @@ impl Demonstrations {
     }
 
     /// The move at decision `step` of a piloted episode of `scenario` with the robot at (x, y):
-    /// the pilot's of the ratio at that step (after a switch, the new ratio's), or with
+    /// the move of the pilot of the ratio at that step (after a switch, the new ratio's), or with
     /// probability `epsilon` a random one; and whether it is the pilot's (a demonstration).
     pub fn action(
         &self,
@@ -148,9 +148,9 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let two_one: Ratio = "2:1".parse().unwrap();
         let piloted = (0..4000).filter(|_| demos.draw(two_one, &mut rng)).count();
-        let two_one_only = Scenario::with_ratio(two_one);
         assert!((900..1100).contains(&piloted), "{piloted} of 4000");
         assert!(!(0..100).any(|_| demos.draw("1:3".parse().unwrap(), &mut rng)));
+        let two_one_only = Scenario::with_ratio(two_one);
         // Greedy, it heads for the pair: from (0, 0) right first or up, never away.
         let (first, piloted) = demos.action(&two_one_only, 0, (0.0, 0.0), 0.0, &mut rng);
         assert!(matches!(first, Action::Right | Action::Up), "{first:?}");
