@@ -1,12 +1,16 @@
 #!/usr/bin/env bash
-# Case 1 only, on crowds no study chose on (evaluation seed 3): the three studies' final averages.
+# Studies' final averages replayed on crowds none was scored on (evaluation seed 3), some cases:
+#   docs/training/case1-other-crowds/run.sh CASES OUT STUDY...   (from the project's root)
+# case1-other-crowds: 1 runs/case1-seed3 with the preset's, the 0.6 and the switching study;
+# case3-other-crowds: 3 runs/case3-seed3 with the preset's and the switching study.
 set -euo pipefail
-cd /work/main
-export PEDREG_EVAL_SEED=3 PEDREG_EVAL_CASES=1 PEDREG_EVAL_RUNS=10
+cases=$1 out=$2
+shift 2
+export PEDREG_EVAL_SEED=3 PEDREG_EVAL_CASES=$cases PEDREG_EVAL_RUNS=10
 source scripts/seeds-lib.sh
-for study in cpu-swa40k-pilot-case-ratios75-30min cpu-swa40k-pilot-2to1-75-1to3-60-30min cpu-swa40k-switch25-30min; do
+for study in "$@"; do
   for s in 0 1 2; do
-    from=runs/seeds/$study/seed-$s to=runs/case1-seed3/$study/seed-$s
+    from=runs/seeds/$study/seed-$s to=$out/$study/seed-$s
     [ -e "$to/eval/results.csv" ] && continue
     mkdir -p "$to"
     for f in metrics.jsonl seconds-trained machine.txt machine-other.txt; do
@@ -16,5 +20,5 @@ for study in cpu-swa40k-pilot-case-ratios75-30min cpu-swa40k-pilot-2to1-75-1to3-
     echo "$(date -u +%T) $study seed $s: $last/average.safetensors"
     evaluate "$last/average.safetensors" "$to" --no-plots -q
   done
-  report runs/case1-seed3/$study $study
+  report "$out/$study" "$study"
 done
