@@ -159,15 +159,8 @@ fn the_pilots_episodes_reach_the_learner_tagged() {
     let pilot = ["--pilot-share=1", map.as_str(), "--exploration=ape-x"];
     let _actors = start_actors("actors", port, "shm", &shm, dir.path(), &pilot);
     let metrics = dir.path().join("metrics.jsonl");
-    let records = |event: &str| -> Vec<serde_json::Value> {
-        let text = std::fs::read_to_string(&metrics).unwrap_or_default();
-        text.lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter(|v| v["event"] == event)
-            .collect()
-    };
     let episodes = wait_for(DEADLINE, "a piloted and a network episode reported", || {
-        let episodes = records("episode");
+        let episodes = records(&metrics, "episode");
         let piloted = |v: &&serde_json::Value| v["piloted"] == true;
         let both = episodes.iter().any(|v| piloted(&v)) && !episodes.iter().all(|v| piloted(&v));
         both.then_some(episodes)
@@ -176,7 +169,7 @@ fn the_pilots_episodes_reach_the_learner_tagged() {
         assert_eq!(e["piloted"] == true, e["ratio"] == "2:1", "{e}");
     }
     let update = wait_for(DEADLINE, "a batch with demonstrations", || {
-        records("update")
+        records(&metrics, "update")
             .into_iter()
             .find(|u| u["demonstration_share"].as_f64().is_some_and(|s| s > 0.0))
     });
@@ -200,12 +193,7 @@ fn switched_episodes_reach_the_learner_with_their_switch() {
     let _actors = start_actors("actors", port, "shm", &shm, dir.path(), &switch);
     let metrics = dir.path().join("metrics.jsonl");
     let episodes = wait_for(DEADLINE, "two episodes reported", || {
-        let text = std::fs::read_to_string(&metrics).unwrap_or_default();
-        let episodes: Vec<serde_json::Value> = text
-            .lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter(|v| v["event"] == "episode")
-            .collect();
+        let episodes = records(&metrics, "episode");
         (episodes.len() >= 2).then_some(episodes)
     });
     for e in &episodes {
@@ -217,6 +205,15 @@ fn switched_episodes_reach_the_learner_with_their_switch() {
         let at: u32 = at.trim_end_matches(" s").parse().unwrap();
         assert!((5..=15).contains(&at), "{e}");
     }
+}
+
+/// The records of `event` in a learner's metrics.jsonl so far (none before it exists).
+fn records(metrics: &std::path::Path, event: &str) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(metrics).unwrap_or_default();
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["event"] == event)
+        .collect()
 }
 
 /// Every process: its pid, its parent's pid and its command line (arguments joined by spaces).
