@@ -19,14 +19,17 @@
 # PEDREG_EVAL_SEED (0: the final evaluation's crowds; the in-training
 # evaluation chooses on evaluation.seed, 1), PEDREG_BIN (the binaries' folder; unset: this script
 # builds the release binaries and uses target/release), PEDREG_SEEDS_DIR (runs/seeds: where the
-# studies go), PEDREG_LISTEN (127.0.0.1:50051: the learner's address).
+# studies go), PEDREG_LISTEN (127.0.0.1:50051: the learner's address), PEDREG_FIRST_SEED (0: the
+# seeds are FIRST..FIRST+K-1, so a study can add seeds to a configuration's first ones).
 # scripts/publish-seeds.sh NAME copies what the study keeps into docs/training/NAME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -ge 3 ] || { sed -n 2,23p "$0"; exit 2; }
-name=$1 k=$2 minutes=$3
+[ $# -ge 3 ] || { sed -n 2,25p "$0"; exit 2; }
+name=$1 k=$2 minutes=$3 first=${PEDREG_FIRST_SEED:-0}
 shift 3
-case "$k$minutes" in *[!0-9]*) echo "seeds: K and MINUTES must be whole numbers (got $k, $minutes)"; exit 2;; esac
+case "$k$minutes$first" in
+  *[!0-9]*) echo "seeds: K, MINUTES and PEDREG_FIRST_SEED must be whole numbers (got $k, $minutes, $first)"; exit 2;;
+esac
 source scripts/seeds-lib.sh
 actors=${PEDREG_ACTORS:-2}
 out=${PEDREG_SEEDS_DIR:-runs/seeds}/$name
@@ -36,6 +39,7 @@ select=${PEDREG_SELECT:-last}
 case "$select" in last|best) ;; *) echo "seeds: PEDREG_SELECT is last or best (got $select)"; exit 2;; esac
 info=$(printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $maps")
 [ "$select" = last ] || info=$(printf '%s\n' "$info" "evaluated: $select")
+[ "$first" = 0 ] || info=$(printf '%s\n' "$info" "seeds from: $first")
 # Since 2026-12-17 the learner ends each seed itself and evaluates its final weights too.
 info=$(printf '%s\n' "$info" "final weights evaluated: yes")
 [ -z "${PEDREG_EVAL_SEED:-}" ] || info=$(printf '%s\n' "$info" "evaluation seed: $PEDREG_EVAL_SEED")
@@ -52,7 +56,7 @@ if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then
 fi
 echo "$info" > "$out/README.txt"
 [ -n "${PEDREG_BIN:-}" ] || cargo build --release -p pedreg-learner -p pedreg-actor -p pedreg-deploy
-for s in $(seq 0 $((k - 1))); do
+for s in $(seq "$first" $((first + k - 1))); do
   dir=$out/seed-$s
   if [ -e "$dir/eval/results.csv" ]; then echo "seeds: seed $s already evaluated"; continue; fi
   # The wall-time budget counts across resumes: what the seed has used is kept in its folder.

@@ -30,6 +30,7 @@ mod frames;
 mod hri;
 mod planner;
 mod plots;
+mod pool;
 mod pure;
 mod remote;
 mod report;
@@ -56,6 +57,7 @@ pub use hri::{HriPoint, MapScope, oracle_position, phase_scores, read_hri_map};
 /// The network's shape and weights codec, shared with the learner (`pedreg_proto`).
 pub use pedreg_proto::{MAX_INPUT_SIZE, NETWORK_METADATA_KEY, NetConfig, TENSOR_NAMES, Weights};
 pub use planner::{ACTION_NAMES, Decision, Planner};
+pub use pool::pool;
 pub use pure::PureNet;
 pub use remote::RemotePlanner;
 pub use report::{

@@ -47,6 +47,61 @@ enum Command {
     /// difference with its 95% bootstrap interval and the probability of improvement, and the
     /// same over every case and start together.
     SeedsCompare(SeedsCompareArgs),
+    /// One policy's evaluations on other crowds (deploy eval at other --seed values, the same
+    /// policy, baselines, maps and starts) pooled into one results.csv and results.md, as if one
+    /// evaluation had played all their runs: what seeds-report and seeds-compare then read.
+    PoolResults(PoolResultsArgs),
+}
+
+#[derive(Args, Debug)]
+struct PoolResultsArgs {
+    /// The evaluations: results.csv files or the folders deploy eval wrote them in.
+    #[arg(required = true, num_args = 1..)]
+    evaluations: Vec<PathBuf>,
+    /// Where the pooled results.csv and results.md go.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn pool_results(a: PoolResultsArgs) -> Result<()> {
+    let mut evaluations = Vec::new();
+    for path in &a.evaluations {
+        let csv = if path.is_dir() {
+            path.join("results.csv")
+        } else {
+            path.clone()
+        };
+        evaluations.push((
+            csv.display().to_string(),
+            pedreg_deploy::read_results_csv(&csv)?,
+        ));
+    }
+    let rows = pedreg_deploy::pool(&evaluations)?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let sources: Vec<String> = evaluations
+        .iter()
+        .map(|(name, _)| format!("`{name}`"))
+        .collect();
+    let markdown = format!(
+        "Pooled from {}.\n\n{}",
+        sources.join(", "),
+        pedreg_deploy::table_markdown(&rows)
+    );
+    for (name, text) in [
+        ("results.csv", pedreg_deploy::table_csv(&rows)),
+        ("results.md", markdown),
+    ] {
+        let path = a.out.join(name);
+        std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    print!("{}", pedreg_deploy::table_markdown(&rows));
+    eprintln!(
+        "{} evaluations pooled into {}",
+        evaluations.len(),
+        a.out.display()
+    );
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -293,6 +348,7 @@ fn main() -> std::process::ExitCode {
         Command::Frames(a) => frames(a),
         Command::SeedsReport(a) => seeds_report(a),
         Command::SeedsCompare(a) => seeds_compare(a),
+        Command::PoolResults(a) => pool_results(a),
     })
 }
 
