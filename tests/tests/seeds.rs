@@ -1,7 +1,8 @@
 //! `scripts/seeds.sh` end to end, as a study runs it: one seed with a one-minute budget is
 //! trained (the learner stops itself and evaluates its final weights), evaluated by `deploy
 //! eval` and reported; run again, the study resumes without training anything; with other
-//! settings it refuses to mix them into the same study. Debug binaries, case 2 only, one run per
+//! settings it refuses to mix them into the same study; its evaluation pools with one on other
+//! crowds (`deploy pool-results`). Debug binaries, case 2 only, one run per
 //! start, 150 s episodes (the oracle gains 5% by then, against about 1% at 60 s): what is tested
 //! is the script's pipeline, not the policy.
 
@@ -19,8 +20,9 @@ const SMALL_EVALUATION: [&str; 5] = [
     "train.average_every=20",
 ];
 
-/// `scripts/seeds.sh NAME 1 MINUTES` with small evaluations, its studies under `studies`.
-fn seeds(bin: &Path, studies: &Path, minutes: &str) -> Output {
+/// `scripts/seeds.sh NAME 1 MINUTES` with small evaluations, its studies under `studies`, its
+/// seed `first` (PEDREG_FIRST_SEED).
+fn seeds(bin: &Path, studies: &Path, minutes: &str, first: &str) -> Output {
     let port = free_port();
     // Part of the study's recorded configuration, so the same in every run of one test.
     let shm = format!(
@@ -40,6 +42,7 @@ fn seeds(bin: &Path, studies: &Path, minutes: &str) -> Output {
         .env("PEDREG_EVAL_RUNS", "1")
         .env("PEDREG_BOUNDARY_STARTS", "0")
         .env("PEDREG_EVAL_SECONDS", "150")
+        .env("PEDREG_FIRST_SEED", first)
         .env("RUST_LOG", "warn")
         .output()
         .expect("scripts/seeds.sh runs")
@@ -69,7 +72,7 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
     let study = studies.path().join("study");
     let seed = study.join("seed-0");
 
-    let first = seeds(bin, studies.path(), "1");
+    let first = seeds(bin, studies.path(), "1", "0");
     assert!(first.status.success(), "seeds.sh failed:\n{}", text(&first));
     // The budget is the wall time; the learner's own shutdown (final evaluation, checkpoint)
     // does not count against it.
@@ -160,7 +163,7 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
 
     // Run again: the seed is done, only the report is rewritten.
     let saved = checkpoints(&seed);
-    let again = seeds(bin, studies.path(), "1");
+    let again = seeds(bin, studies.path(), "1", "0");
     assert!(again.status.success(), "{}", text(&again));
     assert!(
         text(&again).contains("seed 0 already evaluated"),
@@ -173,13 +176,76 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
         trained
     );
 
-    // Other settings under the same name are refused, and the study is left as it was.
-    let other = seeds(bin, studies.path(), "2");
-    assert_eq!(other.status.code(), Some(2), "{}", text(&other));
-    assert!(
-        text(&other).contains("was started with other settings"),
-        "{}",
-        text(&other)
-    );
+    // Other settings under the same name are refused (another budget, or seeds from another
+    // first one), and the study is left as it was.
+    for (minutes, first) in [("2", "0"), ("1", "1")] {
+        let other = seeds(bin, studies.path(), minutes, first);
+        assert_eq!(other.status.code(), Some(2), "{}", text(&other));
+        assert!(
+            text(&other).contains("was started with other settings"),
+            "{}",
+            text(&other)
+        );
+    }
+    assert!(!study.join("seed-1").exists(), "nothing trained");
     assert_eq!(checkpoints(&seed), saved);
+
+    // The same weights on other crowds (evaluation seed 7), pooled with the study's evaluation:
+    // every row then has both evaluations' episodes; the study's evaluation twice is refused.
+    let other_crowds = studies.path().join("other-crowds");
+    let deploy = |args: &[&str], dirs: &[&Path]| {
+        Command::new(bin.join("deploy"))
+            .args(args)
+            .args(dirs)
+            .current_dir(workspace_root())
+            .output()
+            .expect("deploy runs")
+    };
+    // The study's evaluation played the average: pooled rows must name the same policy.
+    let policy = format!("checkpoint:{}", last.join("average.safetensors").display());
+    let eval = deploy(
+        &[
+            "eval",
+            "--policy",
+            &policy,
+            "--baselines",
+            "none,oracle",
+            "--hri-map",
+            "2:1=docs/hri/2-1/map.csv",
+            "--cases",
+            "2",
+            "--runs",
+            "1",
+            "--boundary-starts",
+            "0",
+            "--seconds",
+            "150",
+            "--seed",
+            "7",
+            "--no-plots",
+            "-q",
+            "--out",
+        ],
+        &[&other_crowds],
+    );
+    assert!(eval.status.success(), "{}", text(&eval));
+    let pooled = studies.path().join("pooled");
+    let out = pooled.to_str().expect("a UTF-8 temp path");
+    let both = deploy(
+        &["pool-results", "--out", out],
+        &[&seed.join("eval"), &other_crowds],
+    );
+    assert!(both.status.success(), "{}", text(&both));
+    let table = std::fs::read_to_string(pooled.join("results.md")).expect("results.md");
+    let rows: Vec<&str> = table.lines().filter(|l| l.starts_with("| 2 |")).collect();
+    assert_eq!(rows.len(), 4, "no robot, the oracle, two starts:\n{table}");
+    for row in rows {
+        assert_eq!(row.split('|').nth(4).map(str::trim), Some("2"), "{row}");
+    }
+    let twice = deploy(
+        &["pool-results", "--out", out],
+        &[&seed.join("eval"), &seed.join("eval")],
+    );
+    assert!(!twice.status.success(), "{}", text(&twice));
+    assert!(text(&twice).contains("same crowds"), "{}", text(&twice));
 }
