@@ -24,7 +24,7 @@
 # scripts/publish-seeds.sh NAME copies what the study keeps into docs/training/NAME.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -ge 3 ] || { sed -n 2,25p "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n 2,24p "$0"; exit 2; }
 name=$1 k=$2 minutes=$3 first=${PEDREG_FIRST_SEED:-0}
 shift 3
 case "$k$minutes$first" in
