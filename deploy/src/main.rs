@@ -83,11 +83,8 @@ fn pool_results(a: PoolResultsArgs) -> Result<()> {
         .iter()
         .map(|(name, _)| format!("`{name}`"))
         .collect();
-    let markdown = format!(
-        "Pooled from {}.\n\n{}",
-        sources.join(", "),
-        pedreg_deploy::table_markdown(&rows)
-    );
+    let table = pedreg_deploy::table_markdown(&rows);
+    let markdown = format!("Pooled from {}.\n\n{table}", sources.join(", "));
     for (name, text) in [
         ("results.csv", pedreg_deploy::table_csv(&rows)),
         ("results.md", markdown),
@@ -95,7 +92,7 @@ fn pool_results(a: PoolResultsArgs) -> Result<()> {
         let path = a.out.join(name);
         std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))?;
     }
-    print!("{}", pedreg_deploy::table_markdown(&rows));
+    print!("{table}");
     eprintln!(
         "{} evaluations pooled into {}",
         evaluations.len(),

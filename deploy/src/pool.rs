@@ -2,14 +2,12 @@
 //! into one table, as if one evaluation had played all their runs: a start's score then rests on
 //! 20 runs where each evaluation played 10, and on no one seed's crowds.
 
-use crate::report::{ResultLine, Row};
+use crate::report::{BOUNDARY_STARTS as BOUNDARY, ResultLine, Row, is_no_robot};
 use crate::{Case, DeployError};
 
 /// What a results.csv row is pooled by: its case, its policy's label (with the oracle's position)
 /// and its start, every "N boundary starts" row one start whatever its N.
 type Key = (u8, String, String);
-
-const BOUNDARY: &str = " boundary starts";
 
 fn key(line: &ResultLine) -> Key {
     let start = if line.start.ends_with(BOUNDARY) {
@@ -59,7 +57,7 @@ pub fn pool(evaluations: &[(String, Vec<ResultLine>)]) -> Result<Vec<Row>, Deplo
             .collect::<Result<_, _>>()?;
         let baseline = pooled
             .iter()
-            .find(|r| r.policy == "no robot")
+            .find(|r| is_no_robot(&r.policy))
             .map(|r| r.mean);
         rows.extend(pooled.into_iter().map(|mut r| {
             r.gain_percent = baseline.map(|b| (r.mean / b - 1.0) * 100.0);
@@ -71,22 +69,23 @@ pub fn pool(evaluations: &[(String, Vec<ResultLine>)]) -> Result<Vec<Row>, Deplo
 
 /// Refuses a case whose evaluations differ in their rows or play the same crowds.
 fn check_alike(case: u8, of_case: &[(&str, Vec<&ResultLine>)]) -> Result<(), DeployError> {
-    let (first_name, first) = &of_case[0];
-    let keys = |lines: &[&ResultLine]| {
-        let mut keys: Vec<Key> = lines.iter().map(|l| key(l)).collect();
-        keys.sort();
-        keys
-    };
-    for (name, lines) in of_case {
-        if keys(lines).windows(2).any(|w| w[0] == w[1]) {
+    let keyed: Vec<(&str, Vec<Key>)> = of_case
+        .iter()
+        .map(|(name, lines)| {
+            let mut keys: Vec<Key> = lines.iter().map(|l| key(l)).collect();
+            keys.sort();
+            (*name, keys)
+        })
+        .collect();
+    for (name, keys) in &keyed {
+        if keys.windows(2).any(|w| w[0] == w[1]) {
             return Err(DeployError::Eval(format!(
                 "case {case}: {name} has a row twice; is it the results.csv of one deploy eval?"
             )));
         }
     }
-    let first_keys = keys(first);
-    for (name, lines) in &of_case[1..] {
-        let these = keys(lines);
+    let (first_name, first_keys) = &keyed[0];
+    for (name, these) in &keyed[1..] {
         if these != first_keys {
             let only = |a: &[Key], b: &[Key]| -> Vec<String> {
                 a.iter()
@@ -96,14 +95,14 @@ fn check_alike(case: u8, of_case: &[(&str, Vec<&ResultLine>)]) -> Result<(), Dep
             };
             return Err(DeployError::Eval(format!(
                 "case {case}: {first_name} and {name} evaluated different rows ({first_name} only: {:?}; {name} only: {:?}); pool evaluations that differ only in --seed and --runs (the same policy, --baselines, --hri-map and starts)",
-                only(&first_keys, &these),
-                only(&these, &first_keys)
+                only(first_keys, these),
+                only(these, first_keys)
             )));
         }
     }
     let no_robot: Vec<(&str, &ResultLine)> = of_case
         .iter()
-        .filter_map(|(name, lines)| Some((*name, *lines.iter().find(|l| l.policy == "no robot")?)))
+        .filter_map(|(name, lines)| Some((*name, *lines.iter().find(|l| is_no_robot(&l.policy))?)))
         .collect();
     for (i, (a, line_a)) in no_robot.iter().enumerate() {
         for (b, line_b) in &no_robot[i + 1..] {

@@ -19,6 +19,14 @@ pub struct Row {
     pub gain_percent: Option<f64>,
 }
 
+/// How a row over the random boundary starts ends: `10 boundary starts`.
+pub(crate) const BOUNDARY_STARTS: &str = " boundary starts";
+
+/// Whether a results.csv row's policy is the no-robot baseline.
+pub(crate) fn is_no_robot(policy: &str) -> bool {
+    policy == Policy::NoRobot.label()
+}
+
 pub(crate) fn mean_std(values: &[f64]) -> (f64, f64) {
     let n = values.len() as f64;
     let mean = values.iter().sum::<f64>() / n;
@@ -97,7 +105,7 @@ pub fn summarize(plan: &EvalPlan, episodes: &[Episode]) -> Vec<Row> {
             if !boundary.is_empty() {
                 push(
                     policy,
-                    format!("{} boundary starts", boundary.len()),
+                    format!("{}{BOUNDARY_STARTS}", boundary.len()),
                     of(&|j| j.policy == p && j.start.is_some_and(|s| boundary.contains(&s))),
                 );
             }
@@ -266,7 +274,7 @@ fn shares(
         .iter()
         .filter(|r| r.policy.starts_with("network"))
         .map(|r| {
-            let none = find(r.case, &|p| p == "no robot");
+            let none = find(r.case, &is_no_robot);
             let oracle = find(r.case, &|p| p.starts_with("oracle")).and_then(|o| o.gain_percent);
             match (none, oracle) {
                 (Some(none), Some(oracle_gain)) => Ok(OracleShare {

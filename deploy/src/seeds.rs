@@ -411,7 +411,10 @@ pub(crate) fn plot_error(path: &Path) -> impl Fn(String) -> DeployError + '_ {
 /// A report row's name under a plot's axis, short so that ten fit: `2: [0.4, 2]`,
 /// `2: 10 boundary`.
 pub(crate) fn column_label(case: u32, start: &str) -> String {
-    format!("{case}: {}", start.replace(" boundary starts", " boundary"))
+    format!(
+        "{case}: {}",
+        start.replace(crate::report::BOUNDARY_STARTS, " boundary")
+    )
 }
 
 /// A chart with one column per row of a report (`labels` under the axis), its y range covering
