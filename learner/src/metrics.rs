@@ -102,8 +102,7 @@ pub fn episode_record(e: &EpisodeReport) -> serde_json::Value {
         "seed": e.seed,
         "piloted": e.piloted,
         // null: one ratio throughout.
-        "switch": (e.switch_at != 0)
-            .then(|| format!("{}:{} at {} s", e.switch_a, e.switch_b, e.switch_at)),
+        "switch": e.switch().map(|(at, (a, b))| format!("{a}:{b} at {at} s")),
     })
 }
 

@@ -352,7 +352,7 @@ impl Trainer {
             if let Some(watch) = self.watch.as_mut() {
                 watch.episode(report);
             }
-            if report.switch_at != 0 {
+            if report.switch().is_some() {
                 // Two ratios, so no one baseline: the curve's gain panel leaves it out.
                 continue;
             }

@@ -183,7 +183,7 @@ impl Watch {
     /// has no one baseline to gain over: only its actor's ε is kept.
     pub fn episode(&mut self, e: &EpisodeReport) {
         self.epsilon.insert(e.actor_id, e.epsilon);
-        if e.switch_at != 0 {
+        if e.switch().is_some() {
             return;
         }
         let track = self.ratios.entry((e.ratio_a, e.ratio_b)).or_default();

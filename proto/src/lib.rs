@@ -74,6 +74,14 @@ impl v1::Frame {
     }
 }
 
+impl v1::EpisodeReport {
+    /// When and to what its ratio switched (`actor --switch-share`): the second and the ratio
+    /// (a, b), or `None` for an episode on one ratio throughout (`switch_at` 0 on the wire).
+    pub fn switch(&self) -> Option<(u32, (u32, u32))> {
+        (self.switch_at != 0).then_some((self.switch_at, (self.switch_a, self.switch_b)))
+    }
+}
+
 /// Checks a frame of `shape` (C, H, W) holding `data_len` bytes against the square frames of
 /// `channels` x `size` x `size` a receiver expects; the error names what was wrong. The one
 /// check for [`v1::Frame`] and for borrowed frames (the replay's shared-memory ingest).

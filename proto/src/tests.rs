@@ -279,3 +279,20 @@ fn frame_shape_checks_name_the_problem() {
     let err = short.check_shape(3, 200).unwrap_err();
     assert!(err.contains("100 bytes") && err.contains("120000"), "{err}");
 }
+
+#[test]
+fn an_episode_switched_only_when_its_second_is_set() {
+    let one_ratio = EpisodeReport {
+        ratio_a: 5,
+        ratio_b: 1,
+        ..Default::default()
+    };
+    assert_eq!(one_ratio.switch(), None);
+    let switched = EpisodeReport {
+        switch_at: 300,
+        switch_a: 1,
+        switch_b: 11,
+        ..one_ratio
+    };
+    assert_eq!(switched.switch(), Some((300, (1, 11))));
+}
