@@ -1,11 +1,11 @@
-# Sourced by scripts/seeds.sh and scripts/select-best.sh: one seed's final evaluation and the
-# report over a study's seeds. Environment: PEDREG_MAPS (docs/hri), PEDREG_EVAL_RUNS (10),
-# PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10), PEDREG_EVAL_RESOLUTION (unset: the
-# checkpoint's input size), PEDREG_BASELINE (a published study to compare with),
-# PEDREG_EVAL_SEED (0: the crowds and boundary starts of the final evaluation; set it to compare
-# studies on crowds neither chose on), PEDREG_BIN (target/release: the binaries' folder),
-# PEDREG_EVAL_SECONDS (unset: the paper's episodes; shorter ones only to check the pipeline
-# quickly).
+# Sourced by scripts/seeds.sh, scripts/select-best.sh and scripts/two-crowds.sh: one seed's
+# final weights and evaluation, and the report over a study's seeds. Environment: PEDREG_MAPS
+# (docs/hri), PEDREG_EVAL_RUNS (10), PEDREG_EVAL_CASES (1,2,3), PEDREG_BOUNDARY_STARTS (10),
+# PEDREG_EVAL_RESOLUTION (unset: the checkpoint's input size), PEDREG_BASELINE (a published
+# study to compare with), PEDREG_EVAL_SEED (0: the crowds and boundary starts of the final
+# evaluation; set it to compare studies on crowds neither chose on), PEDREG_BIN (target/release:
+# the binaries' folder), PEDREG_EVAL_SECONDS (unset: the paper's episodes; shorter ones only to
+# check the pipeline quickly).
 maps=${PEDREG_MAPS:-docs/hri}
 bin=${PEDREG_BIN:-target/release}
 
@@ -17,6 +17,21 @@ try:
     print(json.load(open(sys.argv[1] + "/best.json"))[sys.argv[2]])
 except FileNotFoundError:
     pass' "$1" "$2"
+}
+
+# final_weights SEED_DIR SELECT: the weights a seed's final evaluation plays (SELECT last: the
+# last checkpoint's average where it has one, else its main weights; best: best.json's).
+final_weights() {
+  if [ "$2" = best ]; then
+    local weights
+    weights=$(best "$1" weights)
+    [ -n "$weights" ] || { echo "seeds: $1 has no best.json (no evaluation finished?)" >&2; return 1; }
+    echo "$weights"
+    return
+  fi
+  local last
+  last=$(ls -d "$1"/checkpoints/ckpt-* | sort | tail -1)
+  if [ -e "$last/average.safetensors" ]; then echo "$last/average.safetensors"; else echo "$last/main.safetensors"; fi
 }
 
 # evaluate WEIGHTS DIR [deploy eval flags...]: WEIGHTS against no robot and the maps' oracle,

@@ -99,13 +99,7 @@ for s in $(seq "$first" $((first + k - 1))); do
     echo $((used + (spent < left ? spent : left))) > "$dir/seconds-trained"
     rm "$dir/training-started"
   fi
-  last=$(ls -d "$dir"/checkpoints/ckpt-* | sort | tail -1)
-  weights=$last/main.safetensors
-  [ ! -e "$last/average.safetensors" ] || weights=$last/average.safetensors
-  if [ "$select" = best ]; then
-    weights=$(best "$dir" weights)
-    [ -n "$weights" ] || { echo "seeds: seed $s has no best.json (no evaluation finished?)"; exit 1; }
-  fi
+  weights=$(final_weights "$dir" "$select")
   echo "seeds: seed $s, evaluating $weights"
   evaluate "$weights" "$dir"
 done

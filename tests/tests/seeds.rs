@@ -1,8 +1,8 @@
 //! `scripts/seeds.sh` end to end, as a study runs it: one seed with a one-minute budget is
 //! trained (the learner stops itself and evaluates its final weights), evaluated by `deploy
 //! eval` and reported; run again, the study resumes without training anything; with other
-//! settings it refuses to mix them into the same study; its evaluation pools with one on other
-//! crowds (`deploy pool-results`). Debug binaries, case 2 only, one run per
+//! settings it refuses to mix them into the same study; `scripts/two-crowds.sh` replays it on
+//! other crowds and pools both (`deploy pool-results`). Debug binaries, case 2 only, one run per
 //! start, 150 s episodes (the oracle gains 5% by then, against about 1% at 60 s): what is tested
 //! is the script's pipeline, not the policy.
 
@@ -190,62 +190,49 @@ fn a_study_trains_evaluates_and_reports_each_seed_then_resumes_without_retrainin
     assert!(!study.join("seed-1").exists(), "nothing trained");
     assert_eq!(checkpoints(&seed), saved);
 
-    // The same weights on other crowds (evaluation seed 7), pooled with the study's evaluation:
-    // every row then has both evaluations' episodes; the study's evaluation twice is refused.
-    let other_crowds = studies.path().join("other-crowds");
-    let deploy = |args: &[&str], dirs: &[&Path]| {
-        Command::new(bin.join("deploy"))
-            .args(args)
-            .args(dirs)
+    // The same weights on other crowds (evaluation seed 7), pooled with the study's evaluation
+    // by scripts/two-crowds.sh: every row then has both evaluations' episodes; run again, the
+    // replay is kept; the study's own crowds, or its evaluation twice, are refused.
+    let two_crowds = |replay: &str| {
+        Command::new("scripts/two-crowds.sh")
+            .arg("study")
             .current_dir(workspace_root())
+            .env("PEDREG_BIN", bin)
+            .env("PEDREG_SEEDS_DIR", studies.path())
+            .env("PEDREG_REPLAY_SEED", replay)
             .output()
-            .expect("deploy runs")
+            .expect("scripts/two-crowds.sh runs")
     };
-    // The study's evaluation played the average: pooled rows must name the same policy.
-    let policy = format!("checkpoint:{}", last.join("average.safetensors").display());
-    let eval = deploy(
-        &[
-            "eval",
-            "--policy",
-            &policy,
-            "--baselines",
-            "none,oracle",
-            "--hri-map",
-            "2:1=docs/hri/2-1/map.csv",
-            "--cases",
-            "2",
-            "--runs",
-            "1",
-            "--boundary-starts",
-            "0",
-            "--seconds",
-            "150",
-            "--seed",
-            "7",
-            "--no-plots",
-            "-q",
-            "--out",
-        ],
-        &[&other_crowds],
-    );
-    assert!(eval.status.success(), "{}", text(&eval));
-    let pooled = studies.path().join("pooled");
-    let out = pooled.to_str().expect("a UTF-8 temp path");
-    let both = deploy(
-        &["pool-results", "--out", out],
-        &[&seed.join("eval"), &other_crowds],
-    );
+    let both = two_crowds("7");
     assert!(both.status.success(), "{}", text(&both));
-    let table = std::fs::read_to_string(pooled.join("results.md")).expect("results.md");
+    let pooled = study.join("two-crowds");
+    let table = std::fs::read_to_string(pooled.join("seed-0/eval/results.md")).expect("results.md");
     let rows: Vec<&str> = table.lines().filter(|l| l.starts_with("| 2 |")).collect();
     assert_eq!(rows.len(), 4, "no robot, the oracle, two starts:\n{table}");
     for row in rows {
         assert_eq!(row.split('|').nth(4).map(str::trim), Some("2"), "{row}");
     }
-    let twice = deploy(
-        &["pool-results", "--out", out],
-        &[&seed.join("eval"), &seed.join("eval")],
+    assert!(pooled.join("report/report.md").is_file(), "{}", text(&both));
+    let again = two_crowds("7");
+    assert!(again.status.success(), "{}", text(&again));
+    assert!(
+        text(&again).contains("seed-0 already replayed on seed 7's crowds"),
+        "{}",
+        text(&again)
     );
+    let own = two_crowds("0");
+    assert!(!own.status.success(), "{}", text(&own));
+    assert!(
+        text(&own).contains("scored on seed 0's crowds"),
+        "{}",
+        text(&own)
+    );
+    let twice = Command::new(bin.join("deploy"))
+        .args(["pool-results", "--out"])
+        .arg(studies.path().join("twice"))
+        .args([seed.join("eval"), seed.join("eval")])
+        .output()
+        .expect("deploy runs");
     assert!(!twice.status.success(), "{}", text(&twice));
     assert!(text(&twice).contains("same crowds"), "{}", text(&twice));
 }
