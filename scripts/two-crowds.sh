@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# A seeds study (scripts/seeds.sh NAME ...) read on two crowd sets: each seed's final average
+# A seeds study (scripts/seeds.sh NAME ...) read on two crowd sets: each seed's final policy
 # replayed on the crowds of evaluation seed PEDREG_REPLAY_SEED (3; the study scored on another),
 # both evaluations pooled per seed by `deploy pool-results` (20 runs per start at 10 each), one
 # report over the seeds, and with BASELINE (a folder of seed-*-results.csv, e.g.
