@@ -48,6 +48,8 @@ evaluate() {
     --seed "${PEDREG_EVAL_SEED:-0}" ${PEDREG_EVAL_SECONDS:+--seconds "$PEDREG_EVAL_SECONDS"} "$@" \
     --out "$dir/eval.partial"
   mv "$dir/eval.partial" "$dir/eval"
+  # deploy eval named the folder it wrote, which is gone now.
+  echo "seeds: evaluation complete in $dir/eval"
 }
 
 # report OUT NAME: the report over OUT's seeds, and with PEDREG_BASELINE its comparison.
