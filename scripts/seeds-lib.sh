@@ -19,6 +19,20 @@ except FileNotFoundError:
     pass' "$1" "$2"
 }
 
+# The final evaluation's settings a study records where they are set (seeds.sh refuses to resume
+# a study with others; two-crowds.sh replays with them).
+EVAL_SETTINGS="PEDREG_EVAL_RUNS PEDREG_EVAL_CASES PEDREG_BOUNDARY_STARTS PEDREG_EVAL_SECONDS
+  PEDREG_EVAL_RESOLUTION"
+
+# link_training FROM TO: links a seed's training record (what seeds-report reads beside an
+# evaluation) from seed folder FROM into TO, for a report over evaluations made elsewhere.
+link_training() {
+  local f
+  for f in metrics.jsonl seconds-trained machine.txt machine-other.txt; do
+    [ ! -e "$1/$f" ] || ln -sf "$PWD/$1/$f" "$2/$f"
+  done
+}
+
 # final_weights SEED_DIR SELECT: the weights a seed's final evaluation plays (SELECT last: the
 # last checkpoint's average where it has one, else its main weights; best: best.json's).
 final_weights() {

@@ -44,8 +44,7 @@ info=$(printf '%s\n' "configuration: $*" "minutes per seed: $minutes" "maps: $ma
 info=$(printf '%s\n' "$info" "final weights evaluated: yes")
 [ -z "${PEDREG_EVAL_SEED:-}" ] || info=$(printf '%s\n' "$info" "evaluation seed: $PEDREG_EVAL_SEED")
 # The final evaluation's other settings, where they are set (a study resumes only with them).
-for v in PEDREG_EVAL_RUNS PEDREG_EVAL_CASES PEDREG_BOUNDARY_STARTS PEDREG_EVAL_SECONDS \
-  PEDREG_EVAL_RESOLUTION; do
+for v in $EVAL_SETTINGS; do
   [ -z "${!v:-}" ] || info=$(printf '%s\n' "$info" "$v: ${!v}")
 done
 if [ -e "$out/README.txt" ] && [ "$(cat "$out/README.txt")" != "$info" ]; then

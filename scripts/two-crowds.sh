@@ -19,15 +19,14 @@ scored=$(sed -n 's/^evaluation seed: //p' "$study/README.txt")
 export PEDREG_EVAL_SEED=$replay
 PEDREG_MAPS=$(sed -n 's/^maps: //p' "$study/README.txt")
 export PEDREG_MAPS
-for v in PEDREG_EVAL_RUNS PEDREG_EVAL_CASES PEDREG_BOUNDARY_STARTS PEDREG_EVAL_SECONDS \
-  PEDREG_EVAL_RESOLUTION; do
+select=$(sed -n 's/^evaluated: //p' "$study/README.txt")
+select=${select:-last}
+source scripts/seeds-lib.sh
+for v in $EVAL_SETTINGS; do
   unset "$v"
   recorded=$(sed -n "s/^$v: //p" "$study/README.txt")
   [ -z "$recorded" ] || export "$v=$recorded"
 done
-select=$(sed -n 's/^evaluated: //p' "$study/README.txt")
-select=${select:-last}
-source scripts/seeds-lib.sh
 out=$study/two-crowds
 for from in "$study"/seed-*; do
   [ -e "$from/eval/results.csv" ] || { echo "two-crowds: $from has no final evaluation yet"; exit 1; }
@@ -41,9 +40,7 @@ for from in "$study"/seed-*; do
     evaluate "$weights" "$again" --no-plots -q
   fi
   mkdir -p "$out/$s"
-  for f in metrics.jsonl seconds-trained machine.txt machine-other.txt; do
-    [ -e "$from/$f" ] && ln -sf "$PWD/$from/$f" "$out/$s/$f"
-  done
+  link_training "$from" "$out/$s"
   "$bin"/deploy pool-results --out "$out/$s/eval" "$from/eval" "$again/eval" > /dev/null
 done
 "$bin"/deploy seeds-report --out "$out/report" "$out"/seed-*

@@ -14,12 +14,10 @@ for study in "$@"; do
     s=${from##*seed-} to=$out/$study/seed-$s
     [ -e "$to/eval/results.csv" ] && continue
     mkdir -p "$to"
-    for f in metrics.jsonl seconds-trained machine.txt machine-other.txt; do
-      [ -e "$from/$f" ] && ln -sf "$PWD/$from/$f" "$to/$f"
-    done
-    last=$(ls -d "$from"/checkpoints/ckpt-* | sort | tail -1)
-    echo "$(date -u +%T) $study seed $s: $last/average.safetensors"
-    evaluate "$last/average.safetensors" "$to" --no-plots -q
+    link_training "$from" "$to"
+    weights=$(final_weights "$from" last)
+    echo "$(date -u +%T) $study seed $s: $weights"
+    evaluate "$weights" "$to" --no-plots -q
   done
   report "$out/$study" "$study"
 done

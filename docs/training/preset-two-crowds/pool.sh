@@ -5,7 +5,8 @@
 # (deploy pool-results: 20 runs per start), one report over the six seeds for each.
 #   docs/training/preset-two-crowds/pool.sh OUT   (from the project's root)
 set -euo pipefail
-out=$1 bin=${PEDREG_BIN:-target/release}
+out=$1
+source scripts/seeds-lib.sh
 old=cpu-swa40k-pilot-case-ratios75-30min new=cpu-swa40k-preset-seeds3to5-30min
 for s in 0 1 2 3 4 5; do
   study=$old seed3=(runs/case{1,2,3}-seed3/$old/seed-$s/eval)
@@ -13,9 +14,7 @@ for s in 0 1 2 3 4 5; do
   from=runs/seeds/$study/seed-$s
   for crowds in seed2 seed3 pooled; do
     mkdir -p "$out/$crowds/seed-$s"
-    for f in metrics.jsonl seconds-trained machine.txt machine-other.txt; do
-      [ -e "$from/$f" ] && ln -sf "$PWD/$from/$f" "$out/$crowds/seed-$s/$f"
-    done
+    link_training "$from" "$out/$crowds/seed-$s"
   done
   mkdir -p "$out/seed2/seed-$s/eval"
   cp "$from/eval/results.csv" "$out/seed2/seed-$s/eval/"
