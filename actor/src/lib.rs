@@ -6,10 +6,12 @@
 //! - [`worker`]: one actor process's loop.
 //! - [`schedule`]: exploration schedules (the paper's, Ape-X's) and seed derivation.
 //! - [`demonstrations`]: episodes the HRI map's pilot drives.
+//! - [`starts`], [`switching`]: where training episodes start and whether their ratio switches.
 
 pub mod demonstrations;
 mod error;
 pub mod schedule;
+pub mod starts;
 pub mod supervisor;
 pub mod switching;
 pub mod worker;

@@ -114,6 +114,10 @@ struct Common {
     /// second in the episode's middle half, to another training ratio (0: none switch).
     #[arg(long, default_value_t = 0.0)]
     switch_share: f64,
+    /// Share of the episodes (0..=1) that start within 0.4 m of one of the paper's two starts,
+    /// [0.4, 2] or [3.4, 7.4], instead of anywhere on the grid (0: every start uniform).
+    #[arg(long, default_value_t = 0.0)]
+    paper_start_share: f64,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -141,11 +145,13 @@ impl Common {
         if !(1..=3600).contains(&self.seconds) {
             bail!("--seconds {} is out of range: use 1..=3600", self.seconds);
         }
-        if !(0.0..=1.0).contains(&self.switch_share) {
-            bail!(
-                "--switch-share {} is out of range: use 0..=1",
-                self.switch_share
-            );
+        for (flag, share) in [
+            ("--switch-share", self.switch_share),
+            ("--paper-start-share", self.paper_start_share),
+        ] {
+            if !(0.0..=1.0).contains(&share) {
+                bail!("{flag} {share} is out of range: use 0..=1");
+            }
         }
         let tls_ca = self
             .tls_ca
@@ -192,6 +198,7 @@ impl Common {
             max_episodes: self.max_episodes,
             demonstrations,
             switch_share: self.switch_share,
+            paper_start_share: self.paper_start_share,
         })
     }
 
@@ -228,6 +235,7 @@ impl Common {
             args.push(format!("--pilot-epsilon={e}"));
         }
         args.push(format!("--switch-share={}", self.switch_share));
+        args.push(format!("--paper-start-share={}", self.paper_start_share));
         if let Some(transport) = self.transport {
             args.push(format!(
                 "--transport={}",
@@ -427,5 +435,36 @@ fn stop_with_supervisor(stop: &AtomicBool) {
         .and_then(|p| p.parse::<u32>().ok());
     if expected.is_some_and(|pid| pid != std::os::unix::process::parent_id()) {
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn common(flags: &[&str]) -> Common {
+        let cli = Cli::try_parse_from(std::iter::once("actor").chain(flags.iter().copied()))
+            .expect("flags parse");
+        cli.common
+    }
+
+    #[test]
+    fn shares_outside_0_to_1_are_refused_by_name() {
+        for flag in ["--switch-share", "--paper-start-share"] {
+            let err = common(&[&format!("{flag}=1.5")])
+                .worker_config(0, 1)
+                .expect_err("share 1.5")
+                .to_string();
+            assert!(err.contains(flag) && err.contains("0..=1"), "{err}");
+        }
+    }
+
+    #[test]
+    fn the_workers_get_the_supervisors_start_share() {
+        let supervisor = common(&["--paper-start-share=0.25"]);
+        let args = supervisor.to_args();
+        let worker = common(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        let config = worker.worker_config(0, 1).expect("a valid configuration");
+        assert_eq!(config.paper_start_share, 0.25);
     }
 }

@@ -8,6 +8,7 @@
 use crate::ActorError;
 use crate::demonstrations::Demonstrations;
 use crate::schedule::{EpsilonSchedule, episode_seed};
+use crate::starts::draw_start;
 use crate::supervisor::{HEARTBEAT, Heartbeat};
 use crate::switching::draw_switch;
 use pedreg_proto::v1::{EpisodeReport, Frame, InsertRequest, WeightsKind, insert_request::Item};
@@ -56,6 +57,8 @@ pub struct WorkerConfig {
     pub demonstrations: Option<Arc<Demonstrations>>,
     /// Share of the episodes whose ratio switches once (`--switch-share`).
     pub switch_share: f64,
+    /// Share of the episodes that start near one of the paper's starts (`--paper-start-share`).
+    pub paper_start_share: f64,
 }
 
 /// Where the time of a worker goes, summed since start.
@@ -302,8 +305,7 @@ impl Worker {
             let env_seed = episode_seed(self.seed, env_id as u32, episode);
             let mut scenario_rng = ChaCha8Rng::seed_from_u64(env_seed);
             let ratio = Ratio::TRAINING[scenario_rng.random_range(0..Ratio::TRAINING.len())];
-            let x = scenario_rng.random_range(0..=20u32) as f32 * 0.2;
-            let y = scenario_rng.random_range(0..=40u32) as f32 * 0.2;
+            let (x, y) = draw_start(self.config.paper_start_share, &mut scenario_rng);
             let piloted = self
                 .config
                 .demonstrations

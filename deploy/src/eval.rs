@@ -13,7 +13,8 @@ use crate::pure::PureNet;
 use pedreg_proto::Weights;
 use pedreg_sim::splitmix64 as mix;
 use pedreg_sim::{
-    Action, Env, GRID, GRID_MAX_X, GRID_MAX_Y, Pilot, Ratio, RobotMode, Scenario, SimConfig,
+    Action, Env, GRID, GRID_MAX_X, GRID_MAX_Y, PAPER_START_CELLS, Pilot, Ratio, RobotMode,
+    Scenario, SimConfig, grid_pos,
 };
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
@@ -148,18 +149,14 @@ impl Start {
 
 /// The paper's two starts, [0.4, 2] and [3.4, 7.4].
 pub fn paper_starts() -> Vec<Start> {
-    vec![
-        Start {
-            x: 0.4,
-            y: 2.0,
+    PAPER_START_CELLS
+        .iter()
+        .map(|&(gx, gy)| Start {
+            x: grid_pos(gx),
+            y: grid_pos(gy),
             named: true,
-        },
-        Start {
-            x: 3.4,
-            y: 7.4,
-            named: true,
-        },
-    ]
+        })
+        .collect()
 }
 
 /// `count` distinct grid cells on the boundary of the workspace x ∈ [0, 4], y ∈ [0, 8], drawn
@@ -432,6 +429,13 @@ pub fn sim_action(
 mod tests {
     use super::*;
     use pedreg_sim::grid_cell;
+
+    #[test]
+    fn the_paper_starts_keep_their_labels() {
+        // The labels key every results.csv row and every published report.
+        let labels: Vec<String> = paper_starts().iter().map(Start::label).collect();
+        assert_eq!(labels, ["[0.4, 2]", "[3.4, 7.4]"]);
+    }
 
     #[test]
     fn boundary_starts_are_distinct_on_the_boundary_and_reproducible() {

@@ -375,7 +375,8 @@ fn spawn_actors(
         // One seed for the run: the network's initialisation and the actors' crowds and draws.
         .arg("--run-seed")
         .arg(config.train.seed.to_string())
-        .arg(format!("--switch-share={}", config.switch_share));
+        .arg(format!("--switch-share={}", config.switch_share))
+        .arg(format!("--paper-start-share={}", config.paper_start_share));
     command.args(config.pilot.actor_args());
     if !config.replay_source.external.is_empty() {
         // Through the learner, which forwards inserts to the external replay (the learner's shm

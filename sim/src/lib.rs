@@ -39,7 +39,8 @@ pub use params::{Calibration, Injection, Navigation, SimConfig, SimParams};
 pub use pilot::Pilot;
 pub use render::{ROBOT_HALF_SIDE, RgbImage, Scene, VIEW, render_into, render_rgb};
 pub use scenario::{
-    Action, GRID, GRID_MAX_X, GRID_MAX_Y, Ratio, RobotMode, Scenario, grid_cell, grid_pos,
+    Action, GRID, GRID_MAX_X, GRID_MAX_Y, PAPER_START_CELLS, Ratio, RobotMode, Scenario, grid_cell,
+    grid_pos,
 };
 pub use seed::splitmix64;
 pub use world::{Counters, Flow, Kernel, SPAWN_A, SPAWN_B};

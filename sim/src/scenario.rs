@@ -127,6 +127,8 @@ pub const GRID: f32 = 0.2;
 pub const GRID_MAX_X: i32 = 20;
 /// Largest y index of the robot grid (y = 8 m).
 pub const GRID_MAX_Y: i32 = 40;
+/// The paper's two robot starts as grid cells: [0.4, 2] and [3.4, 7.4] (its Section V-D/E).
+pub const PAPER_START_CELLS: [(i32, i32); 2] = [(2, 10), (17, 37)];
 
 /// The coordinate of grid index `g`, m (exactly the nearest f32 to g/5).
 pub fn grid_pos(g: i32) -> f32 {

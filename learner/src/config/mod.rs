@@ -324,6 +324,10 @@ pub struct LearnerConfig {
     /// Share of the started actors' episodes (0..=1) whose ratio switches once, case 3's way
     /// (`actor --switch-share`); 0: every episode keeps its ratio.
     pub switch_share: f64,
+    /// Share of the started actors' episodes (0..=1) that start within 0.4 m of one of the
+    /// paper's two starts (`actor --paper-start-share`), the routes the evaluation asks for;
+    /// 0: every start uniform over the robot grid.
+    pub paper_start_share: f64,
     pub evaluation: EvaluationConfig,
     pub pilot: PilotConfig,
 }
@@ -361,6 +365,7 @@ impl LearnerConfig {
             spawn_actors: 0,
             calibration: pedreg_sim::Calibration::default().name().to_string(),
             switch_share: 0.0,
+            paper_start_share: 0.0,
             evaluation: EvaluationConfig::default(),
             pilot: PilotConfig::default(),
         }
@@ -498,8 +503,13 @@ impl LearnerConfig {
         self.calibration
             .parse::<pedreg_sim::Calibration>()
             .map_err(LearnerError::Calibration)?;
-        if !(0.0..=1.0).contains(&self.switch_share) {
-            bad("switch_share", self.switch_share, "in 0..=1")?;
+        for (key, share) in [
+            ("switch_share", self.switch_share),
+            ("paper_start_share", self.paper_start_share),
+        ] {
+            if !(0.0..=1.0).contains(&share) {
+                bad(key, share, "in 0..=1")?;
+            }
         }
         self.train.validate()?;
         self.server.validate()?;

@@ -109,6 +109,7 @@ fn overrides_set_keys_and_bad_values_are_refused_by_name() {
         ("train.min_replay=4", "train.min_replay"),
         ("pilot.share=1.5", "pilot.share = 1.5"),
         ("switch_share=-0.1", "switch_share = -0.1"),
+        ("paper_start_share=1.5", "paper_start_share = 1.5"),
         ("pilot.epsilon=2", "pilot.epsilon = 2"),
         (r#"pilot.maps=["2:1"]"#, "pilot.maps"),
         (r#"pilot.ratio_shares=["2:1"]"#, "pilot.ratio_shares"),
