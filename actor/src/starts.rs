@@ -3,7 +3,7 @@
 //! the evaluation asks for from there are tried and demonstrated more often than the uniform
 //! draw's one episode in ~34 within 0.4 m of each.
 
-use pedreg_sim::{GRID_MAX_X, GRID_MAX_Y, PAPER_START_CELLS, grid_pos};
+use pedreg_sim::{GRID, GRID_MAX_X, GRID_MAX_Y, PAPER_START_CELLS, grid_pos};
 use rand::Rng;
 
 /// How far from a paper start, in grid cells each way (0.4 m), a paper-start episode begins.
@@ -14,9 +14,9 @@ pub const PAPER_START_SPREAD: i32 = 2;
 /// the two paper starts. At share 0 it draws only the uniform cell, so runs without the option
 /// keep their crowds and starts.
 pub fn draw_start(paper_share: f64, rng: &mut impl Rng) -> (f32, f32) {
-    // The uniform draw as it always was (`as f32 * 0.2`, not `grid_pos`), for the same reason.
-    let x = rng.random_range(0..=GRID_MAX_X as u32) as f32 * 0.2;
-    let y = rng.random_range(0..=GRID_MAX_Y as u32) as f32 * 0.2;
+    // The uniform draw as it always was (`as f32 * GRID`, not `grid_pos`), for the same reason.
+    let x = rng.random_range(0..=GRID_MAX_X as u32) as f32 * GRID;
+    let y = rng.random_range(0..=GRID_MAX_Y as u32) as f32 * GRID;
     if paper_share <= 0.0 || !rng.random_bool(paper_share) {
         return (x, y);
     }

@@ -13,8 +13,8 @@ use crate::pure::PureNet;
 use pedreg_proto::Weights;
 use pedreg_sim::splitmix64 as mix;
 use pedreg_sim::{
-    Action, Env, GRID, GRID_MAX_X, GRID_MAX_Y, PAPER_START_CELLS, Pilot, Ratio, RobotMode,
-    Scenario, SimConfig, grid_pos,
+    Action, Env, GRID_MAX_X, GRID_MAX_Y, PAPER_START_CELLS, Pilot, Ratio, RobotMode, Scenario,
+    SimConfig, grid_pos,
 };
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
@@ -175,17 +175,12 @@ pub fn boundary_starts(count: usize, seed: u64) -> Vec<Start> {
     while out.len() < count.min(cells.len()) {
         let (gx, gy) = cells.swap_remove(rng.random_range(0..cells.len()));
         out.push(Start {
-            x: grid_metres(gx),
-            y: grid_metres(gy),
+            x: grid_pos(gx),
+            y: grid_pos(gy),
             named: false,
         });
     }
     out
-}
-
-fn grid_metres(index: i32) -> f32 {
-    // Rounded to 0.1 mm so that labels print as 0.4, 3.4, … rather than 0.40000004.
-    ((index as f32 * GRID) * 10_000.0).round() / 10_000.0
 }
 
 /// Everything one evaluation runs.
@@ -462,7 +457,7 @@ mod tests {
             let mut scores = Vec::new();
             for gx in 0..=GRID_MAX_X {
                 for gy in 0..=GRID_MAX_Y {
-                    scores.push((grid_metres(gx), grid_metres(gy), score(gx, gy)));
+                    scores.push((grid_pos(gx), grid_pos(gy), score(gx, gy)));
                 }
             }
             Pilot::new(&scores).unwrap()
