@@ -11,7 +11,9 @@ use crate::schedule::{EpsilonSchedule, episode_seed};
 use crate::starts::draw_start;
 use crate::supervisor::{HEARTBEAT, Heartbeat};
 use crate::switching::draw_switch;
-use pedreg_proto::v1::{EpisodeReport, Frame, InsertRequest, WeightsKind, insert_request::Item};
+use pedreg_proto::v1::{
+    EpisodeReport, Frame, InsertRequest, Position, WeightsKind, insert_request::Item,
+};
 use pedreg_qnet::QNet;
 use pedreg_replay::{FrameRef, ReplayError, TransitionMeta};
 use pedreg_sim::{Action, Env, Ratio, RobotMode, Scenario, SimConfig};
@@ -215,6 +217,16 @@ struct EpisodeStart {
     seed: u64,
     /// The pilot drives this episode.
     piloted: bool,
+}
+
+impl EpisodeStart {
+    /// Where the robot began, for the report (`None` for an episode without a robot).
+    fn robot_start(&self) -> Option<Position> {
+        match self.scenario.robot {
+            RobotMode::Controlled { x, y } | RobotMode::Fixed { x, y } => Some(Position { x, y }),
+            RobotMode::Absent => None,
+        }
+    }
 }
 
 impl Worker {
@@ -438,6 +450,7 @@ impl Worker {
                 switch_at: switch.map_or(0, |(at, _)| at),
                 switch_a: switch.map_or(0, |(_, r)| r.a),
                 switch_b: switch.map_or(0, |(_, r)| r.b),
+                robot_start: start.robot_start(),
             };
             tracing::debug!(
                 actor = self.config.index,

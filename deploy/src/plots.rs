@@ -4,6 +4,7 @@
 //! (Figs. 10, 14).
 
 use crate::{DeployError, Episode, EvalPlan, Policy, Row};
+use pedreg_sim::{GRID_MAX_X, GRID_MAX_Y, grid_pos};
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -51,8 +52,8 @@ pub fn trajectory(
         path
     );
     // The workspace grid, one line per 0.2 m cell.
-    for i in 0..=20 {
-        let x = i as f32 * 0.2;
+    for i in 0..=GRID_MAX_X {
+        let x = grid_pos(i);
         tryp!(
             chart.draw_series(LineSeries::new(
                 [(x, 0.0), (x, 8.0)],
@@ -61,8 +62,8 @@ pub fn trajectory(
             path
         );
     }
-    for j in 0..=40 {
-        let y = j as f32 * 0.2;
+    for j in 0..=GRID_MAX_Y {
+        let y = grid_pos(j);
         tryp!(
             chart.draw_series(LineSeries::new(
                 [(0.0, y), (4.0, y)],

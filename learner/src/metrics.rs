@@ -103,7 +103,14 @@ pub fn episode_record(e: &EpisodeReport) -> serde_json::Value {
         "piloted": e.piloted,
         // null: one ratio throughout.
         "switch": e.switch().map(|(at, (a, b))| format!("{a}:{b} at {at} s")),
+        // [x, y] in metres to the millimetre (0.4 as an f32 would print as 0.4000000059604645);
+        // null from actors that do not report it.
+        "robot_start": e.robot_start.map(|p| [p.x, p.y].map(millimetres)),
     })
+}
+
+fn millimetres(metres: f32) -> f64 {
+    (f64::from(metres) * 1e3).round() / 1e3
 }
 
 fn unix_seconds() -> f64 {
@@ -329,6 +336,7 @@ pub(crate) async fn start_prometheus(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use pedreg_proto::v1::Position;
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
     /// One HTTP/1.1 request to `addr`; the whole response.
@@ -409,6 +417,11 @@ mod tests {
         lines
             .write(&episode_record(&EpisodeReport::default()))
             .unwrap();
+        let started = EpisodeReport {
+            robot_start: Some(Position { x: 0.4, y: 7.4 }),
+            ..Default::default()
+        };
+        lines.write(&episode_record(&started)).unwrap();
         let text = std::fs::read_to_string(dir.path().join("m.jsonl")).unwrap();
         let parsed: Vec<serde_json::Value> = text
             .lines()
@@ -416,5 +429,7 @@ mod tests {
             .collect();
         assert_eq!(parsed[0]["updates"], 5);
         assert_eq!(parsed[1]["event"], "episode");
+        assert!(parsed[1]["robot_start"].is_null(), "{}", parsed[1]);
+        assert_eq!(parsed[2]["robot_start"], serde_json::json!([0.4, 7.4]));
     }
 }

@@ -68,6 +68,7 @@ fn replay_messages_round_trip() {
             switch_at: 300,
             switch_a: 1,
             switch_b: 11,
+            robot_start: Some(Position { x: 3.4, y: 7.4 }),
         })),
     });
     round_trip(&InsertSummary {

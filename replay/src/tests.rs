@@ -4,7 +4,7 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
-use pedreg_proto::v1::{EpisodeReport, Frame, Transition};
+use pedreg_proto::v1::{EpisodeReport, Frame, Position, Transition};
 use proptest::prelude::*;
 
 use crate::{
@@ -385,7 +385,16 @@ fn every_bad_field_is_rejected_named_and_counted() {
         ..Default::default()
     };
     assert!(store.report_episode(bad_report).is_err());
-    assert_eq!(store.stats().rejected_total, 15);
+    let nowhere = EpisodeReport {
+        robot_start: Some(Position {
+            x: 0.4,
+            y: f32::INFINITY,
+        }),
+        ..Default::default()
+    };
+    let err = store.report_episode(nowhere).unwrap_err();
+    assert!(err.to_string().contains("robot_start"), "{err}");
+    assert_eq!(store.stats().rejected_total, 16);
     store.check_consistency().unwrap();
 }
 

@@ -182,14 +182,15 @@ fn the_pilots_episodes_reach_the_learner_tagged() {
 
 /// Case-3-like episodes: with `--switch-share 1` every episode's ratio switches once, in the
 /// episode's middle half (5–15 s of 20), to another ratio, and its record in the learner's
-/// metrics says to which and when.
+/// metrics says to which and when; with `--paper-start-share 1` every episode's robot starts
+/// within 0.4 m (two grid cells each way) of one of the paper's starts, and its record says where.
 #[test]
-fn switched_episodes_reach_the_learner_with_their_switch() {
+fn switched_episodes_reach_the_learner_with_their_switch_and_start() {
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     let shm = format!("pedreg-test-{}-switch", std::process::id());
     let _learner = start_learner("learner", port, dir.path(), &shm, &[]);
-    let switch = ["--switch-share=1"];
+    let switch = ["--switch-share=1", "--paper-start-share=1"];
     let _actors = start_actors("actors", port, "shm", &shm, dir.path(), &switch);
     let metrics = dir.path().join("metrics.jsonl");
     let episodes = wait_for(DEADLINE, "two episodes reported", || {
@@ -204,6 +205,13 @@ fn switched_episodes_reach_the_learner_with_their_switch() {
         assert_ne!(Some(to), e["ratio"].as_str(), "{e}");
         let at: u32 = at.trim_end_matches(" s").parse().unwrap();
         assert!((5..=15).contains(&at), "{e}");
+        let start = e["robot_start"]
+            .as_array()
+            .unwrap_or_else(|| panic!("no robot start: {e}"));
+        let (x, y) = (start[0].as_f64().unwrap(), start[1].as_f64().unwrap());
+        // The paper's starts, (0.4, 2) m and (3.4, 7.4) m; the records round to the millimetre.
+        let near = |(px, py): (f64, f64)| (x - px).abs() <= 0.401 && (y - py).abs() <= 0.401;
+        assert!(near((0.4, 2.0)) || near((3.4, 7.4)), "{e}");
     }
 }
 

@@ -71,13 +71,21 @@ pub(super) fn validate_transition(
     Ok(())
 }
 
-/// Checks an episode report's ids and outflow.
+/// Checks an episode report's ids, outflow and robot start.
 pub(super) fn validate_report(e: &EpisodeReport, config: &ReplayConfig) -> Result<(), ReplayError> {
     check_ids(e.actor_id, e.env_id, config)?;
     if !e.accumulated_outflow.is_finite() {
         return Err(ReplayError::invalid(
             "accumulated_outflow",
             format!("{} is not finite", e.accumulated_outflow),
+        ));
+    }
+    if let Some(p) = &e.robot_start
+        && !(p.x.is_finite() && p.y.is_finite())
+    {
+        return Err(ReplayError::invalid(
+            "robot_start",
+            format!("({}, {}) is not a finite position in metres", p.x, p.y),
         ));
     }
     Ok(())
