@@ -105,12 +105,14 @@ pub fn episode_record(e: &EpisodeReport) -> serde_json::Value {
         "switch": e.switch().map(|(at, (a, b))| format!("{a}:{b} at {at} s")),
         // [x, y] in metres to the millimetre (0.4 as an f32 would print as 0.4000000059604645);
         // null from actors that do not report it.
-        "robot_start": e.robot_start.map(|p| [p.x, p.y].map(millimetres)),
+        "robot_start": e.robot_start.map(|p| [p.x, p.y].map(|v| decimals(f64::from(v), 3))),
     })
 }
 
-fn millimetres(metres: f32) -> f64 {
-    (f64::from(metres) * 1e3).round() / 1e3
+/// `value` rounded to `places` decimal places, for a JSON record a person reads.
+pub(crate) fn decimals(value: f64, places: i32) -> f64 {
+    let scale = 10f64.powi(places);
+    (value * scale).round() / scale
 }
 
 fn unix_seconds() -> f64 {

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::config::bad;
+use crate::metrics::decimals;
 use crate::{LearnerError, Policy};
 
 /// Evaluation during training: every `every_s`, the current main weights play greedy episodes
@@ -120,12 +121,12 @@ pub fn record(r: &EvalResult, updates: u64, policy: Policy, minutes: f64) -> ser
         "event": "evaluation",
         "updates": updates,
         "policy": policy,
-        "minutes": (minutes * 100.0).round() / 100.0,
+        "minutes": decimals(minutes, 2),
         "case": r.case,
         "start": r.start,
-        "gain_percent": (r.gain * 1000.0).round() / 1000.0,
-        "oracle_gain_percent": (r.oracle_gain * 1000.0).round() / 1000.0,
-        "percent_of_oracle": r.percent_of_oracle().map(|p| (p * 10.0).round() / 10.0),
+        "gain_percent": decimals(r.gain, 3),
+        "oracle_gain_percent": decimals(r.oracle_gain, 3),
+        "percent_of_oracle": r.percent_of_oracle().map(|p| decimals(p, 1)),
     })
 }
 
