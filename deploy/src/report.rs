@@ -167,6 +167,27 @@ struct EpisodeRecord<'a> {
     #[serde(serialize_with = "decimals3")]
     accumulated_outflow: f64,
     raw_exits: u64,
+    /// Where a moving robot ended (empty for the others).
+    #[serde(serialize_with = "optional_decimals2")]
+    end_x: Option<f32>,
+    #[serde(serialize_with = "optional_decimals2")]
+    end_y: Option<f32>,
+    /// The second from which it stayed within `SETTLED_RADIUS` of its end: a late one says the
+    /// way there cost the gain, an early one that the place did.
+    settled_s: Option<usize>,
+}
+
+/// How near its end a robot counts as settled: its own grid cell and the eight around it.
+const SETTLED_RADIUS: f32 = 0.3;
+
+/// The end of a track (one position per decision, one decision per second) and the second from
+/// which every later position lies within `SETTLED_RADIUS` of it; `None` for an empty track.
+fn settled(track: &[(f32, f32)]) -> Option<((f32, f32), usize)> {
+    let &end = track.last()?;
+    let near = |&(x, y): &(f32, f32)| (x - end.0).hypot(y - end.1) <= SETTLED_RADIUS;
+    let away = track.iter().rposition(|p| !near(p)).map_or(0, |k| k + 1);
+    // Position k is where the robot stands after decision k, at second k + 1.
+    Some((end, away + 1))
 }
 
 fn decimals3<S: serde::Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
@@ -180,7 +201,13 @@ fn optional_decimals3<S: serde::Serializer>(v: &Option<f64>, s: S) -> Result<S::
     }
 }
 
-/// Records as CSV text with a header line (fields quoted where CSV needs it).
+fn optional_decimals2<S: serde::Serializer>(v: &Option<f32>, s: S) -> Result<S::Ok, S::Error> {
+    match v {
+        Some(v) => s.collect_str(&format_args!("{v:.2}")),
+        None => s.serialize_str(""),
+    }
+}
+
 /// One line of results.csv as read back (the report over seeds, the learner's evaluation).
 #[derive(Debug, Clone, PartialEq, serde::Deserialize)]
 pub struct ResultLine {
@@ -291,6 +318,7 @@ fn shares(
         .collect()
 }
 
+/// Records as CSV text with a header line (fields quoted where CSV needs it).
 fn to_csv<T: serde::Serialize>(records: impl IntoIterator<Item = T>) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
     for record in records {
@@ -301,7 +329,8 @@ fn to_csv<T: serde::Serialize>(records: impl IntoIterator<Item = T>) -> String {
         .expect("the records are text")
 }
 
-/// Every episode as CSV (one header line): case, policy, start, run, seed and the outcome.
+/// Every episode as CSV (one header line): case, policy, start, run, seed, the outcome and, for
+/// moving robots, where the robot ended and from which second it stayed there.
 pub fn episodes_csv(plan: &EvalPlan, episodes: &[Episode]) -> String {
     let labels: Vec<(String, String)> = episodes
         .iter()
@@ -310,20 +339,22 @@ pub fn episodes_csv(plan: &EvalPlan, episodes: &[Episode]) -> String {
             (plan.policies[e.job.policy].label(), start)
         })
         .collect();
-    to_csv(
-        episodes
-            .iter()
-            .zip(&labels)
-            .map(|(e, (policy, start))| EpisodeRecord {
-                case: e.job.case.number(),
-                policy,
-                start,
-                run: e.job.run,
-                seed: e.job.seed,
-                accumulated_outflow: e.accumulated_outflow,
-                raw_exits: e.raw_exits,
-            }),
-    )
+    to_csv(episodes.iter().zip(&labels).map(|(e, (policy, start))| {
+        let moving = plan.policies[e.job.policy].moves();
+        let settled = settled(&e.track).filter(|_| moving);
+        EpisodeRecord {
+            case: e.job.case.number(),
+            policy,
+            start,
+            run: e.job.run,
+            seed: e.job.seed,
+            accumulated_outflow: e.accumulated_outflow,
+            raw_exits: e.raw_exits,
+            end_x: settled.map(|((x, _), _)| x),
+            end_y: settled.map(|((_, y), _)| y),
+            settled_s: settled.map(|(_, s)| s),
+        }
+    }))
 }
 
 /// The table as CSV (one header line).
@@ -356,6 +387,40 @@ pub fn pilot_route(pilots: &[Pilot]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_track_settles_where_it_stays_within_the_radius_of_its_end() {
+        assert_eq!(settled(&[]), None);
+        // Two seconds on the way, then a cell and its neighbour from second 3 on.
+        let track = [(0.4, 2.0), (0.4, 2.2), (0.6, 2.6), (0.8, 2.6), (0.6, 2.6)];
+        assert_eq!(settled(&track), Some(((0.6, 2.6), 3)));
+        // Leaving and coming back counts from the return.
+        let track = [(0.6, 2.6), (1.2, 2.6), (0.6, 2.6)];
+        assert_eq!(settled(&track), Some(((0.6, 2.6), 3)));
+        assert_eq!(settled(&[(1.0, 1.0); 4]), Some(((1.0, 1.0), 1)));
+    }
+
+    #[test]
+    fn episodes_csv_leaves_the_end_empty_for_robots_that_do_not_move() {
+        let record = |end: Option<((f32, f32), usize)>| EpisodeRecord {
+            case: 1,
+            policy: "p",
+            start: "-",
+            run: 0,
+            seed: 7,
+            accumulated_outflow: 1.0,
+            raw_exits: 2,
+            end_x: end.map(|((x, _), _)| x),
+            end_y: end.map(|((_, y), _)| y),
+            settled_s: end.map(|(_, s)| s),
+        };
+        assert_eq!(
+            to_csv([record(settled(&[(0.4, 2.0), (2.6, 3.2)])), record(None)]),
+            "case,policy,start,run,seed,accumulated_outflow,raw_exits,end_x,end_y,settled_s\n\
+             1,p,-,0,7,1.000,2,2.60,3.20,2\n\
+             1,p,-,0,7,1.000,2,,,\n"
+        );
+    }
 
     #[test]
     fn summary_statistics_and_gain() {
