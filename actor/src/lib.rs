@@ -7,10 +7,12 @@
 //! - [`schedule`]: exploration schedules (the paper's, Ape-X's) and seed derivation.
 //! - [`demonstrations`]: episodes the HRI map's pilot drives.
 //! - [`starts`], [`switching`]: where training episodes start and whether their ratio switches.
+//! - [`shaping`]: the reward shaping by the HRI maps.
 
 pub mod demonstrations;
 mod error;
 pub mod schedule;
+pub mod shaping;
 pub mod starts;
 pub mod supervisor;
 pub mod switching;

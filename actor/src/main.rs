@@ -4,6 +4,7 @@ use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
 use pedreg_actor::demonstrations::Demonstrations;
 use pedreg_actor::schedule::EpsilonSchedule;
+use pedreg_actor::shaping::Shaping;
 use pedreg_actor::supervisor::{SUPERVISOR_PID_ENV, SupervisorConfig, SupervisorStats, supervise};
 use pedreg_actor::worker::{self, Transport, WorkerConfig};
 use std::sync::Arc;
@@ -118,6 +119,14 @@ struct Common {
     /// [0.4, 2] or [3.4, 7.4], instead of anywhere on the grid (0: every start uniform).
     #[arg(long, default_value_t = 0.0)]
     paper_start_share: f64,
+    /// Scale β of the reward shaping by the --pilot-map maps (0: none): each move's reward gains
+    /// γ Φ(after) − Φ(before), Φ being β × the map's per-second gain at the robot's cell over
+    /// 1 − γ. It leaves the best policy as it was and credits a move when it is made.
+    #[arg(long, default_value_t = 0.0)]
+    shaping: f64,
+    /// γ of the shaping: the learner's discount, so that the terms telescope in its returns.
+    #[arg(long, default_value_t = 0.99)]
+    shaping_gamma: f64,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -177,6 +186,13 @@ impl Common {
         } else {
             None
         };
+        let shaping = if self.shaping == 0.0 {
+            None
+        } else {
+            let shaping = Shaping::load(self.shaping, self.shaping_gamma, &self.pilot_maps)
+                .map_err(anyhow::Error::msg)?;
+            Some(Arc::new(shaping))
+        };
         let schedule = match self.exploration {
             Exploration::Paper => EpsilonSchedule::PAPER,
             Exploration::ApeX => EpsilonSchedule::APE_X,
@@ -199,6 +215,7 @@ impl Common {
             demonstrations,
             switch_share: self.switch_share,
             paper_start_share: self.paper_start_share,
+            shaping,
         })
     }
 
@@ -236,6 +253,8 @@ impl Common {
         }
         args.push(format!("--switch-share={}", self.switch_share));
         args.push(format!("--paper-start-share={}", self.paper_start_share));
+        args.push(format!("--shaping={}", self.shaping));
+        args.push(format!("--shaping-gamma={}", self.shaping_gamma));
         if let Some(transport) = self.transport {
             args.push(format!(
                 "--transport={}",
@@ -466,5 +485,28 @@ mod tests {
         let worker = common(&args.iter().map(String::as_str).collect::<Vec<_>>());
         let config = worker.worker_config(0, 1).expect("a valid configuration");
         assert_eq!(config.paper_start_share, 0.25);
+    }
+
+    #[test]
+    fn the_workers_get_the_supervisors_shaping_and_it_needs_a_map() {
+        let supervisor = common(&[
+            "--shaping=0.5",
+            "--shaping-gamma=0.95",
+            "--pilot-map=2:1=../docs/hri/2-1/map.csv",
+        ]);
+        let args = supervisor.to_args();
+        assert!(args.contains(&"--shaping=0.5".to_string()), "{args:?}");
+        assert!(
+            args.contains(&"--shaping-gamma=0.95".to_string()),
+            "{args:?}"
+        );
+        let worker = common(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        assert!(worker.worker_config(0, 1).unwrap().shaping.is_some());
+        assert!(common(&[]).worker_config(0, 1).unwrap().shaping.is_none());
+        let err = common(&["--shaping=0.5"])
+            .worker_config(0, 1)
+            .expect_err("no map")
+            .to_string();
+        assert!(err.contains("--pilot-map"), "{err}");
     }
 }

@@ -8,6 +8,7 @@
 use crate::ActorError;
 use crate::demonstrations::Demonstrations;
 use crate::schedule::{EpsilonSchedule, episode_seed};
+use crate::shaping::Shaping;
 use crate::starts::draw_start;
 use crate::supervisor::{HEARTBEAT, Heartbeat};
 use crate::switching::draw_switch;
@@ -61,6 +62,8 @@ pub struct WorkerConfig {
     pub switch_share: f64,
     /// Share of the episodes that start near one of the paper's starts (`--paper-start-share`).
     pub paper_start_share: f64,
+    /// The reward shaping by the maps (`--shaping`); `None`: the rewards are the outflow.
+    pub shaping: Option<Arc<Shaping>>,
 }
 
 /// Where the time of a worker goes, summed since start.
@@ -381,9 +384,9 @@ impl Worker {
         } = *episode;
         let (start, acted) = (episode.starts[env_id], episode.acted[env_id]);
         let env = &mut self.envs[env_id];
+        let at = env.info().robot.unwrap_or_default();
         let (action, demonstration, epsilon) = match &self.config.demonstrations {
             Some(demos) if start.piloted => {
-                let at = env.info().robot.unwrap_or_default();
                 let epsilon = demos.epsilon(epsilon);
                 let (action, piloted) =
                     demos.action(&start.scenario, step, at, epsilon, &mut self.rng);
@@ -399,7 +402,10 @@ impl Worker {
         self.frames
             .of_mut(env_id)
             .copy_from_slice(outcome.observation);
-        let (reward, outcome_done, info) = (outcome.reward, outcome.done, outcome.info);
+        let (mut reward, outcome_done, info) = (outcome.reward, outcome.done, outcome.info);
+        if let Some(shaping) = &self.config.shaping {
+            reward += shaping.term(&start.scenario, step, at, info.robot.unwrap_or(at));
+        }
         if self.times.steps.is_multiple_of(RENDER_SAMPLE_EVERY) {
             let started = Instant::now();
             pedreg_sim::render_into(&env.scene(), self.resolution, &mut self.render_scratch)

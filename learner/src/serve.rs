@@ -377,7 +377,7 @@ fn spawn_actors(
         .arg(config.train.seed.to_string())
         .arg(format!("--switch-share={}", config.switch_share))
         .arg(format!("--paper-start-share={}", config.paper_start_share));
-    command.args(config.pilot.actor_args());
+    command.args(config.pilot.actor_args(config.train.gamma));
     if !config.replay_source.external.is_empty() {
         // Through the learner, which forwards inserts to the external replay (the learner's shm
         // service does not exist then).

@@ -11,6 +11,51 @@ use std::collections::BinaryHeap;
 const WIDTH: i32 = GRID_MAX_X + 1;
 const HEIGHT: i32 = GRID_MAX_Y + 1;
 
+/// A map's scores on every cell of the robot's grid: a cell the map leaves out (a coarse map, or
+/// the workspace's last row and column) takes the score of the nearest mapped cell. What the
+/// pilot routes by and what the actors' reward shaping reads (`actor --shaping`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CellScores {
+    /// Index `gx * HEIGHT + gy`.
+    score: Vec<f64>,
+}
+
+impl CellScores {
+    /// From scores at grid positions in metres; `None` without a grid position among them.
+    pub fn new(scores: &[(f32, f32, f64)]) -> Option<Self> {
+        let mapped: Vec<((i32, i32), f64)> = scores
+            .iter()
+            .filter_map(|&(x, y, s)| grid_cell(x, y).ok().map(|c| (c, s)))
+            .collect();
+        if mapped.is_empty() {
+            return None;
+        }
+        let score = cells()
+            .map(|(gx, gy)| {
+                let nearest = mapped
+                    .iter()
+                    .min_by_key(|((mx, my), _)| (mx - gx).pow(2) + (my - gy).pow(2));
+                nearest.map_or(0.0, |(_, s)| *s)
+            })
+            .collect();
+        Some(Self { score })
+    }
+
+    /// The score of the grid position (x, y) in metres (off the grid: its nearest edge cell's).
+    pub fn at(&self, x: f32, y: f32) -> f64 {
+        self.score[cell_index(x, y)]
+    }
+}
+
+/// The index of the grid cell at (x, y) in metres, clamped to the grid.
+fn cell_index(x: f32, y: f32) -> usize {
+    let (gx, gy) = grid_cell(x, y).unwrap_or_else(|_| {
+        let near = |v: f32, max: i32| ((v / crate::GRID).round() as i32).clamp(0, max);
+        (near(x, GRID_MAX_X), near(y, GRID_MAX_Y))
+    });
+    index(gx, gy)
+}
+
 /// The pilot's move from every grid cell, computed once per map.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Pilot {
@@ -26,21 +71,7 @@ impl Pilot {
     /// cell the map leaves out (a coarse map, or the workspace's last row and column) takes the
     /// score of the nearest mapped cell.
     pub fn new(scores: &[(f32, f32, f64)]) -> Option<Self> {
-        let mapped: Vec<((i32, i32), f64)> = scores
-            .iter()
-            .filter_map(|&(x, y, s)| grid_cell(x, y).ok().map(|c| (c, s)))
-            .collect();
-        if mapped.is_empty() {
-            return None;
-        }
-        let score: Vec<f64> = cells()
-            .map(|(gx, gy)| {
-                let nearest = mapped
-                    .iter()
-                    .min_by_key(|((mx, my), _)| (mx - gx).pow(2) + (my - gy).pow(2));
-                nearest.map_or(0.0, |(_, s)| *s)
-            })
-            .collect();
+        let score = CellScores::new(scores)?.score;
         // The best pair of neighbours by their mean score; ties go to the first found.
         let mut pair = ((0, 0), (0, 1));
         let mut best = f64::NEG_INFINITY;
@@ -276,17 +307,38 @@ mod tests {
         assert!(path.contains(&(10, 2)) || path.contains(&(11, 2)));
     }
 
-    #[test]
-    fn cells_a_coarse_map_leaves_out_take_the_nearest_mapped_score() {
-        // A 0.4 m map (even cells only) whose best cell is (4, 6): the pair is it and a
-        // neighbour that inherits its score.
-        let scores: Vec<_> = grid(|gx, gy| if (gx, gy) == (4, 6) { 5.0 } else { 0.0 })
+    /// The scores of a 0.4 m map: the cells with even grid indices.
+    fn even_cells(scores: Vec<(f32, f32, f64)>) -> Vec<(f32, f32, f64)> {
+        scores
             .into_iter()
             .filter(|&(x, y, _)| {
                 let (gx, gy) = grid_cell(x, y).unwrap();
                 gx % 2 == 0 && gy % 2 == 0
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn cell_scores_fill_the_grid_from_the_nearest_mapped_cell() {
+        // Mapped on even cells only; a cell between two mapped ones takes the first's score.
+        let scores = even_cells(grid(|gx, gy| f64::from(gx * 100 + gy)));
+        let filled = CellScores::new(&scores).unwrap();
+        assert_eq!(filled.at(0.8, 1.2), 406.0);
+        assert_eq!(filled.at(0.8, 1.0), 404.0);
+        // Off the grid: the nearest edge cell.
+        assert_eq!(filled.at(-1.0, 1.2), filled.at(0.0, 1.2));
+        assert_eq!(
+            filled.at(99.0, 99.0),
+            filled.at(grid_pos(GRID_MAX_X), grid_pos(GRID_MAX_Y))
+        );
+        assert!(CellScores::new(&[]).is_none());
+    }
+
+    #[test]
+    fn cells_a_coarse_map_leaves_out_take_the_nearest_mapped_score() {
+        // A 0.4 m map (even cells only) whose best cell is (4, 6): the pair is it and a
+        // neighbour that inherits its score.
+        let scores = even_cells(grid(|gx, gy| if (gx, gy) == (4, 6) { 5.0 } else { 0.0 }));
         let pilot = Pilot::new(&scores).unwrap();
         assert!(pilot.pair.contains(&(0.8, 1.2)), "{:?}", pilot.pair);
         assert!(Pilot::new(&[]).is_none());

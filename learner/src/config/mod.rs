@@ -530,6 +530,14 @@ impl LearnerConfig {
         self.output.validate()?;
         self.evaluation.validate()?;
         self.pilot.validate()?;
+        if self.pilot.shaping > 0.0 && !self.train.bootstrap_at_time_limit {
+            // A terminal end would drop γ Φ of the last cell, which does not telescope.
+            bad(
+                "pilot.shaping",
+                self.pilot.shaping,
+                "0 unless train.bootstrap_at_time_limit is on",
+            )?;
+        }
         Ok(ValidConfig(self))
     }
 }

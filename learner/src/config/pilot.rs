@@ -23,6 +23,11 @@ pub struct PilotConfig {
     /// ε of the pilot's episodes (0..=1; `actor --pilot-epsilon`). Unset: the actors' schedule,
     /// whose first 250 episodes are all random, the pilot's too.
     pub epsilon: Option<f64>,
+    /// Scale β of the reward shaping by these maps in every episode (`actor --shaping`; 0: none):
+    /// each move's reward gains γ Φ(after) − Φ(before), Φ = β × the map's per-second gain at the
+    /// robot's cell / (1 − γ), with the learner's γ. It leaves the best policy as it was
+    /// (potential-based) and needs `train.bootstrap_at_time_limit`.
+    pub shaping: f64,
 }
 
 impl Default for PilotConfig {
@@ -40,6 +45,7 @@ impl Default for PilotConfig {
             ],
             ratio_shares: Vec::new(),
             epsilon: None,
+            shaping: 0.0,
         }
     }
 }
@@ -55,22 +61,27 @@ impl PilotConfig {
                 .any(|(_, share)| share > 0.0)
     }
 
-    /// The flags that turn the pilot on in the actors `learner serve` starts. Empty when every
-    /// share is 0, or when a map is missing (the run goes on without demonstrations and says so once,
-    /// as the evaluation does without its maps).
-    pub(crate) fn actor_args(&self) -> Vec<String> {
-        if !self.is_on() {
+    /// The flags that turn the pilot and the shaping (by the learner's `gamma`) on in the actors
+    /// `learner serve` starts. Empty when every share and the shaping are 0, or when a map is
+    /// missing (the run goes on without them and says so once, as the evaluation does without
+    /// its maps).
+    pub(crate) fn actor_args(&self, gamma: f64) -> Vec<String> {
+        if !self.is_on() && self.shaping == 0.0 {
             return Vec::new();
         }
         let missing = crate::evaluation::missing_maps(&self.maps);
         if !missing.is_empty() {
             tracing::warn!(
-                "no pilot demonstrations: pilot.maps names no such file: {} (run from the project's root or give other maps; pilot.share = 0 with pilot.ratio_shares = [] silences this)",
+                "no pilot demonstrations and no shaping: pilot.maps names no such file: {} (run from the project's root or give other maps; pilot.share = 0 with pilot.ratio_shares = [] and pilot.shaping = 0 silences this)",
                 missing.join(", ")
             );
             return Vec::new();
         }
         let mut args = vec![format!("--pilot-share={}", self.share)];
+        if self.shaping > 0.0 {
+            args.push(format!("--shaping={}", self.shaping));
+            args.push(format!("--shaping-gamma={gamma}"));
+        }
         args.extend(self.maps.iter().map(|m| format!("--pilot-map={m}")));
         args.extend(
             self.ratio_shares
@@ -122,11 +133,14 @@ impl PilotConfig {
                 );
             }
         }
-        if self.is_on() && self.maps.is_empty() {
+        if !(self.shaping.is_finite() && (0.0..=100.0).contains(&self.shaping)) {
+            return bad("pilot.shaping", self.shaping, "in 0..=100 (0: no shaping)");
+        }
+        if (self.is_on() || self.shaping > 0.0) && self.maps.is_empty() {
             return bad(
                 "pilot.maps",
                 "[]",
-                "at least one RATIO=FILE when a pilot share is above 0",
+                "at least one RATIO=FILE when a pilot share or pilot.shaping is above 0",
             );
         }
         Ok(())

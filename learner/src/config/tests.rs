@@ -213,13 +213,13 @@ fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
         ["2:1=0.75", "1:3=0.75"]
     );
     assert!(
-        LearnerConfig::paper().pilot.actor_args().is_empty(),
+        LearnerConfig::paper().pilot.actor_args(0.99).is_empty(),
         "share 0"
     );
     let dir = tempfile::tempdir().unwrap();
     let (mut pilot, map_flag) = on_one_map(LearnerConfig::cpu().pilot, dir.path());
     assert_eq!(
-        pilot.actor_args(),
+        pilot.actor_args(0.99),
         [
             "--pilot-share=0.5".to_string(),
             map_flag,
@@ -227,9 +227,15 @@ fn the_pilot_is_on_in_the_cpu_preset_and_off_without_its_maps() {
         ]
     );
     pilot.epsilon = Some(0.05);
-    assert_eq!(pilot.actor_args().last().unwrap(), "--pilot-epsilon=0.05");
+    assert_eq!(
+        pilot.actor_args(0.99).last().unwrap(),
+        "--pilot-epsilon=0.05"
+    );
     pilot.maps.push("5:1=no/such/map.csv".into());
-    assert!(pilot.actor_args().is_empty(), "a missing map turns it off");
+    assert!(
+        pilot.actor_args(0.99).is_empty(),
+        "a missing map turns it off"
+    );
 }
 
 #[test]
@@ -238,7 +244,7 @@ fn a_ratio_share_reaches_the_actors_and_turns_the_pilot_on_alone() {
     let (mut pilot, map_flag) = on_one_map(LearnerConfig::paper().pilot, dir.path());
     pilot.validate().unwrap();
     assert_eq!(
-        pilot.actor_args(),
+        pilot.actor_args(0.99),
         [
             "--pilot-share=0".to_string(),
             map_flag,
@@ -246,10 +252,44 @@ fn a_ratio_share_reaches_the_actors_and_turns_the_pilot_on_alone() {
         ]
     );
     pilot.ratio_shares = vec!["2:1=0".into()];
-    assert!(pilot.actor_args().is_empty(), "every share 0");
+    assert!(pilot.actor_args(0.99).is_empty(), "every share 0");
     let overridden = dev()
         .with_overrides(&[r#"pilot.ratio_shares=["2:1=0.75", "1:3=0.75"]"#.into()])
         .unwrap();
     overridden.clone().validate().unwrap();
     assert_eq!(overridden.pilot.ratio_shares.len(), 2);
+}
+
+#[test]
+fn the_shaping_reaches_the_actors_with_the_learners_gamma_and_needs_bootstrapping() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut pilot, map_flag) = on_one_map(LearnerConfig::paper().pilot, dir.path());
+    pilot.ratio_shares.clear();
+    assert!(pilot.actor_args(0.99).is_empty(), "no share, no shaping");
+    pilot.shaping = 0.5;
+    assert_eq!(
+        pilot.actor_args(0.95),
+        [
+            "--pilot-share=0".to_string(),
+            "--shaping=0.5".to_string(),
+            "--shaping-gamma=0.95".to_string(),
+            map_flag,
+        ]
+    );
+    let shaped = |extra: &str| {
+        dev()
+            .with_overrides(&["pilot.shaping=0.5".into(), extra.into()])
+            .unwrap()
+            .validate()
+    };
+    shaped("train.gamma=0.99").unwrap();
+    let e = shaped("train.bootstrap_at_time_limit=false")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("pilot.shaping") && e.contains("bootstrap_at_time_limit"),
+        "{e}"
+    );
+    let e = shaped("pilot.shaping=-1").unwrap_err().to_string();
+    assert!(e.contains("pilot.shaping = -1"), "{e}");
 }

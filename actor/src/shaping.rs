@@ -1,0 +1,193 @@
+//! Reward shaping by the HRI maps (`actor --shaping β`): each move's reward gains
+//! `F = γ Φ(after) − Φ(before)`, where Φ at the robot's cell is β times the map's gain there over
+//! no robot, per second, divided by 1 − γ: the discounted worth of staying on that cell. Shaping
+//! of this form leaves the best policy what it was (Ng, Harada and Russell 1999: over a return
+//! the terms telescope to γⁿ Φ(sₙ) − Φ(s₀)), and it credits a move when it is made, where the
+//! outflow answers it only tens of seconds later. The learner must bootstrap the time limit
+//! (`train.bootstrap_at_time_limit`) and pass its own γ, or the terms do not telescope.
+
+use pedreg_sim::{CellScores, HriRow, Pilot, Ratio, Scenario};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// The potentials of the ratios that have a map.
+#[derive(Debug, Clone)]
+pub struct Shaping {
+    gamma: f64,
+    /// Per ratio, Φ of every grid cell.
+    potentials: HashMap<Ratio, CellScores>,
+}
+
+impl Shaping {
+    /// β > 0 (the scale of Φ), the learner's γ in (0, 1) and the maps, `RATIO=FILE` of
+    /// `sim hri-map` (each with its no-robot row and the `meta.txt` beside it, for the seconds
+    /// the map's episodes lasted).
+    pub fn load(beta: f64, gamma: f64, maps: &[String]) -> Result<Self, String> {
+        if !(beta.is_finite() && beta > 0.0 && beta <= 100.0) {
+            return Err(format!(
+                "--shaping {beta} is out of range: use 0 (none) or up to 100"
+            ));
+        }
+        if !(gamma > 0.0 && gamma < 1.0) {
+            return Err(format!(
+                "--shaping-gamma {gamma} is out of range: use the learner's γ, in (0, 1)"
+            ));
+        }
+        if maps.is_empty() {
+            return Err("--shaping needs at least one --pilot-map RATIO=FILE".into());
+        }
+        let mut potentials = HashMap::new();
+        for spec in maps {
+            let (ratio, path) =
+                Pilot::parse_map_spec(spec).map_err(|e| format!("--pilot-map {spec:?}: {e}"))?;
+            let potential = potential_of(Path::new(path), beta / (1.0 - gamma))
+                .map_err(|e| format!("--shaping with --pilot-map {spec:?}: {e}"))?;
+            potentials.insert(ratio, potential);
+        }
+        Ok(Self { gamma, potentials })
+    }
+
+    /// Φ of the robot at (x, y) under `ratio`; 0 for a ratio without a map.
+    fn potential(&self, ratio: Ratio, (x, y): (f32, f32)) -> f64 {
+        self.potentials.get(&ratio).map_or(0.0, |p| p.at(x, y))
+    }
+
+    /// The term added to the reward of decision `step` of `scenario`, which moved the robot from
+    /// `before` to `after` (after a switch, Φ is the new ratio's).
+    pub fn term(
+        &self,
+        scenario: &Scenario,
+        step: u32,
+        before: (f32, f32),
+        after: (f32, f32),
+    ) -> f32 {
+        let next = self.potential(scenario.ratio_at(step + 1), after);
+        (self.gamma * next - self.potential(scenario.ratio_at(step), before)) as f32
+    }
+}
+
+/// Φ per cell of the map at `path`: `scale` × (the cell's mean outflow − no robot's) / seconds.
+fn potential_of(path: &Path, scale: f64) -> Result<CellScores, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let rows = HriRow::parse_map(&text)?;
+    let baseline = rows
+        .iter()
+        .find(|r| r.position().is_none())
+        .ok_or("the map has no no-robot row (`none,none`) to measure gains against")?
+        .mean;
+    let meta = path.with_file_name("meta.txt");
+    let seconds = map_seconds(&meta)?;
+    let gains: Vec<(f32, f32, f64)> = rows
+        .iter()
+        .filter_map(|r| {
+            r.position()
+                .map(|(x, y)| (x, y, scale * (r.mean - baseline) / seconds))
+        })
+        .collect();
+    CellScores::new(&gains).ok_or_else(|| "the map has no robot position".into())
+}
+
+/// The `seconds N` line of a map's meta.txt.
+fn map_seconds(meta: &Path) -> Result<f64, String> {
+    let text = std::fs::read_to_string(meta).map_err(|e| {
+        format!(
+            "cannot read {} ({e}): shaping needs the map's episode length, which `sim hri-map` writes there",
+            meta.display()
+        )
+    })?;
+    text.lines()
+        .find_map(|line| line.strip_prefix("seconds "))
+        .and_then(|s| s.trim().parse::<f64>().ok())
+        .filter(|s| *s > 0.0)
+        .ok_or_else(|| format!("{} has no `seconds N` line with N > 0", meta.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 2:1 map in `dir`: no robot 4000 over 400 s, (1, 1) 4400 (+1 person/s), (1, 1.2) 4200,
+    /// and every other listed cell 4000.
+    fn write_map(dir: &Path, meta: Option<&str>) -> String {
+        let mut text =
+            String::from("x,y,runs,mean,sd,raw_mean,values\nnone,none,1,4000,0,4000,4000\n");
+        for (x, y, v) in [(1.0, 1.0, 4400.0), (1.0, 1.2, 4200.0), (3.0, 3.0, 4000.0)] {
+            text += &format!("{x},{y},1,{v},0,{v},{v}\n");
+        }
+        std::fs::write(dir.join("map.csv"), text).unwrap();
+        if let Some(meta) = meta {
+            std::fs::write(dir.join("meta.txt"), meta).unwrap();
+        }
+        format!("2:1={}", dir.join("map.csv").display())
+    }
+
+    #[test]
+    fn a_move_gains_the_discounted_difference_of_the_cells_potentials() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = write_map(dir.path(), Some("ratio 2:1\nseconds 400\nruns 1\n"));
+        let shaping = Shaping::load(0.5, 0.9, &[spec]).unwrap();
+        // Φ(1, 1) = 0.5 × 1 person/s / (1 − 0.9) = 5; Φ(1, 1.2) = 2.5; Φ far away = 0.
+        let scenario = Scenario::with_ratio("2:1".parse().unwrap());
+        let up = shaping.term(&scenario, 0, (1.0, 1.2), (1.0, 1.0));
+        assert!((up - (0.9 * 5.0 - 2.5) as f32).abs() < 1e-5, "{up}");
+        let away = shaping.term(&scenario, 0, (1.0, 1.0), (1.0, 1.2));
+        assert!((away - (0.9 * 2.5 - 5.0) as f32).abs() < 1e-5, "{away}");
+        // Staying on a cell costs (1 − γ) Φ per second: over an endless stay the terms sum to −Φ,
+        // what telescoping says.
+        let stay = shaping.term(&scenario, 0, (1.0, 1.0), (1.0, 1.0));
+        assert!((stay + 0.5).abs() < 1e-5, "{stay}");
+        // A ratio without a map is not shaped.
+        let other = Scenario::with_ratio("1:3".parse().unwrap());
+        assert_eq!(shaping.term(&other, 0, (1.0, 1.2), (1.0, 1.0)), 0.0);
+    }
+
+    #[test]
+    fn after_a_switch_the_new_ratios_potential_applies() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = write_map(dir.path(), Some("seconds 400\n"));
+        let shaping = Shaping::load(1.0, 0.5, &[spec]).unwrap();
+        let scenario = Scenario {
+            switch: Some((10, "1:3".parse().unwrap())),
+            ..Scenario::with_ratio("2:1".parse().unwrap())
+        };
+        // Decision 9 ends in the 1:3 phase, which has no map: the 2:1 potential (2) is given up.
+        let last = shaping.term(&scenario, 9, (1.0, 1.0), (1.0, 1.0));
+        assert!((last + 2.0).abs() < 1e-6, "{last}");
+        assert_eq!(shaping.term(&scenario, 10, (1.0, 1.0), (1.0, 1.0)), 0.0);
+    }
+
+    #[test]
+    fn bad_settings_and_maps_are_refused_with_what_to_do() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = write_map(dir.path(), None);
+        let e = Shaping::load(1.0, 0.99, std::slice::from_ref(&spec)).unwrap_err();
+        assert!(e.contains("meta.txt") && e.contains("sim hri-map"), "{e}");
+        std::fs::write(dir.path().join("meta.txt"), "ratio 2:1\n").unwrap();
+        let e = Shaping::load(1.0, 0.99, std::slice::from_ref(&spec)).unwrap_err();
+        assert!(e.contains("seconds N"), "{e}");
+        assert!(
+            Shaping::load(0.0, 0.99, std::slice::from_ref(&spec))
+                .unwrap_err()
+                .contains("--shaping 0")
+        );
+        assert!(
+            Shaping::load(1.0, 1.0, std::slice::from_ref(&spec))
+                .unwrap_err()
+                .contains("(0, 1)")
+        );
+        assert!(
+            Shaping::load(1.0, 0.99, &[])
+                .unwrap_err()
+                .contains("--pilot-map")
+        );
+        std::fs::write(dir.path().join("meta.txt"), "seconds 400\n").unwrap();
+        std::fs::write(
+            dir.path().join("map.csv"),
+            "x,y,runs,mean,sd,raw_mean,values\n1,1,1,4,0,4,4\n",
+        )
+        .unwrap();
+        let e = Shaping::load(1.0, 0.99, &[spec]).unwrap_err();
+        assert!(e.contains("no-robot row"), "{e}");
+    }
+}
