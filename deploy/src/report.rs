@@ -177,8 +177,11 @@ struct EpisodeRecord<'a> {
     settled_s: Option<usize>,
 }
 
-/// How near its end a robot counts as settled: its own grid cell and the eight around it.
-const SETTLED_RADIUS: f32 = 0.3;
+/// How near its end a robot counts as settled: the region a learned policy roams once it is
+/// there (the paper's four moves have no "stay"; the shipped policy strays 0.5 m and more around
+/// the merge to the end), and a third of the way between the 2:1 map's left-wall plateau and the
+/// merge.
+const SETTLED_RADIUS: f32 = 1.0;
 
 /// The end of a track (one position per decision, one decision per second) and the second from
 /// which every later position lies within `SETTLED_RADIUS` of it; `None` for an empty track.
@@ -391,11 +394,11 @@ mod tests {
     #[test]
     fn a_track_settles_where_it_stays_within_the_radius_of_its_end() {
         assert_eq!(settled(&[]), None);
-        // Two seconds on the way, then a cell and its neighbour from second 3 on.
-        let track = [(0.4, 2.0), (0.4, 2.2), (0.6, 2.6), (0.8, 2.6), (0.6, 2.6)];
+        // Two seconds on the way, then within 1 m of the end from second 3 on.
+        let track = [(0.4, 0.8), (0.4, 1.4), (0.6, 2.6), (1.4, 2.6), (0.6, 2.6)];
         assert_eq!(settled(&track), Some(((0.6, 2.6), 3)));
         // Leaving and coming back counts from the return.
-        let track = [(0.6, 2.6), (1.2, 2.6), (0.6, 2.6)];
+        let track = [(0.6, 2.6), (1.8, 2.6), (0.6, 2.6)];
         assert_eq!(settled(&track), Some(((0.6, 2.6), 3)));
         assert_eq!(settled(&[(1.0, 1.0); 4]), Some(((1.0, 1.0), 1)));
     }
