@@ -1,6 +1,8 @@
-//! Exploration schedules and seed derivation: pure functions, so runs are reproducible.
+//! Exploration schedules, the ε-greedy choice and seed derivation: pure functions (given the
+//! random stream), so runs are reproducible.
 
-use pedreg_sim::splitmix64;
+use pedreg_sim::{Action, splitmix64};
+use rand::Rng;
 use serde::Deserialize;
 
 /// How an actor's ε is chosen.
@@ -124,6 +126,16 @@ pub fn actor_seed(run_seed: u64, index: u32) -> u64 {
 /// The seed of one environment's episode within an actor.
 pub fn episode_seed(actor_seed: u64, env: u32, episode: u64) -> u64 {
     splitmix64(splitmix64(actor_seed ^ (u64::from(env) << 48)) ^ episode)
+}
+
+/// ε-greedy on one environment's Q-values. The actor draws an f32 and then the action, not
+/// `pedreg_qnet::epsilon_greedy_row`'s f64, so that a seed keeps giving the same actions.
+pub(crate) fn select_action(q: &[f32], epsilon: f32, rng: &mut impl Rng) -> Action {
+    if rng.random::<f32>() < epsilon {
+        Action::ALL[rng.random_range(0..4)]
+    } else {
+        Action::ALL[pedreg_qnet::argmax(q) as usize]
+    }
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@
 
 use crate::ActorError;
 use crate::demonstrations::Demonstrations;
-use crate::schedule::{EpsilonSchedule, episode_seed};
+use crate::schedule::{EpsilonSchedule, episode_seed, select_action};
 use crate::shaping::Shaping;
 use crate::starts::draw_start;
 use crate::supervisor::{HEARTBEAT, Heartbeat};
@@ -17,7 +17,7 @@ use pedreg_proto::v1::{
 };
 use pedreg_qnet::QNet;
 use pedreg_replay::{FrameRef, ReplayError, TransitionMeta};
-use pedreg_sim::{Action, Env, Ratio, RobotMode, Scenario, SimConfig};
+use pedreg_sim::{Env, Ratio, RobotMode, Scenario, SimConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::io::Write;
@@ -523,16 +523,6 @@ fn unless_stopped(
             } => None,
         }
     })
-}
-
-/// ε-greedy on one environment's Q-values. The actor draws an f32 and then the action, not
-/// `pedreg_qnet::epsilon_greedy_row`'s f64, so that a seed keeps giving the same actions.
-fn select_action(q: &[f32], epsilon: f32, rng: &mut ChaCha8Rng) -> Action {
-    if rng.random::<f32>() < epsilon {
-        Action::ALL[rng.random_range(0..4)]
-    } else {
-        Action::ALL[pedreg_qnet::argmax(q) as usize]
-    }
 }
 
 /// A square RGB frame of the actor's resolution, borrowed.
