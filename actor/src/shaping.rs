@@ -96,9 +96,8 @@ fn map_seconds(meta: &Path) -> Result<f64, String> {
             meta.display()
         )
     })?;
-    text.lines()
-        .find_map(|line| line.strip_prefix("seconds "))
-        .and_then(|s| s.trim().parse::<f64>().ok())
+    HriRow::meta_value(&text, "seconds")
+        .and_then(|s| s.parse::<f64>().ok())
         .filter(|s| *s > 0.0)
         .ok_or_else(|| format!("{} has no `seconds N` line with N > 0", meta.display()))
 }

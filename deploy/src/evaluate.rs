@@ -318,10 +318,8 @@ pub fn check_map_calibration(map: &Path, calibration: Calibration) -> Result<(),
     let Ok(text) = std::fs::read_to_string(&meta) else {
         return Ok(());
     };
-    let made_with = text
-        .lines()
-        .find_map(|l| l.strip_prefix("calibration "))
-        .map_or(Calibration::GeodesicV3.name(), str::trim);
+    let made_with = pedreg_sim::HriRow::meta_value(&text, "calibration")
+        .unwrap_or(Calibration::GeodesicV3.name());
     if made_with != calibration.name() {
         return Err(DeployError::Eval(format!(
             "--hri-map {} was made with calibration {made_with} ({}), but this evaluation runs {calibration}; pass --calibration {made_with} or a map of {calibration}",

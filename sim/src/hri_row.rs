@@ -74,6 +74,16 @@ impl HriRow {
             .map(|(n, row)| row.map_err(|e| format!("row {}: {e}", n + 2)))
             .collect()
     }
+
+    /// The value of `key` in the text of a map's `meta.txt`, which `sim hri-map` writes beside
+    /// `map.csv` as one `key value` line per setting (`seconds 400`, `calibration closed-v2`).
+    pub fn meta_value<'a>(meta: &'a str, key: &str) -> Option<&'a str> {
+        meta.lines().find_map(|line| {
+            line.strip_prefix(key)
+                .and_then(|rest| rest.strip_prefix(' '))
+                .map(str::trim)
+        })
+    }
 }
 
 fn coordinate<S: Serializer>(v: &Option<f32>, s: S) -> Result<S::Ok, S::Error> {
@@ -105,4 +115,19 @@ fn parse_run_values<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Erro
     text.split(';')
         .map(|v| v.trim().parse().map_err(serde::de::Error::custom))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_meta_value_is_found_by_its_whole_key() {
+        let meta = "calibration closed-v2\nseconds 400\nseconds_total 9\nruns 5 \n";
+        assert_eq!(HriRow::meta_value(meta, "seconds"), Some("400"));
+        assert_eq!(HriRow::meta_value(meta, "runs"), Some("5"));
+        assert_eq!(HriRow::meta_value(meta, "calibration"), Some("closed-v2"));
+        assert_eq!(HriRow::meta_value(meta, "ratio"), None);
+        assert_eq!(HriRow::meta_value("secondsx 3\n", "seconds"), None);
+    }
 }
