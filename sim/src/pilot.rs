@@ -135,10 +135,10 @@ impl Pilot {
         Ok((ratio, path))
     }
 
-    /// The move from the grid position (x, y) in metres.
+    /// The move from the grid position (x, y) in metres (off the grid: its nearest cell's, as
+    /// the scores are read).
     pub fn action(&self, x: f32, y: f32) -> Action {
-        let (gx, gy) = grid_cell(x, y).unwrap_or((0, 0));
-        self.moves[index(gx.clamp(0, GRID_MAX_X), gy.clamp(0, GRID_MAX_Y))]
+        self.moves[cell_index(x, y)]
     }
 }
 
@@ -305,6 +305,21 @@ mod tests {
         let path = drive(&pilot, (10, 38), 200);
         assert!(path.iter().all(|&(gx, gy)| gy != 20 || gx == 0), "{path:?}");
         assert!(path.contains(&(10, 2)) || path.contains(&(11, 2)));
+    }
+
+    #[test]
+    fn off_the_grid_the_pilot_moves_as_from_the_nearest_cell() {
+        let scores = grid(|gx, gy| -f64::from((gx - 10).pow(2) + (gy - 20).pow(2)));
+        let pilot = Pilot::new(&scores).unwrap();
+        // Between cells: the nearest one's move (towards the peak, down and left from there),
+        // not the corner's (up or right).
+        assert_eq!(pilot.action(3.01, 5.99), pilot.action(3.0, 6.0));
+        assert_ne!(pilot.action(3.01, 5.99), pilot.action(0.0, 0.0));
+        // Outside the workspace: its nearest edge cell's.
+        assert_eq!(
+            pilot.action(-1.0, 9.0),
+            pilot.action(0.0, grid_pos(GRID_MAX_Y))
+        );
     }
 
     /// The scores of a 0.4 m map: the cells with even grid indices.
