@@ -127,6 +127,10 @@ struct Common {
     /// γ of the shaping: the learner's discount, so that the terms telescope in its returns.
     #[arg(long, default_value_t = 0.99)]
     shaping_gamma: f64,
+    /// Shape only this ratio's phases (repeatable; a ratio with a --pilot-map). None: every
+    /// ratio with a map.
+    #[arg(long = "shaping-ratio", value_name = "RATIO")]
+    shaping_ratios: Vec<String>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -187,9 +191,13 @@ impl Common {
             None
         };
         let shaping = if self.shaping == 0.0 {
+            if !self.shaping_ratios.is_empty() {
+                anyhow::bail!("--shaping-ratio shapes nothing without --shaping β above 0");
+            }
             None
         } else {
             let shaping = Shaping::load(self.shaping, self.shaping_gamma, &self.pilot_maps)
+                .and_then(|s| s.only(&self.shaping_ratios))
                 .map_err(anyhow::Error::msg)?;
             Some(Arc::new(shaping))
         };
@@ -255,6 +263,11 @@ impl Common {
         args.push(format!("--paper-start-share={}", self.paper_start_share));
         args.push(format!("--shaping={}", self.shaping));
         args.push(format!("--shaping-gamma={}", self.shaping_gamma));
+        args.extend(
+            self.shaping_ratios
+                .iter()
+                .map(|r| format!("--shaping-ratio={r}")),
+        );
         if let Some(transport) = self.transport {
             args.push(format!(
                 "--transport={}",
@@ -493,9 +506,14 @@ mod tests {
             "--shaping=0.5",
             "--shaping-gamma=0.95",
             "--pilot-map=2:1=../docs/hri/2-1/map.csv",
+            "--shaping-ratio=2:1",
         ]);
         let args = supervisor.to_args();
         assert!(args.contains(&"--shaping=0.5".to_string()), "{args:?}");
+        assert!(
+            args.contains(&"--shaping-ratio=2:1".to_string()),
+            "{args:?}"
+        );
         assert!(
             args.contains(&"--shaping-gamma=0.95".to_string()),
             "{args:?}"
@@ -508,5 +526,14 @@ mod tests {
             .expect_err("no map")
             .to_string();
         assert!(err.contains("--pilot-map"), "{err}");
+        let err = common(&[
+            "--shaping=0.5",
+            "--pilot-map=2:1=../docs/hri/2-1/map.csv",
+            "--shaping-ratio=5:1",
+        ])
+        .worker_config(0, 1)
+        .expect_err("a shaped ratio without a map")
+        .to_string();
+        assert!(err.contains("--shaping-ratio 5:1"), "{err}");
     }
 }

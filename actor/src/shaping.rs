@@ -47,6 +47,26 @@ impl Shaping {
         Ok(Self { gamma, potentials })
     }
 
+    /// Shapes only these ratios' phases (`--shaping-ratio`, e.g. case 3's 5:1 and 1:11); the
+    /// others are left as a ratio without a map. Empty: every mapped ratio.
+    pub fn only(mut self, ratios: &[String]) -> Result<Self, String> {
+        if ratios.is_empty() {
+            return Ok(self);
+        }
+        let mut kept = HashMap::new();
+        for spec in ratios {
+            let ratio: Ratio = spec
+                .parse()
+                .map_err(|e| format!("--shaping-ratio {spec:?}: {e}"))?;
+            let potential = self.potentials.remove(&ratio).ok_or_else(|| {
+                format!("--shaping-ratio {ratio} has no --pilot-map {ratio}=FILE to shape by")
+            })?;
+            kept.insert(ratio, potential);
+        }
+        self.potentials = kept;
+        Ok(self)
+    }
+
     /// Φ of the robot at (x, y) under `ratio`; 0 for a ratio without a map.
     fn potential(&self, ratio: Ratio, (x, y): (f32, f32)) -> f64 {
         self.potentials.get(&ratio).map_or(0.0, |p| p.at(x, y))
@@ -154,6 +174,29 @@ mod tests {
         let last = shaping.term(&scenario, 9, (1.0, 1.0), (1.0, 1.0));
         assert!((last + 2.0).abs() < 1e-6, "{last}");
         assert_eq!(shaping.term(&scenario, 10, (1.0, 1.0), (1.0, 1.0)), 0.0);
+    }
+
+    #[test]
+    fn only_the_named_ratios_are_shaped() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = write_map(dir.path(), Some("seconds 400\n"));
+        let scenario = Scenario::with_ratio("2:1".parse().unwrap());
+        let shaped = |only: &[&str]| {
+            let only: Vec<String> = only.iter().map(|r| r.to_string()).collect();
+            Shaping::load(1.0, 0.5, std::slice::from_ref(&spec))
+                .unwrap()
+                .only(&only)
+        };
+        // Φ(1, 1) = 1 / (1 − 0.5) = 2: staying there gains 0.5 × 2 − 2.
+        let stay = |s: &Shaping| s.term(&scenario, 0, (1.0, 1.0), (1.0, 1.0));
+        assert_eq!(stay(&shaped(&[]).unwrap()), -1.0);
+        assert_eq!(stay(&shaped(&["2:1"]).unwrap()), -1.0);
+        let e = shaped(&["2:1", "1:3"]).unwrap_err();
+        assert!(
+            e.contains("--shaping-ratio 1:3") && e.contains("--pilot-map"),
+            "{e}"
+        );
+        assert!(shaped(&["2-1"]).unwrap_err().contains("\"2-1\""));
     }
 
     #[test]

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use pedreg_sim::Pilot;
+use pedreg_sim::{Pilot, Ratio};
 
 use super::bad;
 use crate::LearnerError;
@@ -28,6 +28,9 @@ pub struct PilotConfig {
     /// robot's cell / (1 − γ), with the learner's γ. It leaves the best policy as it was
     /// (potential-based) and needs `train.bootstrap_at_time_limit`.
     pub shaping: f64,
+    /// The ratios shaped, e.g. `["5:1", "1:11"]` (`actor --shaping-ratio`; each needs a map).
+    /// Empty: every ratio with a map.
+    pub shaping_ratios: Vec<String>,
 }
 
 impl Default for PilotConfig {
@@ -46,6 +49,7 @@ impl Default for PilotConfig {
             ratio_shares: Vec::new(),
             epsilon: None,
             shaping: 0.0,
+            shaping_ratios: Vec::new(),
         }
     }
 }
@@ -81,6 +85,11 @@ impl PilotConfig {
         if self.shaping > 0.0 {
             args.push(format!("--shaping={}", self.shaping));
             args.push(format!("--shaping-gamma={gamma}"));
+            args.extend(
+                self.shaping_ratios
+                    .iter()
+                    .map(|r| format!("--shaping-ratio={r}")),
+            );
         }
         args.extend(self.maps.iter().map(|m| format!("--pilot-map={m}")));
         args.extend(
@@ -135,6 +144,22 @@ impl PilotConfig {
         }
         if !(self.shaping.is_finite() && (0.0..=100.0).contains(&self.shaping)) {
             return bad("pilot.shaping", self.shaping, "in 0..=100 (0: no shaping)");
+        }
+        for spec in &self.shaping_ratios {
+            if !spec.parse::<Ratio>().is_ok_and(|r| mapped.contains(&r)) {
+                return bad(
+                    "pilot.shaping_ratios",
+                    format!("{spec:?}"),
+                    "a ratio that pilot.maps names (RATIO=FILE), e.g. 5:1",
+                );
+            }
+        }
+        if self.shaping == 0.0 && !self.shaping_ratios.is_empty() {
+            return bad(
+                "pilot.shaping_ratios",
+                format!("{:?}", self.shaping_ratios),
+                "empty while pilot.shaping is 0 (it shapes nothing)",
+            );
         }
         if (self.is_on() || self.shaping > 0.0) && self.maps.is_empty() {
             return bad(

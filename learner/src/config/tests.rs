@@ -292,4 +292,28 @@ fn the_shaping_reaches_the_actors_with_the_learners_gamma_and_needs_bootstrappin
     );
     let e = shaped("pilot.shaping=-1").unwrap_err().to_string();
     assert!(e.contains("pilot.shaping = -1"), "{e}");
+    // Some ratios only: each a mapped one, and only with a β.
+    shaped(r#"pilot.shaping_ratios=["5:1", "1:11"]"#).unwrap();
+    for (ratios, why) in [
+        (r#"["3:7"]"#, "pilot.maps names"),
+        (r#"["5-1"]"#, "e.g. 5:1"),
+    ] {
+        let e = shaped(&format!("pilot.shaping_ratios={ratios}"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("pilot.shaping_ratios") && e.contains(why), "{e}");
+    }
+    let e = dev()
+        .with_overrides(&[r#"pilot.shaping_ratios=["5:1"]"#.into()])
+        .unwrap()
+        .validate()
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("while pilot.shaping is 0"), "{e}");
+    pilot.shaping_ratios = vec!["2:1".into()];
+    assert!(
+        pilot
+            .actor_args(0.95)
+            .contains(&"--shaping-ratio=2:1".to_string())
+    );
 }
