@@ -58,6 +58,9 @@ impl Shaping {
             let ratio: Ratio = spec
                 .parse()
                 .map_err(|e| format!("--shaping-ratio {spec:?}: {e}"))?;
+            if kept.contains_key(&ratio) {
+                continue; // named twice
+            }
             let potential = self.potentials.remove(&ratio).ok_or_else(|| {
                 format!("--shaping-ratio {ratio} has no --pilot-map {ratio}=FILE to shape by")
             })?;
@@ -180,17 +183,24 @@ mod tests {
     fn only_the_named_ratios_are_shaped() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), Some("seconds 400\n"));
-        let scenario = Scenario::with_ratio("2:1".parse().unwrap());
+        // The same file as 1:3's map too.
+        let maps = [spec.clone(), spec.replacen("2:1", "1:3", 1)];
         let shaped = |only: &[&str]| {
             let only: Vec<String> = only.iter().map(|r| r.to_string()).collect();
-            Shaping::load(1.0, 0.5, std::slice::from_ref(&spec))
-                .unwrap()
-                .only(&only)
+            Shaping::load(1.0, 0.5, &maps[..1]).unwrap().only(&only)
         };
         // Φ(1, 1) = 1 / (1 − 0.5) = 2: staying there gains 0.5 × 2 − 2.
-        let stay = |s: &Shaping| s.term(&scenario, 0, (1.0, 1.0), (1.0, 1.0));
-        assert_eq!(stay(&shaped(&[]).unwrap()), -1.0);
-        assert_eq!(stay(&shaped(&["2:1"]).unwrap()), -1.0);
+        let stay = |s: &Shaping, ratio: &str| {
+            let scenario = Scenario::with_ratio(ratio.parse().unwrap());
+            s.term(&scenario, 0, (1.0, 1.0), (1.0, 1.0))
+        };
+        assert_eq!(stay(&shaped(&[]).unwrap(), "2:1"), -1.0);
+        assert_eq!(stay(&shaped(&["2:1", "2:1"]).unwrap(), "2:1"), -1.0);
+        let both = Shaping::load(1.0, 0.5, &maps).unwrap();
+        assert_eq!(stay(&both, "1:3"), -1.0);
+        let only_2_1 = both.only(&["2:1".into()]).unwrap();
+        assert_eq!(stay(&only_2_1, "2:1"), -1.0);
+        assert_eq!(stay(&only_2_1, "1:3"), 0.0, "1:3 is not named");
         let e = shaped(&["2:1", "1:3"]).unwrap_err();
         assert!(
             e.contains("--shaping-ratio 1:3") && e.contains("--pilot-map"),
