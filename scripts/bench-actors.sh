@@ -8,6 +8,7 @@
 # With TRAIN=1 the learner trains (from 200 transitions on) and publishes new weights every
 # PUBLISH_EVERY (default 100) updates, so the summary's adoption_ms_* fields measure the policy
 # lag in time: from the learner publishing weights to an actor acting with them (p50, p99, max).
+# ACTOR_ARGS adds flags to the actors, e.g. ACTOR_ARGS="--shaping 0.5 --pilot-map 2:1=docs/hri/2-1/map.csv".
 #
 #   [TRAIN=1] scripts/bench-actors.sh [DURATION_S] [COUNTS] [TRANSPORTS]   defaults: 30 "1 2 4" "shm grpc"
 set -euo pipefail
@@ -36,7 +37,7 @@ for transport in $transports; do
     sleep 2
     kill -0 "$learner" 2>/dev/null || { cat "$run/learner-$transport-$n.log" >&2; exit 1; }
     RUST_LOG=warn target/release/actor --count "$n" --learner "127.0.0.1:$port" \
-      --transport "$transport" --shm-service "$shm" --duration-s "$duration" \
+      --transport "$transport" --shm-service "$shm" --duration-s "$duration" ${ACTOR_ARGS:-} \
       | grep '^{' | sed "s/^{/{\"transport\":\"$transport\",/"
     kill -TERM "$learner"; wait "$learner" 2>/dev/null || true
   done
