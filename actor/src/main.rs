@@ -84,9 +84,15 @@ struct Common {
     /// Exploration: the paper's epoch schedule or Ape-X's per-actor constant ε.
     #[arg(long, value_enum, default_value_t = Exploration::Paper, env = "PEDREG_EXPLORATION")]
     exploration: Exploration,
-    /// Episodes per environment before the actor exits (0: until stopped).
+    /// Episodes per environment before the actor exits, counted from episode 0 (0: until
+    /// stopped).
     #[arg(long, default_value_t = 0)]
     max_episodes: u64,
+    /// Each worker's first episode number: ε under the paper's schedule and the crowds' seeds
+    /// follow from it, so a resumed run goes on instead of replaying its start (`learner serve
+    /// --resume` passes the run's next one; the supervisor, a restarted worker's).
+    #[arg(long, default_value_t = 0)]
+    first_episode: u64,
     /// Actor id of this host's first process: its N processes are actors K .. K+N-1 (actor ids
     /// and seeds). Give each actor host of a fleet its own range (host h: h*N); ε still uses the
     /// process's place 0 .. N-1 on this host.
@@ -220,6 +226,7 @@ impl Common {
             calibration: self.calibration,
             schedule,
             max_episodes: self.max_episodes,
+            first_episode: self.first_episode,
             demonstrations,
             switch_share: self.switch_share,
             paper_start_share: self.paper_start_share,
@@ -376,16 +383,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let first_index = cli.common.first_index;
             let config = SupervisorConfig {
                 count,
-                worker_command: Arc::new(move |index| {
+                worker_command: Arc::new(move |index, first_episode| {
                     let mut args = vec![
                         "worker".into(),
                         format!("--index={}", first_index + index),
                         format!("--count={count}"),
+                        format!("--first-episode={first_episode}"),
                     ];
                     args.extend(common.to_args());
                     args.extend(log.to_args());
                     (exe.clone(), args)
                 }),
+                first_episode: cli.common.first_episode,
                 hang_timeout: Duration::from_secs_f64(cli.hang_timeout_s),
                 // A stopping worker flushes its sink (up to 5 s over shared memory) and writes its
                 // exit report; 2 s killed workers mid-flush on a loaded 2-core machine.

@@ -21,11 +21,13 @@ pub const SUPERVISOR_PID_ENV: &str = "PEDREG_SUPERVISOR_PID";
 /// Prefix of a worker's heartbeat line.
 pub const HEARTBEAT: &str = "pedreg-actor-heartbeat";
 
-/// What a worker reports in each heartbeat: its transitions so far and where its time went
-/// (cumulative nanoseconds). A line `<HEARTBEAT> waiting` says it is alive but retrying.
+/// What a worker reports in each heartbeat: its transitions so far, the episode it is in and
+/// where its time went (cumulative nanoseconds). A line `<HEARTBEAT> waiting` says it is alive
+/// but retrying.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct Heartbeat {
     pub transitions: u64,
+    pub episode: u64,
     pub step_ns: u64,
     pub render_ns: u64,
     pub infer_ns: u64,
@@ -35,8 +37,13 @@ pub struct Heartbeat {
 impl Heartbeat {
     pub fn line(&self) -> String {
         format!(
-            "{HEARTBEAT} {} {} {} {} {}",
-            self.transitions, self.step_ns, self.render_ns, self.infer_ns, self.send_ns
+            "{HEARTBEAT} {} {} {} {} {} {}",
+            self.transitions,
+            self.episode,
+            self.step_ns,
+            self.render_ns,
+            self.infer_ns,
+            self.send_ns
         )
     }
 
@@ -47,13 +54,35 @@ impl Heartbeat {
             .split_whitespace()
             .map(|f| f.parse::<u64>());
         let mut next = || fields.next()?.ok();
-        Some(Self {
+        let beat = Self {
             transitions: next()?,
+            episode: next()?,
             step_ns: next()?,
             render_ns: next()?,
             infer_ns: next()?,
             send_ns: next()?,
-        })
+        };
+        fields.next().is_none().then_some(beat)
+    }
+
+    /// The line saying the worker now acts with weights `version`, `delay_ms` after the learner
+    /// published them.
+    pub fn adopted_line(version: u64, delay_ms: u64) -> String {
+        format!("{HEARTBEAT} adopted {version} {delay_ms}")
+    }
+
+    /// The line saying the worker is alive but retrying (waiting is not hanging).
+    pub fn waiting_line() -> String {
+        format!("{HEARTBEAT} waiting")
+    }
+
+    /// A worker's side: writes `line` to the supervisor on stdout. A closed stdout means the
+    /// supervisor is gone; the worker carries on regardless.
+    pub fn tell(line: &str) {
+        use std::io::Write;
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "{line}");
+        let _ = out.flush();
     }
 
     /// `(version, delay_ms)` of a `<HEARTBEAT> adopted VERSION DELAY_MS` line: the worker acts
@@ -111,14 +140,16 @@ impl SlotProgress {
     }
 }
 
-/// The program and arguments that start worker `i`, given `i`.
-pub type WorkerCommand = Arc<dyn Fn(u32) -> (std::path::PathBuf, Vec<String>) + Send + Sync>;
+/// The program and arguments that start worker `i` at episode `e`, given `(i, e)`.
+pub type WorkerCommand = Arc<dyn Fn(u32, u64) -> (std::path::PathBuf, Vec<String>) + Send + Sync>;
 
 /// How the supervisor starts and watches its workers.
 #[derive(Clone)]
 pub struct SupervisorConfig {
     pub count: u32,
     pub worker_command: WorkerCommand,
+    /// The workers' first episode number; a restarted worker goes on after its last one.
+    pub first_episode: u64,
     pub hang_timeout: Duration,
     pub grace: Duration,
     pub backoff_initial: Duration,
@@ -171,8 +202,9 @@ async fn run_slot(
     stats: Arc<SupervisorStats>,
 ) {
     let mut backoff = config.backoff_initial;
+    let mut first_episode = config.first_episode;
     loop {
-        let (program, args) = (config.worker_command)(index);
+        let (program, args) = (config.worker_command)(index, first_episode);
         let started = tokio::time::Instant::now();
         let child = Command::new(&program)
             .args(&args)
@@ -212,6 +244,13 @@ async fn run_slot(
                 ?backoff,
                 "actor sent no heartbeat in time; killed it, restarting"
             ),
+        }
+        // After the episode the worker was in: its ε and crowds go on, and an episode that made
+        // it crash is not replayed.
+        if let Some(slot) = stats.slots.lock().expect("slots lock").get(index as usize)
+            && let Some((_, beat)) = slot.last
+        {
+            first_episode = beat.episode + 1;
         }
         if started.elapsed() >= config.healthy_after {
             backoff = config.backoff_initial;
@@ -321,25 +360,29 @@ mod tests {
     fn heartbeats_round_trip_and_waiting_lines_are_not_progress() {
         let beat = Heartbeat {
             transitions: 12,
+            episode: 4,
             step_ns: 3,
             render_ns: 1,
             infer_ns: 2,
             send_ns: 9,
         };
         assert_eq!(Heartbeat::parse(&beat.line()), Some(beat));
-        assert_eq!(Heartbeat::parse(&format!("{HEARTBEAT} waiting")), None);
+        assert_eq!(Heartbeat::parse(&Heartbeat::waiting_line()), None);
         assert_eq!(Heartbeat::parse("some log line"), None);
         assert_eq!(Heartbeat::parse(&format!("{HEARTBEAT} 1 2 3")), None);
+        // Before the episode field: five numbers are not a heartbeat; nor are seven.
+        assert_eq!(Heartbeat::parse(&format!("{HEARTBEAT} 1 2 3 4 5")), None);
         assert_eq!(
-            Heartbeat::parse(&format!("{HEARTBEAT} adopted 7 120")),
+            Heartbeat::parse(&format!("{HEARTBEAT} 1 2 3 4 5 6 7")),
             None
         );
+        assert_eq!(Heartbeat::parse(&Heartbeat::adopted_line(7, 120)), None);
     }
 
     #[test]
     fn adopted_lines_parse_and_quantiles_use_nearest_rank() {
         assert_eq!(
-            Heartbeat::parse_adopted(&format!("{HEARTBEAT} adopted 7 120")),
+            Heartbeat::parse_adopted(&Heartbeat::adopted_line(7, 120)),
             Some((7, 120))
         );
         assert_eq!(
@@ -351,7 +394,7 @@ mod tests {
             None
         );
         assert_eq!(
-            Heartbeat::parse_adopted(&format!("{HEARTBEAT} 1 2 3 4 5")),
+            Heartbeat::parse_adopted(&format!("{HEARTBEAT} 1 2 3 4 5 6")),
             None
         );
         let mut delays = AdoptionDelays::default();
@@ -368,12 +411,13 @@ mod tests {
     fn shell(script: &'static str) -> SupervisorConfig {
         SupervisorConfig {
             count: 2,
-            worker_command: Arc::new(move |i| {
+            worker_command: Arc::new(move |i, _| {
                 (
                     "/bin/sh".into(),
                     vec!["-c".into(), script.replace("IDX", &i.to_string())],
                 )
             }),
+            first_episode: 0,
             hang_timeout: Duration::from_millis(400),
             grace: Duration::from_millis(500),
             backoff_initial: Duration::from_millis(20),
@@ -384,7 +428,7 @@ mod tests {
 
     #[tokio::test]
     async fn workers_that_exit_are_restarted() {
-        let config = shell("echo pedreg-actor-heartbeat 5 0 0 0 0; exit 3");
+        let config = shell("echo pedreg-actor-heartbeat 5 0 0 0 0 0; exit 3");
         let (shutdown, stats) = (
             CancellationToken::new(),
             Arc::new(SupervisorStats::default()),
@@ -401,8 +445,39 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn a_restarted_worker_goes_on_after_its_last_episode() {
+        // Each process reports the episode it started at and dies; from episode 12 on it dies
+        // before any heartbeat, so it is started at 12 again.
+        let starts = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let seen = starts.clone();
+        let mut config = shell("");
+        config.count = 1;
+        config.first_episode = 10;
+        config.worker_command = Arc::new(move |i, e| {
+            seen.lock().unwrap().push((i, e));
+            let say = if e < 12 {
+                format!("echo {HEARTBEAT} 1 {e} 0 0 0 0;")
+            } else {
+                String::new()
+            };
+            ("/bin/sh".into(), vec!["-c".into(), format!("{say} exit 3")])
+        });
+        let (shutdown, stats) = (
+            CancellationToken::new(),
+            Arc::new(SupervisorStats::default()),
+        );
+        let task = tokio::spawn(supervise(config, shutdown.clone(), stats.clone()));
+        tokio::time::sleep(Duration::from_millis(800)).await;
+        shutdown.cancel();
+        task.await.unwrap();
+        let starts = starts.lock().unwrap().clone();
+        assert!(starts.len() >= 4, "{starts:?}");
+        assert_eq!(starts[..4], [(0, 10), (0, 11), (0, 12), (0, 12)]);
+    }
+
+    #[tokio::test]
     async fn workers_that_finish_are_not_restarted() {
-        let config = shell("echo pedreg-actor-heartbeat 5 0 0 0 0; exit 0");
+        let config = shell("echo pedreg-actor-heartbeat 5 0 0 0 0 0; exit 0");
         let stats = Arc::new(SupervisorStats::default());
         tokio::time::timeout(
             Duration::from_secs(5),
@@ -435,7 +510,7 @@ mod tests {
     async fn shutdown_stops_healthy_workers_with_sigterm() {
         // Heartbeats keep it alive; SIGTERM ends it (sh's default action).
         let config =
-            shell("while true; do echo pedreg-actor-heartbeat 1 0 0 0 0; sleep 0.05; done");
+            shell("while true; do echo pedreg-actor-heartbeat 1 0 0 0 0 0; sleep 0.05; done");
         let (shutdown, stats) = (
             CancellationToken::new(),
             Arc::new(SupervisorStats::default()),

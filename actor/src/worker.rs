@@ -10,7 +10,7 @@ use crate::demonstrations::Demonstrations;
 use crate::schedule::{EpsilonSchedule, episode_seed, select_action};
 use crate::shaping::Shaping;
 use crate::starts::draw_start;
-use crate::supervisor::{HEARTBEAT, Heartbeat};
+use crate::supervisor::Heartbeat;
 use crate::switching::draw_switch;
 use pedreg_proto::v1::{
     EpisodeReport, Frame, InsertRequest, Position, WeightsKind, insert_request::Item,
@@ -20,7 +20,6 @@ use pedreg_replay::{FrameRef, ReplayError, TransitionMeta};
 use pedreg_sim::{Env, Ratio, RobotMode, Scenario, SimConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -54,8 +53,10 @@ pub struct WorkerConfig {
     /// The simulator's parameters, by name.
     pub calibration: pedreg_sim::Calibration,
     pub schedule: EpsilonSchedule,
-    /// Stop after this many episodes per environment (0: run until stopped).
+    /// Stop before this episode number (0: run until stopped).
     pub max_episodes: u64,
+    /// The first episode's number (`--first-episode`).
+    pub first_episode: u64,
     /// Episodes the HRI map's pilot drives instead of the network (`--pilot-share`).
     pub demonstrations: Option<Arc<Demonstrations>>,
     /// Share of the episodes whose ratio switches once (`--switch-share`).
@@ -131,7 +132,7 @@ pub fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<StageTimes, Ac
     let sink = runtime.block_on(Sink::connect(&config, &stop))?;
     let mut worker = Worker::new(config, runtime, stop, seed, (version, net), handoff, sink)?;
 
-    for episode in 0.. {
+    for episode in worker.config.first_episode.. {
         if worker.config.max_episodes > 0 && episode >= worker.config.max_episodes {
             break;
         }
@@ -199,6 +200,8 @@ struct Worker {
     rng: ChaCha8Rng,
     times: StageTimes,
     sent: u64,
+    /// The episode in progress, for the heartbeat.
+    episode: u64,
     last_beat: Instant,
 }
 
@@ -254,6 +257,7 @@ impl Worker {
             .map_err(ActorError::sim("cannot build the simulator"))?;
         let frames = Frames::new(envs.len(), resolution);
         let render_scratch = vec![0u8; frames.frame_bytes];
+        let first_episode = config.first_episode;
         Ok(Self {
             config,
             runtime,
@@ -270,12 +274,14 @@ impl Worker {
             rng: ChaCha8Rng::seed_from_u64(seed),
             times: StageTimes::default(),
             sent: 0,
+            episode: first_episode,
             last_beat: Instant::now() - Duration::from_secs(1),
         })
     }
 
     /// One episode of every environment, a decision of all of them per simulated second.
     fn run_episode(&mut self, number: u64) -> Result<EpisodeEnd, ActorError> {
+        self.episode = number;
         let mut episode = Episode {
             number,
             epsilon: self.epsilon(number),
@@ -298,7 +304,7 @@ impl Worker {
                 }
             }
             if self.last_beat.elapsed() >= Duration::from_millis(200) {
-                heartbeat(self.sent, &self.times);
+                heartbeat(self.sent, number, &self.times);
                 self.last_beat = Instant::now();
             }
         }
@@ -363,7 +369,9 @@ impl Worker {
             self.version = version;
             self.net = net;
             if published_ms > 0 {
-                heartbeat_adopted(version, unix_ms().saturating_sub(published_ms));
+                // The policy lag in time, for the supervisor's percentiles.
+                let delay_ms = unix_ms().saturating_sub(published_ms);
+                Heartbeat::tell(&Heartbeat::adopted_line(version, delay_ms));
             }
         }
     }
@@ -499,7 +507,7 @@ impl Worker {
 
     /// The last heartbeat, the insert stream closed; where the time went.
     fn finish(self) -> StageTimes {
-        heartbeat(self.sent, &self.times);
+        heartbeat(self.sent, self.episode, &self.times);
         self.runtime.block_on(self.sink.finish());
         self.times
     }
@@ -544,19 +552,17 @@ fn frame(data: &[u8], resolution: u32) -> Frame {
     }
 }
 
-fn heartbeat(sent: u64, t: &StageTimes) {
+fn heartbeat(sent: u64, episode: u64, t: &StageTimes) {
     let ns = |d: Duration| d.as_nanos() as u64;
     let beat = Heartbeat {
         transitions: sent,
+        episode,
         step_ns: ns(t.step),
         render_ns: ns(t.render),
         infer_ns: ns(t.infer),
         send_ns: ns(t.send),
     };
-    let mut out = std::io::stdout().lock();
-    // A closed stdout means the supervisor is gone; the worker carries on regardless.
-    let _ = writeln!(out, "{}", beat.line());
-    let _ = out.flush();
+    Heartbeat::tell(&beat.line());
 }
 
 fn log_times(index: u32, t: &StageTimes) {
@@ -597,17 +603,9 @@ impl Retry {
             self.last_said = Some(Instant::now());
         }
         // Waiting is not hanging: keep the supervisor's hang detector quiet.
-        heartbeat_waiting();
+        Heartbeat::tell(&Heartbeat::waiting_line());
         tokio::time::sleep(delay).await;
     }
-}
-
-/// Tells the supervisor the loop now acts with `version`, `delay_ms` after the learner published
-/// it (the policy lag in time; see [`crate::supervisor::Heartbeat::parse_adopted`]).
-fn heartbeat_adopted(version: u64, delay_ms: u64) {
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "{HEARTBEAT} adopted {version} {delay_ms}");
-    let _ = out.flush();
 }
 
 /// Milliseconds since the Unix epoch (0 if the clock is before it).
@@ -615,12 +613,6 @@ fn unix_ms() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis() as u64)
-}
-
-fn heartbeat_waiting() {
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "{HEARTBEAT} waiting");
-    let _ = out.flush();
 }
 
 async fn fetch(config: &WorkerConfig, min_version: u64) -> Result<(u64, QNet), ActorError> {

@@ -19,6 +19,10 @@ pub struct CheckpointState {
     /// Newest published main-weights version.
     pub main_version: u64,
     pub episodes: u64,
+    /// One past the highest episode number reported: the spawned actors of a resumed run start
+    /// there (absent from checkpoints before 2026-12-25: 0, a fresh start of the schedule).
+    #[serde(default)]
+    pub next_episode: u64,
     pub network: NetConfig,
 }
 
@@ -162,6 +166,7 @@ mod tests {
             counters: dqn.counters(),
             main_version: 3,
             episodes: 7,
+            next_episode: 4,
             network: NetConfig::paper(36),
         };
         for _ in 0..3 {
@@ -221,6 +226,14 @@ mod tests {
             DoubleDqn::new(QNet::new(NetConfig::paper(36), Device::Cpu).unwrap(), &off).unwrap();
         load_checkpoint(&latest, &mut plain).unwrap();
         assert!(plain.average().is_none());
+        // A checkpoint from before `next_episode` loads as a fresh start of the actors' schedule.
+        let path = latest.join("state.json");
+        let mut json: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        json.as_object_mut().unwrap().remove("next_episode");
+        std::fs::write(&path, serde_json::to_vec(&json).unwrap()).unwrap();
+        let old = load_checkpoint(&latest, &mut plain).unwrap();
+        assert_eq!((old.next_episode, old.episodes), (0, 7));
         // With it on, the missing file is an error that names it.
         let err = load_checkpoint(&latest, &mut resumed).unwrap_err();
         assert!(err.to_string().contains("average.safetensors"), "{err}");

@@ -98,6 +98,7 @@ pub async fn serve(
     let tokens = server_tokens(&config.server)?;
     let ckpt_dir = checkpoint_dir(&config);
     let start = TrainingStart::new(&config, &ckpt_dir, options.resume, device)?;
+    let next_episode = start.progress.next_episode;
     let replay = ReplayBackend::start(&config, start.replay_snapshot.as_deref())?;
     let source = replay.source(config.returns());
 
@@ -178,7 +179,12 @@ pub async fn serve(
         );
     }
     let mut actors = if config.spawn_actors > 0 {
-        Some(spawn_actors(config.spawn_actors, addr, &config)?)
+        Some(spawn_actors(
+            config.spawn_actors,
+            addr,
+            &config,
+            next_episode,
+        )?)
     } else {
         None
     };
@@ -274,6 +280,7 @@ impl TrainingStart {
             progress: Progress {
                 main_version: state.main_version,
                 episodes: state.episodes,
+                next_episode: state.next_episode,
             },
             replay_snapshot: Some(path.join("replay")).filter(|dir| dir.is_dir()),
         })
@@ -333,12 +340,12 @@ fn loop_options(config: &LearnerConfig, checkpoint_dir: PathBuf) -> LoopOptions 
     }
 }
 
-/// Starts `actor --count N --learner http://ADDR --run-seed <train.seed>` from next to this
-/// executable.
+/// Starts `actor` from next to this executable with [`actor_args`].
 fn spawn_actors(
     count: u32,
     addr: SocketAddr,
     config: &LearnerConfig,
+    first_episode: u64,
 ) -> Result<std::process::Child, LearnerError> {
     let exe =
         std::env::current_exe().map_err(LearnerError::io("locating the current executable"))?;
@@ -352,6 +359,26 @@ fn spawn_actors(
                 exe.display()
             ))
         })?;
+    let mut command = std::process::Command::new(&actor);
+    command.args(actor_args(count, addr, config, first_episode));
+    if !config.server.actor_token.is_empty() {
+        command.env("PEDREG_ACTOR_TOKEN", &config.server.actor_token);
+    }
+    let child = command
+        .spawn()
+        .map_err(LearnerError::io(format!("starting {}", actor.display())))?;
+    tracing::info!(pid = child.id(), count, calibration = %config.calibration, run_seed = config.train.seed, first_episode, actor = %actor.display(), "actors started");
+    Ok(child)
+}
+
+/// `actor --count N --learner http://ADDR --run-seed <train.seed> --first-episode E` and the
+/// configuration's actor flags: E is 0 for a fresh run, where a resumed run's actors go on.
+fn actor_args(
+    count: u32,
+    addr: SocketAddr,
+    config: &LearnerConfig,
+    first_episode: u64,
+) -> Vec<String> {
     let host = if addr.ip().is_unspecified() {
         "127.0.0.1".to_owned()
     } else {
@@ -362,35 +389,25 @@ fn spawn_actors(
     } else {
         "https"
     };
-    let mut command = std::process::Command::new(&actor);
-    command
-        .arg("--count")
-        .arg(count.to_string())
-        .arg("--learner")
-        .arg(format!("{scheme}://{host}:{}", addr.port()))
-        .arg("--shm-service")
-        .arg(&config.replay_source.shm_service)
-        .arg("--calibration")
-        .arg(&config.calibration)
+    let mut args = vec![
+        format!("--count={count}"),
+        format!("--learner={scheme}://{host}:{}", addr.port()),
+        format!("--shm-service={}", config.replay_source.shm_service),
+        format!("--calibration={}", config.calibration),
         // One seed for the run: the network's initialisation and the actors' crowds and draws.
-        .arg("--run-seed")
-        .arg(config.train.seed.to_string())
-        .arg(format!("--switch-share={}", config.switch_share))
-        .arg(format!("--paper-start-share={}", config.paper_start_share));
-    command.args(config.pilot.actor_args(config.train.gamma));
+        format!("--run-seed={}", config.train.seed),
+        // A resumed run's actors go on with their ε schedule and crowds.
+        format!("--first-episode={first_episode}"),
+        format!("--switch-share={}", config.switch_share),
+        format!("--paper-start-share={}", config.paper_start_share),
+    ];
+    args.extend(config.pilot.actor_args(config.train.gamma));
     if !config.replay_source.external.is_empty() {
         // Through the learner, which forwards inserts to the external replay (the learner's shm
         // service does not exist then).
-        command.arg("--transport").arg("grpc");
+        args.push("--transport=grpc".into());
     }
-    if !config.server.actor_token.is_empty() {
-        command.env("PEDREG_ACTOR_TOKEN", &config.server.actor_token);
-    }
-    let child = command
-        .spawn()
-        .map_err(LearnerError::io(format!("starting {}", actor.display())))?;
-    tracing::info!(pid = child.id(), count, calibration = %config.calibration, run_seed = config.train.seed, actor = %actor.display(), "actors started");
-    Ok(child)
+    args
 }
 
 fn stop_child(child: &mut std::process::Child) {
@@ -539,4 +556,28 @@ fn server_builder(server: &ServerConfig) -> Result<Server, LearnerError> {
     builder
         .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
         .map_err(LearnerError::Tls)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spawned_actors_start_at_the_runs_next_episode() {
+        let config = LearnerConfig::default();
+        let addr: SocketAddr = "0.0.0.0:50051".parse().unwrap();
+        let fresh = actor_args(2, addr, &config, 0);
+        for flag in [
+            "--count=2",
+            "--learner=http://127.0.0.1:50051",
+            "--first-episode=0",
+        ] {
+            assert!(fresh.contains(&flag.to_string()), "{flag} not in {fresh:?}");
+        }
+        let resumed = actor_args(2, addr, &config, 1234);
+        assert!(
+            resumed.contains(&"--first-episode=1234".to_string()),
+            "{resumed:?}"
+        );
+    }
 }

@@ -74,12 +74,15 @@ pub struct LoopOutcome {
     pub loop_seconds: f64,
 }
 
-/// Where a run's counters stand: the version of the main weights last published and the
-/// episodes reported so far. Zero (the default) for a fresh start; a checkpoint's on resume.
+/// Where a run's counters stand: the version of the main weights last published, the
+/// episodes reported so far and one past the highest episode number reported (where the
+/// actors of a resumed run go on). Zero (the default) for a fresh start; a checkpoint's on
+/// resume.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Progress {
     pub main_version: u64,
     pub episodes: u64,
+    pub next_episode: u64,
 }
 
 /// Owns the networks while it runs.
@@ -308,6 +311,7 @@ impl Trainer {
             counters: self.dqn.counters(),
             main_version: self.progress.main_version,
             episodes: self.progress.episodes,
+            next_episode: self.progress.next_episode,
             network: *self.dqn.main().config(),
         };
         let source = self.options.snapshot_source.then_some(&*self.source);
@@ -329,6 +333,7 @@ impl Trainer {
             return Ok(());
         }
         for report in &reports {
+            self.progress.next_episode = self.progress.next_episode.max(report.episode + 1);
             tracing::debug!(
                 actor = report.actor_id,
                 env = report.env_id,

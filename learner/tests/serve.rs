@@ -203,17 +203,26 @@ async fn serve_authenticates_streams_increasing_versions_and_resumes_bit_identic
         .await
         .unwrap()
         .into_inner();
-    let inserted = with_token(
-        tonic::Request::new(tokio_stream::iter(episode(20))),
-        Some(ACTOR),
-    )
-    .unwrap();
+    // The episode's report says it is episode 41: a resumed run's actors start at 42.
+    let report = EpisodeReport {
+        episode: 41,
+        ratio_a: 2,
+        ratio_b: 1,
+        steps: 20,
+        ..Default::default()
+    };
+    let mut items = episode(20);
+    items.push(InsertRequest {
+        item: Some(insert_request::Item::Episode(report)),
+    });
+    let inserted = with_token(tonic::Request::new(tokio_stream::iter(items)), Some(ACTOR)).unwrap();
     let mut acks = replay.insert(inserted).await.unwrap().into_inner();
     let mut summary = None;
     while let Some(ack) = acks.message().await.unwrap() {
         summary = Some(ack);
     }
-    assert_eq!(summary.map(|s| s.transitions_accepted), Some(20));
+    let accepted = summary.map(|s| (s.transitions_accepted, s.episodes_accepted));
+    assert_eq!(accepted, Some((20, 1)));
     let mut assembler = WeightsAssembler::default();
     let mut versions = Vec::new();
     while versions.len() < 4 {
@@ -265,6 +274,9 @@ async fn serve_authenticates_streams_increasing_versions_and_resumes_bit_identic
     let outcome = handle.await.unwrap();
     let checkpoint = outcome.checkpoint.expect("a checkpoint on shutdown");
     assert!(checkpoint.join("replay").is_dir());
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(checkpoint.join("state.json")).unwrap()).unwrap();
+    assert_eq!(state["next_episode"], 42, "{state}");
     let saved_main = std::fs::read(checkpoint.join("main.safetensors")).unwrap();
 
     // --resume: same counters, bit-identical weights, replay data back (training goes on).

@@ -1,7 +1,7 @@
 //! `learner serve` and `actor --count 2` on loopback, over shared memory and over gRPC: the
 //! learner sees transitions from both actors, makes updates, publishes rising weights versions,
 //! and the actors act with newer ones. Then the failure cases: an actor killed with SIGKILL is
-//! replaced, and a restarted learner gets its actors back. And the pilot's demonstrations reach
+//! replaced (going on after its episode), and a restarted learner gets its actors back. And the pilot's demonstrations reach
 //! the learner tagged.
 
 use pedreg_proto::v1::LearnerStatus;
@@ -184,13 +184,19 @@ fn the_pilots_episodes_reach_the_learner_tagged() {
 /// episode's middle half (5–15 s of 20), to another ratio, and its record in the learner's
 /// metrics says to which and when; with `--paper-start-share 1` every episode's robot starts
 /// within 0.4 m (two grid cells each way) of one of the paper's starts, and its record says where.
+/// With `--first-episode 300` the episodes are numbered from 300, past the paper's ε schedule's
+/// decay (250 and 500 epochs of the fleet, two epochs per episode here), so ε is its final 0.1.
 #[test]
 fn switched_episodes_reach_the_learner_with_their_switch_and_start() {
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     let shm = format!("pedreg-test-{}-switch", std::process::id());
     let _learner = start_learner("learner", port, dir.path(), &shm, &[]);
-    let switch = ["--switch-share=1", "--paper-start-share=1"];
+    let switch = [
+        "--switch-share=1",
+        "--paper-start-share=1",
+        "--first-episode=300",
+    ];
     let _actors = start_actors("actors", port, "shm", &shm, dir.path(), &switch);
     let metrics = dir.path().join("metrics.jsonl");
     let episodes = wait_for(DEADLINE, "two episodes reported", || {
@@ -198,6 +204,9 @@ fn switched_episodes_reach_the_learner_with_their_switch_and_start() {
         (episodes.len() >= 2).then_some(episodes)
     });
     for e in &episodes {
+        assert!(e["episode"].as_u64().is_some_and(|n| n >= 300), "{e}");
+        let epsilon = e["epsilon"].as_f64().unwrap();
+        assert!((epsilon - 0.1).abs() < 1e-6, "{e}");
         let switch = e["switch"]
             .as_str()
             .unwrap_or_else(|| panic!("no switch: {e}"));
@@ -311,6 +320,17 @@ fn killed_and_restarted(transport: &str) {
         (transitions_of(port, 0)? > before).then_some(())
     });
     assert_ne!(replacement, victims[0]);
+    // It goes on after the killed worker's episode instead of replaying its ε and crowds.
+    let command = processes()
+        .into_iter()
+        .find(|p| p.0 == replacement)
+        .map(|p| p.2)
+        .unwrap_or_default();
+    let first = command
+        .split(' ')
+        .find_map(|a| a.strip_prefix("--first-episode="))
+        .and_then(|n| n.parse::<u64>().ok());
+    assert!(first.is_some_and(|n| n >= 1), "{command}");
 
     // Restart the learner on the same port: the actors reconnect and stream to the new one.
     assert!(
