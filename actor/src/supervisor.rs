@@ -426,17 +426,23 @@ mod tests {
         }
     }
 
-    #[tokio::test]
-    async fn workers_that_exit_are_restarted() {
-        let config = shell("echo pedreg-actor-heartbeat 5 0 0 0 0 0; exit 3");
+    /// Supervises `config` for `time`, then shuts it down: what the supervisor did.
+    async fn supervise_for(config: SupervisorConfig, time: Duration) -> Arc<SupervisorStats> {
         let (shutdown, stats) = (
             CancellationToken::new(),
             Arc::new(SupervisorStats::default()),
         );
         let task = tokio::spawn(supervise(config, shutdown.clone(), stats.clone()));
-        tokio::time::sleep(Duration::from_millis(800)).await;
+        tokio::time::sleep(time).await;
         shutdown.cancel();
         task.await.unwrap();
+        stats
+    }
+
+    #[tokio::test]
+    async fn workers_that_exit_are_restarted() {
+        let config = shell("echo pedreg-actor-heartbeat 5 0 0 0 0 0; exit 3");
+        let stats = supervise_for(config, Duration::from_millis(800)).await;
         assert!(
             stats.restarts.load(Ordering::Relaxed) >= 4,
             "two slots restarted repeatedly"
@@ -462,14 +468,7 @@ mod tests {
             };
             ("/bin/sh".into(), vec!["-c".into(), format!("{say} exit 3")])
         });
-        let (shutdown, stats) = (
-            CancellationToken::new(),
-            Arc::new(SupervisorStats::default()),
-        );
-        let task = tokio::spawn(supervise(config, shutdown.clone(), stats.clone()));
-        tokio::time::sleep(Duration::from_millis(800)).await;
-        shutdown.cancel();
-        task.await.unwrap();
+        supervise_for(config, Duration::from_millis(800)).await;
         let starts = starts.lock().unwrap().clone();
         assert!(starts.len() >= 4, "{starts:?}");
         assert_eq!(starts[..4], [(0, 10), (0, 11), (0, 12), (0, 12)]);
