@@ -250,7 +250,7 @@ async fn run_slot(
         if let Some(slot) = stats.slots.lock().expect("slots lock").get(index as usize)
             && let Some((_, beat)) = slot.last
         {
-            first_episode = beat.episode + 1;
+            first_episode = beat.episode.saturating_add(1);
         }
         if started.elapsed() >= config.healthy_after {
             backoff = config.backoff_initial;

@@ -333,7 +333,9 @@ impl Trainer {
             return Ok(());
         }
         for report in &reports {
-            self.progress.next_episode = self.progress.next_episode.max(report.episode + 1);
+            // Saturating: the number is an actor's input, and u64::MAX must not overflow.
+            let next = report.episode.saturating_add(1);
+            self.progress.next_episode = self.progress.next_episode.max(next);
             tracing::debug!(
                 actor = report.actor_id,
                 env = report.env_id,
