@@ -4,7 +4,7 @@ use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
 use pedreg_actor::demonstrations::Demonstrations;
 use pedreg_actor::schedule::EpsilonSchedule;
-use pedreg_actor::shaping::Shaping;
+use pedreg_actor::shaping::{Potential, Shaping};
 use pedreg_actor::supervisor::{SUPERVISOR_PID_ENV, SupervisorConfig, SupervisorStats, supervise};
 use pedreg_actor::worker::{self, Transport, WorkerConfig};
 use std::sync::Arc;
@@ -137,6 +137,10 @@ struct Common {
     /// ratio with a map.
     #[arg(long = "shaping-ratio", value_name = "RATIO")]
     shaping_ratios: Vec<String>,
+    /// What Φ is worth: staying on the cell (cell), or driving the pilot's route from it to the
+    /// map's best cells (route), which rises along the route across worse cells.
+    #[arg(long, value_enum, default_value_t = Potential::Cell)]
+    shaping_potential: Potential,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -200,11 +204,19 @@ impl Common {
             if !self.shaping_ratios.is_empty() {
                 anyhow::bail!("--shaping-ratio shapes nothing without --shaping β above 0");
             }
+            if self.shaping_potential != Potential::Cell {
+                anyhow::bail!("--shaping-potential shapes nothing without --shaping β above 0");
+            }
             None
         } else {
-            let shaping = Shaping::load(self.shaping, self.shaping_gamma, &self.pilot_maps)
-                .and_then(|s| s.only(&self.shaping_ratios))
-                .map_err(anyhow::Error::msg)?;
+            let shaping = Shaping::load(
+                self.shaping,
+                self.shaping_gamma,
+                self.shaping_potential,
+                &self.pilot_maps,
+            )
+            .and_then(|s| s.only(&self.shaping_ratios))
+            .map_err(anyhow::Error::msg)?;
             Some(Arc::new(shaping))
         };
         let schedule = match self.exploration {
@@ -275,6 +287,7 @@ impl Common {
                 .iter()
                 .map(|r| format!("--shaping-ratio={r}")),
         );
+        args.push(format!("--shaping-potential={}", self.shaping_potential));
         if let Some(transport) = self.transport {
             args.push(format!(
                 "--transport={}",
@@ -516,9 +529,14 @@ mod tests {
             "--shaping-gamma=0.95",
             "--pilot-map=2:1=../docs/hri/2-1/map.csv",
             "--shaping-ratio=2:1",
+            "--shaping-potential=route",
         ]);
         let args = supervisor.to_args();
         assert!(args.contains(&"--shaping=0.5".to_string()), "{args:?}");
+        assert!(
+            args.contains(&"--shaping-potential=route".to_string()),
+            "{args:?}"
+        );
         assert!(
             args.contains(&"--shaping-ratio=2:1".to_string()),
             "{args:?}"
@@ -544,5 +562,10 @@ mod tests {
         .expect_err("a shaped ratio without a map")
         .to_string();
         assert!(err.contains("--shaping-ratio 5:1"), "{err}");
+        let err = common(&["--shaping-potential=route"])
+            .worker_config(0, 1)
+            .expect_err("a potential without shaping")
+            .to_string();
+        assert!(err.contains("--shaping-potential"), "{err}");
     }
 }

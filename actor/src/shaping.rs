@@ -1,6 +1,9 @@
 //! Reward shaping by the HRI maps (`actor --shaping β`): each move's reward gains
-//! `F = γ Φ(after) − Φ(before)`, where Φ at the robot's cell is β times the map's gain there over
-//! no robot, per second, divided by 1 − γ: the discounted worth of staying on that cell. Shaping
+//! `F = γ Φ(after) − Φ(before)`, where Φ at the robot's cell is β times a discounted worth of the
+//! map's gains over no robot, per second: by default that of staying on the cell (its gain over
+//! 1 − γ), or that of driving the pilot's route from it to the map's best cells
+//! (`--shaping-potential route`), which has no valley between a good plateau and the best
+//! cells, where the first potential charges every move across worse cells. Shaping
 //! of this form leaves the best policy what it was (Ng, Harada and Russell 1999: over a return
 //! the terms telescope to γⁿ Φ(sₙ) − Φ(s₀)), and it credits a move when it is made, where the
 //! outflow answers it only tens of seconds later. The learner must bootstrap the time limit
@@ -9,6 +12,26 @@
 use pedreg_sim::{CellScores, HriRow, Pilot, Ratio, Scenario};
 use std::collections::HashMap;
 use std::path::Path;
+
+/// What Φ at a cell is worth, before the scale β.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Potential {
+    /// Staying on the cell: its gain per second over 1 − γ.
+    #[default]
+    Cell,
+    /// Driving the pilot's route from the cell to the map's best pair and staying between them:
+    /// the discounted gains per second of the cells it enters.
+    Route,
+}
+
+impl std::fmt::Display for Potential {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Cell => "cell",
+            Self::Route => "route",
+        })
+    }
+}
 
 /// The potentials of the ratios that have a map.
 #[derive(Debug, Clone)]
@@ -19,10 +42,10 @@ pub struct Shaping {
 }
 
 impl Shaping {
-    /// β > 0 (the scale of Φ), the learner's γ in (0, 1) and the maps, `RATIO=FILE` of
-    /// `sim hri-map` (each with its no-robot row and the `meta.txt` beside it, for the seconds
-    /// the map's episodes lasted).
-    pub fn load(beta: f64, gamma: f64, maps: &[String]) -> Result<Self, String> {
+    /// β > 0 (the scale of Φ), the learner's γ in (0, 1), what Φ is worth and the maps,
+    /// `RATIO=FILE` of `sim hri-map` (each with its no-robot row and the `meta.txt` beside it,
+    /// for the seconds the map's episodes lasted).
+    pub fn load(beta: f64, gamma: f64, worth: Potential, maps: &[String]) -> Result<Self, String> {
         if !(beta.is_finite() && beta > 0.0 && beta <= 100.0) {
             return Err(format!(
                 "--shaping {beta} is out of range: use 0 (none) or up to 100"
@@ -40,8 +63,12 @@ impl Shaping {
         for spec in maps {
             let (ratio, path) =
                 Pilot::parse_map_spec(spec).map_err(|e| format!("--pilot-map {spec:?}: {e}"))?;
-            let potential = potential_of(Path::new(path), beta / (1.0 - gamma))
+            let gains = gains_of(Path::new(path), beta)
                 .map_err(|e| format!("--shaping with --pilot-map {spec:?}: {e}"))?;
+            let potential = match worth {
+                Potential::Cell => gains.scaled(1.0 / (1.0 - gamma)),
+                Potential::Route => gains.along_pilot_route(gamma),
+            };
             potentials.insert(ratio, potential);
         }
         Ok(Self { gamma, potentials })
@@ -89,8 +116,8 @@ impl Shaping {
     }
 }
 
-/// Φ per cell of the map at `path`: `scale` × (the cell's mean outflow − no robot's) / seconds.
-fn potential_of(path: &Path, scale: f64) -> Result<CellScores, String> {
+/// Per cell of the map at `path`: `scale` × (the cell's mean outflow − no robot's) / seconds.
+fn gains_of(path: &Path, scale: f64) -> Result<CellScores, String> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let rows = HriRow::parse_map(&text)?;
@@ -148,7 +175,7 @@ mod tests {
     fn a_move_gains_the_discounted_difference_of_the_cells_potentials() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), Some("ratio 2:1\nseconds 400\nruns 1\n"));
-        let shaping = Shaping::load(0.5, 0.9, &[spec]).unwrap();
+        let shaping = Shaping::load(0.5, 0.9, Potential::Cell, &[spec]).unwrap();
         // Φ(1, 1) = 0.5 × 1 person/s / (1 − 0.9) = 5; Φ(1, 1.2) = 2.5; Φ far away = 0.
         let scenario = Scenario::with_ratio("2:1".parse().unwrap());
         let up = shaping.term(&scenario, 0, (1.0, 1.2), (1.0, 1.0));
@@ -165,10 +192,33 @@ mod tests {
     }
 
     #[test]
+    fn the_route_potential_is_the_discounted_worth_of_the_pilots_route() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = write_map(dir.path(), Some("seconds 400\n"));
+        let (beta, gamma) = (0.5, 0.9);
+        let load = |worth| Shaping::load(beta, gamma, worth, std::slice::from_ref(&spec)).unwrap();
+        let (route, cell) = (load(Potential::Route), load(Potential::Cell));
+        let scenario = Scenario::with_ratio("2:1".parse().unwrap());
+        // Staying costs (1 − γ) Φ, so Φ is read back from a stay.
+        let phi =
+            |s: &Shaping, at: (f32, f32)| f64::from(-s.term(&scenario, 0, at, at)) / (1.0 - gamma);
+        // The grid's cells nearest (1, 1) gain +1 person/s, those nearest (3, 3) nothing: the
+        // best pair lies among the first, where both potentials are β / (1 − γ).
+        let best = beta / (1.0 - gamma);
+        assert!((phi(&route, (1.0, 1.0)) - best).abs() < 1e-4);
+        assert!((phi(&cell, (1.0, 1.0)) - best).abs() < 1e-4);
+        // Far from them a cell's own gain is 0, but its route leads there.
+        assert!(phi(&cell, (3.0, 3.0)).abs() < 1e-6);
+        let far = phi(&route, (3.0, 3.0));
+        assert!(far > 0.01 * best && far < best, "{far}");
+        assert!(phi(&route, (2.4, 2.4)) > far, "nearer the pair, more");
+    }
+
+    #[test]
     fn after_a_switch_the_new_ratios_potential_applies() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), Some("seconds 400\n"));
-        let shaping = Shaping::load(1.0, 0.5, &[spec]).unwrap();
+        let shaping = Shaping::load(1.0, 0.5, Potential::Cell, &[spec]).unwrap();
         let scenario = Scenario {
             switch: Some((10, "1:3".parse().unwrap())),
             ..Scenario::with_ratio("2:1".parse().unwrap())
@@ -187,7 +237,9 @@ mod tests {
         let maps = [spec.clone(), spec.replacen("2:1", "1:3", 1)];
         let shaped = |only: &[&str]| {
             let only: Vec<String> = only.iter().map(|r| r.to_string()).collect();
-            Shaping::load(1.0, 0.5, &maps[..1]).unwrap().only(&only)
+            Shaping::load(1.0, 0.5, Potential::Cell, &maps[..1])
+                .unwrap()
+                .only(&only)
         };
         // Φ(1, 1) = 1 / (1 − 0.5) = 2: staying there gains 0.5 × 2 − 2.
         let stay = |s: &Shaping, ratio: &str| {
@@ -196,7 +248,7 @@ mod tests {
         };
         assert_eq!(stay(&shaped(&[]).unwrap(), "2:1"), -1.0);
         assert_eq!(stay(&shaped(&["2:1", "2:1"]).unwrap(), "2:1"), -1.0);
-        let both = Shaping::load(1.0, 0.5, &maps).unwrap();
+        let both = Shaping::load(1.0, 0.5, Potential::Cell, &maps).unwrap();
         assert_eq!(stay(&both, "1:3"), -1.0);
         let only_2_1 = both.only(&["2:1".into()]).unwrap();
         assert_eq!(stay(&only_2_1, "2:1"), -1.0);
@@ -213,23 +265,23 @@ mod tests {
     fn bad_settings_and_maps_are_refused_with_what_to_do() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), None);
-        let e = Shaping::load(1.0, 0.99, std::slice::from_ref(&spec)).unwrap_err();
+        let e = Shaping::load(1.0, 0.99, Potential::Cell, std::slice::from_ref(&spec)).unwrap_err();
         assert!(e.contains("meta.txt") && e.contains("sim hri-map"), "{e}");
         std::fs::write(dir.path().join("meta.txt"), "ratio 2:1\n").unwrap();
-        let e = Shaping::load(1.0, 0.99, std::slice::from_ref(&spec)).unwrap_err();
+        let e = Shaping::load(1.0, 0.99, Potential::Cell, std::slice::from_ref(&spec)).unwrap_err();
         assert!(e.contains("seconds N"), "{e}");
         assert!(
-            Shaping::load(0.0, 0.99, std::slice::from_ref(&spec))
+            Shaping::load(0.0, 0.99, Potential::Cell, std::slice::from_ref(&spec))
                 .unwrap_err()
                 .contains("--shaping 0")
         );
         assert!(
-            Shaping::load(1.0, 1.0, std::slice::from_ref(&spec))
+            Shaping::load(1.0, 1.0, Potential::Cell, std::slice::from_ref(&spec))
                 .unwrap_err()
                 .contains("(0, 1)")
         );
         assert!(
-            Shaping::load(1.0, 0.99, &[])
+            Shaping::load(1.0, 0.99, Potential::Cell, &[])
                 .unwrap_err()
                 .contains("--pilot-map")
         );
@@ -239,7 +291,7 @@ mod tests {
             "x,y,runs,mean,sd,raw_mean,values\n1,1,1,4,0,4,4\n",
         )
         .unwrap();
-        let e = Shaping::load(1.0, 0.99, &[spec]).unwrap_err();
+        let e = Shaping::load(1.0, 0.99, Potential::Cell, &[spec]).unwrap_err();
         assert!(e.contains("no-robot row"), "{e}");
     }
 }

@@ -45,6 +45,42 @@ impl CellScores {
     pub fn at(&self, x: f32, y: f32) -> f64 {
         self.score[cell_index(x, y)]
     }
+
+    /// Every score times `factor`.
+    pub fn scaled(&self, factor: f64) -> Self {
+        Self {
+            score: self.score.iter().map(|s| s * factor).collect(),
+        }
+    }
+
+    /// Per cell, the discounted sum of the scores of the cells that the pilot by these scores
+    /// enters from there, one per move: Σ_{t ≥ 1} γ^(t−1) score(c_t). Read as gains per second,
+    /// it is the worth of driving the pilot's route to the best pair and staying between them,
+    /// which rises along the route even where the route crosses cells worse than the start
+    /// (`actor --shaping-potential route`).
+    pub fn along_pilot_route(&self, gamma: f64) -> Self {
+        assert!((0.0..1.0).contains(&gamma), "γ {gamma} is not in [0, 1)");
+        let pilot = Pilot::by(self);
+        let next: Vec<usize> = cells()
+            .map(|(gx, gy)| {
+                let (dx, dy) = pilot.moves[index(gx, gy)].delta();
+                index(gx + dx, gy + dy)
+            })
+            .collect();
+        // Every route ends between the pair, so each sweep adds one more discounted move; stop
+        // once what is left, at most γⁿ max|score| / (1 − γ), is below a billionth of it.
+        let top = self.score.iter().fold(0.0_f64, |m, s| m.max(s.abs()));
+        let mut value = vec![0.0; self.score.len()];
+        let mut left = top / (1.0 - gamma);
+        while left > 1e-9 * (top / (1.0 - gamma)) && left > 0.0 {
+            value = next
+                .iter()
+                .map(|&n| self.score[n] + gamma * value[n])
+                .collect();
+            left *= gamma;
+        }
+        Self { score: value }
+    }
 }
 
 /// The index of the grid cell at (x, y) in metres, clamped to the grid.
@@ -71,7 +107,12 @@ impl Pilot {
     /// cell the map leaves out (a coarse map, or the workspace's last row and column) takes the
     /// score of the nearest mapped cell.
     pub fn new(scores: &[(f32, f32, f64)]) -> Option<Self> {
-        let score = CellScores::new(scores)?.score;
+        Some(Self::by(&CellScores::new(scores)?))
+    }
+
+    /// The pilot that routes by these scores.
+    fn by(scores: &CellScores) -> Self {
+        let score = &scores.score;
         // The best pair of neighbours by their mean score; ties go to the first found.
         let mut pair = ((0, 0), (0, 1));
         let mut best = f64::NEG_INFINITY;
@@ -98,7 +139,7 @@ impl Pilot {
         // On the pair: over to the other cell.
         pilot.moves[index(pair.0.0, pair.0.1)] = toward(pair.0, pair.1);
         pilot.moves[index(pair.1.0, pair.1.1)] = toward(pair.1, pair.0);
-        Some(pilot)
+        pilot
     }
 
     /// A share of one ratio's episodes for the pilot, `RATIO=SHARE` with the share in 0..=1 and the
@@ -291,6 +332,55 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_route_value_sums_the_discounted_scores_of_the_cells_entered() {
+        // Only the pair (10, 20)-(11, 20) scores, 1 each: from the pair every move enters a pair
+        // cell, 1 / (1 − γ); k moves away from the pair the first k − 1 moves score nothing.
+        let gamma = 0.9;
+        let scores = grid(|gx, gy| f64::from(u8::from(gy == 20 && (gx == 10 || gx == 11))));
+        let value = CellScores::new(&scores).unwrap().along_pilot_route(gamma);
+        let on_pair = 1.0 / (1.0 - gamma);
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-6 * b.abs().max(1.0);
+        assert!(close(value.at(2.0, 4.0), on_pair), "{}", value.at(2.0, 4.0));
+        for k in [1, 3, 12] {
+            let v = value.at(grid_pos(10), grid_pos(20 - k));
+            assert!(close(v, gamma.powi(k - 1) * on_pair), "{k} away: {v}");
+        }
+        assert!(close(value.at(0.0, 0.0), gamma.powi(10 + 20 - 1) * on_pair));
+    }
+
+    #[test]
+    fn the_route_value_rises_across_a_valley_where_the_cell_scores_fall() {
+        // A plateau at y ≤ 5 (score 1) and the best pair at y = 30 (score 3), with a valley
+        // (score −1) between: each cell's own score falls from the plateau into the valley, the
+        // route's value rises at every move along the pilot's route.
+        let scores = grid(|gx, gy| match gy {
+            ..=5 => 1.0,
+            30 if gx == 10 || gx == 11 => 3.0,
+            _ => -1.0,
+        });
+        let cell = CellScores::new(&scores).unwrap();
+        let value = cell.along_pilot_route(0.99);
+        let pilot = Pilot::new(&scores).unwrap();
+        let path = drive(&pilot, (10, 2), 40);
+        assert!(
+            path.contains(&(10, 30)) || path.contains(&(11, 30)),
+            "{path:?}"
+        );
+        let at = |(gx, gy): (i32, i32)| (grid_pos(gx), grid_pos(gy));
+        let mut previous = (10, 2);
+        for &c in path.iter().take_while(|&&(_, gy)| gy < 30) {
+            let (a, b) = (at(previous), at(c));
+            assert!(
+                value.at(b.0, b.1) > value.at(a.0, a.1),
+                "{previous:?} → {c:?}"
+            );
+            previous = c;
+        }
+        let (plateau, valley) = (at((10, 5)), at((10, 6)));
+        assert!(cell.at(valley.0, valley.1) < cell.at(plateau.0, plateau.1));
     }
 
     #[test]

@@ -31,6 +31,21 @@ pub struct PilotConfig {
     /// The ratios shaped, e.g. `["5:1", "1:11"]` (`actor --shaping-ratio`; each needs a map).
     /// Empty: every ratio with a map.
     pub shaping_ratios: Vec<String>,
+    /// What Φ is worth before β (`actor --shaping-potential`): `"cell"`, staying on the cell;
+    /// `"route"`, driving the pilot's route from the cell to the map's best cells.
+    pub shaping_potential: ShapingPotential,
+}
+
+/// What the shaping's potential at a cell is worth (`pilot.shaping_potential`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ShapingPotential {
+    /// Staying on the cell: its gain per second over 1 − γ.
+    #[default]
+    Cell,
+    /// Driving the pilot's route from the cell to the best pair: the discounted gains of the
+    /// cells it enters, which rise along the route across worse cells.
+    Route,
 }
 
 impl Default for PilotConfig {
@@ -50,6 +65,7 @@ impl Default for PilotConfig {
             epsilon: None,
             shaping: 0.0,
             shaping_ratios: Vec::new(),
+            shaping_potential: ShapingPotential::Cell,
         }
     }
 }
@@ -90,6 +106,9 @@ impl PilotConfig {
                     .iter()
                     .map(|r| format!("--shaping-ratio={r}")),
             );
+            if self.shaping_potential == ShapingPotential::Route {
+                args.push("--shaping-potential=route".into());
+            }
         }
         args.extend(self.maps.iter().map(|m| format!("--pilot-map={m}")));
         args.extend(
@@ -159,6 +178,13 @@ impl PilotConfig {
                 "pilot.shaping_ratios",
                 format!("{:?}", self.shaping_ratios),
                 "empty while pilot.shaping is 0 (it shapes nothing)",
+            );
+        }
+        if self.shaping == 0.0 && self.shaping_potential != ShapingPotential::Cell {
+            return bad(
+                "pilot.shaping_potential",
+                format!("{:?}", self.shaping_potential).to_lowercase(),
+                "\"cell\" (the default) while pilot.shaping is 0 (it shapes nothing)",
             );
         }
         if (self.is_on() || self.shaping > 0.0) && self.maps.is_empty() {

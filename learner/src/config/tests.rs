@@ -1,3 +1,4 @@
+use super::pilot::ShapingPotential;
 use super::*;
 
 fn dev() -> LearnerConfig {
@@ -315,5 +316,31 @@ fn the_shaping_reaches_the_actors_with_the_learners_gamma_and_needs_bootstrappin
         pilot
             .actor_args(0.95)
             .contains(&"--shaping-ratio=2:1".to_string())
+    );
+    // The route potential: only with a β, and passed on.
+    let route = r#"pilot.shaping_potential="route""#;
+    shaped(route).unwrap();
+    let e = dev()
+        .with_overrides(&[route.into()])
+        .unwrap()
+        .validate()
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("pilot.shaping_potential") && e.contains("while pilot.shaping is 0"),
+        "{e}"
+    );
+    let e = dev()
+        .with_overrides(&[r#"pilot.shaping_potential="path""#.into()])
+        .map(|c| c.validate())
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(e.contains("path"), "{e}");
+    pilot.shaping_potential = ShapingPotential::Route;
+    assert!(
+        pilot
+            .actor_args(0.95)
+            .contains(&"--shaping-potential=route".to_string())
     );
 }
