@@ -222,6 +222,8 @@ pub struct Episode {
     pub exits: Vec<u32>,
     /// The robot's position after each decision (empty without a robot).
     pub track: Vec<(f32, f32)>,
+    /// A network's Q-values at each decision, in `Action` order (empty for the other policies).
+    pub q_values: Vec<[f32; 4]>,
 }
 
 /// The crowd seed of (case, run): the same for every policy and start.
@@ -355,12 +357,17 @@ impl EvalPlan {
             outflow: Vec::with_capacity(n),
             exits: Vec::with_capacity(n),
             track: Vec::new(),
+            q_values: Vec::new(),
         };
         loop {
             let action = match (&mut net, policy) {
                 (Some(net), _) => {
                     let q = net.q_values(env.observation())?;
-                    Action::from_index(crate::backend::argmax(&q) as u32).unwrap_or(Action::Up)
+                    let action = crate::backend::argmax(&q);
+                    out.q_values.push(q.try_into().map_err(|q: Vec<f32>| {
+                        DeployError::Eval(format!("the network gave {} Q-values, not 4", q.len()))
+                    })?);
+                    Action::from_index(action as u32).unwrap_or(Action::Up)
                 }
                 (None, Policy::Random) => Action::ALL[rng.random_range(0..Action::ALL.len())],
                 (None, Policy::Pilot) => {
@@ -501,6 +508,48 @@ mod tests {
             episode.track
         );
         assert!(cell(29).1 - cell(14).1 >= 14, "{:?}", episode.track);
+    }
+
+    #[test]
+    fn a_network_episode_keeps_the_q_values_that_chose_each_move() {
+        let weights = crate::random_weights(pedreg_proto::NetConfig::paper(36), 3).unwrap();
+        let plan = EvalPlan {
+            cases: vec![Case::Two],
+            policies: vec![
+                Policy::NoRobot,
+                Policy::Network {
+                    name: "untrained".into(),
+                    weights: Arc::new(weights),
+                },
+            ],
+            // The middle of the workspace: no wall within the six moves.
+            starts: vec![Start {
+                x: 2.0,
+                y: 4.0,
+                named: true,
+            }],
+            runs: 1,
+            seconds: Some(6),
+            seed: 0,
+            sim: SimConfig {
+                params: pedreg_sim::Calibration::default().params(),
+                resolution: 36,
+            },
+            oracle: HashMap::new(),
+            pilot: HashMap::new(),
+        };
+        plan.validate().unwrap();
+        let episodes = plan.run(|| {}).unwrap();
+        let (absent, network) = (&episodes[0], &episodes[1]);
+        assert!(absent.q_values.is_empty() && absent.track.is_empty());
+        assert_eq!(network.q_values.len(), 6);
+        assert_eq!(network.track.len(), 6);
+        let mut at = grid_cell(2.0, 4.0).unwrap();
+        for (q, &(x, y)) in network.q_values.iter().zip(&network.track) {
+            let (dx, dy) = Action::ALL[crate::backend::argmax(q)].delta();
+            at = (at.0 + dx, at.1 + dy);
+            assert_eq!(grid_cell(x, y).unwrap(), at, "{:?}", network.track);
+        }
     }
 
     #[test]

@@ -110,6 +110,9 @@ pub struct EvalConfig {
     /// Where results.md, results.csv, episodes.csv and the plots go.
     pub out: PathBuf,
     pub plots: bool,
+    /// Also every decision of the network policies: decisions.csv, decision-cells.csv and (with
+    /// `plots`) a map of the usual move per cell.
+    pub decisions: bool,
 }
 
 impl EvalConfig {
@@ -260,8 +263,8 @@ impl EvalConfig {
         })
     }
 
-    /// Writes results.md, results.csv, episodes.csv and (unless turned off) the plots; returns
-    /// the Markdown table.
+    /// Writes results.md, results.csv, episodes.csv, (unless turned off) the plots and (when
+    /// asked) the decisions; returns the Markdown table.
     pub fn write_results(
         &self,
         plan: &EvalPlan,
@@ -281,6 +284,9 @@ impl EvalConfig {
         write("episodes.csv", &crate::episodes_csv(plan, episodes))?;
         if self.plots {
             plots::write_plots(plan, episodes, &rows, out)?;
+        }
+        if self.decisions {
+            crate::decisions::write_decisions(plan, episodes, out, self.plots)?;
         }
         Ok(md)
     }
@@ -389,6 +395,7 @@ mod tests {
             calibration: Calibration::default(),
             out: PathBuf::from("unused"),
             plots: false,
+            decisions: false,
         }
     }
 

@@ -22,6 +22,7 @@
 
 mod backend;
 pub mod compare;
+mod decisions;
 mod error;
 mod eval;
 mod evaluate;

@@ -285,6 +285,12 @@ struct EvalArgs {
     /// No plots, only the tables.
     #[arg(long)]
     no_plots: bool,
+    /// Also write every decision of the network policies along their own tracks: decisions.csv
+    /// (one line per second of every network episode: cell, Q-values, move, gap),
+    /// decision-cells.csv (per case, phase and cell: how often each move was made, the median
+    /// gap between the best and second-best Q-value) and a map of the usual move per cell.
+    #[arg(long)]
+    decisions: bool,
 }
 
 #[derive(Args, Debug)]
@@ -448,6 +454,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         calibration: a.calibration,
         out: a.out,
         plots: !a.no_plots,
+        decisions: a.decisions,
     };
     let plan = config.plan(&mut std::io::stderr())?;
     if a.threads > 0 {

@@ -8,7 +8,7 @@ use pedreg_sim::{GRID_MAX_X, GRID_MAX_Y, grid_pos};
 use plotters::prelude::*;
 use std::path::Path;
 
-fn plot_err(path: &Path) -> impl Fn(String) -> DeployError + '_ {
+pub(crate) fn plot_err(path: &Path) -> impl Fn(String) -> DeployError + '_ {
     move |message| DeployError::Plot {
         path: path.to_owned(),
         message,
@@ -21,18 +21,18 @@ macro_rules! tryp {
     };
 }
 
-/// The robot's path on the 0.2 m grid of x ∈ [0, 4], y ∈ [0, 8]: start as a red star, positions
-/// as black dots joined in order.
-pub fn trajectory(
+/// A coordinate in metres.
+type Metres = plotters::coord::types::RangedCoordf32;
+
+/// A chart of the workspace x ∈ [0, 4], y ∈ [0, 8] in metres with one grey line per 0.2 m cell,
+/// what the trajectory and the decision maps draw on.
+pub(crate) fn workspace_chart<'a, 'b>(
+    root: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
     path: &Path,
     title: &str,
-    start: (f32, f32),
-    track: &[(f32, f32)],
-) -> Result<(), DeployError> {
-    let root = BitMapBackend::new(path, (520, 900)).into_drawing_area();
-    tryp!(root.fill(&WHITE), path);
+) -> Result<ChartContext<'a, BitMapBackend<'b>, Cartesian2d<Metres, Metres>>, DeployError> {
     let mut chart = tryp!(
-        ChartBuilder::on(&root)
+        ChartBuilder::on(root)
             .caption(title, ("sans-serif", 18))
             .margin(12)
             .x_label_area_size(36)
@@ -51,7 +51,6 @@ pub fn trajectory(
             .draw(),
         path
     );
-    // The workspace grid, one line per 0.2 m cell.
     for i in 0..=GRID_MAX_X {
         let x = grid_pos(i);
         tryp!(
@@ -72,6 +71,20 @@ pub fn trajectory(
             path
         );
     }
+    Ok(chart)
+}
+
+/// The robot's path on the 0.2 m grid of x ∈ [0, 4], y ∈ [0, 8]: start as a red star, positions
+/// as black dots joined in order.
+pub fn trajectory(
+    path: &Path,
+    title: &str,
+    start: (f32, f32),
+    track: &[(f32, f32)],
+) -> Result<(), DeployError> {
+    let root = BitMapBackend::new(path, (520, 900)).into_drawing_area();
+    tryp!(root.fill(&WHITE), path);
+    let mut chart = workspace_chart(&root, path, title)?;
     let mut points = vec![start];
     points.extend_from_slice(track);
     tryp!(
@@ -290,7 +303,7 @@ pub fn bars(path: &Path, title: &str, bars: &[(String, f64, f64)]) -> Result<(),
 }
 
 /// `text` as a file-name part: lower-case ASCII letters and digits joined by single dashes.
-fn slug(text: &str) -> String {
+pub(crate) fn slug(text: &str) -> String {
     let s: String = text
         .chars()
         .map(|c| {
