@@ -4,9 +4,10 @@ use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
 use pedreg_actor::demonstrations::Demonstrations;
 use pedreg_actor::schedule::EpsilonSchedule;
-use pedreg_actor::shaping::{Potential, Shaping};
+use pedreg_actor::shaping::Shaping;
 use pedreg_actor::supervisor::{SUPERVISOR_PID_ENV, SupervisorConfig, SupervisorStats, supervise};
 use pedreg_actor::worker::{self, Transport, WorkerConfig};
+use pedreg_sim::ShapingPotential;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
@@ -139,8 +140,8 @@ struct Common {
     shaping_ratios: Vec<String>,
     /// What Φ is worth: staying on the cell (cell), or driving the pilot's route from it to the
     /// map's best cells (route), which rises along the route across worse cells.
-    #[arg(long, value_enum, default_value_t = Potential::Cell)]
-    shaping_potential: Potential,
+    #[arg(long, default_value_t = ShapingPotential::Cell)]
+    shaping_potential: ShapingPotential,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -204,7 +205,7 @@ impl Common {
             if !self.shaping_ratios.is_empty() {
                 anyhow::bail!("--shaping-ratio shapes nothing without --shaping β above 0");
             }
-            if self.shaping_potential != Potential::Cell {
+            if self.shaping_potential != ShapingPotential::Cell {
                 anyhow::bail!("--shaping-potential shapes nothing without --shaping β above 0");
             }
             None

@@ -9,29 +9,9 @@
 //! outflow answers it only tens of seconds later. The learner must bootstrap the time limit
 //! (`train.bootstrap_at_time_limit`) and pass its own γ, or the terms do not telescope.
 
-use pedreg_sim::{CellScores, HriRow, Pilot, Ratio, Scenario};
+use pedreg_sim::{CellScores, HriRow, Pilot, Ratio, Scenario, ShapingPotential};
 use std::collections::HashMap;
 use std::path::Path;
-
-/// What Φ at a cell is worth, before the scale β.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
-pub enum Potential {
-    /// Staying on the cell: its gain per second over 1 − γ.
-    #[default]
-    Cell,
-    /// Driving the pilot's route from the cell to the map's best pair and staying between them:
-    /// the discounted gains per second of the cells it enters.
-    Route,
-}
-
-impl std::fmt::Display for Potential {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Cell => "cell",
-            Self::Route => "route",
-        })
-    }
-}
 
 /// The potentials of the ratios that have a map.
 #[derive(Debug, Clone)]
@@ -45,7 +25,12 @@ impl Shaping {
     /// β > 0 (the scale of Φ), the learner's γ in (0, 1), what Φ is worth and the maps,
     /// `RATIO=FILE` of `sim hri-map` (each with its no-robot row and the `meta.txt` beside it,
     /// for the seconds the map's episodes lasted).
-    pub fn load(beta: f64, gamma: f64, worth: Potential, maps: &[String]) -> Result<Self, String> {
+    pub fn load(
+        beta: f64,
+        gamma: f64,
+        worth: ShapingPotential,
+        maps: &[String],
+    ) -> Result<Self, String> {
         if !(beta.is_finite() && beta > 0.0 && beta <= 100.0) {
             return Err(format!(
                 "--shaping {beta} is out of range: use 0 (none) or up to 100"
@@ -65,11 +50,7 @@ impl Shaping {
                 Pilot::parse_map_spec(spec).map_err(|e| format!("--pilot-map {spec:?}: {e}"))?;
             let gains = gains_of(Path::new(path), beta)
                 .map_err(|e| format!("--shaping with --pilot-map {spec:?}: {e}"))?;
-            let potential = match worth {
-                Potential::Cell => gains.scaled(1.0 / (1.0 - gamma)),
-                Potential::Route => gains.along_pilot_route(gamma),
-            };
-            potentials.insert(ratio, potential);
+            potentials.insert(ratio, gains.potential(worth, gamma));
         }
         Ok(Self { gamma, potentials })
     }
@@ -175,7 +156,7 @@ mod tests {
     fn a_move_gains_the_discounted_difference_of_the_cells_potentials() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), Some("ratio 2:1\nseconds 400\nruns 1\n"));
-        let shaping = Shaping::load(0.5, 0.9, Potential::Cell, &[spec]).unwrap();
+        let shaping = Shaping::load(0.5, 0.9, ShapingPotential::Cell, &[spec]).unwrap();
         // Φ(1, 1) = 0.5 × 1 person/s / (1 − 0.9) = 5; Φ(1, 1.2) = 2.5; Φ far away = 0.
         let scenario = Scenario::with_ratio("2:1".parse().unwrap());
         let up = shaping.term(&scenario, 0, (1.0, 1.2), (1.0, 1.0));
@@ -197,7 +178,7 @@ mod tests {
         let spec = write_map(dir.path(), Some("seconds 400\n"));
         let (beta, gamma) = (0.5, 0.9);
         let load = |worth| Shaping::load(beta, gamma, worth, std::slice::from_ref(&spec)).unwrap();
-        let (route, cell) = (load(Potential::Route), load(Potential::Cell));
+        let (route, cell) = (load(ShapingPotential::Route), load(ShapingPotential::Cell));
         let scenario = Scenario::with_ratio("2:1".parse().unwrap());
         // Staying costs (1 − γ) Φ, so Φ is read back from a stay.
         let phi =
@@ -218,7 +199,7 @@ mod tests {
     fn after_a_switch_the_new_ratios_potential_applies() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), Some("seconds 400\n"));
-        let shaping = Shaping::load(1.0, 0.5, Potential::Cell, &[spec]).unwrap();
+        let shaping = Shaping::load(1.0, 0.5, ShapingPotential::Cell, &[spec]).unwrap();
         let scenario = Scenario {
             switch: Some((10, "1:3".parse().unwrap())),
             ..Scenario::with_ratio("2:1".parse().unwrap())
@@ -237,7 +218,7 @@ mod tests {
         let maps = [spec.clone(), spec.replacen("2:1", "1:3", 1)];
         let shaped = |only: &[&str]| {
             let only: Vec<String> = only.iter().map(|r| r.to_string()).collect();
-            Shaping::load(1.0, 0.5, Potential::Cell, &maps[..1])
+            Shaping::load(1.0, 0.5, ShapingPotential::Cell, &maps[..1])
                 .unwrap()
                 .only(&only)
         };
@@ -248,7 +229,7 @@ mod tests {
         };
         assert_eq!(stay(&shaped(&[]).unwrap(), "2:1"), -1.0);
         assert_eq!(stay(&shaped(&["2:1", "2:1"]).unwrap(), "2:1"), -1.0);
-        let both = Shaping::load(1.0, 0.5, Potential::Cell, &maps).unwrap();
+        let both = Shaping::load(1.0, 0.5, ShapingPotential::Cell, &maps).unwrap();
         assert_eq!(stay(&both, "1:3"), -1.0);
         let only_2_1 = both.only(&["2:1".into()]).unwrap();
         assert_eq!(stay(&only_2_1, "2:1"), -1.0);
@@ -265,23 +246,45 @@ mod tests {
     fn bad_settings_and_maps_are_refused_with_what_to_do() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), None);
-        let e = Shaping::load(1.0, 0.99, Potential::Cell, std::slice::from_ref(&spec)).unwrap_err();
+        let e = Shaping::load(
+            1.0,
+            0.99,
+            ShapingPotential::Cell,
+            std::slice::from_ref(&spec),
+        )
+        .unwrap_err();
         assert!(e.contains("meta.txt") && e.contains("sim hri-map"), "{e}");
         std::fs::write(dir.path().join("meta.txt"), "ratio 2:1\n").unwrap();
-        let e = Shaping::load(1.0, 0.99, Potential::Cell, std::slice::from_ref(&spec)).unwrap_err();
+        let e = Shaping::load(
+            1.0,
+            0.99,
+            ShapingPotential::Cell,
+            std::slice::from_ref(&spec),
+        )
+        .unwrap_err();
         assert!(e.contains("seconds N"), "{e}");
         assert!(
-            Shaping::load(0.0, 0.99, Potential::Cell, std::slice::from_ref(&spec))
-                .unwrap_err()
-                .contains("--shaping 0")
+            Shaping::load(
+                0.0,
+                0.99,
+                ShapingPotential::Cell,
+                std::slice::from_ref(&spec)
+            )
+            .unwrap_err()
+            .contains("--shaping 0")
         );
         assert!(
-            Shaping::load(1.0, 1.0, Potential::Cell, std::slice::from_ref(&spec))
-                .unwrap_err()
-                .contains("(0, 1)")
+            Shaping::load(
+                1.0,
+                1.0,
+                ShapingPotential::Cell,
+                std::slice::from_ref(&spec)
+            )
+            .unwrap_err()
+            .contains("(0, 1)")
         );
         assert!(
-            Shaping::load(1.0, 0.99, Potential::Cell, &[])
+            Shaping::load(1.0, 0.99, ShapingPotential::Cell, &[])
                 .unwrap_err()
                 .contains("--pilot-map")
         );
@@ -291,7 +294,7 @@ mod tests {
             "x,y,runs,mean,sd,raw_mean,values\n1,1,1,4,0,4,4\n",
         )
         .unwrap();
-        let e = Shaping::load(1.0, 0.99, Potential::Cell, &[spec]).unwrap_err();
+        let e = Shaping::load(1.0, 0.99, ShapingPotential::Cell, &[spec]).unwrap_err();
         assert!(e.contains("no-robot row"), "{e}");
     }
 }

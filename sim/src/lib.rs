@@ -36,7 +36,7 @@ pub use error::SimError;
 pub use geometry::{EXIT_X, GUARD_DEPTH, Geometry, Layout, Wall};
 pub use hri_row::HriRow;
 pub use params::{Calibration, Injection, Navigation, SimConfig, SimParams};
-pub use pilot::{CellScores, Pilot};
+pub use pilot::{CellScores, Pilot, ShapingPotential};
 pub use render::{ROBOT_HALF_SIDE, RgbImage, Scene, VIEW, render_into, render_rgb};
 pub use scenario::{
     Action, GRID, GRID_MAX_X, GRID_MAX_Y, PAPER_START_CELLS, Ratio, RobotMode, Scenario, grid_cell,

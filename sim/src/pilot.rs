@@ -11,6 +11,42 @@ use std::collections::BinaryHeap;
 const WIDTH: i32 = GRID_MAX_X + 1;
 const HEIGHT: i32 = GRID_MAX_Y + 1;
 
+/// What a reward-shaping potential at a cell is worth, before its scale β (the learner's
+/// `pilot.shaping_potential`, the actor's `--shaping-potential`; see [`CellScores::potential`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ShapingPotential {
+    /// Staying on the cell: its gain per second over 1 − γ.
+    #[default]
+    Cell,
+    /// Driving the pilot's route from the cell to the map's best pair and staying between them:
+    /// the discounted gains per second of the cells it enters, which rise along the route across
+    /// worse cells.
+    Route,
+}
+
+impl std::fmt::Display for ShapingPotential {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Cell => "cell",
+            Self::Route => "route",
+        })
+    }
+}
+
+impl std::str::FromStr for ShapingPotential {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "cell" => Ok(Self::Cell),
+            "route" => Ok(Self::Route),
+            other => Err(format!(
+                "{other:?} is not a shaping potential: use cell or route"
+            )),
+        }
+    }
+}
+
 /// A map's scores on every cell of the robot's grid: a cell the map leaves out (a coarse map, or
 /// the workspace's last row and column) takes the score of the nearest mapped cell. What the
 /// pilot routes by and what the actors' reward shaping reads (`actor --shaping`).
@@ -50,6 +86,15 @@ impl CellScores {
     pub fn scaled(&self, factor: f64) -> Self {
         Self {
             score: self.score.iter().map(|s| s * factor).collect(),
+        }
+    }
+
+    /// The shaping potential of these gains per second with discount γ: per cell, the
+    /// discounted worth of staying there or of driving the pilot's route from there.
+    pub fn potential(&self, worth: ShapingPotential, gamma: f64) -> Self {
+        match worth {
+            ShapingPotential::Cell => self.scaled(1.0 / (1.0 - gamma)),
+            ShapingPotential::Route => self.along_pilot_route(gamma),
         }
     }
 
@@ -349,6 +394,21 @@ mod tests {
             assert!(close(v, gamma.powi(k - 1) * on_pair), "{k} away: {v}");
         }
         assert!(close(value.at(0.0, 0.0), gamma.powi(10 + 20 - 1) * on_pair));
+    }
+
+    #[test]
+    fn the_shaping_potential_names_its_worth_and_reads_back() {
+        for worth in [ShapingPotential::Cell, ShapingPotential::Route] {
+            assert_eq!(worth.to_string().parse::<ShapingPotential>(), Ok(worth));
+        }
+        let e = "path".parse::<ShapingPotential>().unwrap_err();
+        assert!(e.contains("\"path\"") && e.contains("cell or route"), "{e}");
+        // Staying on a cell is worth its score over 1 − γ; the route, what the route gives.
+        let scores = CellScores::new(&grid(|gx, gy| f64::from(gx + gy))).unwrap();
+        let cell = scores.potential(ShapingPotential::Cell, 0.75);
+        assert_eq!(cell.at(2.0, 4.0), scores.at(2.0, 4.0) * 4.0);
+        let route = scores.potential(ShapingPotential::Route, 0.75);
+        assert_eq!(route, scores.along_pilot_route(0.75));
     }
 
     #[test]

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use pedreg_sim::{Pilot, Ratio};
+use pedreg_sim::{Pilot, Ratio, ShapingPotential};
 
 use super::bad;
 use crate::LearnerError;
@@ -34,18 +34,6 @@ pub struct PilotConfig {
     /// What Φ is worth before β (`actor --shaping-potential`): `"cell"`, staying on the cell;
     /// `"route"`, driving the pilot's route from the cell to the map's best cells.
     pub shaping_potential: ShapingPotential,
-}
-
-/// What the shaping's potential at a cell is worth (`pilot.shaping_potential`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ShapingPotential {
-    /// Staying on the cell: its gain per second over 1 − γ.
-    #[default]
-    Cell,
-    /// Driving the pilot's route from the cell to the best pair: the discounted gains of the
-    /// cells it enters, which rise along the route across worse cells.
-    Route,
 }
 
 impl Default for PilotConfig {
@@ -106,8 +94,8 @@ impl PilotConfig {
                     .iter()
                     .map(|r| format!("--shaping-ratio={r}")),
             );
-            if self.shaping_potential == ShapingPotential::Route {
-                args.push("--shaping-potential=route".into());
+            if self.shaping_potential != ShapingPotential::Cell {
+                args.push(format!("--shaping-potential={}", self.shaping_potential));
             }
         }
         args.extend(self.maps.iter().map(|m| format!("--pilot-map={m}")));
@@ -183,7 +171,7 @@ impl PilotConfig {
         if self.shaping == 0.0 && self.shaping_potential != ShapingPotential::Cell {
             return bad(
                 "pilot.shaping_potential",
-                format!("{:?}", self.shaping_potential).to_lowercase(),
+                self.shaping_potential.to_string(),
                 "\"cell\" (the default) while pilot.shaping is 0 (it shapes nothing)",
             );
         }

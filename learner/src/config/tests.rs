@@ -1,5 +1,5 @@
-use super::pilot::ShapingPotential;
 use super::*;
+use pedreg_sim::ShapingPotential;
 
 fn dev() -> LearnerConfig {
     let mut c = LearnerConfig::cpu();
