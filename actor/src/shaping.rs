@@ -246,55 +246,25 @@ mod tests {
     fn bad_settings_and_maps_are_refused_with_what_to_do() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), None);
-        let e = Shaping::load(
-            1.0,
-            0.99,
-            ShapingPotential::Cell,
-            std::slice::from_ref(&spec),
-        )
-        .unwrap_err();
+        let refusal = |beta: f64, gamma: f64, maps: &[String]| {
+            Shaping::load(beta, gamma, ShapingPotential::Cell, maps).unwrap_err()
+        };
+        let one = std::slice::from_ref(&spec);
+        let e = refusal(1.0, 0.99, one);
         assert!(e.contains("meta.txt") && e.contains("sim hri-map"), "{e}");
         std::fs::write(dir.path().join("meta.txt"), "ratio 2:1\n").unwrap();
-        let e = Shaping::load(
-            1.0,
-            0.99,
-            ShapingPotential::Cell,
-            std::slice::from_ref(&spec),
-        )
-        .unwrap_err();
+        let e = refusal(1.0, 0.99, one);
         assert!(e.contains("seconds N"), "{e}");
-        assert!(
-            Shaping::load(
-                0.0,
-                0.99,
-                ShapingPotential::Cell,
-                std::slice::from_ref(&spec)
-            )
-            .unwrap_err()
-            .contains("--shaping 0")
-        );
-        assert!(
-            Shaping::load(
-                1.0,
-                1.0,
-                ShapingPotential::Cell,
-                std::slice::from_ref(&spec)
-            )
-            .unwrap_err()
-            .contains("(0, 1)")
-        );
-        assert!(
-            Shaping::load(1.0, 0.99, ShapingPotential::Cell, &[])
-                .unwrap_err()
-                .contains("--pilot-map")
-        );
+        assert!(refusal(0.0, 0.99, one).contains("--shaping 0"));
+        assert!(refusal(1.0, 1.0, one).contains("(0, 1)"));
+        assert!(refusal(1.0, 0.99, &[]).contains("--pilot-map"));
         std::fs::write(dir.path().join("meta.txt"), "seconds 400\n").unwrap();
         std::fs::write(
             dir.path().join("map.csv"),
             "x,y,runs,mean,sd,raw_mean,values\n1,1,1,4,0,4,4\n",
         )
         .unwrap();
-        let e = Shaping::load(1.0, 0.99, ShapingPotential::Cell, &[spec]).unwrap_err();
+        let e = refusal(1.0, 0.99, one);
         assert!(e.contains("no-robot row"), "{e}");
     }
 }

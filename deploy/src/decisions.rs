@@ -296,29 +296,15 @@ fn cell_map(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{Case, Job, Policy, Start};
-    use pedreg_sim::SimConfig;
-    use std::collections::HashMap;
+    use crate::{Case, Job, Policy};
 
     fn plan(case: Case) -> EvalPlan {
-        EvalPlan {
-            cases: vec![case],
-            policies: vec![Policy::NoRobot, Policy::Random],
-            starts: vec![Start {
-                x: 0.4,
-                y: 2.0,
-                named: true,
-            }],
-            runs: 1,
-            seconds: Some(4),
-            seed: 0,
-            sim: SimConfig {
-                params: pedreg_sim::Calibration::default().params(),
-                resolution: 36,
-            },
-            oracle: HashMap::new(),
-            pilot: HashMap::new(),
-        }
+        EvalPlan::for_tests(
+            vec![case],
+            vec![Policy::NoRobot, Policy::Random],
+            (0.4, 2.0),
+            4,
+        )
     }
 
     fn episode(case: Case, track: Vec<(f32, f32)>, q_values: Vec<[f32; 4]>) -> Episode {

@@ -397,6 +397,31 @@ impl EvalPlan {
         Ok(out)
     }
 
+    /// A plan for tests: `policies` on `cases` for one run of `seconds` from one named start,
+    /// 36 px frames, seed 0, no maps.
+    #[cfg(test)]
+    pub(crate) fn for_tests(
+        cases: Vec<Case>,
+        policies: Vec<Policy>,
+        (x, y): (f32, f32),
+        seconds: u32,
+    ) -> Self {
+        Self {
+            cases,
+            policies,
+            starts: vec![Start { x, y, named: true }],
+            runs: 1,
+            seconds: Some(seconds),
+            seed: 0,
+            sim: SimConfig {
+                resolution: 36,
+                ..SimConfig::default()
+            },
+            oracle: HashMap::new(),
+            pilot: HashMap::new(),
+        }
+    }
+
     /// Runs every episode, in parallel over episodes (rayon), calling `tick` after each.
     /// The result is in [`Self::jobs`] order whatever the thread count.
     pub fn run(&self, tick: impl Fn() + Sync) -> Result<Vec<Episode>, DeployError> {
@@ -513,31 +538,19 @@ mod tests {
     #[test]
     fn a_network_episode_keeps_the_q_values_that_chose_each_move() {
         let weights = crate::random_weights(pedreg_proto::NetConfig::paper(36), 3).unwrap();
-        let plan = EvalPlan {
-            cases: vec![Case::Two],
-            policies: vec![
+        // The middle of the workspace: no wall within the six moves.
+        let plan = EvalPlan::for_tests(
+            vec![Case::Two],
+            vec![
                 Policy::NoRobot,
                 Policy::Network {
                     name: "untrained".into(),
                     weights: Arc::new(weights),
                 },
             ],
-            // The middle of the workspace: no wall within the six moves.
-            starts: vec![Start {
-                x: 2.0,
-                y: 4.0,
-                named: true,
-            }],
-            runs: 1,
-            seconds: Some(6),
-            seed: 0,
-            sim: SimConfig {
-                params: pedreg_sim::Calibration::default().params(),
-                resolution: 36,
-            },
-            oracle: HashMap::new(),
-            pilot: HashMap::new(),
-        };
+            (2.0, 4.0),
+            6,
+        );
         plan.validate().unwrap();
         let episodes = plan.run(|| {}).unwrap();
         let (absent, network) = (&episodes[0], &episodes[1]);
