@@ -8,10 +8,8 @@
 //! usual move holds a bare majority, with a small gap, is one where the policy's moves flip from
 //! frame to frame.
 
-use crate::plots::{plot_err, workspace_chart};
-use crate::{ACTION_NAMES, DeployError, Episode, EvalPlan};
-use pedreg_sim::{Action, grid_cell, grid_pos};
-use plotters::prelude::*;
+use crate::{ACTION_NAMES, Case, DeployError, Episode, EvalPlan};
+use pedreg_sim::{grid_cell, grid_pos};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -120,8 +118,8 @@ impl CellDecisions {
     }
 }
 
-/// (case number, phase, policy index, grid cell) → what was decided there.
-pub type CellKey = (u8, usize, usize, (i32, i32));
+/// (case, phase, policy index, grid cell) → what was decided there.
+pub type CellKey = (Case, usize, usize, (i32, i32));
 
 /// Every network episode's decisions gathered by case, phase, policy and cell.
 pub fn by_cell(plan: &EvalPlan, episodes: &[Episode]) -> BTreeMap<CellKey, CellDecisions> {
@@ -131,7 +129,7 @@ pub fn by_cell(plan: &EvalPlan, episodes: &[Episode]) -> BTreeMap<CellKey, CellD
             let Ok(cell) = grid_cell(d.at.0, d.at.1) else {
                 continue;
             };
-            let key = (e.job.case.number(), d.phase, e.job.policy, cell);
+            let key = (e.job.case, d.phase, e.job.policy, cell);
             let entry = cells.entry(key).or_default();
             entry.moves[d.action()] += 1;
             entry.gaps.push(d.gap());
@@ -158,19 +156,9 @@ struct CellRecord<'a> {
     median_gap: String,
 }
 
-/// The ratio names of a case's phases, as the CSV files print them.
-fn phase_names(plan: &EvalPlan, case: crate::Case) -> Vec<String> {
-    let s = case.scenario(plan.seconds);
-    let mut names = vec![s.ratio.to_string()];
-    names.extend(s.switch.map(|(_, r)| r.to_string()));
-    names
-}
-
-/// The ratio of a case's phase, as the files name it ("?" for a case the plan does not play).
-fn ratio_of(plan: &EvalPlan, case: u8, phase: usize) -> String {
-    let case = plan.cases.iter().find(|k| k.number() == case);
-    case.and_then(|&k| phase_names(plan, k).into_iter().nth(phase))
-        .unwrap_or_else(|| "?".into())
+/// The ratio in force in a case's phase, as the files name it.
+fn ratio_name(case: Case, phase: usize) -> String {
+    case.ratios()[phase].0.to_string()
 }
 
 /// Writes decisions.csv, decision-cells.csv and (with `plots`) one PNG per case, phase and
@@ -185,13 +173,15 @@ pub fn write_decisions(
     let path = out.join("decisions.csv");
     let mut w = csv::Writer::from_path(&path).map_err(|e| csv_error(&path, e))?;
     for e in episodes.iter().filter(|e| !e.q_values.is_empty()) {
-        let phases = phase_names(plan, e.job.case);
+        let phases: Vec<String> = (0..e.job.case.ratios().len())
+            .map(|phase| ratio_name(e.job.case, phase))
+            .collect();
         let start = e.job.start.map_or("-".into(), |s| plan.starts[s].label());
         for d in decisions(plan, e) {
             let [up, down, left, right] = d.q_values.map(|q| format!("{q:.4}"));
             w.serialize(DecisionRecord {
                 case: e.job.case.number(),
-                ratio: &phases[d.phase.min(phases.len() - 1)],
+                ratio: &phases[d.phase],
                 policy: &labels[e.job.policy],
                 start: &start,
                 run: e.job.run,
@@ -216,8 +206,8 @@ pub fn write_decisions(
     for (&(case, phase, policy, (gx, gy)), c) in &cells {
         let (usual, share) = c.usual();
         w.serialize(CellRecord {
-            case,
-            ratio: &ratio_of(plan, case, phase),
+            case: case.number(),
+            ratio: &ratio_name(case, phase),
             policy: &labels[policy],
             x: format!("{:.1}", grid_pos(gx)),
             y: format!("{:.1}", grid_pos(gy)),
@@ -240,16 +230,21 @@ pub fn write_decisions(
         let map_of = |&(k, _): &(&CellKey, &CellDecisions)| (k.0, k.1, k.2);
         for group in entries.chunk_by(|a, b| map_of(a) == map_of(b)) {
             let &(case, phase, policy, _) = group[0].0;
-            let ratio = ratio_of(plan, case, phase);
+            let (c, ratio) = (case.number(), ratio_name(case, phase));
             let tag = crate::plots::slug(&labels[policy]);
             let file = out.join(format!(
-                "case{case}-{tag}-decisions-{}.png",
+                "case{c}-{tag}-decisions-{}.png",
                 ratio.replace(':', "to")
             ));
-            let title = format!("case {case} at {ratio}, {}: usual move", labels[policy]);
-            let map: Vec<((i32, i32), &CellDecisions)> =
-                group.iter().map(|&(k, c)| (k.3, c)).collect();
-            cell_map(&file, &title, &map)?;
+            let title = format!("case {c} at {ratio}, {}: usual move", labels[policy]);
+            let map: Vec<((i32, i32), usize, f64)> = group
+                .iter()
+                .map(|&(k, d)| {
+                    let (usual, share) = d.usual();
+                    (k.3, usual, share)
+                })
+                .collect();
+            crate::plots::usual_moves(&file, &title, &map)?;
         }
     }
     Ok(())
@@ -259,44 +254,10 @@ fn csv_error(path: &Path, e: csv::Error) -> DeployError {
     DeployError::io(path, e.into())
 }
 
-/// Each visited cell coloured by how often its usual move was made (pale: a quarter, as often
-/// as chance; dark blue: always), with a stroke from its centre in that move's direction.
-fn cell_map(
-    path: &Path,
-    title: &str,
-    cells: &[((i32, i32), &CellDecisions)],
-) -> Result<(), DeployError> {
-    let err = plot_err(path);
-    let root = BitMapBackend::new(path, (520, 900)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let mut chart = workspace_chart(&root, path, title)?;
-    for &((gx, gy), c) in cells {
-        let (x, y) = (grid_pos(gx), grid_pos(gy));
-        let (usual, share) = c.usual();
-        // 0.25 → pale yellow, 1 → dark blue.
-        let t = ((share - 0.25) / 0.75).clamp(0.0, 1.0);
-        let mix = |a: f64, b: f64| (a + (b - a) * t).round() as u8;
-        let colour = RGBColor(mix(255.0, 20.0), mix(235.0, 60.0), mix(160.0, 160.0));
-        chart
-            .draw_series([Rectangle::new(
-                [(x - 0.1, y - 0.1), (x + 0.1, y + 0.1)],
-                colour.filled(),
-            )])
-            .map_err(|e| err(e.to_string()))?;
-        let (dx, dy) = Action::ALL[usual].delta();
-        let tip = (x + 0.09 * dx as f32, y + 0.09 * dy as f32);
-        chart
-            .draw_series(LineSeries::new([(x, y), tip], RED.stroke_width(2)))
-            .map_err(|e| err(e.to_string()))?;
-    }
-    root.present().map_err(|e| err(e.to_string()))?;
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{Case, Job, Policy};
+    use crate::{Job, Policy};
 
     fn plan(case: Case) -> EvalPlan {
         EvalPlan::for_tests(
@@ -365,7 +326,7 @@ mod tests {
             .collect();
         assert_eq!(phases, [0, 0, 0, 1, 1, 1]);
         assert_eq!(
-            phase_names(&plan(Case::Three), Case::Three),
+            [ratio_name(Case::Three, 0), ratio_name(Case::Three, 1)],
             ["5:1", "1:11"]
         );
     }
@@ -385,7 +346,7 @@ mod tests {
             q.to_vec(),
         );
         let cells = by_cell(&plan(Case::Two), &[e]);
-        let start = cells[&(2, 0, 1, grid_cell(0.4, 2.0).unwrap())].clone();
+        let start = cells[&(Case::Two, 0, 1, grid_cell(0.4, 2.0).unwrap())].clone();
         assert_eq!(start.moves, [2, 0, 1, 0]);
         assert_eq!(start.usual(), (0, 2.0 / 3.0));
         assert_eq!(start.median_gap(), 1.0);

@@ -4,11 +4,11 @@
 //! (Figs. 10, 14).
 
 use crate::{DeployError, Episode, EvalPlan, Policy, Row};
-use pedreg_sim::{GRID_MAX_X, GRID_MAX_Y, grid_pos};
+use pedreg_sim::{Action, GRID_MAX_X, GRID_MAX_Y, grid_pos};
 use plotters::prelude::*;
 use std::path::Path;
 
-pub(crate) fn plot_err(path: &Path) -> impl Fn(String) -> DeployError + '_ {
+fn plot_err(path: &Path) -> impl Fn(String) -> DeployError + '_ {
     move |message| DeployError::Plot {
         path: path.to_owned(),
         message,
@@ -26,7 +26,7 @@ type Metres = plotters::coord::types::RangedCoordf32;
 
 /// A chart of the workspace x ∈ [0, 4], y ∈ [0, 8] in metres with one grey line per 0.2 m cell,
 /// what the trajectory and the decision maps draw on.
-pub(crate) fn workspace_chart<'a, 'b>(
+fn workspace_chart<'a, 'b>(
     root: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
     path: &Path,
     title: &str,
@@ -105,6 +105,41 @@ pub fn trajectory(
     if let Some(&end) = track.last() {
         tryp!(
             chart.draw_series([Circle::new(end, 7, BLUE.stroke_width(3))]),
+            path
+        );
+    }
+    tryp!(root.present(), path);
+    Ok(())
+}
+
+/// Each visited grid cell `(cell, usual move, its share)` coloured by how often its usual move
+/// was made (pale: a quarter, as often as chance; dark blue: always), with a stroke from its
+/// centre in that move's direction (`deploy eval --decisions`).
+pub fn usual_moves(
+    path: &Path,
+    title: &str,
+    cells: &[((i32, i32), usize, f64)],
+) -> Result<(), DeployError> {
+    let root = BitMapBackend::new(path, (520, 900)).into_drawing_area();
+    tryp!(root.fill(&WHITE), path);
+    let mut chart = workspace_chart(&root, path, title)?;
+    for &((gx, gy), usual, share) in cells {
+        let (x, y) = (grid_pos(gx), grid_pos(gy));
+        // 0.25 → pale yellow, 1 → dark blue.
+        let t = ((share - 0.25) / 0.75).clamp(0.0, 1.0);
+        let mix = |a: f64, b: f64| (a + (b - a) * t).round() as u8;
+        let colour = RGBColor(mix(255.0, 20.0), mix(235.0, 60.0), mix(160.0, 160.0));
+        tryp!(
+            chart.draw_series([Rectangle::new(
+                [(x - 0.1, y - 0.1), (x + 0.1, y + 0.1)],
+                colour.filled(),
+            )]),
+            path
+        );
+        let (dx, dy) = Action::ALL[usual].delta();
+        let tip = (x + 0.09 * dx as f32, y + 0.09 * dy as f32);
+        tryp!(
+            chart.draw_series(LineSeries::new([(x, y), tip], RED.stroke_width(2))),
             path
         );
     }
