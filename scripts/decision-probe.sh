@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # What a seeds study's final policies decide along their own tracks: each seed's final weights
 # replayed with `deploy eval --decisions` (no baselines) on the study's crowds, runs and starts,
-# for CASES (default 2,3), into STUDY/seed-N/decisions/; then, per seed, case and phase, how
+# for CASES (default 2,3), into STUDY/seed-N/decisions-CASES/; then, per seed, case and phase, how
 # firmly the moves were chosen: the share of decisions made at cells whose usual move holds under
 # 60% of them (moves that flip from frame to frame), the decision-weighted usual share, the
-# median gap, and the cells the robot decided at most often. Resumable: a seed already probed is
-# kept. Out: the summary on stdout, also in STUDY/decision-probe.txt.
+# median gap, and the cells the robot decided at most often. Resumable: a seed already probed on
+# the same CASES is kept. Out: the summary on stdout, also in STUDY/decision-probe-CASES.txt.
 #   scripts/decision-probe.sh NAME [CASES]   (from the project's root)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,7 +18,7 @@ runs=$(sed -n 's/^PEDREG_EVAL_RUNS: //p' "$study/README.txt")
 select=$(sed -n 's/^evaluated: //p' "$study/README.txt")
 source scripts/seeds-lib.sh
 for from in "$study"/seed-*; do
-  out=$from/decisions
+  out=$from/decisions-$cases
   [ -e "$out/decision-cells.csv" ] && continue
   weights=$(final_weights "$from" "${select:-last}")
   echo "$(date -u +%T) decision-probe: $(basename "$from"): $weights" >&2
@@ -27,7 +27,8 @@ for from in "$study"/seed-*; do
     --decisions --out "$out.partial" -q
   mv "$out.partial" "$out"
 done
-python3 - "$study"/seed-*/decisions/decision-cells.csv <<'PY' | tee "$study/decision-probe.txt"
+summary=$study/decision-probe-$cases.txt
+python3 - "$study"/seed-*/"decisions-$cases"/decision-cells.csv <<'PY' | tee "$summary"
 import csv, sys, statistics
 for path in sys.argv[1:]:
     seed = path.split("/")[-3]
