@@ -138,8 +138,9 @@ struct Common {
     /// ratio with a map.
     #[arg(long = "shaping-ratio", value_name = "RATIO")]
     shaping_ratios: Vec<String>,
-    /// What Φ is worth: staying on the cell (cell), or driving the pilot's route from it to the
-    /// map's best cells (route), which rises along the route across worse cells.
+    /// What Φ is worth: staying on the cell (cell), driving the pilot's route from it to the
+    /// map's best cells (route), which rises along the route across worse cells, or minus the
+    /// pilot's moves from it to those cells, each worth the map's best gain (moves).
     #[arg(long, default_value_t = ShapingPotential::Cell)]
     shaping_potential: ShapingPotential,
 }

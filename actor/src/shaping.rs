@@ -196,6 +196,23 @@ mod tests {
     }
 
     #[test]
+    fn the_moves_potential_charges_the_best_gain_per_move_to_the_best_pair() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = write_map(dir.path(), Some("seconds 400\n"));
+        let shaping = Shaping::load(0.5, 0.9, ShapingPotential::Moves, &[spec]).unwrap();
+        let scenario = Scenario::with_ratio("2:1".parse().unwrap());
+        let phi = |at: (f32, f32)| f64::from(-shaping.term(&scenario, 0, at, at)) / 0.1;
+        // The best gain is +1 person/s, so with β 0.5 each move still to make costs 0.5.
+        let (far, nearer) = (phi((3.0, 3.0)), phi((2.4, 2.4)));
+        assert!(far < nearer && nearer < 0.0, "{far} {nearer}");
+        let moves = far / -0.5;
+        assert!(
+            (moves - moves.round()).abs() < 1e-4 && moves >= 8.0,
+            "{moves}"
+        );
+    }
+
+    #[test]
     fn after_a_switch_the_new_ratios_potential_applies() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), Some("seconds 400\n"));

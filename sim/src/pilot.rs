@@ -23,6 +23,10 @@ pub enum ShapingPotential {
     /// the discounted gains per second of the cells it enters, which rise along the route across
     /// worse cells.
     Route,
+    /// Being a number of the pilot's moves from the map's best pair: minus the moves times the
+    /// map's best gain per second, so that every move of the route earns about what a second at
+    /// the best gains, where the route's value changes by little near its end.
+    Moves,
 }
 
 impl std::fmt::Display for ShapingPotential {
@@ -30,6 +34,7 @@ impl std::fmt::Display for ShapingPotential {
         f.write_str(match self {
             Self::Cell => "cell",
             Self::Route => "route",
+            Self::Moves => "moves",
         })
     }
 }
@@ -40,8 +45,9 @@ impl std::str::FromStr for ShapingPotential {
         match s {
             "cell" => Ok(Self::Cell),
             "route" => Ok(Self::Route),
+            "moves" => Ok(Self::Moves),
             other => Err(format!(
-                "{other:?} is not a shaping potential: use cell or route"
+                "{other:?} is not a shaping potential: use cell, route or moves"
             )),
         }
     }
@@ -90,11 +96,22 @@ impl CellScores {
     }
 
     /// The shaping potential of these gains per second with discount γ: per cell, the
-    /// discounted worth of staying there or of driving the pilot's route from there.
+    /// discounted worth of staying there or of driving the pilot's route from there, or the
+    /// pilot's moves from there to the best pair, each worth the best score.
     pub fn potential(&self, worth: ShapingPotential, gamma: f64) -> Self {
         match worth {
             ShapingPotential::Cell => self.scaled(1.0 / (1.0 - gamma)),
             ShapingPotential::Route => self.along_pilot_route(gamma),
+            ShapingPotential::Moves => {
+                let top = self.score.iter().fold(0.0_f64, |m, &s| m.max(s));
+                Self {
+                    score: Pilot::by(self)
+                        .moves_to_pair()
+                        .into_iter()
+                        .map(|n| -top * f64::from(n))
+                        .collect(),
+                }
+            }
         }
     }
 
@@ -225,6 +242,24 @@ impl Pilot {
     /// the scores are read).
     pub fn action(&self, x: f32, y: f32) -> Action {
         self.moves[cell_index(x, y)]
+    }
+
+    /// Per cell (index `gx * HEIGHT + gy`), how many moves the pilot makes from there until it
+    /// stands on one of its pair's cells (0 on the pair).
+    fn moves_to_pair(&self) -> Vec<u32> {
+        let pair: Vec<usize> = self.pair.iter().map(|&(x, y)| cell_index(x, y)).collect();
+        cells()
+            .map(|(mut gx, mut gy)| {
+                let mut n = 0;
+                // Every route ends on the pair (Dijkstra from it), within the grid's cells.
+                while !pair.contains(&index(gx, gy)) && n < WIDTH * HEIGHT {
+                    let (dx, dy) = self.moves[index(gx, gy)].delta();
+                    (gx, gy) = (gx + dx, gy + dy);
+                    n += 1;
+                }
+                n as u32
+            })
+            .collect()
     }
 }
 
@@ -398,17 +433,53 @@ mod tests {
 
     #[test]
     fn the_shaping_potential_names_its_worth_and_reads_back() {
-        for worth in [ShapingPotential::Cell, ShapingPotential::Route] {
+        for worth in [
+            ShapingPotential::Cell,
+            ShapingPotential::Route,
+            ShapingPotential::Moves,
+        ] {
             assert_eq!(worth.to_string().parse::<ShapingPotential>(), Ok(worth));
         }
         let e = "path".parse::<ShapingPotential>().unwrap_err();
-        assert!(e.contains("\"path\"") && e.contains("cell or route"), "{e}");
+        assert!(
+            e.contains("\"path\"") && e.contains("cell, route or moves"),
+            "{e}"
+        );
         // Staying on a cell is worth its score over 1 − γ; the route, what the route gives.
         let scores = CellScores::new(&grid(|gx, gy| f64::from(gx + gy))).unwrap();
         let cell = scores.potential(ShapingPotential::Cell, 0.75);
         assert_eq!(cell.at(2.0, 4.0), scores.at(2.0, 4.0) * 4.0);
         let route = scores.potential(ShapingPotential::Route, 0.75);
         assert_eq!(route, scores.along_pilot_route(0.75));
+    }
+
+    #[test]
+    fn the_moves_potential_counts_the_pilots_moves_to_the_pair_at_the_best_score() {
+        // The pair (10, 20)-(11, 20) scores 2, every other cell 0 or less: Φ is 0 on the pair
+        // and −2 per move the pilot needs to reach it, so each move along its route gains 2 γ
+        // plus what the discount takes from the potential's level.
+        let scores = grid(|gx, gy| match (gx, gy) {
+            (10 | 11, 20) => 2.0,
+            (0, _) => -5.0,
+            _ => 0.0,
+        });
+        let cells = CellScores::new(&scores).unwrap();
+        let moves = cells.potential(ShapingPotential::Moves, 0.9);
+        let pilot = Pilot::new(&scores).unwrap();
+        let at = |(gx, gy): (i32, i32)| moves.at(grid_pos(gx), grid_pos(gy));
+        assert_eq!((at((10, 20)), at((11, 20))), (0.0, 0.0));
+        assert_eq!(at((10, 17)), -6.0);
+        let path = drive(&pilot, (3, 2), 40);
+        let mut previous = (3, 2);
+        for &c in path.iter().take_while(|&&c| at(c) < 0.0) {
+            assert_eq!(at(c), at(previous) + 2.0, "{previous:?} → {c:?}");
+            previous = c;
+        }
+        assert_eq!(at((3, 2)), -2.0 * f64::from(7 + 18));
+        // A map where no cell gains has no pull.
+        let flat = CellScores::new(&grid(|_, _| -1.0)).unwrap();
+        let none = flat.potential(ShapingPotential::Moves, 0.9);
+        assert_eq!(none.at(0.0, 0.0), 0.0);
     }
 
     #[test]

@@ -32,7 +32,8 @@ pub struct PilotConfig {
     /// Empty: every ratio with a map.
     pub shaping_ratios: Vec<String>,
     /// What Φ is worth before β (`actor --shaping-potential`): `"cell"`, staying on the cell;
-    /// `"route"`, driving the pilot's route from the cell to the map's best cells.
+    /// `"route"`, driving the pilot's route from the cell to the map's best cells; `"moves"`,
+    /// minus the pilot's moves from the cell to those cells, each worth the map's best gain.
     pub shaping_potential: ShapingPotential,
 }
 

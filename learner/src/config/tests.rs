@@ -343,4 +343,10 @@ fn the_shaping_reaches_the_actors_with_the_learners_gamma_and_needs_bootstrappin
             .actor_args(0.95)
             .contains(&"--shaping-potential=route".to_string())
     );
+    pilot.shaping_potential = ShapingPotential::Moves;
+    assert!(
+        pilot
+            .actor_args(0.95)
+            .contains(&"--shaping-potential=moves".to_string())
+    );
 }
