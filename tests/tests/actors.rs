@@ -2,7 +2,7 @@
 //! learner sees transitions from both actors, makes updates, publishes rising weights versions,
 //! and the actors act with newer ones. Then the failure cases: an actor killed with SIGKILL is
 //! replaced (going on after its episode), and a restarted learner gets its actors back. And the pilot's demonstrations reach
-//! the learner tagged.
+//! the learner tagged, and shaped rewards its replay.
 
 use pedreg_proto::v1::LearnerStatus;
 use pedreg_tests::{
@@ -222,6 +222,64 @@ fn switched_episodes_reach_the_learner_with_their_switch_and_start() {
         let near = |(px, py): (f64, f64)| (x - px).abs() <= 0.401 && (y - py).abs() <= 0.401;
         assert!(near((0.4, 2.0)) || near((3.4, 7.4)), "{e}");
     }
+}
+
+/// Reward shaping reaches the replay: with `--shaping 100 --shaping-potential moves` by a map for
+/// every training ratio (the 2:1 map for each, so that every episode is shaped), each move's
+/// reward gains about ±155 (100 × the map's best gain, 1.57 persons/s, per move toward or away
+/// from its best pair), so the rewards sampled from the learner's replay include some below −50,
+/// which a smoothed outflow never is.
+#[test]
+fn shaped_rewards_reach_the_replay() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let shm = format!("pedreg-test-{}-shaping", std::process::id());
+    let _learner = start_learner("learner", port, dir.path(), &shm, &[]);
+    let map = format!("{}/../docs/hri/2-1/map.csv", env!("CARGO_MANIFEST_DIR"));
+    let mut args: Vec<String> = pedreg_sim::Ratio::TRAINING
+        .iter()
+        .map(|r| format!("--pilot-map={r}={map}"))
+        .collect();
+    args.extend(["--shaping=100", "--shaping-potential=moves"].map(String::from));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let _actors = start_actors("actors", port, "shm", &shm, dir.path(), &args);
+    let rewards = wait_for(DEADLINE, "a sampled batch with a shaped reward", || {
+        sampled_rewards(port).filter(|rewards| rewards.iter().any(|&r| r < -50.0))
+    });
+    assert!(rewards.iter().all(|r| r.is_finite()), "{rewards:?}");
+}
+
+/// The rewards of a batch of 32 one-step transitions sampled from the replay of the learner on
+/// loopback `port`; `None` while it does not answer or cannot sample yet.
+fn sampled_rewards(port: u16) -> Option<Vec<f32>> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("a tokio runtime");
+    runtime.block_on(async {
+        let address = format!("127.0.0.1:{port}");
+        let channel = pedreg_proto::client::connect(&address).await.ok()?;
+        let mut client = pedreg_proto::client::replay_client(channel);
+        let request = pedreg_proto::v1::SampleRequest {
+            batch_size: 32,
+            max_batches: 1,
+            return_steps: 0,
+            gamma: 0.0,
+        };
+        let batch = tokio::time::timeout(Duration::from_secs(10), async {
+            client
+                .sample(request)
+                .await
+                .ok()?
+                .into_inner()
+                .message()
+                .await
+                .ok()?
+        })
+        .await
+        .ok()??;
+        Some(batch.transitions.iter().map(|t| t.reward).collect())
+    })
 }
 
 /// The records of `event` in a learner's metrics.jsonl so far (none before it exists).
