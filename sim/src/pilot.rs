@@ -14,7 +14,7 @@ const HEIGHT: i32 = GRID_MAX_Y + 1;
 /// What a reward-shaping potential at a cell is worth, before its scale β (the learner's
 /// `pilot.shaping_potential`, the actor's `--shaping-potential`; see [`CellScores::potential`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(into = "String", try_from = "String")]
 pub enum ShapingPotential {
     /// Staying on the cell: its gain per second over 1 − γ.
     #[default]
@@ -29,27 +29,51 @@ pub enum ShapingPotential {
     Moves,
 }
 
+impl ShapingPotential {
+    /// Every potential and its name in configs, on command lines and in logs: the one place the
+    /// names are written.
+    const NAMED: [(Self, &'static str); 3] = [
+        (Self::Cell, "cell"),
+        (Self::Route, "route"),
+        (Self::Moves, "moves"),
+    ];
+}
+
 impl std::fmt::Display for ShapingPotential {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Cell => "cell",
-            Self::Route => "route",
-            Self::Moves => "moves",
-        })
+        let (_, name) = Self::NAMED.iter().find(|(p, _)| p == self).expect("named");
+        f.write_str(name)
     }
 }
 
 impl std::str::FromStr for ShapingPotential {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "cell" => Ok(Self::Cell),
-            "route" => Ok(Self::Route),
-            "moves" => Ok(Self::Moves),
-            other => Err(format!(
-                "{other:?} is not a shaping potential: use cell, route or moves"
-            )),
-        }
+        Self::NAMED
+            .iter()
+            .find(|(_, name)| *name == s)
+            .map(|&(p, _)| p)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Self::NAMED.iter().map(|(_, n)| *n).collect();
+                let (last, rest) = names.split_last().expect("named");
+                format!(
+                    "{s:?} is not a shaping potential: use {} or {last}",
+                    rest.join(", ")
+                )
+            })
+    }
+}
+
+impl From<ShapingPotential> for String {
+    fn from(p: ShapingPotential) -> Self {
+        p.to_string()
+    }
+}
+
+impl TryFrom<String> for ShapingPotential {
+    type Error = String;
+    fn try_from(s: String) -> Result<Self, Self::Error> {
+        s.parse()
     }
 }
 
@@ -433,11 +457,7 @@ mod tests {
 
     #[test]
     fn the_shaping_potential_names_its_worth_and_reads_back() {
-        for worth in [
-            ShapingPotential::Cell,
-            ShapingPotential::Route,
-            ShapingPotential::Moves,
-        ] {
+        for (worth, _) in ShapingPotential::NAMED {
             assert_eq!(worth.to_string().parse::<ShapingPotential>(), Ok(worth));
         }
         let e = "path".parse::<ShapingPotential>().unwrap_err();
