@@ -121,11 +121,13 @@ impl CellDecisions {
 /// (case, phase, policy index, grid cell) → what was decided there.
 pub type CellKey = (Case, usize, usize, (i32, i32));
 
-/// Every network episode's decisions gathered by case, phase, policy and cell.
-pub fn by_cell(plan: &EvalPlan, episodes: &[Episode]) -> BTreeMap<CellKey, CellDecisions> {
+/// Episodes' decisions (each episode's [`decisions`]) gathered by case, phase, policy and cell.
+pub fn by_cell<'a>(
+    decided: impl IntoIterator<Item = (&'a Episode, &'a [DecisionAt])>,
+) -> BTreeMap<CellKey, CellDecisions> {
     let mut cells: BTreeMap<CellKey, CellDecisions> = BTreeMap::new();
-    for e in episodes {
-        for d in decisions(plan, e) {
+    for (e, decisions) in decided {
+        for d in decisions {
             let Ok(cell) = grid_cell(d.at.0, d.at.1) else {
                 continue;
             };
@@ -170,14 +172,19 @@ pub fn write_decisions(
     plots: bool,
 ) -> Result<(), DeployError> {
     let labels: Vec<String> = plan.policies.iter().map(|p| p.label()).collect();
+    let decided: Vec<(&Episode, Vec<DecisionAt>)> = episodes
+        .iter()
+        .filter(|e| !e.q_values.is_empty())
+        .map(|e| (e, decisions(plan, e)))
+        .collect();
     let path = out.join("decisions.csv");
     let mut w = csv::Writer::from_path(&path).map_err(|e| csv_error(&path, e))?;
-    for e in episodes.iter().filter(|e| !e.q_values.is_empty()) {
+    for (e, decisions) in &decided {
         let phases: Vec<String> = (0..e.job.case.ratios().len())
             .map(|phase| ratio_name(e.job.case, phase))
             .collect();
         let start = e.job.start.map_or("-".into(), |s| plan.starts[s].label());
-        for d in decisions(plan, e) {
+        for d in decisions {
             let [up, down, left, right] = d.q_values.map(|q| format!("{q:.4}"));
             w.serialize(DecisionRecord {
                 case: e.job.case.number(),
@@ -200,7 +207,7 @@ pub fn write_decisions(
     }
     w.flush().map_err(|e| DeployError::io(&path, e))?;
 
-    let cells = by_cell(plan, episodes);
+    let cells = by_cell(decided.iter().map(|(e, d)| (*e, d.as_slice())));
     let path = out.join("decision-cells.csv");
     let mut w = csv::Writer::from_path(&path).map_err(|e| csv_error(&path, e))?;
     for (&(case, phase, policy, (gx, gy)), c) in &cells {
@@ -345,7 +352,8 @@ mod tests {
             vec![(0.4, 2.0), (0.4, 2.0), (0.2, 2.0)],
             q.to_vec(),
         );
-        let cells = by_cell(&plan(Case::Two), &[e]);
+        let decided = decisions(&plan(Case::Two), &e);
+        let cells = by_cell([(&e, decided.as_slice())]);
         let start = cells[&(Case::Two, 0, 1, grid_cell(0.4, 2.0).unwrap())].clone();
         assert_eq!(start.moves, [2, 0, 1, 0]);
         assert_eq!(start.usual(), (0, 2.0 / 3.0));
