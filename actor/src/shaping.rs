@@ -3,7 +3,9 @@
 //! map's gains over no robot, per second: by default that of staying on the cell (its gain over
 //! 1 − γ), or that of driving the pilot's route from it to the map's best cells
 //! (`--shaping-potential route`), which has no valley between a good plateau and the best
-//! cells, where the first potential charges every move across worse cells. Shaping
+//! cells, where the first potential charges every move across worse cells, or minus the pilot's
+//! moves from it to those cells, each worth the map's best gain (`--shaping-potential moves`),
+//! whose steps are as large near the route's end as anywhere. Shaping
 //! of this form leaves the best policy what it was (Ng, Harada and Russell 1999: over a return
 //! the terms telescope to γⁿ Φ(sₙ) − Φ(s₀)), and it credits a move when it is made, where the
 //! outflow answers it only tens of seconds later. The learner must bootstrap the time limit
