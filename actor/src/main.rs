@@ -143,6 +143,10 @@ struct Common {
     /// pilot's moves from it to those cells, each worth the map's best gain (moves).
     #[arg(long, default_value_t = ShapingPotential::Cell)]
     shaping_potential: ShapingPotential,
+    /// Another potential for one ratio, RATIO=POTENTIAL, e.g. 1:3=route (repeatable; a ratio
+    /// with a --pilot-map).
+    #[arg(long = "shaping-potential-ratio", value_name = "RATIO=POTENTIAL")]
+    shaping_potential_ratios: Vec<String>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -206,15 +210,37 @@ impl Common {
             if !self.shaping_ratios.is_empty() {
                 anyhow::bail!("--shaping-ratio shapes nothing without --shaping β above 0");
             }
-            if self.shaping_potential != ShapingPotential::Cell {
-                anyhow::bail!("--shaping-potential shapes nothing without --shaping β above 0");
+            if self.shaping_potential != ShapingPotential::Cell
+                || !self.shaping_potential_ratios.is_empty()
+            {
+                anyhow::bail!(
+                    "--shaping-potential and --shaping-potential-ratio shape nothing without --shaping β above 0"
+                );
             }
             None
         } else {
+            let ratio_worths = self
+                .shaping_potential_ratios
+                .iter()
+                .map(|spec| {
+                    ShapingPotential::parse_for_ratio(spec)
+                        .map_err(|e| anyhow::anyhow!("--shaping-potential-ratio {spec:?}: {e}"))
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            // A ratio that --shaping-ratio leaves out would take its potential to no phase.
+            if let Some((ratio, _)) = ratio_worths.iter().find(|(r, _)| {
+                !self.shaping_ratios.is_empty()
+                    && !self.shaping_ratios.iter().any(|s| s.parse() == Ok(*r))
+            }) {
+                anyhow::bail!(
+                    "--shaping-potential-ratio {ratio} is not a --shaping-ratio, so nothing is shaped by it: add --shaping-ratio {ratio} or drop it"
+                );
+            }
             let shaping = Shaping::load(
                 self.shaping,
                 self.shaping_gamma,
                 self.shaping_potential,
+                &ratio_worths,
                 &self.pilot_maps,
             )
             .and_then(|s| s.only(&self.shaping_ratios))
@@ -290,6 +316,11 @@ impl Common {
                 .map(|r| format!("--shaping-ratio={r}")),
         );
         args.push(format!("--shaping-potential={}", self.shaping_potential));
+        args.extend(
+            self.shaping_potential_ratios
+                .iter()
+                .map(|p| format!("--shaping-potential-ratio={p}")),
+        );
         if let Some(transport) = self.transport {
             args.push(format!(
                 "--transport={}",
@@ -532,8 +563,13 @@ mod tests {
             "--pilot-map=2:1=../docs/hri/2-1/map.csv",
             "--shaping-ratio=2:1",
             "--shaping-potential=route",
+            "--shaping-potential-ratio=2:1=moves",
         ]);
         let args = supervisor.to_args();
+        assert!(
+            args.contains(&"--shaping-potential-ratio=2:1=moves".to_string()),
+            "{args:?}"
+        );
         assert!(args.contains(&"--shaping=0.5".to_string()), "{args:?}");
         assert!(
             args.contains(&"--shaping-potential=route".to_string()),
@@ -569,5 +605,20 @@ mod tests {
             .expect_err("a potential without shaping")
             .to_string();
         assert!(err.contains("--shaping-potential"), "{err}");
+        let map = "--pilot-map=2:1=../docs/hri/2-1/map.csv";
+        let refused = |flags: &[&str]| {
+            let mut all = vec!["--shaping=0.5", map];
+            all.extend_from_slice(flags);
+            common(&all).worker_config(0, 1).unwrap_err().to_string()
+        };
+        let err = refused(&["--shaping-potential-ratio=2:1=path"]);
+        assert!(
+            err.contains("--shaping-potential-ratio \"2:1=path\""),
+            "{err}"
+        );
+        let err = refused(&["--shaping-potential-ratio=5:1=moves"]);
+        assert!(err.contains("--pilot-map 5:1=FILE"), "{err}");
+        let err = refused(&["--shaping-ratio=2:1", "--shaping-potential-ratio=1:3=moves"]);
+        assert!(err.contains("not a --shaping-ratio"), "{err}");
     }
 }

@@ -24,13 +24,15 @@ pub struct Shaping {
 }
 
 impl Shaping {
-    /// β > 0 (the scale of Φ), the learner's γ in (0, 1), what Φ is worth and the maps,
-    /// `RATIO=FILE` of `sim hri-map` (each with its no-robot row and the `meta.txt` beside it,
-    /// for the seconds the map's episodes lasted).
+    /// β > 0 (the scale of Φ), the learner's γ in (0, 1), what Φ is worth, other worths for some
+    /// ratios (`--shaping-potential-ratio`, each a ratio with a map) and the maps, `RATIO=FILE`
+    /// of `sim hri-map` (each with its no-robot row and the `meta.txt` beside it, for the seconds
+    /// the map's episodes lasted).
     pub fn load(
         beta: f64,
         gamma: f64,
         worth: ShapingPotential,
+        ratio_worths: &[(Ratio, ShapingPotential)],
         maps: &[String],
     ) -> Result<Self, String> {
         if !(beta.is_finite() && beta > 0.0 && beta <= 100.0) {
@@ -52,7 +54,19 @@ impl Shaping {
                 Pilot::parse_map_spec(spec).map_err(|e| format!("--pilot-map {spec:?}: {e}"))?;
             let gains = gains_of(Path::new(path), beta)
                 .map_err(|e| format!("--shaping with --pilot-map {spec:?}: {e}"))?;
+            let worth = ratio_worths
+                .iter()
+                .find(|(r, _)| *r == ratio)
+                .map_or(worth, |&(_, w)| w);
             potentials.insert(ratio, gains.potential(worth, gamma));
+        }
+        if let Some((ratio, _)) = ratio_worths
+            .iter()
+            .find(|(r, _)| !potentials.contains_key(r))
+        {
+            return Err(format!(
+                "--shaping-potential-ratio {ratio} has no --pilot-map {ratio}=FILE to shape by"
+            ));
         }
         Ok(Self { gamma, potentials })
     }
@@ -158,7 +172,7 @@ mod tests {
     fn a_move_gains_the_discounted_difference_of_the_cells_potentials() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), Some("ratio 2:1\nseconds 400\nruns 1\n"));
-        let shaping = Shaping::load(0.5, 0.9, ShapingPotential::Cell, &[spec]).unwrap();
+        let shaping = Shaping::load(0.5, 0.9, ShapingPotential::Cell, &[], &[spec]).unwrap();
         // Φ(1, 1) = 0.5 × 1 person/s / (1 − 0.9) = 5; Φ(1, 1.2) = 2.5; Φ far away = 0.
         let scenario = Scenario::with_ratio("2:1".parse().unwrap());
         let up = shaping.term(&scenario, 0, (1.0, 1.2), (1.0, 1.0));
@@ -179,7 +193,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), Some("seconds 400\n"));
         let (beta, gamma) = (0.5, 0.9);
-        let load = |worth| Shaping::load(beta, gamma, worth, std::slice::from_ref(&spec)).unwrap();
+        let load =
+            |worth| Shaping::load(beta, gamma, worth, &[], std::slice::from_ref(&spec)).unwrap();
         let (route, cell) = (load(ShapingPotential::Route), load(ShapingPotential::Cell));
         let scenario = Scenario::with_ratio("2:1".parse().unwrap());
         // Staying costs (1 − γ) Φ, so Φ is read back from a stay.
@@ -201,7 +216,7 @@ mod tests {
     fn the_moves_potential_charges_the_best_gain_per_move_to_the_best_pair() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), Some("seconds 400\n"));
-        let shaping = Shaping::load(0.5, 0.9, ShapingPotential::Moves, &[spec]).unwrap();
+        let shaping = Shaping::load(0.5, 0.9, ShapingPotential::Moves, &[], &[spec]).unwrap();
         let scenario = Scenario::with_ratio("2:1".parse().unwrap());
         let phi = |at: (f32, f32)| f64::from(-shaping.term(&scenario, 0, at, at)) / 0.1;
         // The best gain is +1 person/s, so with β 0.5 each move still to make costs 0.5.
@@ -215,10 +230,46 @@ mod tests {
     }
 
     #[test]
+    fn a_ratio_named_with_its_own_potential_is_shaped_by_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = write_map(dir.path(), Some("seconds 400\n"));
+        // The same file as 1:3's map too: 1:3 by its moves, 2:1 by its cells.
+        let maps = [spec.clone(), spec.replacen("2:1", "1:3", 1)];
+        let ratio = |r: &str| r.parse::<Ratio>().unwrap();
+        let moves_for_1_3 = [(ratio("1:3"), ShapingPotential::Moves)];
+        let shaping =
+            Shaping::load(0.5, 0.9, ShapingPotential::Cell, &moves_for_1_3, &maps).unwrap();
+        let stay = |r: &str, at| shaping.term(&Scenario::with_ratio(ratio(r)), 0, at, at);
+        // Far from the best cells the cell potential is 0 and the moves potential below it.
+        assert_eq!(stay("2:1", (3.0, 3.0)), 0.0);
+        assert!(
+            stay("1:3", (3.0, 3.0)) > 0.0,
+            "a negative Φ gains by staying"
+        );
+        assert!(
+            (stay("2:1", (1.0, 1.0)) + 0.5).abs() < 1e-5,
+            "Φ 5 on the best cells"
+        );
+        // 1:3's Φ is what the moves potential for every ratio gives it.
+        let all_moves = Shaping::load(0.5, 0.9, ShapingPotential::Moves, &[], &maps).unwrap();
+        let one_to_three = Scenario::with_ratio(ratio("1:3"));
+        for at in [(3.0, 3.0), (2.4, 2.4), (1.0, 1.0)] {
+            let moves = all_moves.term(&one_to_three, 0, at, at);
+            assert_eq!(stay("1:3", at), moves, "{at:?}");
+        }
+        let unmapped = [(ratio("5:1"), ShapingPotential::Route)];
+        let e = Shaping::load(0.5, 0.9, ShapingPotential::Cell, &unmapped, &maps).unwrap_err();
+        assert!(
+            e.contains("--shaping-potential-ratio 5:1") && e.contains("--pilot-map 5:1=FILE"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn after_a_switch_the_new_ratios_potential_applies() {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), Some("seconds 400\n"));
-        let shaping = Shaping::load(1.0, 0.5, ShapingPotential::Cell, &[spec]).unwrap();
+        let shaping = Shaping::load(1.0, 0.5, ShapingPotential::Cell, &[], &[spec]).unwrap();
         let scenario = Scenario {
             switch: Some((10, "1:3".parse().unwrap())),
             ..Scenario::with_ratio("2:1".parse().unwrap())
@@ -237,7 +288,7 @@ mod tests {
         let maps = [spec.clone(), spec.replacen("2:1", "1:3", 1)];
         let shaped = |only: &[&str]| {
             let only: Vec<String> = only.iter().map(|r| r.to_string()).collect();
-            Shaping::load(1.0, 0.5, ShapingPotential::Cell, &maps[..1])
+            Shaping::load(1.0, 0.5, ShapingPotential::Cell, &[], &maps[..1])
                 .unwrap()
                 .only(&only)
         };
@@ -248,7 +299,7 @@ mod tests {
         };
         assert_eq!(stay(&shaped(&[]).unwrap(), "2:1"), -1.0);
         assert_eq!(stay(&shaped(&["2:1", "2:1"]).unwrap(), "2:1"), -1.0);
-        let both = Shaping::load(1.0, 0.5, ShapingPotential::Cell, &maps).unwrap();
+        let both = Shaping::load(1.0, 0.5, ShapingPotential::Cell, &[], &maps).unwrap();
         assert_eq!(stay(&both, "1:3"), -1.0);
         let only_2_1 = both.only(&["2:1".into()]).unwrap();
         assert_eq!(stay(&only_2_1, "2:1"), -1.0);
@@ -266,7 +317,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let spec = write_map(dir.path(), None);
         let refusal = |beta: f64, gamma: f64, maps: &[String]| {
-            Shaping::load(beta, gamma, ShapingPotential::Cell, maps).unwrap_err()
+            Shaping::load(beta, gamma, ShapingPotential::Cell, &[], maps).unwrap_err()
         };
         let one = std::slice::from_ref(&spec);
         let e = refusal(1.0, 0.99, one);

@@ -37,6 +37,16 @@ impl ShapingPotential {
         (Self::Route, "route"),
         (Self::Moves, "moves"),
     ];
+
+    /// One ratio's potential, `RATIO=POTENTIAL` (`actor --shaping-potential-ratio`, the
+    /// learner's `pilot.shaping_potential_ratios`), e.g. `1:3=route`; the error says what is wrong.
+    pub fn parse_for_ratio(spec: &str) -> Result<(Ratio, Self), String> {
+        let (ratio, name) = spec
+            .split_once('=')
+            .ok_or("use RATIO=POTENTIAL, e.g. 1:3=route")?;
+        let ratio: Ratio = ratio.parse().map_err(|e| format!("{e}"))?;
+        Ok((ratio, name.parse()?))
+    }
 }
 
 impl std::fmt::Display for ShapingPotential {
@@ -471,6 +481,26 @@ mod tests {
         assert_eq!(cell.at(2.0, 4.0), scores.at(2.0, 4.0) * 4.0);
         let route = scores.potential(ShapingPotential::Route, 0.75);
         assert_eq!(route, scores.along_pilot_route(0.75));
+    }
+
+    #[test]
+    fn a_ratio_potential_is_read_or_refused_with_why() {
+        assert_eq!(
+            ShapingPotential::parse_for_ratio("1:3=route"),
+            Ok(("1:3".parse().unwrap(), ShapingPotential::Route))
+        );
+        let no_eq = ShapingPotential::parse_for_ratio("route").unwrap_err();
+        assert!(no_eq.contains("RATIO=POTENTIAL"), "{no_eq}");
+        let bad_name = ShapingPotential::parse_for_ratio("1:3=path").unwrap_err();
+        assert!(
+            bad_name.contains("\"path\" is not a shaping potential"),
+            "{bad_name}"
+        );
+        assert!(
+            ShapingPotential::parse_for_ratio("9:x=moves")
+                .unwrap_err()
+                .contains("9:x")
+        );
     }
 
     #[test]

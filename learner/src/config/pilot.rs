@@ -35,6 +35,10 @@ pub struct PilotConfig {
     /// `"route"`, driving the pilot's route from the cell to the map's best cells; `"moves"`,
     /// minus the pilot's moves from the cell to those cells, each worth the map's best gain.
     pub shaping_potential: ShapingPotential,
+    /// Other potentials for some ratios, `RATIO=POTENTIAL`, e.g. `["1:3=route"]` (`actor
+    /// --shaping-potential-ratio`; each a ratio with a map, and shaped). Empty:
+    /// `shaping_potential` for every ratio.
+    pub shaping_potential_ratios: Vec<String>,
 }
 
 impl Default for PilotConfig {
@@ -55,6 +59,7 @@ impl Default for PilotConfig {
             shaping: 0.0,
             shaping_ratios: Vec::new(),
             shaping_potential: ShapingPotential::Cell,
+            shaping_potential_ratios: Vec::new(),
         }
     }
 }
@@ -98,6 +103,11 @@ impl PilotConfig {
             if self.shaping_potential != ShapingPotential::Cell {
                 args.push(format!("--shaping-potential={}", self.shaping_potential));
             }
+            args.extend(
+                self.shaping_potential_ratios
+                    .iter()
+                    .map(|p| format!("--shaping-potential-ratio={p}")),
+            );
         }
         args.extend(self.maps.iter().map(|m| format!("--pilot-map={m}")));
         args.extend(
@@ -174,6 +184,37 @@ impl PilotConfig {
                 "pilot.shaping_potential",
                 self.shaping_potential.to_string(),
                 "\"cell\" (the default) while pilot.shaping is 0 (it shapes nothing)",
+            );
+        }
+        for spec in &self.shaping_potential_ratios {
+            let shaped = |r: &Ratio| {
+                mapped.contains(r)
+                    && (self.shaping_ratios.is_empty()
+                        || self.shaping_ratios.iter().any(|s| s.parse() == Ok(*r)))
+            };
+            match ShapingPotential::parse_for_ratio(spec) {
+                Err(why) => {
+                    return bad(
+                        "pilot.shaping_potential_ratios",
+                        format!("{spec:?}"),
+                        &format!("RATIO=POTENTIAL, e.g. 1:3=route ({why})"),
+                    );
+                }
+                Ok((ratio, _)) if !shaped(&ratio) => {
+                    return bad(
+                        "pilot.shaping_potential_ratios",
+                        format!("{spec:?}"),
+                        "a ratio that pilot.maps names and pilot.shaping_ratios (when set) shapes",
+                    );
+                }
+                Ok(_) => {}
+            }
+        }
+        if self.shaping == 0.0 && !self.shaping_potential_ratios.is_empty() {
+            return bad(
+                "pilot.shaping_potential_ratios",
+                format!("{:?}", self.shaping_potential_ratios),
+                "empty while pilot.shaping is 0 (it shapes nothing)",
             );
         }
         if (self.is_on() || self.shaping > 0.0) && self.maps.is_empty() {

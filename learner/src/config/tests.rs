@@ -349,4 +349,45 @@ fn the_shaping_reaches_the_actors_with_the_learners_gamma_and_needs_bootstrappin
             .actor_args(0.95)
             .contains(&"--shaping-potential=moves".to_string())
     );
+    // Another potential for some ratios: each a mapped, shaped ratio, and passed on.
+    let for_1_3 = r#"pilot.shaping_potential_ratios=["1:3=route"]"#;
+    shaped(for_1_3).unwrap();
+    for (extra, why) in [
+        (
+            r#"pilot.shaping_potential_ratios=["1:3=path"]"#,
+            "e.g. 1:3=route",
+        ),
+        (
+            r#"pilot.shaping_potential_ratios=["3:7=route"]"#,
+            "pilot.maps names",
+        ),
+        (
+            r#"pilot.shaping_ratios=["2:1"]"#,
+            "pilot.shaping_ratios (when set)",
+        ),
+    ] {
+        let e = dev()
+            .with_overrides(&["pilot.shaping=0.5".into(), for_1_3.into(), extra.into()])
+            .unwrap()
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("pilot.shaping_potential_ratios") && e.contains(why),
+            "{e}"
+        );
+    }
+    let e = dev()
+        .with_overrides(&[for_1_3.into()])
+        .unwrap()
+        .validate()
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("while pilot.shaping is 0"), "{e}");
+    pilot.shaping_potential_ratios = vec!["1:3=route".into()];
+    assert!(
+        pilot
+            .actor_args(0.95)
+            .contains(&"--shaping-potential-ratio=1:3=route".to_string())
+    );
 }
