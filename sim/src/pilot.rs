@@ -94,6 +94,9 @@ impl TryFrom<String> for ShapingPotential {
 pub struct CellScores {
     /// Index `gx * HEIGHT + gy`.
     score: Vec<f64>,
+    /// Per cell, the squared distance in cells to the mapped cell whose score it took (0 where
+    /// the map measured it).
+    fill_distance: Vec<i32>,
 }
 
 impl CellScores {
@@ -106,15 +109,19 @@ impl CellScores {
         if mapped.is_empty() {
             return None;
         }
-        let score = cells()
+        let (score, fill_distance) = cells()
             .map(|(gx, gy)| {
-                let nearest = mapped
+                mapped
                     .iter()
-                    .min_by_key(|((mx, my), _)| (mx - gx).pow(2) + (my - gy).pow(2));
-                nearest.map_or(0.0, |(_, s)| *s)
+                    .map(|&((mx, my), s)| (s, (mx - gx).pow(2) + (my - gy).pow(2)))
+                    .min_by_key(|&(_, d)| d)
+                    .expect("mapped is not empty")
             })
-            .collect();
-        Some(Self { score })
+            .unzip();
+        Some(Self {
+            score,
+            fill_distance,
+        })
     }
 
     /// The score of the grid position (x, y) in metres (off the grid: its nearest edge cell's).
@@ -126,6 +133,7 @@ impl CellScores {
     pub fn scaled(&self, factor: f64) -> Self {
         Self {
             score: self.score.iter().map(|s| s * factor).collect(),
+            fill_distance: self.fill_distance.clone(),
         }
     }
 
@@ -144,6 +152,7 @@ impl CellScores {
                         .into_iter()
                         .map(|n| -top * f64::from(n))
                         .collect(),
+                    fill_distance: self.fill_distance.clone(),
                 }
             }
         }
@@ -175,7 +184,10 @@ impl CellScores {
                 .collect();
             left *= gamma;
         }
-        Self { score: value }
+        Self {
+            score: value,
+            fill_distance: self.fill_distance.clone(),
+        }
     }
 }
 
@@ -209,15 +221,19 @@ impl Pilot {
     /// The pilot that routes by these scores.
     fn by(scores: &CellScores) -> Self {
         let score = &scores.score;
-        // The best pair of neighbours by their mean score; ties go to the first found.
+        // The best pair of neighbours by their mean score. On a coarse map a block of cells
+        // shares its measured cell's score: of the pairs that tie, the one nearest the measured
+        // cells, then the first found.
         let mut pair = ((0, 0), (0, 1));
-        let mut best = f64::NEG_INFINITY;
+        let mut best = (f64::NEG_INFINITY, i32::MAX);
         for (gx, gy) in cells() {
             for (nx, ny) in [(gx + 1, gy), (gx, gy + 1)] {
                 if nx < WIDTH && ny < HEIGHT {
-                    let mean = (score[index(gx, gy)] + score[index(nx, ny)]) / 2.0;
-                    if mean > best {
-                        best = mean;
+                    let (a, b) = (index(gx, gy), index(nx, ny));
+                    let mean = (score[a] + score[b]) / 2.0;
+                    let fill = scores.fill_distance[a] + scores.fill_distance[b];
+                    if mean > best.0 || (mean == best.0 && fill < best.1) {
+                        best = (mean, fill);
                         pair = ((gx, gy), (nx, ny));
                     }
                 }
@@ -445,6 +461,53 @@ mod tests {
                     "{w:?}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn on_a_coarse_map_the_pair_holds_the_measured_best_cell() {
+        // Measured every fourth cell each way (0.8 m), best at (12, 16) = (2.4, 3.2): its block
+        // of filled cells ties, and the pair must not be two filled cells of it.
+        let coarse: Vec<(f32, f32, f64)> = grid(|gx, gy| {
+            if (gx, gy) == (12, 16) {
+                100.0
+            } else {
+                -f64::from((gx - 12).abs() + (gy - 16).abs())
+            }
+        })
+        .into_iter()
+        .filter(|&(x, y, _)| {
+            let (gx, gy) = grid_cell(x, y).unwrap();
+            gx % 4 == 0 && gy % 4 == 0
+        })
+        .collect();
+        let pilot = Pilot::new(&coarse).unwrap();
+        assert!(pilot.pair.contains(&(2.4, 3.2)), "{:?}", pilot.pair);
+        assert_eq!(pilot.pair, [(2.2, 3.2), (2.4, 3.2)], "the first such pair");
+        // A fully measured map keeps the best pair by its scores alone.
+        let full = grid(|gx, gy| if (gx, gy) == (12, 16) { 100.0 } else { 0.0 });
+        assert_eq!(Pilot::new(&full).unwrap().pair, [(2.2, 3.2), (2.4, 3.2)]);
+    }
+
+    #[test]
+    fn the_committed_maps_pilots_hold_their_measured_best_cells() {
+        let pair = |text: &str| {
+            let rows = crate::HriRow::parse_map(text).unwrap();
+            let scores: Vec<(f32, f32, f64)> = rows
+                .iter()
+                .filter_map(|r| r.position().map(|(x, y)| (x, y, r.mean)))
+                .collect();
+            Pilot::new(&scores).unwrap().pair
+        };
+        // Full maps: their best pair of measured cells.
+        let two_to_one = include_str!("../../docs/hri/2-1/map.csv");
+        assert_eq!(pair(two_to_one), [(2.6, 3.2), (2.8, 3.2)]);
+        // Stride 4, best measured at (2.4, 3.2): the first tying pair was (2.2, 3.0)-(2.4, 3.0).
+        for coarse in [
+            include_str!("../../docs/hri/1-1-stride4/map.csv"),
+            include_str!("../../docs/hri/1-2-stride4/map.csv"),
+        ] {
+            assert_eq!(pair(coarse), [(2.2, 3.2), (2.4, 3.2)]);
         }
     }
 
